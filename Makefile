@@ -1,0 +1,37 @@
+# Two commands on a fresh machine:  `make demo`  and  `make test`.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+EXAMPLE ?= examples/toy_orbit/images
+DEMO_OUT ?= demo_out
+
+.PHONY: demo test test-slow lint deps venv clean
+
+# open3d needs libusb-1.0 at import time; install it if apt is available, otherwise say what is missing.
+deps:
+	@bash scripts/check_system_deps.sh
+
+$(BIN)/mvs-recon: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	@touch $@
+
+venv: deps $(BIN)/mvs-recon
+
+demo: venv
+	$(BIN)/mvs-recon $(EXAMPLE) $(DEMO_OUT) --config fast
+	@echo "Demo done: open $(DEMO_OUT)/fused/fused.ply (and $(DEMO_OUT)/report.html if present)"
+
+lint: venv
+	$(BIN)/ruff check mvs_pipeline tests bench scripts
+
+test: venv
+	$(BIN)/ruff check mvs_pipeline tests bench scripts
+	$(BIN)/python -m pytest -q
+
+test-slow: venv
+	$(BIN)/python -m pytest -q -m slow
+
+clean:
+	rm -rf $(DEMO_OUT) .pytest_cache

@@ -1,0 +1,7 @@
+# High preset: full resolution, slower.
+base: default
+sfm: {}
+views: {}
+depth: {}
+fuse: {}
+mesh: {}

@@ -1,0 +1,214 @@
+"""The on-disk contract between stages: every path of an output folder, declared once.
+
+Layout (documented in README.md)::
+
+    OUT/mvs_pipeline.log                      log of every run
+    OUT/sfm/database.db, colmap.log           COLMAP database and pycolmap's log
+    OUT/sfm/sparse/{cameras,images,points3D}.bin   COLMAP model of the undistorted PINHOLE images
+    OUT/sfm/config.yaml, summary.json         resolved config, what the stage decided
+    OUT/images/                               undistorted images used downstream
+    OUT/views/pairs.json, pair.txt            source views, scores, depth range per image
+    OUT/depth/<stem>.depth.npy, <stem>.conf.npy   float32 HxW, 0 = invalid
+    OUT/fused/fused.ply                       fused coloured point cloud
+    OUT/mesh/mesh.ply                         Poisson mesh
+    OUT/report.html                           run report
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .errors import ConfigError, InputError
+from .io.atomic import write_text_atomic
+
+STAGES = ("sfm", "views", "depth", "fuse", "mesh")
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """Paths of one reconstruction output folder. Creating it touches nothing on disk."""
+
+    root: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    # --- top level -------------------------------------------------------------------------
+    @property
+    def log_path(self) -> Path:
+        return self.root / "mvs_pipeline.log"
+
+    @property
+    def images_dir(self) -> Path:
+        """Undistorted (pinhole) images used by every stage after sfm."""
+        return self.root / "images"
+
+    @property
+    def report_path(self) -> Path:
+        return self.root / "report.html"
+
+    @property
+    def report_dir(self) -> Path:
+        return self.root / "report"
+
+    def stage_dir(self, stage: str) -> Path:
+        if stage == "fuse":
+            return self.fused_dir
+        return self.root / stage
+
+    def stage_config_path(self, stage: str) -> Path:
+        """The resolved config a stage ran with, beside its output."""
+        return self.stage_dir(stage) / "config.yaml"
+
+    def stage_summary_path(self, stage: str) -> Path:
+        """What a finished stage decided (counts, ranges, timings); its presence marks it done."""
+        return self.stage_dir(stage) / "summary.json"
+
+    # --- sfm --------------------------------------------------------------------------------
+    @property
+    def sfm_dir(self) -> Path:
+        return self.root / "sfm"
+
+    @property
+    def database_path(self) -> Path:
+        return self.sfm_dir / "database.db"
+
+    @property
+    def colmap_log_path(self) -> Path:
+        return self.sfm_dir / "colmap.log"
+
+    @property
+    def sparse_dir(self) -> Path:
+        """COLMAP model (cameras/images/points3D.bin) of the undistorted PINHOLE images."""
+        return self.sfm_dir / "sparse"
+
+    # --- views ------------------------------------------------------------------------------
+    @property
+    def views_dir(self) -> Path:
+        return self.root / "views"
+
+    @property
+    def pairs_json_path(self) -> Path:
+        return self.views_dir / "pairs.json"
+
+    @property
+    def pair_txt_path(self) -> Path:
+        return self.views_dir / "pair.txt"
+
+    # --- depth ------------------------------------------------------------------------------
+    @property
+    def depth_dir(self) -> Path:
+        return self.root / "depth"
+
+    def depth_path(self, name: str) -> Path:
+        return self.depth_dir / f"{stem(name)}.depth.npy"
+
+    def conf_path(self, name: str) -> Path:
+        return self.depth_dir / f"{stem(name)}.conf.npy"
+
+    def depth_preview_path(self, name: str) -> Path:
+        return self.depth_dir / f"{stem(name)}.depth.png"
+
+    def conf_preview_path(self, name: str) -> Path:
+        return self.depth_dir / f"{stem(name)}.conf.png"
+
+    # --- fuse / mesh ------------------------------------------------------------------------
+    @property
+    def fused_dir(self) -> Path:
+        return self.root / "fused"
+
+    @property
+    def fused_ply_path(self) -> Path:
+        return self.fused_dir / "fused.ply"
+
+    def filter_mask_path(self, name: str) -> Path:
+        """Per-image final filter mask (uint8 PNG, 255 = kept) written by the fuse stage."""
+        return self.fused_dir / "masks" / f"{stem(name)}.png"
+
+    @property
+    def mesh_dir(self) -> Path:
+        return self.root / "mesh"
+
+    @property
+    def mesh_ply_path(self) -> Path:
+        return self.mesh_dir / "mesh.ply"
+
+    # --- stage bookkeeping ------------------------------------------------------------------
+    def is_done(self, stage: str) -> bool:
+        return self.stage_summary_path(stage).is_file()
+
+    def read_summary(self, stage: str) -> dict[str, Any] | None:
+        path = self.stage_summary_path(stage)
+        if not path.is_file():
+            return None
+        return json.loads(path.read_text(encoding="utf-8"))
+
+    def write_summary(self, stage: str, summary: dict[str, Any]) -> None:
+        write_text_atomic(self.stage_summary_path(stage), json.dumps(summary, indent=2, default=_jsonable))
+
+    def clear_done(self, stage: str) -> None:
+        self.stage_summary_path(stage).unlink(missing_ok=True)
+
+    def read_stage_config(self, stage: str) -> dict[str, Any] | None:
+        path = self.stage_config_path(stage)
+        if not path.is_file():
+            return None
+        return yaml.safe_load(path.read_text(encoding="utf-8"))
+
+    def claim_stage(self, stage: str, resolved: dict[str, Any], overwrite: bool,
+                    ignore_keys: tuple[str, ...] = ()) -> bool:
+        """Record the config a stage runs with, refusing a changed one unless ``overwrite``.
+
+        Returns True when the stage must (re)start from scratch (no earlier config, or overwrite
+        with a change), False when earlier partial or finished work may be reused. Keys in
+        ``ignore_keys`` (e.g. progress settings) do not invalidate earlier work.
+        """
+        previous = self.read_stage_config(stage)
+        strip = lambda d: {k: v for k, v in (d or {}).items() if k not in ignore_keys}  # noqa: E731
+        changed = previous is not None and _normalise(strip(previous)) != _normalise(strip(resolved))
+        if changed and not overwrite:
+            diff = sorted(k for k in set(strip(previous)) | set(strip(resolved))
+                          if strip(previous).get(k) != strip(resolved).get(k))
+            raise ConfigError(
+                f"stage '{stage}' in {self.stage_dir(stage)} was run with a different config "
+                f"(changed: {', '.join(diff)}); rerun with --overwrite to redo it"
+            )
+        self.stage_dir(stage).mkdir(parents=True, exist_ok=True)
+        if previous is None or changed:
+            self.clear_done(stage)
+        write_text_atomic(self.stage_config_path(stage), yaml.safe_dump(resolved, sort_keys=True))
+        return previous is None or changed
+
+    def check_writable(self) -> None:
+        """Create the root if needed and fail with one clear line when it is not writable."""
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            probe = self.root / ".write_test"
+            probe.write_text("ok")
+            probe.unlink()
+        except OSError as exc:
+            raise InputError(f"output folder {self.root} is not writable: {exc.strerror or exc}") from None
+
+
+def stem(name: str) -> str:
+    """File stem used for per-image outputs: the image name without extension, '/' -> '__'."""
+    return Path(name).with_suffix("").as_posix().replace("/", "__")
+
+
+def _normalise(value: Any) -> Any:
+    return json.loads(json.dumps(value, sort_keys=True, default=_jsonable))
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if isinstance(value, (set, tuple)):
+        return list(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
