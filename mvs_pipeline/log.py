@@ -55,3 +55,33 @@ class _TqdmHandler(logging.Handler):
             tqdm.write(self.format(record), file=sys.stderr)
         except Exception:  # noqa: BLE001 - logging must never raise
             self.handleError(record)
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far, in MiB (Linux ru_maxrss is in KiB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+class StageTimer:
+    """Measures a stage: ``with StageTimer() as t: ...`` then ``t.as_dict()`` gives
+    ``{"wall_s", "peak_rss_mb"}`` for the stage summary (the report shows them)."""
+
+    def __enter__(self) -> StageTimer:
+        import time
+
+        self._t0 = time.perf_counter()
+        self.wall_s = 0.0
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import time
+
+        self.wall_s = time.perf_counter() - self._t0
+
+    def as_dict(self) -> dict[str, float]:
+        import time
+
+        wall = self.wall_s or (time.perf_counter() - self._t0)
+        return {"wall_s": round(wall, 3), "peak_rss_mb": round(peak_rss_mb(), 1)}
