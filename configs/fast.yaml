@@ -1,7 +1,11 @@
 # Fast preset: small images, for previews and the bundled demo.
 base: default
-sfm: {}
-views: {}
+sfm:
+  max_image_size: 800
+  feature_max_image_size: 800
+  max_num_features: 4096
+views:
+  num_views: 5
 depth: {}
 fuse: {}
 mesh: {}

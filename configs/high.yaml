@@ -1,7 +1,13 @@
 # High preset: full resolution, slower.
 base: default
-sfm: {}
-views: {}
+sfm:
+  max_image_size: 2400
+  feature_max_image_size: 2400
+  max_num_features: 16384
+  extraction: {sift.estimate_affine_shape: true, sift.domain_size_pooling: true}  # slower, more robust
+views:
+  num_views: 5
+  max_sources: 10
 depth: {}
 fuse: {}
 mesh: {}

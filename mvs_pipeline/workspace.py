@@ -87,6 +87,16 @@ class Workspace:
         """COLMAP model (cameras/images/points3D.bin) of the undistorted PINHOLE images."""
         return self.sfm_dir / "sparse"
 
+    @property
+    def sfm_input_dir(self) -> Path:
+        """Photos staged for SfM: upright (EXIF orientation applied), at the working resolution."""
+        return self.sfm_dir / "input"
+
+    @property
+    def known_views_path(self) -> Path:
+        """Depth ranges / source lists that came with known cameras (MVSNet cams/, pair.txt)."""
+        return self.sfm_dir / "known_views.json"
+
     # --- views ------------------------------------------------------------------------------
     @property
     def views_dir(self) -> Path:

@@ -1,0 +1,119 @@
+"""SfM accuracy and time on real photos with calibrated cameras (../shared/datasets).
+
+For each dataset: run the sfm stage into a temporary (or given) workspace, align the SfM camera
+centres to the calibrated ones with a similarity (Umeyama), and print registered/total, the centre
+error as % of the camera ring radius (RMS and max) and the wall time.
+
+    python bench/bench_sfm.py                       # templeSparseRing and dtu_scan24
+    python bench/bench_sfm.py --datasets temple     # one of them
+    python bench/bench_sfm.py --config fast --keep out_dir
+
+Timings are only meaningful on a quiet machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from mvs_pipeline.geometry.similarity import apply_similarity, umeyama  # noqa: E402
+from mvs_pipeline.io.colmap import read_sparse_model  # noqa: E402
+from mvs_pipeline.pipeline import load_pipeline_config, open_workspace, run_stage  # noqa: E402
+
+DATASETS = REPO.parent / "shared" / "datasets"
+
+
+def middlebury_centers(par_file: Path) -> dict[str, np.ndarray]:
+    """Camera centres [3] by image name from a Middlebury ``*_par.txt`` (name K R t, P = K[R|t])."""
+    lines = par_file.read_text().split("\n")
+    out = {}
+    for line in lines[1:1 + int(lines[0])]:
+        parts = line.split()
+        R = np.array(parts[10:19], float).reshape(3, 3)
+        t = np.array(parts[19:22], float)
+        out[parts[0]] = -R.T @ t
+    return out
+
+
+def dtu_centers(npz_file: Path, names: list[str]) -> dict[str, np.ndarray]:
+    """Camera centres from ``cameras_sphere.npz`` ``world_mat_i`` (top 3x4 = K[R|t]), image i = sorted name i."""
+    import cv2
+
+    data = np.load(npz_file)
+    out = {}
+    for i, name in enumerate(sorted(names)):
+        P = data[f"world_mat_{i}"][:3, :4]
+        _, _, C, *_ = cv2.decomposeProjectionMatrix(P)
+        out[name] = (C[:3] / C[3]).ravel()
+    return out
+
+
+def center_errors(sparse_dir: Path, reference: dict[str, np.ndarray]) -> dict[str, float]:
+    """Similarity-align SfM centres onto ``reference`` (by name); errors relative to the ring radius
+    (mean distance of the reference centres from their centroid)."""
+    model = read_sparse_model(sparse_dir, with_points=False)
+    names = sorted(set(model.cameras) & set(reference))
+    src = np.stack([model.cameras[n].center for n in names])
+    dst = np.stack([reference[n] for n in names])
+    s, R, t = umeyama(src, dst)
+    err = np.linalg.norm(apply_similarity(s, R, t, src) - dst, axis=1)
+    all_ref = np.stack(list(reference.values()))
+    radius = float(np.linalg.norm(all_ref - all_ref.mean(0), axis=1).mean())
+    return {"matched": len(names), "radius": radius, "rms_pct": 100 * float(np.sqrt((err ** 2).mean())) / radius,
+            "max_pct": 100 * float(err.max()) / radius}
+
+
+def run_dataset(name: str, photos: Path, reference_fn, config: str, out: Path) -> dict:
+    cfgs = load_pipeline_config(config)
+    ws = open_workspace(out)
+    t0 = time.perf_counter()
+    summary = run_stage("sfm", ws, cfgs["sfm"], overwrite=True, photos=photos)
+    wall = time.perf_counter() - t0
+    errors = center_errors(ws.sparse_dir, reference_fn(summary["registered"] + summary["left_out"]))
+    return {"dataset": name, "registered": summary["num_registered"], "total": summary["num_images"],
+            "points": summary["num_points"], "time_s": wall, **errors}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--datasets", nargs="+", default=["temple", "dtu"], choices=["temple", "dtu"])
+    parser.add_argument("--config", default="default", help="preset or YAML file (sfm section is used)")
+    parser.add_argument("--keep", type=Path, help="keep workspaces under this folder")
+    args = parser.parse_args(argv)
+    from mvs_pipeline.log import setup_console
+
+    setup_console()
+    specs = {
+        "temple": ("middlebury_templeSparseRing",
+                   lambda d: d, lambda d, names: middlebury_centers(d / "templeSR_par.txt")),
+        "dtu": ("dtu_scan24", lambda d: d / "images", lambda d, names: dtu_centers(d / "cameras_sphere.npz", names)),
+    }
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        root = args.keep or Path(tmp)
+        for key in args.datasets:
+            folder, photos_fn, ref_fn = specs[key]
+            data = DATASETS / folder
+            if not data.is_dir():
+                print(f"{key}: dataset {data} not found, skipped")
+                continue
+            rows.append(run_dataset(key, photos_fn(data), lambda names, d=data, f=ref_fn: f(d, names),
+                                    args.config, root / key))
+    print(f"\n{'dataset':8s} {'registered':>10s} {'points':>7s} {'rms % radius':>12s} {'max % radius':>12s} "
+          f"{'time s':>7s}")
+    for r in rows:
+        print(f"{r['dataset']:8s} {r['registered']:>5d}/{r['total']:<4d} {r['points']:>7d} {r['rms_pct']:>12.3f} "
+              f"{r['max_pct']:>12.3f} {r['time_s']:>7.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,156 @@
+"""``mvs-recon run|sfm|views|info``: the whole pipeline, its first two stages, and what a workspace holds."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ..log import setup_console
+from ..workspace import STAGES, Workspace
+
+PHOTOS_HELP = "Folder of photos (or an MVSNet folder with images/, cams/, pair.txt)."
+OUT_HELP = "Output folder (workspace); rerunning the same command resumes it."
+CONFIG_HELP = "Preset (fast, default, high) or a YAML file with sections sfm, views, depth, fuse, mesh."
+
+
+def register(app: typer.Typer) -> None:
+    app.command("run")(run)
+    app.command("sfm")(sfm)
+    app.command("views")(views)
+    app.command("info")(info)
+
+
+def run(
+    photos: Path = typer.Argument(..., help=PHOTOS_HELP),
+    out: Path = typer.Argument(..., help=OUT_HELP),
+    config: Optional[str] = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    from_stage: Optional[str] = typer.Option(None, "--from", help=f"First stage to run ({', '.join(STAGES)})."),
+    until_stage: Optional[str] = typer.Option(None, "--until", help="Last stage to run."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Redo stages whose config changed."),
+    max_image_size: Optional[int] = typer.Option(None, "--max-image-size",
+                                                 help="Longest image side for SfM and depth (sfm/depth.max_image_size)."),
+    device: Optional[str] = typer.Option(None, "--device", help="Depth inference device: auto, cpu or cuda."),
+    num_views: Optional[int] = typer.Option(None, "--num-views", help="Views per depth map incl. reference."),
+    mesh: bool = typer.Option(True, "--mesh/--no-mesh", help="Run the Poisson mesh stage."),
+    sfm_model: Optional[Path] = typer.Option(None, "--sfm-model", help="Existing COLMAP model: skip SfM."),
+    weights: Optional[Path] = typer.Option(None, "--weights", help="MVSTER checkpoint (default: shipped)."),
+) -> None:
+    """Photos to point cloud (and mesh): sfm, views, depth, fuse, mesh."""
+    from ..pipeline import cli_overrides, run_pipeline
+
+    setup_console()
+    run_pipeline(photos, out, config=config,
+                 overrides=cli_overrides(max_image_size=max_image_size, device=device, num_views=num_views,
+                                         weights=weights),
+                 from_stage=from_stage, until_stage=until_stage, overwrite=overwrite, mesh=mesh,
+                 sfm_model=sfm_model)
+
+
+def sfm(
+    photos: Path = typer.Argument(..., help=PHOTOS_HELP),
+    out: Path = typer.Argument(..., help=OUT_HELP),
+    config: Optional[str] = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stage if its config changed."),
+    max_image_size: Optional[int] = typer.Option(None, "--max-image-size", help="Working resolution (longest side)."),
+    sfm_model: Optional[Path] = typer.Option(None, "--sfm-model", help="Existing COLMAP model: skip SfM."),
+) -> None:
+    """Stage sfm: features, matching, mapping, undistortion (or import known cameras)."""
+    from ..errors import InputError
+    from ..pipeline import load_pipeline_config, open_workspace, run_stage
+
+    setup_console()
+    overrides = {"sfm.max_image_size": max_image_size} if max_image_size is not None else {}
+    cfgs = load_pipeline_config(config, overrides)
+    if not photos.exists():
+        raise InputError(f"photo folder {photos} does not exist")
+    ws = open_workspace(out)
+    run_stage("sfm", ws, cfgs["sfm"], overwrite, photos=photos, sfm_model=sfm_model)
+
+
+def views(
+    out: Path = typer.Argument(..., help=OUT_HELP),
+    config: Optional[str] = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stage if its config changed."),
+    num_views: Optional[int] = typer.Option(None, "--num-views", help="Views per depth map incl. reference."),
+) -> None:
+    """Stage views: source views and depth range per image (OUT/views/pairs.json, pair.txt)."""
+    from ..errors import InputError
+    from ..pipeline import load_pipeline_config, open_workspace, run_stage
+
+    setup_console()
+    overrides = {"views.num_views": num_views} if num_views is not None else {}
+    cfgs = load_pipeline_config(config, overrides)
+    ws = open_workspace(out)
+    if not ws.is_done("sfm"):
+        raise InputError(f"no finished sfm stage in {out}; run `mvs-recon sfm PHOTOS {out}` first")
+    run_stage("views", ws, cfgs["views"], overwrite)
+
+
+def info(out: Path = typer.Argument(..., help=OUT_HELP),
+         images: bool = typer.Option(True, "--images/--no-images", help="List each image's range and views.")
+         ) -> None:
+    """What is done in OUT and what each stage decided."""
+    from ..errors import InputError
+
+    ws = Workspace(out)
+    if not ws.root.is_dir():
+        raise InputError(f"{out} does not exist")
+    typer.echo(format_info(ws, images))
+
+
+def format_info(ws: Workspace, images: bool = True) -> str:
+    """Text of ``mvs-recon info``: per stage done / partial / not run, and its decisions."""
+    lines = [f"workspace {ws.root}"]
+    for stage in STAGES:
+        summary = ws.read_summary(stage)
+        if summary is None:
+            state = "partial (interrupted or stale; rerun to resume)" if ws.stage_config_path(stage).is_file() \
+                else "not run"
+            lines.append(f"{stage:6s} {state}")
+            continue
+        timing = summary.get("timing", {})
+        lines.append(f"{stage:6s} done in {timing.get('wall_s', float('nan')):.1f} s, "
+                     f"peak {timing.get('peak_rss_mb', float('nan')):.0f} MiB")
+        lines += ["    " + s for s in _describe(stage, summary)]
+        if stage == "views" and images and ws.pairs_json_path.is_file():
+            lines += ["    " + s for s in _views_table(ws, summary.get("num_views", 5))]
+    return "\n".join(lines)
+
+
+def _describe(stage: str, summary: dict) -> list[str]:
+    if stage == "sfm":
+        out = [f"method {summary.get('method')}: registered {summary.get('num_registered')}/"
+               f"{summary.get('num_images')} images, {summary.get('num_points', 0)} sparse points"]
+        if summary.get("method") == "sfm":
+            out.append(f"matcher {summary.get('matcher')}, {summary.get('intrinsics')} intrinsics, mean reprojection "
+                       f"error {summary.get('mean_reprojection_error')} px, track length "
+                       f"{summary.get('mean_track_length')}")
+        if summary.get("left_out"):
+            out.append(f"left out: {', '.join(summary['left_out'])}")
+        if summary.get("unreadable"):
+            out.append(f"unreadable: {', '.join(summary['unreadable'])}")
+        return out
+    if stage == "views":
+        out = [f"{summary.get('num_images')} images, {summary.get('num_views')} views per depth map, "
+               f"{summary.get('mean_sources')} ranked sources on average; score {summary.get('score')}",
+               f"depth ranges {summary.get('range_sources')}, overall [{summary.get('depth_min')}, "
+               f"{summary.get('depth_max')}]"]
+        if summary.get("fallback_ranges"):
+            out.append(f"fallback ranges: {', '.join(summary['fallback_ranges'])}")
+        return out
+    skip = {"timing"}
+    return [f"{k}: {json.dumps(v) if not isinstance(v, str) else v}" for k, v in summary.items()
+            if k not in skip and not (isinstance(v, (list, dict)) and len(json.dumps(v)) > 200)]
+
+
+def _views_table(ws: Workspace, num_views: int) -> list[str]:
+    from ..io.views import read_views
+
+    out = []
+    for name, v in read_views(ws.pairs_json_path).items():
+        out.append(f"{name}: depth [{v.depth_min:.4g}, {v.depth_max:.4g}] ({v.range_source}, {v.num_points} pts), "
+                   f"sources {', '.join(v.sources[:num_views - 1]) or 'none'}")
+    return out

@@ -1,0 +1,364 @@
+"""What the user hands us: a folder of photos, an MVSNet folder, or an existing COLMAP model.
+
+- :func:`find_photos` lists and validates the images of a photo folder (non-image files and
+  unreadable images are skipped with a warning naming them).
+- :func:`stage_photos` writes each photo, EXIF orientation applied and downscaled to the working
+  resolution, into a staging folder (``OUT/sfm/input``) that pycolmap then reads. Per image, atomic,
+  skipped when already staged.
+- :func:`is_mvsnet_folder` / :func:`import_mvsnet` and :func:`import_colmap_model` turn known cameras
+  into the same workspace products SfM writes (``OUT/sfm/sparse`` PINHOLE model and ``OUT/images``),
+  so later stages read one format. Everything is keyed by image name.
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .io.atomic import atomic_path
+from .io.mvsnet import read_cam_txt, read_pair_txt
+from .io.views import ViewInfo
+from .log import logger, progress
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
+MIN_IMAGES = 3
+_EXIF_ORIENTATION = 0x0112
+
+
+@dataclass
+class PhotoSet:
+    """The usable photos of a folder (names relative to it, sorted) and what was skipped and why."""
+
+    folder: Path
+    names: list[str]
+    skipped: dict[str, str] = field(default_factory=dict)
+
+
+def find_photos(folder: Path | str, min_images: int = MIN_IMAGES, check_decode: bool = True) -> PhotoSet:
+    """List the images directly inside ``folder`` (not recursive), checking each one decodes.
+
+    Raises InputError when the folder is missing or empty, holds no readable image, or fewer than
+    ``min_images``.
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        raise InputError(f"photo folder {folder} does not exist")
+    if not folder.is_dir():
+        raise InputError(f"{folder} is not a folder; give the folder that holds the photos")
+    entries = sorted(p for p in folder.iterdir() if not p.name.startswith("."))
+    if not entries:
+        raise InputError(f"photo folder {folder} is empty; put at least {min_images} photos of the object in it")
+    files = [p for p in entries if p.is_file()]
+    images = [p for p in files if p.suffix.lower() in IMAGE_EXTENSIONS]
+    others = [p.name for p in files if p.suffix.lower() not in IMAGE_EXTENSIONS]
+    if others:
+        shown = ", ".join(others[:5]) + (f" (+{len(others) - 5} more)" if len(others) > 5 else "")
+        logger.warning("skipping %d non-image file(s) in %s: %s", len(others), folder, shown)
+    if not images:
+        raise InputError(
+            f"no image files in {folder} (looked for {', '.join(IMAGE_EXTENSIONS)}); "
+            "give the folder that directly contains the photos"
+        )
+    skipped: dict[str, str] = {}
+    names: list[str] = []
+    for path in images:
+        reason = _unreadable_reason(path) if check_decode else None
+        if reason:
+            skipped[path.name] = reason
+            logger.warning("skipping unreadable image %s: %s", path.name, reason)
+        else:
+            names.append(path.name)
+    if not names:
+        raise InputError(f"no readable images in {folder}: all {len(images)} image files failed to decode "
+                         f"({', '.join(sorted(skipped)[:5])})")
+    if len(names) < min_images:
+        extra = f" ({len(skipped)} unreadable: {', '.join(sorted(skipped))})" if skipped else ""
+        raise InputError(f"only {len(names)} readable image(s) in {folder}{extra}; need at least {min_images} "
+                         "overlapping photos of the object")
+    return PhotoSet(folder, names, skipped)
+
+
+def _unreadable_reason(path: Path) -> str | None:
+    import cv2
+
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        return f"cannot read file ({exc.strerror or exc})"
+    if not data:
+        return "empty file"
+    if path.suffix.lower() in (".jpg", ".jpeg") and b"\xff\xd9" not in data[-4096:]:
+        return "truncated JPEG (no end-of-image marker)"
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
+    if image is None or image.size == 0:
+        return "not a decodable image"
+    return None
+
+
+def exif_orientation(path: Path) -> int:
+    """EXIF orientation tag (1 = upright, 1..8), 1 when absent or unreadable."""
+    try:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            return int(im.getexif().get(_EXIF_ORIENTATION, 1) or 1)
+    except Exception:  # noqa: BLE001 - missing EXIF or unknown format: treat as upright
+        return 1
+
+
+def stage_photos(photos: PhotoSet, dest: Path, max_image_size: int) -> dict[str, tuple[int, int]]:
+    """Write every photo upright (EXIF orientation applied) with its longest side at most
+    ``max_image_size`` into ``dest``, under the same name. Returns ``{name: (width, height)}``.
+
+    A photo that needs neither rotation nor resizing is copied byte for byte (keeping its EXIF focal
+    length for pycolmap). Already staged photos are skipped, so a killed run resumes.
+    """
+    import cv2
+
+    dest.mkdir(parents=True, exist_ok=True)
+    sizes: dict[str, tuple[int, int]] = {}
+    for name in progress(photos.names, desc="sfm: stage photos", total=len(photos.names)):
+        target = dest / name
+        if target.is_file():
+            sizes[name] = _image_size(target)
+            continue
+        sizes[name] = _stage_one(photos.folder / name, target, max_image_size)
+        _after_stage_hook(name)
+    return sizes
+
+
+def _after_stage_hook(name: str) -> None:
+    """Called after each staged photo (tests use it to simulate a kill mid-stage)."""
+
+
+def _stage_one(src: Path, target: Path, max_image_size: int) -> tuple[int, int]:
+    import cv2
+
+    orientation = exif_orientation(src)
+    image = cv2.imread(str(src), cv2.IMREAD_COLOR)  # applies EXIF orientation
+    if image is None:
+        raise InputError(f"cannot decode {src}; remove it from the photo folder")
+    h, w = image.shape[:2]
+    scale = min(1.0, max_image_size / max(h, w)) if max_image_size > 0 else 1.0
+    if orientation == 1 and scale == 1.0:
+        with atomic_path(target) as tmp:
+            shutil.copyfile(src, tmp)
+        return w, h
+    if scale < 1.0:
+        size = (max(1, round(w * scale)), max(1, round(h * scale)))
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        logger.debug("staged %s at %dx%d (from %dx%d)", src.name, size[0], size[1], w, h)
+    with atomic_path(target, suffix=target.suffix) as tmp:
+        params = [cv2.IMWRITE_JPEG_QUALITY, 95] if target.suffix.lower() in (".jpg", ".jpeg") else []
+        if not cv2.imwrite(str(tmp), image, params):
+            raise InputError(f"cannot write staged image {target}")
+    return image.shape[1], image.shape[0]
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    try:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            return im.size
+    except Exception:  # noqa: BLE001 - fall back to a full decode
+        import cv2
+
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        return image.shape[1], image.shape[0]
+
+
+# --- known cameras: MVSNet folder ---------------------------------------------------------------
+
+def is_mvsnet_folder(folder: Path | str) -> bool:
+    """True for a folder laid out as MVSNet/DTU/BlendedMVS ship scenes: ``images/`` and ``cams/``."""
+    folder = Path(folder)
+    return (folder / "images").is_dir() and (folder / "cams").is_dir()
+
+
+@dataclass
+class KnownCamera:
+    """A camera given by the user: K [3,3] at (width, height), cam_from_world [4,4]."""
+
+    name: str
+    K: np.ndarray
+    cam_from_world: np.ndarray
+    width: int
+    height: int
+
+
+def import_mvsnet(folder: Path | str, images_dir: Path, sparse_dir: Path,
+                  max_image_size: int) -> tuple[list[KnownCamera], dict[str, ViewInfo]]:
+    """Turn an MVSNet folder (``images/``, ``cams/<stem>_cam.txt``, optional ``pair.txt``) into a
+    PINHOLE COLMAP model in ``sparse_dir`` and images in ``images_dir`` (downscaled to
+    ``max_image_size`` with K scaled to match).
+
+    Returns the cameras and the views it defines: depth range from each cam file
+    (``range_source="cams"``) and sources from ``pair.txt`` when present (else empty lists).
+    Images without a cam file are skipped with a warning.
+    """
+    import cv2
+
+    folder = Path(folder)
+    photos = find_photos(folder / "images")
+    cams_dir = folder / "cams"
+    cams: list[KnownCamera] = []
+    ranges: dict[str, tuple[float, float]] = {}
+    missing = []
+    for name in progress(photos.names, desc="sfm: import MVSNet cameras", total=len(photos.names)):
+        cam_path = cams_dir / f"{Path(name).stem}_cam.txt"
+        if not cam_path.is_file():
+            missing.append(name)
+            continue
+        cam = read_cam_txt(cam_path)
+        src = folder / "images" / name
+        target = images_dir / name
+        if target.is_file():
+            w, h = _image_size(target)
+            w0, h0 = _image_size(src)
+        else:
+            image = cv2.imread(str(src), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+            h0, w0 = image.shape[:2]
+            scale = min(1.0, max_image_size / max(h0, w0)) if max_image_size > 0 else 1.0
+            if scale < 1.0:
+                image = cv2.resize(image, (round(w0 * scale), round(h0 * scale)), interpolation=cv2.INTER_AREA)
+                with atomic_path(target, suffix=target.suffix) as tmp:
+                    cv2.imwrite(str(tmp), image)
+            else:
+                with atomic_path(target) as tmp:
+                    shutil.copyfile(src, tmp)
+            h, w = image.shape[:2]
+        K = cam.K.copy()
+        K[0] *= w / w0
+        K[1] *= h / h0
+        cams.append(KnownCamera(name, K, cam.cam_from_world.copy(), w, h))
+        ranges[name] = cam.depth_range()
+    if missing:
+        logger.warning("skipping %d image(s) without a cam file in %s: %s", len(missing), cams_dir,
+                       ", ".join(missing[:10]))
+    if len(cams) < MIN_IMAGES:
+        raise InputError(f"only {len(cams)} image(s) in {folder / 'images'} have a cam file in {cams_dir}; "
+                         f"need at least {MIN_IMAGES}")
+    write_pinhole_model(sparse_dir, cams)
+    views = {c.name: ViewInfo(sources=[], scores=[], depth_min=float(ranges[c.name][0]),
+                              depth_max=float(ranges[c.name][1]), range_source="cams") for c in cams}
+    pair_path = folder / "pair.txt"
+    if pair_path.is_file():
+        _apply_pair_txt(pair_path, photos.names, views)
+    return cams, views
+
+
+def _apply_pair_txt(path: Path, names: list[str], views: dict[str, ViewInfo]) -> None:
+    """pair.txt ids are the integer stems of the image files (00000003.jpg -> 3), else list order."""
+    stems = [Path(n).stem for n in names]
+    if all(s.isdigit() for s in stems):
+        by_id = {int(s): n for s, n in zip(stems, names, strict=True)}
+    else:
+        by_id = dict(enumerate(names))
+    for ref_id, srcs in read_pair_txt(path).items():
+        ref = by_id.get(ref_id)
+        if ref not in views:
+            continue
+        kept = [(by_id[s], sc) for s, sc in srcs if by_id.get(s) in views and by_id[s] != ref]
+        views[ref].sources = [n for n, _ in kept]
+        views[ref].scores = [float(sc) for _, sc in kept]
+        views[ref].notes.append("sources from pair.txt")
+
+
+def write_pinhole_model(model_dir: Path, cameras: list[KnownCamera],
+                        points: np.ndarray | None = None, tracks: list[list[tuple[str, np.ndarray]]] | None = None,
+                        colors: np.ndarray | None = None) -> None:
+    """Write a COLMAP model (binary) with one PINHOLE camera per image, atomically (temp folder +
+    rename). Optional ``points`` [P,3] with ``tracks``: per point a list of (image name, xy [2])."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction()
+    ids: dict[str, int] = {}
+    keypoints: dict[str, list[np.ndarray]] = {c.name: [] for c in cameras}
+    observations: list[list[tuple[str, int]]] = []
+    for track in tracks or []:
+        obs = []
+        for name, xy in track:
+            obs.append((name, len(keypoints[name])))
+            keypoints[name].append(np.asarray(xy, np.float64))
+        observations.append(obs)
+    for i, cam in enumerate(cameras, start=1):
+        K = cam.K
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(
+            model="PINHOLE", width=int(cam.width), height=int(cam.height),
+            params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], camera_id=i))
+        kps = np.asarray(keypoints[cam.name]).reshape(-1, 2)
+        image = pycolmap.Image(name=cam.name, keypoints=kps, camera_id=i, image_id=i)
+        T = np.asarray(cam.cam_from_world, np.float64)
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(_orthonormal(T[:3, :3])), T[:3, 3])
+        rec.add_image_with_trivial_frame(image, pose)
+        ids[cam.name] = i
+    if points is not None:
+        for p, obs in enumerate(observations):
+            track = pycolmap.Track([pycolmap.TrackElement(ids[n], k) for n, k in obs])
+            color = colors[p] if colors is not None else np.array([128, 128, 128], np.uint8)
+            rec.add_point3D(np.asarray(points[p], np.float64), track, np.asarray(color, np.uint8))
+    write_model_atomic(rec, model_dir)
+
+
+def _orthonormal(R: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(R)
+    out = U @ Vt
+    if np.linalg.det(out) < 0:
+        raise InputError("camera rotation has a negative determinant (left-handed extrinsic matrix)")
+    return out
+
+
+def write_model_atomic(rec, model_dir: Path) -> None:
+    """Write a pycolmap Reconstruction into ``model_dir`` via a temporary sibling folder."""
+    model_dir = Path(model_dir)
+    tmp = model_dir.parent / f".{model_dir.name}.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    rec.write(str(tmp))
+    replace_dir(tmp, model_dir)
+
+
+def replace_dir(src: Path, dst: Path) -> None:
+    """Move folder ``src`` onto ``dst`` (old ``dst`` removed first; a kill in between leaves ``dst``
+    absent, never half-written)."""
+    if dst.exists():
+        old = dst.parent / f".{dst.name}.old"
+        if old.exists():
+            shutil.rmtree(old)
+        dst.rename(old)
+        src.rename(dst)
+        shutil.rmtree(old)
+    else:
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        src.rename(dst)
+
+
+# --- known cameras: existing COLMAP model ------------------------------------------------------
+
+def filter_model_to_photos(model_dir: Path | str, photo_folder: Path, out_dir: Path) -> tuple[int, list[str]]:
+    """Copy the COLMAP model in ``model_dir`` to ``out_dir`` keeping only registered images whose
+    file is in ``photo_folder`` (keyed by name). Returns (kept count, names left out)."""
+    from .io.colmap import load_reconstruction
+
+    rec = load_reconstruction(model_dir)
+    left_out = []
+    for image_id in list(rec.reg_image_ids()):
+        image = rec.image(image_id)
+        if not (photo_folder / image.name).is_file():
+            left_out.append(image.name)
+            rec.deregister_frame(image.frame_id)
+    kept = rec.num_reg_images()
+    if left_out:
+        logger.warning("%d image(s) of the COLMAP model are not in %s and are left out: %s", len(left_out),
+                       photo_folder, ", ".join(sorted(left_out)[:10]))
+    if kept < MIN_IMAGES:
+        raise InputError(f"only {kept} registered image(s) of the COLMAP model {model_dir} are present in "
+                         f"{photo_folder}; need at least {MIN_IMAGES} (image names must match the model)")
+    write_model_atomic(rec, out_dir)
+    return kept, sorted(left_out)

@@ -1,0 +1,387 @@
+"""Stage ``sfm``: photos -> undistorted PINHOLE images (``OUT/images``) and their COLMAP model
+(``OUT/sfm/sparse``), with pycolmap on the CPU.
+
+Steps, each resumable: stage the photos upright at the working resolution (``OUT/sfm/input``, per
+image), SIFT extraction (per image; pycolmap skips images already in the database), matching
+(pycolmap skips pairs already matched), incremental mapping keeping the largest model
+(``OUT/sfm/model``), undistortion. pycolmap's own log goes to ``OUT/sfm/colmap.log``.
+
+Known cameras skip SfM: an MVSNet folder as PHOTOS, or ``sfm_model=`` an existing COLMAP model
+(undistorted here when it is not PINHOLE already).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from . import inputs
+from .config import to_dict
+from .errors import ConfigError, InputError, StageError
+from .io.views import write_views
+from .log import StageTimer, logger, progress
+from .workspace import Workspace
+
+MIN_REGISTERED = 3
+
+
+@dataclass
+class SfmConfig:
+    max_image_size: int = 1600
+    """Working resolution: longest image side of OUT/images (photos larger than this are downscaled
+    before SfM). -1 keeps the full resolution."""
+    feature_max_image_size: int = 1600
+    """Longest side SIFT sees; larger images are downscaled for feature extraction only."""
+    max_num_features: int = 8192
+    """Most SIFT features per image."""
+    matcher: Literal["auto", "exhaustive", "sequential"] = "auto"
+    """Pairs to match: every pair (small or unordered sets), or neighbours in file-name order
+    (video-like ordered captures). auto: exhaustive up to exhaustive_max_images, else sequential."""
+    exhaustive_max_images: int = 60
+    """Image count up to which matcher=auto matches every pair."""
+    guided_matching: bool = True
+    """Re-match each verified pair guided by its epipolar geometry (more matches on weakly textured or
+    wide-baseline photos; needed to register all of Middlebury's templeSparseRing)."""
+    sequential_overlap: int = 10
+    """Sequential matcher: match each image with this many following ones (in name order)."""
+    camera_model: Literal["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"] = "SIMPLE_RADIAL"
+    """COLMAP camera model estimated during SfM (images are undistorted to PINHOLE afterwards)."""
+    intrinsics: Literal["auto", "shared", "per_image"] = "auto"
+    """shared: one camera for all photos (same camera and zoom); per_image: own intrinsics per photo;
+    auto: shared when all photos have the same size, else per_image."""
+    num_threads: int = -1
+    """Threads for pycolmap (-1: all cores)."""
+    seed: int = 0
+    """Random seed of the mapper (same photos + seed -> same model)."""
+    extraction: dict[str, Any] = field(default_factory=dict)
+    """Extra pycolmap FeatureExtractionOptions, e.g. {"sift.peak_threshold": 0.004}."""
+    matching: dict[str, Any] = field(default_factory=dict)
+    """Extra pycolmap FeatureMatchingOptions, e.g. {"sift.max_ratio": 0.85}."""
+    mapping: dict[str, Any] = field(default_factory=dict)
+    """Extra pycolmap IncrementalPipelineOptions, e.g. {"mapper.init_min_tri_angle": 8}."""
+
+    def __post_init__(self) -> None:
+        if self.max_image_size != -1 and self.max_image_size < 64:
+            raise ValueError(f"max_image_size must be -1 or >= 64, got {self.max_image_size}")
+        if self.feature_max_image_size < 64:
+            raise ValueError(f"feature_max_image_size must be >= 64, got {self.feature_max_image_size}")
+        if self.max_num_features < 100:
+            raise ValueError(f"max_num_features must be >= 100, got {self.max_num_features}")
+
+
+def model_dir(ws: Workspace) -> Path:
+    """The largest SfM model before undistortion."""
+    return ws.sfm_dir / "model"
+
+
+def run(ws: Workspace, cfg: SfmConfig, overwrite: bool = False, photos: Path | str | None = None,
+        sfm_model: Path | str | None = None) -> dict:
+    """Run the stage (or skip it when done with the same config). ``photos`` is the photo folder
+    (or an MVSNet folder); it may be omitted on a rerun. ``sfm_model``: a known COLMAP model."""
+    previous = ws.read_stage_config("sfm") or {}
+    source = _resolve_source(photos, sfm_model, previous.get("input"))
+    resolved = {**to_dict(cfg), "input": source}
+    with StageTimer() as timer:
+        fresh = ws.claim_stage("sfm", resolved, overwrite)
+        if ws.is_done("sfm") and not fresh:
+            logger.info("sfm: already done, skipping (%s)", ws.stage_summary_path("sfm"))
+            return ws.read_summary("sfm")
+        if fresh:
+            _clear_outputs(ws)
+        logger.info("sfm: config %s", resolved)
+        with colmap_log(ws.colmap_log_path):
+            pass  # create the log file early so users find it
+        if source["kind"] == "mvsnet":
+            summary = _run_mvsnet(ws, cfg, Path(source["photos"]))
+        elif source["kind"] == "colmap":
+            summary = _run_known_model(ws, cfg, Path(source["photos"]), Path(source["sfm_model"]))
+        else:
+            summary = _run_sfm(ws, cfg, Path(source["photos"]))
+    summary["timing"] = timer.as_dict()
+    ws.write_summary("sfm", summary)
+    return summary
+
+
+def _resolve_source(photos, sfm_model, previous: dict | None) -> dict:
+    if photos is None:
+        if not previous:
+            raise InputError("no photo folder given and no earlier sfm run in this output folder; "
+                             "give PHOTOS (mvs-recon sfm PHOTOS OUT)")
+        return previous
+    photos = Path(photos).expanduser().resolve()
+    if not photos.exists():
+        raise InputError(f"photo folder {photos} does not exist")
+    if sfm_model is not None:
+        sfm_model = Path(sfm_model).expanduser().resolve()
+        if not sfm_model.is_dir():
+            raise InputError(f"--sfm-model {sfm_model} is not a folder with a COLMAP model")
+        return {"kind": "colmap", "photos": str(photos), "sfm_model": str(sfm_model)}
+    kind = "mvsnet" if inputs.is_mvsnet_folder(photos) else "photos"
+    return {"kind": kind, "photos": str(photos), "sfm_model": None}
+
+
+def _clear_outputs(ws: Workspace) -> None:
+    """A fresh start: drop earlier SfM products of this workspace (only reached with --overwrite or
+    on the very first run, where nothing exists)."""
+    for path in (ws.sfm_input_dir, model_dir(ws), ws.sparse_dir, ws.images_dir, ws.sfm_dir / "models",
+                 ws.sfm_dir / "undistorted.tmp"):
+        if path.exists():
+            shutil.rmtree(path)
+    for path in (ws.database_path, ws.known_views_path):
+        path.unlink(missing_ok=True)
+
+
+# --- SfM from photos ----------------------------------------------------------------------------
+
+def _run_sfm(ws: Workspace, cfg: SfmConfig, photo_folder: Path) -> dict:
+    import pycolmap
+
+    photos = inputs.find_photos(photo_folder)
+    staged = ws.sfm_input_dir
+    sizes = inputs.stage_photos(photos, staged, cfg.max_image_size)
+    names = photos.names
+    shared = cfg.intrinsics == "shared" or (cfg.intrinsics == "auto" and len(set(sizes.values())) == 1)
+    logger.info("sfm: %d photos (%d skipped as unreadable), %s intrinsics, camera model %s", len(names),
+                len(photos.skipped), "shared" if shared else "per-image", cfg.camera_model)
+
+    _extract(ws, cfg, staged, names, shared)
+    matcher = cfg.matcher if cfg.matcher != "auto" else (
+        "exhaustive" if len(names) <= cfg.exhaustive_max_images else "sequential")
+    logger.info("sfm: %s matching of %d images", matcher, len(names))
+    _match(ws, cfg, matcher)
+
+    rec = _map(ws, cfg, staged)
+    registered = sorted(rec.image(i).name for i in rec.reg_image_ids())
+    left_out = sorted(set(names) - set(registered))
+    logger.info("sfm: registered %d/%d images, %d points, mean reprojection error %.2f px",
+                len(registered), len(names), rec.num_points3D(), rec.compute_mean_reprojection_error())
+    if left_out:
+        logger.warning("sfm: %d image(s) not registered: %s", len(left_out), ", ".join(left_out))
+    if len(registered) < MIN_REGISTERED:
+        raise StageError(
+            f"SfM registered only {len(registered)} of {len(names)} images (need {MIN_REGISTERED}); "
+            "take more overlapping photos (60-80% overlap, textured surfaces), try --config high, "
+            "or sfm.intrinsics: shared if all photos come from one camera"
+        )
+    _undistort(ws, cfg, model_dir(ws), staged)
+    return {
+        "method": "sfm",
+        "photos": str(photo_folder),
+        "num_images": len(names),
+        "num_registered": len(registered),
+        "registered": registered,
+        "left_out": left_out,
+        "unreadable": photos.skipped,
+        "matcher": matcher,
+        "intrinsics": "shared" if shared else "per_image",
+        "num_points": int(rec.num_points3D()),
+        "mean_reprojection_error": round(float(rec.compute_mean_reprojection_error()), 4),
+        "mean_track_length": round(float(rec.compute_mean_track_length()), 3),
+        "pycolmap": pycolmap.__version__,
+    }
+
+
+def _extract(ws: Workspace, cfg: SfmConfig, staged: Path, names: list[str], shared: bool) -> None:
+    """SIFT per small batch of images (progress bar; a killed run keeps finished batches)."""
+    import pycolmap
+
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = cfg.camera_model
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = cfg.feature_max_image_size
+    extraction.sift.max_num_features = cfg.max_num_features
+    extraction.num_threads = cfg.num_threads
+    extraction.use_gpu = False
+    set_options(extraction, cfg.extraction, "sfm.extraction")
+    mode = pycolmap.CameraMode.SINGLE if shared else pycolmap.CameraMode.PER_IMAGE
+    done = _extracted_names(ws.database_path)
+    todo = [n for n in names if n not in done]
+    if done:
+        logger.info("sfm: features of %d image(s) already extracted, %d to go", len(names) - len(todo), len(todo))
+    batch = max(2, os.cpu_count() or 2)
+    batches = [todo[i:i + batch] for i in range(0, len(todo), batch)]
+    bar = progress(range(len(todo)), desc="sfm: features", total=len(todo))
+    for chunk in batches:
+        if shared:
+            camera_id = _first_camera_id(ws.database_path)
+            if camera_id is not None:
+                reader.existing_camera_id = camera_id
+        with colmap_log(ws.colmap_log_path):
+            pycolmap.extract_features(ws.database_path, staged, image_names=chunk, camera_mode=mode,
+                                      reader_options=reader, extraction_options=extraction,
+                                      device=pycolmap.Device.cpu)
+        for _ in chunk:
+            next(bar, None)
+    for _ in bar:
+        pass
+
+
+def _extracted_names(database: Path) -> set[str]:
+    import pycolmap
+
+    if not database.is_file():
+        return set()
+    db = pycolmap.Database.open(str(database))
+    try:
+        return {im.name for im in db.read_all_images() if db.exists_keypoints(im.image_id)}
+    finally:
+        db.close()
+
+
+def _first_camera_id(database: Path) -> int | None:
+    import pycolmap
+
+    if not database.is_file():
+        return None
+    db = pycolmap.Database.open(str(database))
+    try:
+        cams = db.read_all_cameras()
+        return int(cams[0].camera_id) if cams else None
+    finally:
+        db.close()
+
+
+def _match(ws: Workspace, cfg: SfmConfig, matcher: str) -> None:
+    import pycolmap
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = cfg.num_threads
+    matching.use_gpu = False
+    matching.guided_matching = cfg.guided_matching
+    set_options(matching, cfg.matching, "sfm.matching")
+    with colmap_log(ws.colmap_log_path):
+        if matcher == "exhaustive":
+            pycolmap.match_exhaustive(ws.database_path, matching_options=matching, device=pycolmap.Device.cpu)
+        else:
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = cfg.sequential_overlap
+            pycolmap.match_sequential(ws.database_path, matching_options=matching, pairing_options=pairing,
+                                      device=pycolmap.Device.cpu)
+
+
+def _map(ws: Workspace, cfg: SfmConfig, staged: Path):
+    """Incremental mapping; keeps the model with most registered images in OUT/sfm/model."""
+    import pycolmap
+
+    target = model_dir(ws)
+    if (target / "images.bin").is_file():
+        logger.info("sfm: reusing the mapped model in %s", target)
+        return pycolmap.Reconstruction(str(target))
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = cfg.num_threads
+    options.random_seed = cfg.seed
+    options.min_model_size = MIN_REGISTERED
+    set_options(options, cfg.mapping, "sfm.mapping")
+    work = ws.sfm_dir / "models"
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    logger.info("sfm: incremental mapping")
+    with colmap_log(ws.colmap_log_path):
+        models = pycolmap.incremental_mapping(ws.database_path, staged, work, options)
+    if not models:
+        shutil.rmtree(work, ignore_errors=True)
+        raise StageError(
+            "SfM could not register any image pair (0 registered); the photos may not overlap or lack "
+            "texture: take more overlapping photos, or try sfm.intrinsics: shared"
+        )
+    sizes = {k: r.num_reg_images() for k, r in models.items()}
+    best = max(sizes, key=lambda k: (sizes[k], -k))
+    if len(models) > 1:
+        logger.warning("sfm: %d models (sizes %s); keeping the largest (%d images)", len(models),
+                       sorted(sizes.values(), reverse=True), sizes[best])
+    rec = models[best]
+    inputs.write_model_atomic(rec, target)
+    shutil.rmtree(work, ignore_errors=True)
+    return rec
+
+
+def _undistort(ws: Workspace, cfg: SfmConfig, model: Path, image_path: Path) -> None:
+    """PINHOLE images at the working resolution into OUT/images and their model into OUT/sfm/sparse."""
+    import pycolmap
+
+    tmp = ws.sfm_dir / "undistorted.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    options = pycolmap.UndistortCameraOptions()
+    options.max_image_size = cfg.max_image_size
+    logger.info("sfm: undistorting to PINHOLE (max image size %d)", cfg.max_image_size)
+    with colmap_log(ws.colmap_log_path):
+        pycolmap.undistort_images(tmp, model, image_path, undistort_options=options,
+                                  num_threads=cfg.num_threads)
+    inputs.replace_dir(tmp / "images", ws.images_dir)
+    inputs.replace_dir(tmp / "sparse", ws.sparse_dir)
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+# --- known cameras --------------------------------------------------------------------------------
+
+def _run_mvsnet(ws: Workspace, cfg: SfmConfig, folder: Path) -> dict:
+    logger.info("sfm: %s is an MVSNet folder; using its cameras (no SfM)", folder)
+    cams, views = inputs.import_mvsnet(folder, ws.images_dir, ws.sparse_dir, cfg.max_image_size)
+    write_views(ws.known_views_path, views)
+    with_pairs = sum(1 for v in views.values() if v.sources)
+    logger.info("sfm: imported %d cameras; depth ranges from cams/, sources from pair.txt for %d images",
+                len(cams), with_pairs)
+    names = sorted(c.name for c in cams)
+    return {"method": "mvsnet", "photos": str(folder), "num_images": len(names), "num_registered": len(names),
+            "registered": names, "left_out": [], "num_points": 0, "pair_txt": with_pairs > 0}
+
+
+def _run_known_model(ws: Workspace, cfg: SfmConfig, photo_folder: Path, model: Path) -> dict:
+    logger.info("sfm: using the COLMAP model in %s with photos from %s (no SfM)", model, photo_folder)
+    filtered = ws.sfm_dir / "model"
+    kept, left_out = inputs.filter_model_to_photos(model, photo_folder, filtered)
+    _undistort(ws, cfg, filtered, photo_folder)
+    from .io.colmap import load_reconstruction
+
+    rec = load_reconstruction(ws.sparse_dir)
+    registered = sorted(rec.image(i).name for i in rec.reg_image_ids())
+    return {"method": "colmap_model", "photos": str(photo_folder), "sfm_model": str(model),
+            "num_images": kept + len(left_out), "num_registered": len(registered), "registered": registered,
+            "left_out": left_out, "num_points": int(rec.num_points3D())}
+
+
+# --- helpers ----------------------------------------------------------------------------------------
+
+def set_options(target: Any, overrides: dict[str, Any], where: str) -> None:
+    """Apply ``{"a.b": value}`` onto a pycolmap options object, checking each name exists."""
+    for key, value in overrides.items():
+        obj = target
+        parts = key.split(".")
+        for part in parts[:-1]:
+            if not hasattr(obj, part):
+                raise ConfigError(f"unknown pycolmap option '{key}' in {where}; valid: {_option_names(obj)}")
+            obj = getattr(obj, part)
+        if parts[-1].startswith("_") or not hasattr(obj, parts[-1]):
+            raise ConfigError(f"unknown pycolmap option '{key}' in {where}; valid: {_option_names(obj)}")
+        try:
+            setattr(obj, parts[-1], value)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"bad value for pycolmap option '{key}' in {where}: {value!r} ({exc})") from None
+
+
+def _option_names(obj: Any) -> str:
+    return ", ".join(n for n in dir(obj) if not n.startswith("_") and not callable(getattr(obj, n)))
+
+
+@contextlib.contextmanager
+def colmap_log(path: Path) -> Iterator[None]:
+    """Send everything pycolmap (glog) writes to stderr into ``path`` while the block runs."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with open(path, "ab") as log:
+        os.dup2(log.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
