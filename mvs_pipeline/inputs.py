@@ -117,7 +117,6 @@ def stage_photos(photos: PhotoSet, dest: Path, max_image_size: int) -> dict[str,
     A photo that needs neither rotation nor resizing is copied byte for byte (keeping its EXIF focal
     length for pycolmap). Already staged photos are skipped, so a killed run resumes.
     """
-    import cv2
 
     dest.mkdir(parents=True, exist_ok=True)
     sizes: dict[str, tuple[int, int]] = {}

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -26,17 +25,17 @@ def register(app: typer.Typer) -> None:
 def run(
     photos: Path = typer.Argument(..., help=PHOTOS_HELP),
     out: Path = typer.Argument(..., help=OUT_HELP),
-    config: Optional[str] = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
-    from_stage: Optional[str] = typer.Option(None, "--from", help=f"First stage to run ({', '.join(STAGES)})."),
-    until_stage: Optional[str] = typer.Option(None, "--until", help="Last stage to run."),
+    config: str | None = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    from_stage: str | None = typer.Option(None, "--from", help=f"First stage to run ({', '.join(STAGES)})."),
+    until_stage: str | None = typer.Option(None, "--until", help="Last stage to run."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo stages whose config changed."),
-    max_image_size: Optional[int] = typer.Option(None, "--max-image-size",
-                                                 help="Longest image side for SfM and depth (sfm/depth.max_image_size)."),
-    device: Optional[str] = typer.Option(None, "--device", help="Depth inference device: auto, cpu or cuda."),
-    num_views: Optional[int] = typer.Option(None, "--num-views", help="Views per depth map incl. reference."),
+    max_image_size: int | None = typer.Option(None, "--max-image-size",
+                                              help="Longest image side for SfM and depth."),
+    device: str | None = typer.Option(None, "--device", help="Depth inference device: auto, cpu or cuda."),
+    num_views: int | None = typer.Option(None, "--num-views", help="Views per depth map incl. reference."),
     mesh: bool = typer.Option(True, "--mesh/--no-mesh", help="Run the Poisson mesh stage."),
-    sfm_model: Optional[Path] = typer.Option(None, "--sfm-model", help="Existing COLMAP model: skip SfM."),
-    weights: Optional[Path] = typer.Option(None, "--weights", help="MVSTER checkpoint (default: shipped)."),
+    sfm_model: Path | None = typer.Option(None, "--sfm-model", help="Existing COLMAP model: skip SfM."),
+    weights: Path | None = typer.Option(None, "--weights", help="MVSTER checkpoint (default: shipped)."),
 ) -> None:
     """Photos to point cloud (and mesh): sfm, views, depth, fuse, mesh."""
     from ..pipeline import cli_overrides, run_pipeline
@@ -52,10 +51,10 @@ def run(
 def sfm(
     photos: Path = typer.Argument(..., help=PHOTOS_HELP),
     out: Path = typer.Argument(..., help=OUT_HELP),
-    config: Optional[str] = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    config: str | None = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stage if its config changed."),
-    max_image_size: Optional[int] = typer.Option(None, "--max-image-size", help="Working resolution (longest side)."),
-    sfm_model: Optional[Path] = typer.Option(None, "--sfm-model", help="Existing COLMAP model: skip SfM."),
+    max_image_size: int | None = typer.Option(None, "--max-image-size", help="Working resolution (longest side)."),
+    sfm_model: Path | None = typer.Option(None, "--sfm-model", help="Existing COLMAP model: skip SfM."),
 ) -> None:
     """Stage sfm: features, matching, mapping, undistortion (or import known cameras)."""
     from ..errors import InputError
@@ -72,9 +71,9 @@ def sfm(
 
 def views(
     out: Path = typer.Argument(..., help=OUT_HELP),
-    config: Optional[str] = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    config: str | None = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stage if its config changed."),
-    num_views: Optional[int] = typer.Option(None, "--num-views", help="Views per depth map incl. reference."),
+    num_views: int | None = typer.Option(None, "--num-views", help="Views per depth map incl. reference."),
 ) -> None:
     """Stage views: source views and depth range per image (OUT/views/pairs.json, pair.txt)."""
     from ..errors import InputError
