@@ -1,0 +1,95 @@
+"""Synthetic scenes for the sfm/views/inputs tests: a ring of pinhole cameras around a point cloud,
+written as a COLMAP model, an MVSNet folder, or a photo folder (random-texture images)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mvs_pipeline.inputs import KnownCamera, write_pinhole_model
+from mvs_pipeline.io.mvsnet import MVSNetCam, write_cam_txt, write_pair_txt
+
+WIDTH, HEIGHT, FOCAL = 160, 120, 150.0
+
+
+def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """cam_from_world [4,4] of a camera at ``center`` looking at ``target`` (y down)."""
+    z = target - center
+    z = z / np.linalg.norm(z)
+    x = np.cross(np.array([0.0, -1.0, 0.0]), z)
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ center
+    return T
+
+
+def ring_cameras(n: int = 8, radius: float = 4.0, step_deg: float = 20.0, prefix: str = "img") -> list[KnownCamera]:
+    """``n`` cameras on an arc (``step_deg`` apart) of a circle in the xz plane, all looking at the origin."""
+    K = np.array([[FOCAL, 0, WIDTH / 2], [0, FOCAL, HEIGHT / 2], [0, 0, 1.0]])
+    cams = []
+    for i in range(n):
+        a = np.radians(i * step_deg)
+        C = np.array([radius * np.sin(a), -0.5, -radius * np.cos(a)])
+        cams.append(KnownCamera(f"{prefix}{i:03d}.png", K.copy(), look_at(C, np.zeros(3)), WIDTH, HEIGHT))
+    return cams
+
+
+def project(cam: KnownCamera, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coords [P,2] and visibility mask [P] of world points X [P,3]."""
+    x = X @ cam.cam_from_world[:3, :3].T + cam.cam_from_world[:3, 3]
+    z = x[:, 2]
+    uv = (x @ cam.K.T)[:, :2] / np.maximum(z, 1e-9)[:, None]
+    ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+    return uv, ok
+
+
+def write_model(model_dir: Path, cams: list[KnownCamera], points: np.ndarray,
+                observed_by: dict[str, np.ndarray] | None = None) -> None:
+    """COLMAP model of ``cams`` and ``points`` [P,3]; each point observed by every camera that sees it
+    (or by the cameras whose mask in ``observed_by`` is True)."""
+    tracks = []
+    keep = []
+    for p, X in enumerate(points):
+        track = []
+        for cam in cams:
+            uv, ok = project(cam, X[None])
+            if observed_by is not None and cam.name in observed_by:
+                ok = ok & observed_by[cam.name][p]
+            if ok[0]:
+                track.append((cam.name, uv[0]))
+        if len(track) >= 2:
+            tracks.append(track)
+            keep.append(p)
+    write_pinhole_model(model_dir, cams, points[keep], tracks)
+
+
+def blob_points(n: int = 300, seed: int = 0, scale: float = 0.6) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-scale, scale, size=(n, 3))
+
+
+def write_images(folder: Path, names: list[str], width: int = WIDTH, height: int = HEIGHT, seed: int = 0) -> None:
+    import cv2
+
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    for name in names:
+        cv2.imwrite(str(folder / name), rng.integers(0, 255, size=(height, width, 3), dtype=np.uint8))
+
+
+def write_mvsnet_folder(root: Path, cams: list[KnownCamera], depth_range=(2.0, 6.0), with_pair: bool = True) -> None:
+    """MVSNet layout: images/0000000k.png, cams/0000000k_cam.txt, pair.txt (neighbours on the ring)."""
+    names = [f"{i:08d}.png" for i in range(len(cams))]
+    write_images(root / "images", names)
+    for i, cam in enumerate(cams):
+        write_cam_txt(root / "cams" / f"{i:08d}_cam.txt",
+                      MVSNetCam(cam.K, cam.cam_from_world, depth_range[0], (depth_range[1] - depth_range[0]) / 191,
+                                192, depth_range[1]))
+    if with_pair:
+        n = len(cams)
+        write_pair_txt(root / "pair.txt",
+                       {i: [(j, 10.0 - abs(i - j)) for j in sorted(range(n), key=lambda j: abs(i - j)) if j != i][:4]
+                        for i in range(n)})
