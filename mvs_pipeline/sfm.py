@@ -188,7 +188,8 @@ def _run_sfm(ws: Workspace, cfg: SfmConfig, photo_folder: Path) -> dict:
 
 
 def _extract(ws: Workspace, cfg: SfmConfig, staged: Path, names: list[str], shared: bool) -> None:
-    """SIFT per small batch of images (progress bar; a killed run keeps finished batches)."""
+    """Import the images in name order (so database ids, hence mapping, do not depend on how a run
+    was interrupted), then SIFT per small batch (progress bar; finished batches are kept)."""
     import pycolmap
 
     reader = pycolmap.ImageReaderOptions()
@@ -200,18 +201,22 @@ def _extract(ws: Workspace, cfg: SfmConfig, staged: Path, names: list[str], shar
     extraction.use_gpu = False
     set_options(extraction, cfg.extraction, "sfm.extraction")
     mode = pycolmap.CameraMode.SINGLE if shared else pycolmap.CameraMode.PER_IMAGE
-    done = _extracted_names(ws.database_path)
+    if not ws.database_path.is_file():
+        pycolmap.Database.open(str(ws.database_path)).close()
+    known, done = _database_images(ws.database_path)
+    missing = [n for n in names if n not in known]
+    if missing:
+        if shared and known:
+            reader.existing_camera_id = _first_camera_id(ws.database_path)
+        with colmap_log(ws.colmap_log_path):
+            pycolmap.import_images(ws.database_path, staged, mode, missing, reader)
     todo = [n for n in names if n not in done]
     if done:
         logger.info("sfm: features of %d image(s) already extracted, %d to go", len(names) - len(todo), len(todo))
     batch = max(2, os.cpu_count() or 2)
-    batches = [todo[i:i + batch] for i in range(0, len(todo), batch)]
     bar = progress(range(len(todo)), desc="sfm: features", total=len(todo))
-    for chunk in batches:
-        if shared:
-            camera_id = _first_camera_id(ws.database_path)
-            if camera_id is not None:
-                reader.existing_camera_id = camera_id
+    for start in range(0, len(todo), batch):
+        chunk = todo[start:start + batch]
         with colmap_log(ws.colmap_log_path):
             pycolmap.extract_features(ws.database_path, staged, image_names=chunk, camera_mode=mode,
                                       reader_options=reader, extraction_options=extraction,
@@ -222,14 +227,14 @@ def _extract(ws: Workspace, cfg: SfmConfig, staged: Path, names: list[str], shar
         pass
 
 
-def _extracted_names(database: Path) -> set[str]:
+def _database_images(database: Path) -> tuple[set[str], set[str]]:
+    """Names of the images in the database, and of those whose features are extracted."""
     import pycolmap
 
-    if not database.is_file():
-        return set()
     db = pycolmap.Database.open(str(database))
     try:
-        return {im.name for im in db.read_all_images() if db.exists_keypoints(im.image_id)}
+        images = db.read_all_images()
+        return {im.name for im in images}, {im.name for im in images if db.exists_keypoints(im.image_id)}
     finally:
         db.close()
 

@@ -1,0 +1,170 @@
+"""Stage sfm with pycolmap: registration on real photos, resume after an interruption, failure modes."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from frame_fixtures import write_images
+
+from mvs_pipeline import inputs, sfm
+from mvs_pipeline.config import from_dict
+from mvs_pipeline.errors import ConfigError, StageError
+from mvs_pipeline.geometry.similarity import apply_similarity, umeyama
+from mvs_pipeline.io.colmap import load_reconstruction, read_sparse_model
+from mvs_pipeline.workspace import Workspace
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
+from bench_sfm import center_errors, middlebury_centers  # noqa: E402
+
+TEMPLE = "middlebury_templeSparseRing"
+# reduced config for the default test run: temple at 480 px
+SMALL = {"max_image_size": 480, "feature_max_image_size": 480, "max_num_features": 4000}
+
+
+@pytest.fixture(scope="module")
+def temple_small(tmp_path_factory):
+    """One clean SfM run of templeSparseRing at 480 px, shared by the tests of this module."""
+    from conftest import DATASETS
+
+    data = DATASETS / TEMPLE
+    if not data.is_dir():
+        pytest.skip(f"shared dataset {TEMPLE} not found")
+    ws = Workspace(tmp_path_factory.mktemp("temple") / "out")
+    summary = sfm.run(ws, from_dict(sfm.SfmConfig, SMALL), photos=data)
+    return data, ws, summary
+
+
+def test_temple_small_registers_and_aligns(temple_small):
+    data, ws, summary = temple_small
+    assert summary["num_images"] == 16
+    assert summary["num_registered"] >= 15, summary["left_out"]
+    assert summary["unreadable"] == {}
+    errors = center_errors(ws.sparse_dir, middlebury_centers(data / "templeSR_par.txt"))
+    assert errors["rms_pct"] < 3.0, errors
+    rec = load_reconstruction(ws.sparse_dir)
+    assert {c.model_name for c in rec.cameras.values()} == {"PINHOLE"}
+    names = sorted(p.name for p in ws.images_dir.iterdir())
+    assert names == summary["registered"]
+    assert max(rec.cameras[1].width, rec.cameras[1].height) <= 480
+    log = ws.colmap_log_path.read_text()
+    assert "Feature extraction" in log and "incremental" in log.lower()
+
+
+def test_rerun_is_skipped(temple_small):
+    data, ws, summary = temple_small
+    stamp = (ws.sparse_dir / "images.bin").stat().st_mtime_ns
+    again = sfm.run(ws, from_dict(sfm.SfmConfig, SMALL), photos=data)
+    assert again == summary
+    assert (ws.sparse_dir / "images.bin").stat().st_mtime_ns == stamp
+    with pytest.raises(ConfigError, match="different config"):
+        sfm.run(ws, from_dict(sfm.SfmConfig, {**SMALL, "max_num_features": 3000}), photos=data)
+    assert (ws.sparse_dir / "images.bin").stat().st_mtime_ns == stamp
+
+
+class Interrupt(Exception):
+    pass
+
+
+def test_resume_after_interruptions(temple_small, tmp_path, monkeypatch):
+    """Interrupted while staging photos, then while extracting features: the rerun keeps finished
+    items (same files, features not recomputed) and ends with the same reconstruction."""
+    import pycolmap
+
+    data, clean_ws, clean = temple_small
+    ws = Workspace(tmp_path / "out")
+    cfg = from_dict(sfm.SfmConfig, SMALL)
+
+    staged: list[str] = []
+
+    def stop_after_five(name):
+        staged.append(name)
+        if len(staged) == 5:
+            raise Interrupt("killed while staging")
+
+    monkeypatch.setattr(inputs, "_after_stage_hook", stop_after_five)
+    with pytest.raises(Interrupt):
+        sfm.run(ws, cfg, photos=data)
+    assert not ws.is_done("sfm")
+    first = {n: (ws.sfm_input_dir / n).stat().st_mtime_ns for n in staged}
+    assert len(first) == 5 and not list(ws.sfm_input_dir.glob(".*"))  # no half-written temp files
+
+    real_extract = pycolmap.extract_features
+    calls: list[list[str]] = []
+
+    def extract_then_die(*args, image_names=(), **kwargs):
+        calls.append(list(image_names))
+        if len(calls) == 2:
+            raise Interrupt("killed while extracting")
+        return real_extract(*args, image_names=image_names, **kwargs)
+
+    monkeypatch.setattr(inputs, "_after_stage_hook", lambda name: None)
+    monkeypatch.setattr(pycolmap, "extract_features", extract_then_die)
+    with pytest.raises(Interrupt):
+        sfm.run(ws, cfg, photos=data)
+    extracted_before = set(calls[0])
+    assert {n: (ws.sfm_input_dir / n).stat().st_mtime_ns for n in staged} == first
+
+    calls.clear()
+    monkeypatch.setattr(pycolmap, "extract_features", lambda *a, image_names=(), **k: (
+        calls.append(list(image_names)), real_extract(*a, image_names=image_names, **k))[1])
+    summary = sfm.run(ws, cfg, photos=data)
+    extracted_now = {n for c in calls for n in c}
+    assert extracted_now.isdisjoint(extracted_before)  # finished features not recomputed
+    assert extracted_now | extracted_before == set(clean["registered"]) | set(clean["left_out"])
+    assert {n: (ws.sfm_input_dir / n).stat().st_mtime_ns for n in staged} == first
+
+    assert summary["registered"] == clean["registered"]
+    a = read_sparse_model(clean_ws.sparse_dir, with_points=False).cameras
+    b = read_sparse_model(ws.sparse_dir, with_points=False).cameras
+    names = sorted(set(a) & set(b))
+    src = np.stack([b[n].center for n in names])
+    dst = np.stack([a[n].center for n in names])
+    s, R, t = umeyama(src, dst)
+    radius = np.linalg.norm(dst - dst.mean(0), axis=1).mean()
+    # multi-threaded matching / bundle adjustment is not bit-reproducible: same cameras up to noise
+    # of the order of the SfM error itself (~1% of the radius at 480 px)
+    assert np.linalg.norm(apply_similarity(s, R, t, src) - dst, axis=1).max() < 0.03 * radius
+    assert center_errors(ws.sparse_dir, middlebury_centers(data / "templeSR_par.txt"))["rms_pct"] < 3.0
+
+
+def test_too_few_registered_is_a_stage_error(tmp_path):
+    photos = tmp_path / "noise"
+    write_images(photos, [f"n{i}.png" for i in range(4)], width=200, height=200)
+    ws = Workspace(tmp_path / "out")
+    with pytest.raises(StageError, match=r"registered (only )?\d+ of 4 images|0 registered"):
+        sfm.run(ws, sfm.SfmConfig(max_num_features=500), photos=photos)
+    assert not ws.is_done("sfm")
+    assert ws.database_path.is_file()  # features kept for a retry
+
+
+def test_pycolmap_option_passthrough_is_checked():
+    import pycolmap
+
+    opts = pycolmap.FeatureExtractionOptions()
+    sfm.set_options(opts, {"sift.peak_threshold": 0.004, "max_image_size": 640}, "sfm.extraction")
+    assert opts.sift.peak_threshold == pytest.approx(0.004) and opts.max_image_size == 640
+    with pytest.raises(ConfigError, match="unknown pycolmap option 'sift.peak'.*peak_threshold"):
+        sfm.set_options(opts, {"sift.peak": 1}, "sfm.extraction")
+    with pytest.raises(ConfigError, match="bad value"):
+        sfm.set_options(opts, {"max_image_size": "big"}, "sfm.extraction")
+
+
+def test_sfm_config_validation():
+    with pytest.raises(ConfigError, match="matcher"):
+        from_dict(sfm.SfmConfig, {"matcher": "vocab"})
+    with pytest.raises(ConfigError, match="max_image_size"):
+        from_dict(sfm.SfmConfig, {"max_image_size": 10})
+
+
+@pytest.mark.slow
+def test_temple_full_resolution_accuracy(dataset, tmp_path):
+    """Issue 2 acceptance: >= 15/16 registered, centres within 1% of the ring radius after alignment."""
+    data = dataset(TEMPLE)
+    ws = Workspace(tmp_path / "out")
+    summary = sfm.run(ws, sfm.SfmConfig(), photos=data)
+    assert summary["num_registered"] >= 15, summary["left_out"]
+    errors = center_errors(ws.sparse_dir, middlebury_centers(data / "templeSR_par.txt"))
+    assert errors["rms_pct"] < 1.0, errors
