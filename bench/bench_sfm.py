@@ -73,10 +73,10 @@ def center_errors(sparse_dir: Path, reference: dict[str, np.ndarray]) -> dict[st
 
 def run_dataset(name: str, photos: Path, reference_fn, config: str, out: Path) -> dict:
     cfgs = load_pipeline_config(config)
-    ws = open_workspace(out)
-    t0 = time.perf_counter()
-    summary = run_stage("sfm", ws, cfgs["sfm"], overwrite=True, photos=photos)
-    wall = time.perf_counter() - t0
+    with open_workspace(out) as ws:
+        t0 = time.perf_counter()
+        summary = run_stage("sfm", ws, cfgs["sfm"], overwrite=True, photos=photos)
+        wall = time.perf_counter() - t0
     errors = center_errors(ws.sparse_dir, reference_fn(summary["registered"] + summary["left_out"]))
     return {"dataset": name, "registered": summary["num_registered"], "total": summary["num_images"],
             "points": summary["num_points"], "time_s": wall, **errors}

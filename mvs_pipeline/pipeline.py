@@ -14,12 +14,15 @@ Helpers for command modules:
 - :func:`load_pipeline_config` (preset or YAML file + overrides -> one config per stage),
 - :func:`run_stage` (run one stage, invalidating later stages when it produced new output),
 - :func:`cli_overrides` (the shared CLI options as config overrides),
-- :func:`open_workspace` (checked, writable workspace with its log file).
+- :func:`open_workspace` (context manager: checked, writable workspace logging to OUT/mvs_pipeline.log).
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import logging
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -76,8 +79,11 @@ def load_pipeline_config(config: str | Path | None = None, overrides: dict[str, 
             out[name] = dict(sections[name])
             continue
         cls = getattr(module, STAGE_MODULES[name][1])
-        label = f"{where} section '{name}'" + (" (or a command-line option)" if overrides else "")
-        out[name] = from_dict(cls, sections[name], where=label)
+        try:
+            out[name] = from_dict(cls, sections[name], where=name)
+        except ConfigError as exc:
+            source = f"{where} or the command-line options" if overrides else where
+            raise ConfigError(f"{exc} (in {source})") from None
     return out
 
 
@@ -120,12 +126,25 @@ def cli_overrides(max_image_size: int | None = None, device: str | None = None, 
     return out
 
 
-def open_workspace(out: Path | str) -> Workspace:
-    """A writable workspace with its log file (OUT/mvs_pipeline.log) attached."""
+@contextlib.contextmanager
+def open_workspace(out: Path | str) -> Iterator[Workspace]:
+    """``with open_workspace(OUT) as ws:`` a checked, writable workspace whose package log goes to
+    OUT/mvs_pipeline.log while the block runs."""
     ws = Workspace(Path(out))
     ws.check_writable()
-    add_file_log(ws.log_path)
-    return ws
+    handler = add_file_log(ws.log_path)
+    try:
+        yield ws
+    except Exception as exc:
+        # into the log file only: the CLI prints the one-line error on stderr itself
+        handler.handle(logger.makeRecord(logger.name, logging.ERROR, __file__, 0, "stopped: %s: %s",
+                                         (type(exc).__name__, exc), None))
+        raise
+    finally:
+        handler.flush()
+        if isinstance(handler, logging.FileHandler):
+            logger.removeHandler(handler)
+            handler.close()
 
 
 def run_stage(name: str, ws: Workspace, cfg: Any, overwrite: bool = False, **kwargs: Any) -> dict:
@@ -190,21 +209,20 @@ def run_pipeline(photos: Path | str | None, out: Path | str, config: str | Path 
     cfgs = load_pipeline_config(config, overrides)
     if "sfm" in names and photos is not None and not Path(photos).exists():
         raise InputError(f"photo folder {photos} does not exist")
-    ws = open_workspace(out)
-    logger.info("mvs-recon: %s -> %s, stages %s", photos, ws.root, ", ".join(names))
-    for earlier in STAGES[:STAGES.index(names[0])]:
-        if not ws.is_done(earlier):
-            raise InputError(f"--from {names[0]}: stage '{earlier}' is not done in {ws.root}; "
-                             f"run it first (or start earlier)")
-
-    summaries: dict[str, dict] = {}
-    for name in names:
-        kwargs = {"photos": photos, "sfm_model": sfm_model} if name == "sfm" else {}
-        try:
-            summaries[name] = run_stage(name, ws, cfgs[name], overwrite, **kwargs)
-        except StageUnavailable as exc:
-            done = ", ".join(summaries) or "nothing"
-            raise StageUnavailable(f"stopped after {names[names.index(name) - 1] if summaries else 'start'} "
-                                   f"({done} done): {exc}; results so far are in {ws.root}") from None
-    logger.info("mvs-recon: done (%s); see `mvs-recon info %s`", ", ".join(summaries), ws.root)
+    with open_workspace(out) as ws:
+        logger.info("mvs-recon: %s -> %s, stages %s", photos, ws.root, ", ".join(names))
+        for earlier in STAGES[:STAGES.index(names[0])]:
+            if not ws.is_done(earlier):
+                raise InputError(f"--from {names[0]}: stage '{earlier}' is not done in {ws.root}; "
+                                 f"run it first (or start earlier)")
+        summaries: dict[str, dict] = {}
+        for name in names:
+            kwargs = {"photos": photos, "sfm_model": sfm_model} if name == "sfm" else {}
+            try:
+                summaries[name] = run_stage(name, ws, cfgs[name], overwrite, **kwargs)
+            except StageUnavailable as exc:
+                last = names[names.index(name) - 1] if summaries else "start"
+                raise StageUnavailable(f"stopped after {last} ({', '.join(summaries) or 'nothing'} done): {exc}; "
+                                       f"results so far are in {ws.root}") from None
+        logger.info("mvs-recon: done (%s); see `mvs-recon info %s`", ", ".join(summaries), ws.root)
     return summaries

@@ -168,3 +168,22 @@ def test_temple_full_resolution_accuracy(dataset, tmp_path):
     assert summary["num_registered"] >= 15, summary["left_out"]
     errors = center_errors(ws.sparse_dir, middlebury_centers(data / "templeSR_par.txt"))
     assert errors["rms_pct"] < 1.0, errors
+
+
+def test_views_on_temple(temple_small):
+    """View selection on real SfM output: ring neighbours first, tight valid depth ranges."""
+    from mvs_pipeline import views
+
+    data, ws, summary = temple_small
+    centers = middlebury_centers(data / "templeSR_par.txt")
+    views.run(ws, views.ViewsConfig(), overwrite=True)
+    from mvs_pipeline.io.views import read_views
+
+    selected = read_views(ws.pairs_json_path)
+    assert set(selected) == set(summary["registered"])
+    for name, v in selected.items():
+        assert v.range_source == "sparse" and v.num_points >= 20
+        assert 0 < v.depth_min < v.depth_max < 3 * v.depth_min
+        # the best source is one of the 3 calibrated cameras closest to the reference
+        nearest = sorted((n for n in centers if n != name), key=lambda n: np.linalg.norm(centers[n] - centers[name]))
+        assert v.sources[0] in nearest[:3], (name, v.sources, nearest[:3])

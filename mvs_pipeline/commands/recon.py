@@ -65,8 +65,8 @@ def sfm(
     cfgs = load_pipeline_config(config, overrides)
     if not photos.exists():
         raise InputError(f"photo folder {photos} does not exist")
-    ws = open_workspace(out)
-    run_stage("sfm", ws, cfgs["sfm"], overwrite, photos=photos, sfm_model=sfm_model)
+    with open_workspace(out) as ws:
+        run_stage("sfm", ws, cfgs["sfm"], overwrite, photos=photos, sfm_model=sfm_model)
 
 
 def views(
@@ -82,10 +82,10 @@ def views(
     setup_console()
     overrides = {"views.num_views": num_views} if num_views is not None else {}
     cfgs = load_pipeline_config(config, overrides)
-    ws = open_workspace(out)
-    if not ws.is_done("sfm"):
-        raise InputError(f"no finished sfm stage in {out}; run `mvs-recon sfm PHOTOS {out}` first")
-    run_stage("views", ws, cfgs["views"], overwrite)
+    with open_workspace(out) as ws:
+        if not ws.is_done("sfm"):
+            raise InputError(f"no finished sfm stage in {out}; run `mvs-recon sfm PHOTOS {out}` first")
+        run_stage("views", ws, cfgs["views"], overwrite)
 
 
 def info(out: Path = typer.Argument(..., help=OUT_HELP),
