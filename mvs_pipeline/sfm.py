@@ -87,6 +87,7 @@ def run(ws: Workspace, cfg: SfmConfig, overwrite: bool = False, photos: Path | s
     previous = ws.read_stage_config("sfm") or {}
     source = _resolve_source(photos, sfm_model, previous.get("input"))
     resolved = {**to_dict(cfg), "input": source}
+    _check_separate(ws, Path(source["photos"]), has_previous=bool(previous))
     with StageTimer() as timer:
         fresh = ws.claim_stage("sfm", resolved, overwrite)
         if ws.is_done("sfm") and not fresh:
@@ -124,6 +125,21 @@ def _resolve_source(photos, sfm_model, previous: dict | None) -> dict:
         return {"kind": "colmap", "photos": str(photos), "sfm_model": str(sfm_model)}
     kind = "mvsnet" if inputs.is_mvsnet_folder(photos) else "photos"
     return {"kind": kind, "photos": str(photos), "sfm_model": None}
+
+
+def _check_separate(ws: Workspace, photos: Path, has_previous: bool) -> None:
+    """Never write over the user's photos: OUT must not be PHOTOS or hold it in a folder we replace,
+    and a first run must not find foreign files where the stage writes (e.g. OUT/images)."""
+    root = ws.root.resolve()
+    managed = [ws.images_dir, ws.sfm_dir]
+    if photos == root or any(photos == p.resolve() or p.resolve() in photos.parents for p in managed):
+        raise InputError(f"output folder {ws.root} would overwrite the photos in {photos}; "
+                         "choose a separate output folder")
+    if not has_previous:
+        foreign = [p for p in managed if p.is_dir() and any(p.iterdir())]
+        if foreign:
+            raise InputError(f"{foreign[0]} already exists and was not written by mvs-recon; "
+                             "choose an empty or new output folder")
 
 
 def _clear_outputs(ws: Workspace) -> None:

@@ -162,3 +162,19 @@ def test_colmap_model_names_must_match(tmp_path):
     with pytest.raises(InputError, match="only 0 registered image"):
         sfm.run(Workspace(tmp_path / "out"), sfm.SfmConfig(), photos=tmp_path / "photos",
                 sfm_model=tmp_path / "model")
+
+
+def test_out_must_not_overwrite_photos(tmp_path):
+    cams = ring_cameras(n=4, step_deg=15)
+    scan = tmp_path / "scan"
+    write_mvsnet_folder(scan, cams)
+    before = sorted(p.name for p in (scan / "images").iterdir())
+    with pytest.raises(InputError, match="overwrite the photos"):
+        sfm.run(Workspace(scan), sfm.SfmConfig(), photos=scan / "images")
+    with pytest.raises(InputError, match="overwrite the photos"):
+        sfm.run(Workspace(scan), sfm.SfmConfig(), photos=scan)
+    write_images(tmp_path / "out" / "images", ["mine.png"])
+    with pytest.raises(InputError, match="not written by mvs-recon"):
+        sfm.run(Workspace(tmp_path / "out"), sfm.SfmConfig(), photos=scan)
+    assert sorted(p.name for p in (scan / "images").iterdir()) == before
+    assert (tmp_path / "out" / "images" / "mine.png").is_file()
