@@ -93,3 +93,43 @@ def write_mvsnet_folder(root: Path, cams: list[KnownCamera], depth_range=(2.0, 6
         write_pair_txt(root / "pair.txt",
                        {i: [(j, 10.0 - abs(i - j)) for j in sorted(range(n), key=lambda j: abs(i - j)) if j != i][:4]
                         for i in range(n)})
+
+
+def render_orbit(folder: Path, n: int = 12, step_deg: float = 15.0, width: int = 320, height: int = 240,
+                 focal: float = 300.0, seed: int = 0) -> tuple[list[KnownCamera], dict[str, np.ndarray]]:
+    """Render a textured box, sphere and ground slab (open3d raycasting) from ``n`` cameras on an arc.
+
+    The texture is random grey per 6 cm voxel, so SIFT finds stable corners. Writes ``folder/rNN.png``;
+    returns the cameras and the z-depth map [H,W] of each image (inf where nothing was hit).
+    """
+    import cv2
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    box = o3d.geometry.TriangleMesh.create_box(1, 1, 1).translate((-0.5, -0.5, -0.5))
+    ball = o3d.geometry.TriangleMesh.create_sphere(0.35).translate((0.0, -0.7, 0.2))
+    ground = o3d.geometry.TriangleMesh.create_box(6, 0.05, 6).translate((-3, 0.5, -3))
+    for mesh in (box, ball, ground):
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    lut = np.random.default_rng(seed).integers(30, 230, size=(64, 64, 64)).astype(np.uint8)
+    K = np.array([[focal, 0, width / 2 - 0.5], [0, focal, height / 2 - 0.5], [0, 0, 1.0]])
+    folder.mkdir(parents=True, exist_ok=True)
+    cams, depths = [], {}
+    for i in range(n):
+        a = np.radians(i * step_deg)
+        T = look_at(np.array([3 * np.sin(a), -1.2, -3 * np.cos(a)]), np.zeros(3))
+        rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(o3d.core.Tensor(K), o3d.core.Tensor(T),
+                                                                  width, height)
+        t_hit = scene.cast_rays(rays)["t_hit"].numpy()
+        r = rays.numpy()
+        hit = np.isfinite(t_hit)
+        X = r[..., :3] + r[..., 3:] * np.where(hit, t_hit, 0)[..., None]
+        image = np.full((height, width), 255, np.uint8)
+        cell = np.floor(X[hit] / 0.06).astype(int) % 64
+        image[hit] = lut[cell[:, 0], cell[:, 1], cell[:, 2]]
+        name = f"r{i:02d}.png"
+        cv2.imwrite(str(folder / name), image)
+        z = X @ T[2, :3] + T[2, 3]
+        depths[name] = np.where(hit, z, np.inf)
+        cams.append(KnownCamera(name, K.copy(), T, width, height))
+    return cams, depths

@@ -187,3 +187,60 @@ def test_views_on_temple(temple_small):
         # the best source is one of the 3 calibrated cameras closest to the reference
         nearest = sorted((n for n in centers if n != name), key=lambda n: np.linalg.norm(centers[n] - centers[name]))
         assert v.sources[0] in nearest[:3], (name, v.sources, nearest[:3])
+
+
+@pytest.mark.slow
+def test_sigkill_mid_sfm_then_resume(dataset, tmp_path):
+    """A real kill (SIGKILL) of `mvs-recon sfm` while it extracts features; the rerun finishes and keeps
+    the photos staged before the kill."""
+    import signal
+    import subprocess
+    import time
+
+    data = dataset(TEMPLE)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "mvs_pipeline", "sfm", str(data), str(out)]
+    repo = Path(__file__).resolve().parent.parent
+    proc = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ws = Workspace(out)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if ws.database_path.is_file() and ws.database_path.stat().st_size > 500_000:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "sfm finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not ws.is_done("sfm")
+    staged = {p.name: p.stat().st_mtime_ns for p in ws.sfm_input_dir.iterdir() if not p.name.startswith(".")}
+    rerun = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr
+    assert "already extracted" in rerun.stderr
+    summary = ws.read_summary("sfm")
+    assert summary["num_registered"] >= 15
+    assert all((ws.sfm_input_dir / n).stat().st_mtime_ns == t for n, t in staged.items())
+    assert not [p for p in ws.root.rglob(".*") if p.name != ".write_test"]  # no temp files left
+
+
+def test_rendered_orbit_sfm_and_depth_ranges(tmp_path):
+    """No shared data needed: SfM on a rendered scene recovers the known cameras, and each image's
+    depth range (scaled to the true units) covers the rendered depths of that image."""
+    from frame_fixtures import render_orbit
+
+    from mvs_pipeline import views
+    from mvs_pipeline.io.views import read_views
+
+    cams, depths = render_orbit(tmp_path / "photos")
+    ws = Workspace(tmp_path / "out")
+    summary = sfm.run(ws, from_dict(sfm.SfmConfig, {"max_num_features": 2000}), photos=tmp_path / "photos")
+    assert summary["num_registered"] == len(cams), summary["left_out"]
+    truth = {c.name: -c.cam_from_world[:3, :3].T @ c.cam_from_world[:3, 3] for c in cams}
+    errors = center_errors(ws.sparse_dir, truth)
+    assert errors["rms_pct"] < 1.0, errors
+    model = read_sparse_model(ws.sparse_dir, with_points=False).cameras
+    s, _, _ = umeyama(np.stack([model[n].center for n in truth]), np.stack(list(truth.values())))
+    views.run(ws, views.ViewsConfig())
+    for name, v in read_views(ws.pairs_json_path).items():
+        z = depths[name][np.isfinite(depths[name])]
+        inside = ((z >= v.depth_min * s) & (z <= v.depth_max * s)).mean()
+        assert v.range_source == "sparse" and inside > 0.8, (name, inside)
