@@ -324,18 +324,17 @@ def write_model_atomic(rec, model_dir: Path) -> None:
 
 
 def replace_dir(src: Path, dst: Path) -> None:
-    """Move folder ``src`` onto ``dst`` (old ``dst`` removed first; a kill in between leaves ``dst``
-    absent, never half-written)."""
-    if dst.exists():
-        old = dst.parent / f".{dst.name}.old"
-        if old.exists():
-            shutil.rmtree(old)
-        dst.rename(old)
-        src.rename(dst)
+    """Move folder ``src`` onto ``dst`` (old ``dst`` moved aside first, then removed; a kill in between
+    leaves ``dst`` absent, never half-written, and the next call clears the leftover)."""
+    old = dst.parent / f".{dst.name}.old"
+    if old.exists():
         shutil.rmtree(old)
-    else:
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        src.rename(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if dst.exists():
+        dst.rename(old)
+    src.rename(dst)
+    if old.exists():
+        shutil.rmtree(old)
 
 
 # --- known cameras: existing COLMAP model ------------------------------------------------------
