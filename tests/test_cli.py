@@ -140,6 +140,7 @@ def test_views_subcommand(finished, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert Workspace(out).read_summary("views")["num_views"] == 3
     assert_clean_error(mvs_recon("views", tmp_path / "empty_out"), "no finished sfm stage")
+    assert not (tmp_path / "empty_out").exists()
 
 
 def test_full_run_stops_clearly_or_continues(finished, tmp_path):

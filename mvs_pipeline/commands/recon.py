@@ -82,9 +82,9 @@ def views(
     setup_console()
     overrides = {"views.num_views": num_views} if num_views is not None else {}
     cfgs = load_pipeline_config(config, overrides)
+    if not Workspace(out).is_done("sfm"):
+        raise InputError(f"no finished sfm stage in {out}; run `mvs-recon sfm PHOTOS {out}` first")
     with open_workspace(out) as ws:
-        if not ws.is_done("sfm"):
-            raise InputError(f"no finished sfm stage in {out}; run `mvs-recon sfm PHOTOS {out}` first")
         run_stage("views", ws, cfgs["views"], overwrite)
 
 
