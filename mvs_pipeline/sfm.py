@@ -170,7 +170,7 @@ def _run_sfm(ws: Workspace, cfg: SfmConfig, photo_folder: Path) -> dict:
     matcher = cfg.matcher if cfg.matcher != "auto" else (
         "exhaustive" if len(names) <= cfg.exhaustive_max_images else "sequential")
     logger.info("sfm: %s matching of %d images", matcher, len(names))
-    _match(ws, cfg, matcher)
+    _match(ws, cfg, names, matcher)
 
     rec = _map(ws, cfg, staged)
     registered = sorted(rec.image(i).name for i in rec.reg_image_ids())
@@ -268,7 +268,21 @@ def _first_camera_id(database: Path) -> int | None:
         db.close()
 
 
-def _match(ws: Workspace, cfg: SfmConfig, matcher: str) -> None:
+def image_pairs(names: list[str], matcher: str, overlap: int) -> list[tuple[str, str]]:
+    """Pairs to match: every pair (exhaustive), or in name order each image with the next ``overlap``
+    ones plus those 2, 4, 8, ... ahead (sequential, COLMAP's quadratic overlap)."""
+    names = sorted(names)
+    if matcher == "exhaustive":
+        return [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+    pairs = set()
+    for i in range(len(names)):
+        ahead = set(range(i + 1, i + 1 + overlap)) | {i + 2 ** k for k in range(overlap)}
+        pairs |= {(names[i], names[j]) for j in ahead if j < len(names)}
+    return sorted(pairs)
+
+
+def _match(ws: Workspace, cfg: SfmConfig, names: list[str], matcher: str) -> None:
+    """Match the pairs in chunks (progress bar; pairs matched before an interruption are skipped)."""
     import pycolmap
 
     matching = pycolmap.FeatureMatchingOptions()
@@ -276,14 +290,31 @@ def _match(ws: Workspace, cfg: SfmConfig, matcher: str) -> None:
     matching.use_gpu = False
     matching.guided_matching = cfg.guided_matching
     set_options(matching, cfg.matching, "sfm.matching")
-    with colmap_log(ws.colmap_log_path):
-        if matcher == "exhaustive":
-            pycolmap.match_exhaustive(ws.database_path, matching_options=matching, device=pycolmap.Device.cpu)
-        else:
-            pairing = pycolmap.SequentialPairingOptions()
-            pairing.overlap = cfg.sequential_overlap
-            pycolmap.match_sequential(ws.database_path, matching_options=matching, pairing_options=pairing,
-                                      device=pycolmap.Device.cpu)
+    pairs = image_pairs(names, matcher, cfg.sequential_overlap)
+    db = pycolmap.Database.open(str(ws.database_path))
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        todo = [(a, b) for a, b in pairs if not db.exists_two_view_geometry(ids[a], ids[b])]
+    finally:
+        db.close()
+    if len(todo) < len(pairs):
+        logger.info("sfm: %d of %d pairs already matched", len(pairs) - len(todo), len(pairs))
+    chunk = 64
+    list_path = ws.sfm_dir / "pairs.tmp.txt"
+    bar = progress(range(len(todo)), desc="sfm: matching", total=len(todo), unit="pair")
+    for start in range(0, len(todo), chunk):
+        part = todo[start:start + chunk]
+        list_path.write_text("".join(f"{a} {b}\n" for a, b in part), encoding="utf-8")
+        pairing = pycolmap.ImportedPairingOptions()
+        pairing.match_list_path = list_path
+        with colmap_log(ws.colmap_log_path):
+            pycolmap.match_image_pairs(ws.database_path, matching_options=matching, pairing_options=pairing,
+                                       device=pycolmap.Device.cpu)
+        for _ in part:
+            next(bar, None)
+    for _ in bar:
+        pass
+    list_path.unlink(missing_ok=True)
 
 
 def _map(ws: Workspace, cfg: SfmConfig, staged: Path):

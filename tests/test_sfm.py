@@ -110,7 +110,28 @@ def test_resume_after_interruptions(temple_small, tmp_path, monkeypatch):
     calls.clear()
     monkeypatch.setattr(pycolmap, "extract_features", lambda *a, image_names=(), **k: (
         calls.append(list(image_names)), real_extract(*a, image_names=image_names, **k))[1])
+
+    real_match = pycolmap.match_image_pairs
+    matched: list[list[str]] = []
+
+    def match_then_die(*args, pairing_options, **kwargs):
+        matched.append(Path(pairing_options.match_list_path).read_text().splitlines())
+        if len(matched) == 2:
+            raise Interrupt("killed while matching")
+        return real_match(*args, pairing_options=pairing_options, **kwargs)
+
+    monkeypatch.setattr(pycolmap, "match_image_pairs", match_then_die)
+    with pytest.raises(Interrupt):
+        sfm.run(ws, cfg, photos=data)
+    matched_before = set(matched[0])
+    matched.clear()
+    monkeypatch.setattr(pycolmap, "match_image_pairs", lambda *a, pairing_options, **k: (
+        matched.append(Path(pairing_options.match_list_path).read_text().splitlines()),
+        real_match(*a, pairing_options=pairing_options, **k))[1])
     summary = sfm.run(ws, cfg, photos=data)
+    matched_now = {p for c in matched for p in c}
+    assert matched_before and matched_now.isdisjoint(matched_before)  # matched pairs not redone
+    assert len(matched_now | matched_before) == 16 * 15 // 2
     extracted_now = {n for c in calls for n in c}
     assert extracted_now.isdisjoint(extracted_before)  # finished features not recomputed
     assert extracted_now | extracted_before == set(clean["registered"]) | set(clean["left_out"])
