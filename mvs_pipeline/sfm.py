@@ -45,9 +45,12 @@ class SfmConfig:
     (video-like ordered captures). auto: exhaustive up to exhaustive_max_images, else sequential."""
     exhaustive_max_images: int = 60
     """Image count up to which matcher=auto matches every pair."""
-    guided_matching: bool = True
-    """Re-match each verified pair guided by its epipolar geometry (more matches on weakly textured or
-    wide-baseline photos; needed to register all of Middlebury's templeSparseRing)."""
+    guided_matching: Literal["auto", "always", "never"] = "auto"
+    """Re-match each verified pair guided by its epipolar geometry: more matches on weakly textured or
+    wide-baseline photos (needed to register all of Middlebury's templeSparseRing) but ~10x slower per
+    pair at 8000 features. auto: only when images have at most guided_max_features features on average."""
+    guided_max_features: int = 3000
+    """matcher guided_matching=auto: the mean feature count per image up to which guided matching runs."""
     sequential_overlap: int = 10
     """Sequential matcher: match each image with this many following ones (in name order)."""
     camera_model: Literal["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"] = "SIMPLE_RADIAL"
@@ -288,15 +291,20 @@ def _match(ws: Workspace, cfg: SfmConfig, names: list[str], matcher: str) -> Non
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = cfg.num_threads
     matching.use_gpu = False
-    matching.guided_matching = cfg.guided_matching
-    set_options(matching, cfg.matching, "sfm.matching")
     pairs = image_pairs(names, matcher, cfg.sequential_overlap)
     db = pycolmap.Database.open(str(ws.database_path))
     try:
         ids = {im.name: im.image_id for im in db.read_all_images()}
         todo = [(a, b) for a, b in pairs if not db.exists_two_view_geometry(ids[a], ids[b])]
+        mean_features = sum(db.num_keypoints_for_image(ids[n]) for n in names) / max(1, len(names))
     finally:
         db.close()
+    guided = cfg.guided_matching == "always" or (
+        cfg.guided_matching == "auto" and mean_features <= cfg.guided_max_features)
+    matching.guided_matching = guided
+    set_options(matching, cfg.matching, "sfm.matching")
+    logger.info("sfm: %d pairs to match, %.0f features per image, guided matching %s", len(todo), mean_features,
+                "on" if guided else "off")
     if len(todo) < len(pairs):
         logger.info("sfm: %d of %d pairs already matched", len(pairs) - len(todo), len(pairs))
     chunk = 64
