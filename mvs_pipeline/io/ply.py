@@ -77,3 +77,84 @@ def read_point_ply(path: Path | str) -> dict[str, np.ndarray]:
                 props.append((parts[2], _NP_TYPES[parts[1]].newbyteorder("<")))
         data = np.frombuffer(f.read(count * np.dtype(props).itemsize), dtype=np.dtype(props), count=count)
     return {name: np.array(data[name]) for name, _ in props}
+
+
+class PointPlyWriter:
+    """Stream point chunks into a binary PLY (same layout as :func:`write_point_ply`) without holding
+    the whole cloud in memory: chunks go to a spill file beside ``path``; :meth:`close` writes the
+    header and the body atomically. Use as a context manager; on an exception nothing is written.
+
+    ``scalars`` maps extra property names to numpy dtypes, in file order.
+    """
+
+    def __init__(self, path: Path | str, colors: bool = True, normals: bool = True,
+                 scalars: dict[str, np.dtype | str] | None = None) -> None:
+        import tempfile
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fields: list[tuple[str, np.dtype]] = [(n, np.dtype("<f4")) for n in ("x", "y", "z")]
+        if normals:
+            fields += [(n, np.dtype("<f4")) for n in ("nx", "ny", "nz")]
+        if colors:
+            fields += [(n, np.dtype("u1")) for n in ("red", "green", "blue")]
+        for name, dt in (scalars or {}).items():
+            fields.append((name, np.dtype(dt).newbyteorder("<")))
+        self.dtype = np.dtype(fields)
+        self._colors, self._normals, self._scalars = colors, normals, list((scalars or {}))
+        self.count = 0
+        self._spill = tempfile.NamedTemporaryFile(prefix=f".{self.path.name}.", suffix=".body",
+                                                  dir=self.path.parent, delete=False)
+
+    def append(self, xyz: np.ndarray, colors: np.ndarray | None = None, normals: np.ndarray | None = None,
+               **scalars: np.ndarray) -> None:
+        xyz = np.asarray(xyz).reshape(-1, 3)
+        rec = np.empty(len(xyz), dtype=self.dtype)
+        rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        if self._normals:
+            nrm = np.asarray(normals).reshape(-1, 3)
+            rec["nx"], rec["ny"], rec["nz"] = nrm[:, 0], nrm[:, 1], nrm[:, 2]
+        if self._colors:
+            col = np.asarray(colors).reshape(-1, 3)
+            col = np.clip(col * 255 if col.dtype.kind == "f" else col, 0, 255)
+            rec["red"], rec["green"], rec["blue"] = col[:, 0], col[:, 1], col[:, 2]
+        missing = set(self._scalars) - set(scalars)
+        if missing:
+            raise ValueError(f"PointPlyWriter.append: missing scalar(s) {sorted(missing)}")
+        for name in self._scalars:
+            rec[name] = np.asarray(scalars[name]).reshape(-1)
+        self._spill.write(rec.tobytes())
+        self.count += len(rec)
+
+    def close(self) -> int:
+        """Write the PLY (header + streamed body) atomically; returns the number of points."""
+        import shutil
+
+        from .atomic import atomic_path
+
+        self._spill.close()
+        header = ["ply", "format binary_little_endian 1.0", "comment written by mvs_pipeline",
+                  f"element vertex {self.count}"]
+        header += [f"property {_PLY_TYPES[self.dtype[name]]} {name}" for name in self.dtype.names]
+        header.append("end_header")
+        try:
+            with atomic_path(self.path) as tmp:
+                with open(tmp, "wb") as out, open(self._spill.name, "rb") as body:
+                    out.write(("\n".join(header) + "\n").encode("ascii"))
+                    shutil.copyfileobj(body, out, 16 << 20)
+        finally:
+            Path(self._spill.name).unlink(missing_ok=True)
+        return self.count
+
+    def abort(self) -> None:
+        self._spill.close()
+        Path(self._spill.name).unlink(missing_ok=True)
+
+    def __enter__(self) -> PointPlyWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()

@@ -1,0 +1,349 @@
+"""Stage ``fuse``: filter the depth maps (photometric, geometric, masks, bounding box) and fuse
+them into one coloured point cloud ``OUT/fused/fused.ply``.
+
+Per reference image (MVSTER's test-time procedure, see docs/dense.md):
+
+1. photometric: keep pixels with confidence > ``min_confidence`` (and depth > 0);
+2. geometric, against every listed source view (up to ``max_sources``): a pixel agrees with a source
+   when its forward-backward reprojection lands within ``max_reproj_px`` and the relative depth
+   difference is below ``max_rel_depth``; it is kept when at least ``min_views`` sources agree
+   (capped at the number of sources the image has). ``geometric: dynamic`` instead keeps a pixel
+   when, for some level n in 2..``dynamic_max_level``, at least n sources agree within
+   n * ``dynamic_px_per_level`` px and n * ``dynamic_rel_per_level`` (the Tanks and Temples mode);
+3. optional per-image masks and a world bounding box.
+
+The fused depth is the mean of the reference depth and its agreeing reprojected source depths.
+Each point carries the reference colour, a normal from the depth map, the confidence and the
+number of views that saw it (1 + agreeing sources). All work is vectorised over pixels in torch.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+import torch
+
+from .config import to_dict
+from .errors import ConfigError, InputError, StageError
+from .geometry.consistency import dynamic_keep, dynamic_levels, forward_backward, static_agreement
+from .geometry.normals import normals_from_depth
+from .io.atomic import write_bytes_atomic
+from .io.colmap import PinholeCamera, read_sparse_model
+from .io.depthmap import load_map
+from .io.ply import PointPlyWriter
+from .io.views import read_views
+from .log import StageTimer, logger, progress
+from .workspace import Workspace
+
+STEPS = ("pixels", "after_photometric", "after_geometric", "after_mask_bbox")
+
+
+@dataclass
+class FuseConfig:
+    min_confidence: float = 0.5
+    """Photometric filter: keep pixels whose confidence is above this (paper, DTU: 0.5)."""
+    geometric: Literal["static", "dynamic"] = "static"
+    """'static': fixed thresholds + min_views; 'dynamic': thresholds that loosen with the number of
+    agreeing views (the paper's Tanks and Temples mode)."""
+    max_reproj_px: float = 1.0
+    """Static mode: forward-backward reprojection error limit in pixels (of the depth map)."""
+    max_rel_depth: float = 0.01
+    """Static mode: relative depth difference limit."""
+    min_views: int = 4
+    """Static mode: agreeing source views needed; capped at the number of sources an image has."""
+    dynamic_px_per_level: float = 0.25
+    """Dynamic mode: level n accepts reprojection error < n * this (px)."""
+    dynamic_rel_per_level: float = 1.0 / 1300.0
+    """Dynamic mode: level n accepts relative depth difference < n * this."""
+    dynamic_max_level: int = 10
+    """Dynamic mode: highest level n tried (levels run 2..min(this, number of sources))."""
+    max_sources: int = 0
+    """Source views checked per image, best first; 0 = all listed by the views stage (as the official code)."""
+    mask_dir: str | None = None
+    """Folder of per-image masks (same stem as the image, any image format; non-zero = keep)."""
+    bbox: list[float] | None = None
+    """World bounding box [xmin, ymin, zmin, xmax, ymax, zmax]; points outside are dropped."""
+    cache_maps: int = 24
+    """Depth maps kept in memory at once (LRU) while checking sources."""
+    write_masks: bool = True
+    """Write the final per-image filter masks to OUT/fused/masks/<stem>.png."""
+    num_threads: int = 0
+    """torch threads (0 = leave torch's setting)."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.min_confidence < 1.0:
+            raise ValueError(f"min_confidence must be in [0, 1), got {self.min_confidence}")
+        if self.min_views < 1:
+            raise ValueError(f"min_views must be >= 1, got {self.min_views}")
+        if self.bbox is not None and (len(self.bbox) != 6 or any(
+                self.bbox[i] >= self.bbox[i + 3] for i in range(3))):
+            raise ValueError(f"bbox must be [xmin, ymin, zmin, xmax, ymax, zmax] with min < max, got {self.bbox}")
+
+
+@dataclass
+class _View:
+    """A depth map with its camera scaled to the map's resolution."""
+
+    depth: torch.Tensor          # [h,w]
+    K: torch.Tensor              # [3,3] at (h,w)
+    cam_from_world: torch.Tensor  # [4,4]
+
+
+def scaled_K(camera: PinholeCamera, height: int, width: int) -> np.ndarray:
+    """The camera's K [3,3] rescaled per axis to a map of size (height, width)."""
+    sx, sy = width / camera.width, height / camera.height
+    K = camera.K.copy()
+    K[0] *= sx
+    K[1] *= sy
+    return K
+
+
+def check_map_size(name: str, camera: PinholeCamera, shape: tuple[int, int], what: str = "depth map") -> None:
+    """Refuse a map whose aspect ratio cannot belong to the image (e.g. transposed, wrong image)."""
+    h, w = shape
+    sx, sy = w / camera.width, h / camera.height
+    if h < 2 or w < 2 or max(sx, sy) / min(sx, sy) > 1.25:
+        raise InputError(
+            f"{what} of {name} is {w}x{h} but the image is {camera.width}x{camera.height} (aspect ratios "
+            "differ); the depth maps do not belong to these cameras: rerun the depth stage with --overwrite"
+        )
+
+
+class _MapCache:
+    """LRU of loaded depth maps, so each source map is read from disk about once."""
+
+    def __init__(self, ws: Workspace, cameras: dict[str, PinholeCamera], size: int) -> None:
+        self.ws, self.cameras, self.size = ws, cameras, max(1, size)
+        self._maps: OrderedDict[str, _View | None] = OrderedDict()
+
+    def get(self, name: str) -> _View | None:
+        if name in self._maps:
+            self._maps.move_to_end(name)
+            return self._maps[name]
+        path = self.ws.depth_path(name)
+        view = None
+        if path.is_file() and name in self.cameras:
+            depth = load_map(path)
+            cam = self.cameras[name]
+            check_map_size(name, cam, depth.shape)
+            depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+            view = _View(torch.from_numpy(depth), torch.from_numpy(scaled_K(cam, *depth.shape)),
+                         torch.from_numpy(cam.cam_from_world))
+        self._maps[name] = view
+        if len(self._maps) > self.size:
+            self._maps.popitem(last=False)
+        return view
+
+
+def load_mask(mask_dir: Path, name: str, shape: tuple[int, int]) -> np.ndarray:
+    """Mask [h,w] bool for image ``name`` from ``mask_dir`` (same stem, any extension, or the full name + .png)."""
+    stem = Path(name).with_suffix("").as_posix()
+    candidates = [mask_dir / f"{name}.png", *sorted(mask_dir.glob(f"{stem}.*"))]
+    for path in candidates:
+        if path.is_file():
+            img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                continue
+            if img.ndim == 3:
+                img = img.max(axis=2)
+            img = cv2.resize(img, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+            return img > 0
+    raise InputError(f"no mask for image {name} in {mask_dir} (expected {stem}.png or {name}.png)")
+
+
+def load_colors(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    """Image [h,w,3] uint8 RGB resized to a map's size (area interpolation)."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(f"cannot read image {path}; fusion colours points from OUT/images")
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if img.shape[:2] != shape:
+        img = cv2.resize(img, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+    return img
+
+
+@dataclass
+class FusedView:
+    """Result of filtering one reference: kept points plus per-step counts and the final mask."""
+
+    xyz: np.ndarray       # [N,3] float32 world
+    colors: np.ndarray    # [N,3] uint8
+    normals: np.ndarray   # [N,3] float32 world
+    confidence: np.ndarray  # [N] float32
+    views: np.ndarray     # [N] uint8, 1 + agreeing sources
+    counts: dict[str, int]
+    mask: np.ndarray      # [h,w] bool, final kept pixels
+    min_views: int        # views required after capping (static) or lowest level (dynamic)
+
+
+def filter_reference(ref: _View, conf: np.ndarray, sources: list[_View], cfg: FuseConfig,
+                     colors: np.ndarray | None = None, mask: np.ndarray | None = None) -> FusedView:
+    """Filter and fuse one reference depth map against its source maps (see module docstring)."""
+    depth = ref.depth
+    h, w = depth.shape
+    if conf.shape != (h, w):
+        raise InputError(f"confidence map is {conf.shape[1]}x{conf.shape[0]} but depth map is {w}x{h}")
+    counts = {"pixels": int((depth > 0).sum())}
+    conf_t = torch.from_numpy(np.nan_to_num(conf, nan=0.0))
+    alive = (depth > 0) & (conf_t > cfg.min_confidence)
+    counts["after_photometric"] = int(alive.sum())
+    idx = torch.nonzero(alive.reshape(-1)).squeeze(1)
+    d_ref = depth.reshape(-1)[idx]
+    uv = torch.stack([(idx % w).to(depth.dtype), (idx // w).to(depth.dtype)], 1)
+    world_from_ref = torch.linalg.inv(ref.cam_from_world.double())
+    n_src = len(sources)
+    depth_sum = d_ref.clone()
+    agree = torch.zeros(len(idx), dtype=torch.int16)
+    if cfg.geometric == "dynamic":
+        levels = torch.arange(2, max(2, min(cfg.dynamic_max_level, n_src)) + 1)
+        level_counts = torch.zeros((len(levels), len(idx)), dtype=torch.int16)
+        loosest = float(cfg.dynamic_max_level)
+    for src in sources:
+        if len(idx) == 0:
+            break
+        src_from_ref = (src.cam_from_world.double() @ world_from_ref).float()
+        rep = forward_backward(uv, d_ref, ref.K.float(), src.K.float(), src_from_ref, src.depth)
+        if cfg.geometric == "dynamic":
+            level_counts += dynamic_levels(rep, levels, cfg.dynamic_px_per_level, cfg.dynamic_rel_per_level)
+            ok = static_agreement(rep, loosest * cfg.dynamic_px_per_level, loosest * cfg.dynamic_rel_per_level)
+        else:
+            ok = static_agreement(rep, cfg.max_reproj_px, cfg.max_rel_depth)
+        agree += ok
+        depth_sum += torch.where(ok, rep.depth_back, torch.zeros_like(d_ref))
+    if cfg.geometric == "dynamic":
+        need = int(levels[0]) if n_src >= 2 else 1
+        keep = dynamic_keep(level_counts, levels) if n_src >= 2 else agree >= 1
+    else:
+        need = min(cfg.min_views, n_src) if n_src > 0 else 1
+        keep = agree >= need
+    if n_src == 0:
+        keep = torch.zeros_like(keep)
+    counts["after_geometric"] = int(keep.sum())
+    fused = depth_sum / (agree.to(depth_sum.dtype) + 1)
+    idx, fused, agree, uv = idx[keep], fused[keep], agree[keep], uv[keep]
+
+    rays = torch.linalg.inv(ref.K.double()).float() @ torch.cat([uv, torch.ones_like(uv[:, :1])], 1).T
+    p_cam = (rays * fused[None]).T  # [N,3]
+    R = world_from_ref[:3, :3].float()
+    t = world_from_ref[:3, 3].float()
+    xyz = p_cam @ R.T + t
+    final = torch.ones(len(idx), dtype=torch.bool)
+    if mask is not None:
+        if mask.shape != (h, w):
+            raise InputError(f"mask is {mask.shape[1]}x{mask.shape[0]} but depth map is {w}x{h}")
+        final &= torch.from_numpy(mask.reshape(-1))[idx]
+    if cfg.bbox is not None:
+        lo = torch.tensor(cfg.bbox[:3], dtype=xyz.dtype)
+        hi = torch.tensor(cfg.bbox[3:], dtype=xyz.dtype)
+        final &= ((xyz >= lo) & (xyz <= hi)).all(1)
+    counts["after_mask_bbox"] = int(final.sum())
+    idx, xyz, agree = idx[final], xyz[final], agree[final]
+
+    normals_cam, _ = normals_from_depth(depth, ref.K.float())
+    normals = normals_cam.reshape(-1, 3)[idx] @ R.T
+    out_mask = np.zeros(h * w, bool)
+    out_mask[idx.numpy()] = True
+    idx_np = idx.numpy()
+    col = colors.reshape(-1, 3)[idx_np] if colors is not None else np.full((len(idx_np), 3), 128, np.uint8)
+    return FusedView(xyz.numpy().astype(np.float32), col, normals.numpy().astype(np.float32),
+                     conf.reshape(-1)[idx_np].astype(np.float32),
+                     np.minimum(agree.numpy() + 1, 255).astype(np.uint8), counts, out_mask.reshape(h, w), need)
+
+
+def _describe_empty(totals: dict[str, int], cfg: FuseConfig) -> str:
+    if totals["pixels"] == 0:
+        return "every depth map is empty (no pixel with depth > 0); check the depth stage output"
+    if totals["after_photometric"] == 0:
+        return (f"the photometric filter (fuse.min_confidence = {cfg.min_confidence}) removed every pixel; "
+                "lower fuse.min_confidence")
+    if totals["after_geometric"] == 0:
+        what = (f"dynamic, levels up to {cfg.dynamic_max_level}" if cfg.geometric == "dynamic" else
+                f"max_reproj_px = {cfg.max_reproj_px}, max_rel_depth = {cfg.max_rel_depth}, "
+                f"min_views = {cfg.min_views}")
+        return (f"the geometric filter ({what}) removed every pixel; the depth maps disagree between views: "
+                "relax fuse.max_reproj_px / fuse.max_rel_depth or lower fuse.min_views")
+    return "the mask / bounding-box crop (fuse.mask_dir, fuse.bbox) removed every point; check them"
+
+
+def _encode_png(mask: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", mask.astype(np.uint8) * 255)
+    if not ok:
+        raise StageError("could not encode a filter mask as PNG")
+    return buf.tobytes()
+
+
+def run(ws: Workspace, cfg: FuseConfig | None = None, overwrite: bool = False) -> dict[str, Any]:
+    """Filter and fuse every depth map of ``ws`` into ``ws.fused_ply_path``; returns the summary."""
+    cfg = cfg or FuseConfig()
+    resolved = to_dict(cfg)
+    restart = ws.claim_stage("fuse", resolved, overwrite, ignore_keys=("num_threads", "cache_maps"))
+    if not restart and not overwrite and ws.is_done("fuse") and ws.fused_ply_path.is_file():
+        logger.info("fuse: already done (%s); use --overwrite to redo it", ws.fused_ply_path)
+        return ws.read_summary("fuse") or {}
+    if cfg.num_threads > 0:
+        torch.set_num_threads(cfg.num_threads)
+    logger.info("fuse: config %s", resolved)
+    mask_dir = Path(cfg.mask_dir).expanduser() if cfg.mask_dir else None
+    if mask_dir is not None and not mask_dir.is_dir():
+        raise ConfigError(f"fuse.mask_dir {mask_dir} is not a folder")
+    with StageTimer() as timer:
+        model = read_sparse_model(ws.sparse_dir, with_points=False)
+        views = read_views(ws.pairs_json_path)
+        names = [n for n in views if ws.depth_path(n).is_file()]
+        if not names:
+            raise InputError(f"no depth maps in {ws.depth_dir}; run the depth stage first (mvs-recon depth OUT)")
+        missing = [n for n in names if n not in model.cameras]
+        if missing:
+            raise InputError(f"depth map(s) for {missing[0]} (and {len(missing) - 1} more) have no camera in "
+                             f"{ws.sparse_dir}; the sparse model and depth maps do not match")
+        cache = _MapCache(ws, model.cameras, cfg.cache_maps)
+        totals = dict.fromkeys(STEPS, 0)
+        per_image: dict[str, dict[str, Any]] = {}
+        notes: list[str] = []
+        with PointPlyWriter(ws.fused_ply_path, scalars={"confidence": "float32", "views": "uint8"}) as writer:
+            for name in progress(names, desc="fuse"):
+                ref = cache.get(name)
+                conf_path = ws.conf_path(name)
+                if not conf_path.is_file():
+                    raise InputError(f"confidence map {conf_path} is missing; rerun the depth stage")
+                conf = load_map(conf_path)
+                if conf.shape != tuple(ref.depth.shape):
+                    raise InputError(f"confidence map of {name} is {conf.shape[1]}x{conf.shape[0]} but its depth "
+                                     f"map is {ref.depth.shape[1]}x{ref.depth.shape[0]}; rerun the depth stage")
+                listed = views[name].sources[: cfg.max_sources or None]
+                sources = [(s, cache.get(s)) for s in listed]
+                absent = [s for s, v in sources if v is None]
+                sources = [v for _, v in sources if v is not None]
+                if absent:
+                    notes.append(f"{name}: {len(absent)} source(s) without depth map skipped")
+                if cfg.geometric == "static" and 0 < len(sources) < cfg.min_views:
+                    notes.append(f"{name}: only {len(sources)} source(s); min_views lowered to {len(sources)}")
+                if not sources:
+                    notes.append(f"{name}: no source view with a depth map; image contributes no points")
+                shape = tuple(ref.depth.shape)
+                colors = load_colors(ws.images_dir / name, shape)
+                mask = load_mask(mask_dir, name, shape) if mask_dir is not None else None
+                res = filter_reference(ref, conf, sources, cfg, colors, mask)
+                writer.append(res.xyz, res.colors, res.normals, confidence=res.confidence, views=res.views)
+                if cfg.write_masks:
+                    write_bytes_atomic(ws.filter_mask_path(name), _encode_png(res.mask))
+                for k in STEPS:
+                    totals[k] += res.counts[k]
+                per_image[name] = {**res.counts, "sources": len(sources), "min_views": res.min_views}
+                logger.info("fuse: %s: %d px -> photometric %d -> geometric %d -> mask/bbox %d (%d sources)",
+                            name, *(res.counts[k] for k in STEPS), len(sources))
+            if totals["after_mask_bbox"] == 0:
+                raise StageError(f"fusion kept no point: {_describe_empty(totals, cfg)}")
+        for note in notes:
+            logger.info("fuse: note: %s", note)
+        logger.info("fuse: total %d px -> photometric %d -> geometric %d -> mask/bbox %d points in %s",
+                    *(totals[k] for k in STEPS), ws.fused_ply_path)
+    summary = {"points": totals["after_mask_bbox"], "totals": totals, "images": per_image, "notes": notes,
+               "ply": str(ws.fused_ply_path), "geometric": cfg.geometric, "timing": timer.as_dict()}
+    ws.write_summary("fuse", summary)
+    return summary

@@ -1,0 +1,153 @@
+"""Stage ``mesh`` (optional): screened Poisson surface from the fused cloud, ``OUT/mesh/mesh.ply``.
+
+Steps: optional voxel thinning of the cloud, Open3D screened Poisson (octree ``depth``), removal of
+vertices whose Poisson density is below the ``trim_quantile`` (the surface Poisson invents far from
+any point), removal of connected pieces smaller than ``min_component_fraction`` of the largest,
+optional quadric decimation. Vertex colours are interpolated by Poisson from the point colours.
+OBJ and GLB copies are written through trimesh on request.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .config import to_dict
+from .errors import ConfigError, InputError, StageError
+from .io.atomic import atomic_path
+from .log import StageTimer, logger
+from .workspace import Workspace
+
+EXPORT_FORMATS = ("obj", "glb")
+
+
+@dataclass
+class MeshConfig:
+    depth: int = 9
+    """Poisson octree depth (grid up to 2^depth per side); 8 coarse and fast, 10-11 fine and slow."""
+    trim_quantile: float = 0.05
+    """Remove vertices whose Poisson density is in the lowest this fraction (0 = keep all)."""
+    min_component_fraction: float = 0.05
+    """Remove connected pieces with fewer triangles than this fraction of the largest piece."""
+    target_triangles: int = 0
+    """Quadric decimation to about this many triangles (0 = no decimation)."""
+    voxel_size: float = 0.0
+    """Thin the cloud to one point per voxel of this size before Poisson (0 = auto: only above max_points)."""
+    max_points: int = 3_000_000
+    """Above this many points the cloud is voxel-thinned (auto voxel size) to bound time and memory."""
+    point_weight: float = 4.0
+    """Screening weight: how strongly the surface is pulled through the points."""
+    exports: list[str] = field(default_factory=list)
+    """Extra formats written beside mesh.ply: any of 'obj', 'glb'."""
+    num_threads: int = 0
+    """Threads for Poisson (0 = Open3D's choice)."""
+
+    def __post_init__(self) -> None:
+        if not 4 <= self.depth <= 14:
+            raise ValueError(f"depth must be in 4..14, got {self.depth}")
+        if not 0 <= self.trim_quantile < 1:
+            raise ValueError(f"trim_quantile must be in [0, 1), got {self.trim_quantile}")
+        bad = sorted(set(self.exports) - set(EXPORT_FORMATS))
+        if bad:
+            raise ValueError(f"unknown mesh export format(s) {bad}; choose from {list(EXPORT_FORMATS)}")
+
+
+def _auto_voxel(points: np.ndarray, max_points: int) -> float:
+    extent = points.max(0) - points.min(0)
+    area = 2 * (extent[0] * extent[1] + extent[1] * extent[2] + extent[0] * extent[2])
+    return float(np.sqrt(max(area, 1e-12) / max_points))
+
+
+def poisson_mesh(pcd, cfg: MeshConfig) -> tuple[Any, dict[str, Any]]:
+    """Poisson + trimming + cleaning + decimation of an Open3D point cloud with normals."""
+    import open3d as o3d
+
+    info: dict[str, Any] = {"points": len(pcd.points)}
+    if cfg.voxel_size > 0 or len(pcd.points) > cfg.max_points:
+        voxel = cfg.voxel_size or _auto_voxel(np.asarray(pcd.points), cfg.max_points)
+        pcd = pcd.voxel_down_sample(voxel)
+        info["voxel_size"] = voxel
+        info["points_after_thinning"] = len(pcd.points)
+        logger.info("mesh: thinned cloud to %d points (voxel %.4g)", len(pcd.points), voxel)
+    if not pcd.has_normals():
+        pcd.estimate_normals()
+        pcd.orient_normals_consistent_tangent_plane(20)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+            pcd, depth=cfg.depth, point_weight=cfg.point_weight, n_threads=cfg.num_threads or -1)
+    density = np.asarray(density)
+    info["poisson_vertices"] = len(mesh.vertices)
+    if cfg.trim_quantile > 0 and len(density):
+        cut = np.quantile(density, cfg.trim_quantile)
+        mesh.remove_vertices_by_mask(density < cut)
+        info["trim_density"] = float(cut)
+    if cfg.min_component_fraction > 0 and len(mesh.triangles):
+        ids, counts, _ = mesh.cluster_connected_triangles()
+        ids, counts = np.asarray(ids), np.asarray(counts)
+        small = counts < cfg.min_component_fraction * counts.max()
+        mesh.remove_triangles_by_mask(small[ids])
+        mesh.remove_unreferenced_vertices()
+        info["components_removed"] = int(small.sum())
+    if cfg.target_triangles > 0 and len(mesh.triangles) > cfg.target_triangles:
+        mesh = mesh.simplify_quadric_decimation(cfg.target_triangles)
+    mesh.remove_degenerate_triangles()
+    mesh.remove_unreferenced_vertices()
+    mesh.compute_vertex_normals()
+    info["vertices"] = len(mesh.vertices)
+    info["triangles"] = len(mesh.triangles)
+    return mesh, info
+
+
+def write_mesh(path, mesh) -> None:
+    """Binary PLY with vertex colours and normals, written atomically."""
+    import open3d as o3d
+
+    with atomic_path(path, suffix=".ply") as tmp:
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False):
+            raise StageError(f"Open3D could not write the mesh to {path}")
+
+
+def export_trimesh(ply_path, fmt: str):
+    """Write ``mesh.<fmt>`` (obj or glb) beside ``ply_path`` through trimesh; returns the path."""
+    import trimesh
+
+    out = ply_path.with_suffix(f".{fmt}")
+    tm = trimesh.load(str(ply_path), process=False, force="mesh")
+    with atomic_path(out, suffix=f".{fmt}") as tmp:
+        tm.export(str(tmp), file_type=fmt)
+    return out
+
+
+def run(ws: Workspace, cfg: MeshConfig | None = None, overwrite: bool = False) -> dict[str, Any]:
+    """Mesh ``ws.fused_ply_path`` into ``ws.mesh_ply_path`` (+ requested exports); returns the summary."""
+    import open3d as o3d
+
+    cfg = cfg or MeshConfig()
+    resolved = to_dict(cfg)
+    restart = ws.claim_stage("mesh", resolved, overwrite, ignore_keys=("num_threads",))
+    if not restart and not overwrite and ws.is_done("mesh") and ws.mesh_ply_path.is_file():
+        logger.info("mesh: already done (%s)", ws.mesh_ply_path)
+        return ws.read_summary("mesh") or {}
+    if not ws.fused_ply_path.is_file():
+        raise InputError(f"no fused cloud at {ws.fused_ply_path}; run the fuse stage first (mvs-recon fuse OUT)")
+    logger.info("mesh: config %s", resolved)
+    with StageTimer() as timer:
+        pcd = o3d.io.read_point_cloud(str(ws.fused_ply_path))
+        if len(pcd.points) < 100:
+            raise StageError(f"the fused cloud has only {len(pcd.points)} points; too few for a Poisson mesh")
+        mesh, info = poisson_mesh(pcd, cfg)
+        if len(mesh.triangles) == 0:
+            raise StageError("the Poisson mesh is empty after trimming; lower mesh.trim_quantile")
+        write_mesh(ws.mesh_ply_path, mesh)
+        exports = {}
+        for fmt in cfg.exports:
+            try:
+                exports[fmt] = str(export_trimesh(ws.mesh_ply_path, fmt))
+            except (ValueError, ImportError) as exc:
+                raise ConfigError(f"could not export the mesh as {fmt}: {exc}") from None
+        logger.info("mesh: %d vertices, %d triangles -> %s", info["vertices"], info["triangles"], ws.mesh_ply_path)
+    summary = {**info, "ply": str(ws.mesh_ply_path), "exports": exports, "timing": timer.as_dict()}
+    ws.write_summary("mesh", summary)
+    return summary

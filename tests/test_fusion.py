@@ -1,0 +1,214 @@
+"""Fuse stage on rendered scenes with exact depth, plus the consistency/normal geometry it uses."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pytest
+import torch
+from scenes import render_scene, write_workspace
+
+from mvs_pipeline.errors import InputError, StageError
+from mvs_pipeline.evaluation.pointcloud import precision_recall
+from mvs_pipeline.fusion import FuseConfig, run
+from mvs_pipeline.geometry.consistency import dynamic_keep, forward_backward, sample_bilinear
+from mvs_pipeline.geometry.normals import normals_from_depth
+from mvs_pipeline.io.depthmap import save_map
+from mvs_pipeline.io.ply import read_point_ply
+
+
+@pytest.fixture(scope="module")
+def table():
+    return render_scene("table", num_cams=16)
+
+
+@pytest.fixture(scope="module")
+def gt_points(table):
+    # The reconstructable surface: seen by >= min_views + 1 = 5 cameras (like DTU's observation mask).
+    return table.visible_surface_points(min_views=5)
+
+
+def _cloud(ws) -> np.ndarray:
+    d = read_point_ply(ws.fused_ply_path)
+    return np.stack([d["x"], d["y"], d["z"]], 1)
+
+
+def _noisy(table, sigma: float, outlier_frac: float, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    depths, outliers = {}, {}
+    for n in table.names:
+        d = table.depths[n].copy()
+        valid = d > 0
+        d[valid] *= 1 + rng.normal(0, sigma, valid.sum())
+        out = valid & (rng.random(d.shape) < outlier_frac)
+        lo, hi = d[valid].min(), d[valid].max()
+        d[out] = rng.uniform(0.8 * lo, 1.2 * hi, out.sum())
+        depths[n], outliers[n] = d.astype(np.float32), out
+    return depths, outliers
+
+
+def test_gt_depth_fuses_to_f_above_098(table, gt_points, tmp_path):
+    ws = write_workspace(table, tmp_path / "ws")
+    summary = run(ws, FuseConfig())
+    pts = _cloud(ws)
+    th = 0.005 * table.scene_size
+    p, r, f = precision_recall(pts, gt_points, th)
+    assert f >= 0.98, (p, r, f)
+    assert summary["points"] == len(pts)
+    name = table.names[0]
+    per = summary["images"][name]
+    assert per["pixels"] >= per["after_photometric"] >= per["after_geometric"] >= per["after_mask_bbox"] > 0
+    mask = cv2.imread(str(ws.filter_mask_path(name)), cv2.IMREAD_GRAYSCALE)
+    assert mask.shape == (table.height, table.width) and (mask > 0).sum() == per["after_mask_bbox"]
+    cloud = o3d.io.read_point_cloud(str(ws.fused_ply_path))
+    assert len(cloud.points) == len(pts) and cloud.has_colors() and cloud.has_normals()
+    ply = read_point_ply(ws.fused_ply_path)
+    assert {"confidence", "views"} <= set(ply) and ply["views"].min() >= 5
+
+
+def test_normals_point_to_the_camera_and_match_the_surface(table, tmp_path):
+    ws = write_workspace(table, tmp_path / "ws")
+    run(ws, FuseConfig())
+    ply = read_point_ply(ws.fused_ply_path)
+    pts = np.stack([ply["x"], ply["y"], ply["z"]], 1)
+    nrm = np.stack([ply["nx"], ply["ny"], ply["nz"]], 1)
+    on_plate = np.abs(pts[:, 2]) < 1e-3  # the plate's top face, normal +z
+    assert on_plate.sum() > 1000
+    assert np.median(nrm[on_plate, 2]) > 0.99
+
+
+@pytest.mark.parametrize("mode", ["static", "dynamic"])
+def test_outliers_removed_and_f_stays_high(table, gt_points, tmp_path, mode):
+    depths, outliers = _noisy(table, sigma=0.002, outlier_frac=0.10)
+    ws = write_workspace(table, tmp_path / "ws", depths=depths)
+    run(ws, FuseConfig(geometric=mode))
+    kept = sum((cv2.imread(str(ws.filter_mask_path(n)), 0) > 0)[outliers[n]].sum() for n in table.names)
+    removed = 1 - kept / sum(o.sum() for o in outliers.values())
+    assert removed >= 0.95, removed
+    p, r, f = precision_recall(_cloud(ws), gt_points, 0.005 * table.scene_size)
+    assert f >= 0.9, (mode, p, r, f)
+
+
+def test_photometric_filter_uses_confidence(table, tmp_path):
+    confs = {n: np.where(table.depths[n] > 0, 0.9, 0).astype(np.float32) for n in table.names}
+    confs[table.names[0]][:, : table.width // 2] = 0.3
+    ws = write_workspace(table, tmp_path / "ws", confs=confs)
+    summary = run(ws, FuseConfig(min_confidence=0.5))
+    mask = cv2.imread(str(ws.filter_mask_path(table.names[0])), 0) > 0
+    assert mask[:, : table.width // 2].sum() == 0 and mask[:, table.width // 2:].sum() > 1000
+    per = summary["images"][table.names[0]]
+    assert per["after_photometric"] < per["pixels"]
+
+
+def test_depth_maps_at_lower_resolution_than_images(table, gt_points, tmp_path):
+    ws = write_workspace(table, tmp_path / "ws", depth_scale=0.5)
+    run(ws, FuseConfig())
+    p, r, f = precision_recall(_cloud(ws), gt_points, 0.01 * table.scene_size)
+    assert p > 0.99 and f > 0.95, (p, r, f)
+
+
+def test_masks_and_bbox_honoured(table, tmp_path):
+    ws = write_workspace(table, tmp_path / "ws")
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for n in table.names:
+        m = np.zeros((table.height, table.width), np.uint8)
+        m[:, : table.width // 2] = 255
+        cv2.imwrite(str(masks / n), m)
+    bbox = [-0.5, -1.0, -0.1, 1.0, 1.0, 1.0]
+    summary = run(ws, FuseConfig(mask_dir=str(masks), bbox=bbox))
+    pts = _cloud(ws)
+    assert len(pts) > 1000
+    assert (pts >= np.array(bbox[:3]) - 1e-5).all() and (pts <= np.array(bbox[3:]) + 1e-5).all()
+    for n in table.names:
+        kept = cv2.imread(str(ws.filter_mask_path(n)), 0) > 0
+        assert kept[:, table.width // 2:].sum() == 0
+    assert summary["totals"]["after_mask_bbox"] < summary["totals"]["after_geometric"]
+
+
+def test_no_depth_maps_is_a_clear_error(table, tmp_path):
+    ws = write_workspace(table, tmp_path / "ws", with_depth=False)
+    with pytest.raises(InputError, match="no depth maps"):
+        run(ws, FuseConfig())
+
+
+def test_mismatched_map_sizes_are_a_clear_error(table, tmp_path):
+    ws = write_workspace(table, tmp_path / "ws")
+    save_map(ws.depth_path(table.names[0]), np.ones((table.width, table.height), np.float32))  # transposed
+    with pytest.raises(InputError, match="aspect"):
+        run(ws, FuseConfig())
+    ws = write_workspace(table, tmp_path / "ws2")
+    save_map(ws.conf_path(table.names[1]), np.ones((10, 10), np.float32))
+    with pytest.raises(InputError, match="confidence map"):
+        run(ws, FuseConfig())
+
+
+def test_empty_result_names_the_threshold(table, tmp_path):
+    confs = {n: np.full((table.height, table.width), 0.2, np.float32) for n in table.names}
+    ws = write_workspace(table, tmp_path / "ws", confs=confs)
+    with pytest.raises(StageError, match="min_confidence"):
+        run(ws, FuseConfig())
+    depths, _ = _noisy(table, sigma=0.2, outlier_frac=0.0)
+    ws = write_workspace(table, tmp_path / "ws2", depths=depths)
+    with pytest.raises(StageError, match="geometric filter"):
+        run(ws, FuseConfig(max_reproj_px=0.01, max_rel_depth=1e-5))
+    assert not ws.fused_ply_path.exists() and not ws.is_done("fuse")
+
+
+def test_cli_fuse_error_exit_code(table, tmp_path, capsys):
+    from mvs_pipeline.cli import main
+
+    ws = write_workspace(table, tmp_path / "ws", with_depth=False)
+    assert main(["fuse", str(ws.root)]) != 0
+    assert "no depth maps" in capsys.readouterr().err
+
+
+# --- geometry --------------------------------------------------------------------------------------
+
+def test_sample_bilinear_known_values_and_invalid_neighbours():
+    img = torch.tensor([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+    val, ok = sample_bilinear(img, torch.tensor([0.0, 2.0, 1.5, -0.1, float("nan")]),
+                              torch.tensor([0.0, 1.0, 0.5, 0.0, 0.0]))
+    assert val[:3].tolist() == [1.0, 6.0, 4.0] and ok.tolist() == [True, True, True, False, False]
+    img[0, 1] = 0
+    _, ok = sample_bilinear(img, torch.tensor([0.5, 2.0]), torch.tensor([0.5, 1.0]))
+    assert ok.tolist() == [False, True]
+
+
+def test_forward_backward_detects_depth_error(table):
+    a, b = table.names[0], table.names[1]
+    Ka = torch.tensor(table.K[a], dtype=torch.float32)
+    Kb = torch.tensor(table.K[b], dtype=torch.float32)
+    T = torch.tensor(table.cam_from_world[b] @ np.linalg.inv(table.cam_from_world[a]), dtype=torch.float32)
+    da = torch.from_numpy(table.depths[a])
+    ys, xs = torch.nonzero(da > 0, as_tuple=True)
+    uv = torch.stack([xs.float(), ys.float()], 1)
+    rep = forward_backward(uv, da[ys, xs], Ka, Kb, T, torch.from_numpy(table.depths[b]))
+    good = rep.valid & (rep.dist < 1) & (rep.rel < 0.01)
+    assert good.float().mean() > 0.6
+    assert rep.dist[good].median() < 0.05
+    rep2 = forward_backward(uv, da[ys, xs] * 1.05, Ka, Kb, T, torch.from_numpy(table.depths[b]))
+    assert (rep2.valid & (rep2.rel < 0.01)).float().mean() < 0.05
+    with pytest.raises(ValueError):
+        forward_backward(uv[:, :1], da[ys, xs], Ka, Kb, T, torch.from_numpy(table.depths[b]))
+
+
+def test_dynamic_keep_levels():
+    counts = torch.tensor([[1, 3, 0], [2, 3, 3], [2, 3, 4]])
+    assert dynamic_keep(counts, torch.tensor([2, 3, 4])).tolist() == [False, True, True]
+
+
+def test_normals_of_a_tilted_plane():
+    K = torch.tensor([[50.0, 0, 20], [0, 50.0, 15], [0, 0, 1]])
+    n_true = torch.tensor([0.0, -0.6, -0.8])  # plane n.p = -2 seen from the origin
+    rays = torch.linalg.inv(K) @ torch.stack(torch.meshgrid(torch.arange(40.0), torch.arange(30.0),
+                                                            indexing="xy") + (torch.ones(30, 40),), 0).reshape(3, -1)
+    depth = (-2.0 / (n_true @ rays)).reshape(30, 40)
+    n, ok = normals_from_depth(depth, K)
+    assert ok.all()
+    assert torch.allclose(n.reshape(-1, 3), n_true.expand(1200, 3), atol=1e-4)
+    depth[:, :20] = 0
+    n, ok = normals_from_depth(depth, K)
+    assert not ok[:, :20].any() and ok[:, 21:].all()
+    assert torch.allclose(n[:, 25], n_true.expand(30, 3), atol=1e-4)
