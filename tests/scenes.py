@@ -14,10 +14,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import open3d as o3d
+import torch
 
 from mvs_pipeline.io.depthmap import save_map
 from mvs_pipeline.io.views import ViewInfo, write_views
 from mvs_pipeline.workspace import Workspace
+
+# Tests share two cores with other jobs: one torch thread avoids OpenMP oversubscription stalls.
+torch.set_num_threads(1)
 
 
 @dataclass
@@ -164,17 +168,41 @@ def rank_sources(scene: RenderedScene, max_sources: int = 10) -> dict[str, list[
     return out
 
 
-def write_sparse(scene: RenderedScene, sparse_dir: Path, names: list[str] | None = None) -> None:
+def write_sparse(scene: RenderedScene, sparse_dir: Path, num_points: int = 400) -> None:
+    """COLMAP model of the scene's cameras plus ``num_points`` sparse points with their observations
+    (COLMAP's fusion picks overlapping images from shared sparse points)."""
     import pycolmap
 
+    pts = scene.visible_surface_points(n=20 * num_points, min_views=2)
+    pts = pts[np.random.default_rng(1).permutation(len(pts))[:num_points]]
+    obs: dict[str, list[tuple[int, np.ndarray]]] = {n: [] for n in scene.names}
+    for name in scene.names:
+        T, K, D = scene.cam_from_world[name], scene.K[name], scene.depths[name]
+        pc = pts @ T[:3, :3].T + T[:3, 3]
+        uv = pc @ K.T
+        uv = uv[:, :2] / np.maximum(uv[:, 2:], 1e-9)
+        ui, vi = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        ok = (pc[:, 2] > 0) & (ui >= 0) & (vi >= 0) & (ui < scene.width) & (vi < scene.height)
+        d = np.zeros(len(pts))
+        d[ok] = D[vi[ok], ui[ok]]
+        ok &= np.abs(d - pc[:, 2]) < 0.01 * pc[:, 2]
+        obs[name] = [(int(j), uv[j]) for j in np.nonzero(ok)[0]]
     rec = pycolmap.Reconstruction()
-    for i, name in enumerate(names or scene.names, start=1):
+    for i, name in enumerate(scene.names, start=1):
         K = scene.K[name]
         cam = pycolmap.Camera(model="PINHOLE", width=scene.width, height=scene.height,
                               params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], camera_id=i)
         rec.add_camera_with_trivial_rig(cam)
-        image = pycolmap.Image(name=name, camera_id=i, image_id=i)
+        kps = np.array([xy for _, xy in obs[name]], np.float64).reshape(-1, 2)
+        image = pycolmap.Image(name=name, keypoints=kps, camera_id=i, image_id=i)
         rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(scene.cam_from_world[name][:3]))
+    tracks: dict[int, list] = {}
+    for i, name in enumerate(scene.names, start=1):
+        for k, (j, _) in enumerate(obs[name]):
+            tracks.setdefault(j, []).append(pycolmap.TrackElement(i, k))
+    for j, elements in tracks.items():
+        if len(elements) >= 2:
+            rec.add_point3D(pts[j], pycolmap.Track(elements), np.array([128, 128, 128], np.uint8))
     sparse_dir.mkdir(parents=True, exist_ok=True)
     rec.write(str(sparse_dir))
 

@@ -171,7 +171,7 @@ def test_sample_bilinear_known_values_and_invalid_neighbours():
     val, ok = sample_bilinear(img, torch.tensor([0.0, 2.0, 1.5, -0.1, float("nan")]),
                               torch.tensor([0.0, 1.0, 0.5, 0.0, 0.0]))
     assert val[:3].tolist() == [1.0, 6.0, 4.0] and ok.tolist() == [True, True, True, False, False]
-    img[0, 1] = 0
+    img[0, 0] = 0
     _, ok = sample_bilinear(img, torch.tensor([0.5, 2.0]), torch.tensor([0.5, 1.0]))
     assert ok.tolist() == [False, True]
 

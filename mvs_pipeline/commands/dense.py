@@ -1,0 +1,216 @@
+"""``mvs-recon depth|fuse|mesh|export`` and ``mvs-recon eval cloud``: the dense half of the pipeline."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+
+from . import eval_app
+
+OUT_HELP = "Output folder (workspace) of an earlier run."
+CONFIG_HELP = "Preset (fast, default, high) or a YAML file with sections sfm, views, depth, fuse, mesh."
+
+
+def register(app: typer.Typer) -> None:
+    app.command("depth")(depth)
+    app.command("fuse")(fuse)
+    app.command("mesh")(mesh)
+    app.command("export")(export)
+    eval_app.command("cloud")(eval_cloud)
+
+
+def _stage_config(config: str | None, stage: str, cls: type, overrides: dict[str, Any]) -> Any:
+    """Stage dataclass from a preset / YAML section plus command-line overrides (None = not given)."""
+    from ..config import from_dict, load_config_file
+
+    data = load_config_file(config)
+    section = data.get(stage) or {}
+    if not isinstance(section, dict):
+        from ..errors import ConfigError
+
+        raise ConfigError(f"section '{stage}' of config '{config or 'default'}' must be a mapping")
+    section = {**section, **{k: v for k, v in overrides.items() if v is not None}}
+    return from_dict(cls, section, where=f"config '{config or 'default'}' section '{stage}'")
+
+
+def _open(out: Path):
+    from ..errors import InputError
+    from ..log import add_file_log, setup_console
+    from ..workspace import Workspace
+
+    setup_console()
+    ws = Workspace(out)
+    if not ws.root.is_dir():
+        raise InputError(f"workspace {out} does not exist; run `mvs-recon PHOTOS {out}` first")
+    ws.check_writable()
+    add_file_log(ws.log_path)
+    return ws
+
+
+def depth(
+    out: Path = typer.Argument(..., help=OUT_HELP),
+    config: Optional[str] = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Redo depth maps if the config changed."),
+    max_image_size: Optional[int] = typer.Option(None, "--max-image-size", help="Longest side for inference."),
+    device: Optional[str] = typer.Option(None, "--device", help="auto, cpu or cuda."),
+    num_views: Optional[int] = typer.Option(None, "--num-views", help="Views per depth map incl. reference."),
+    weights: Optional[Path] = typer.Option(None, "--weights", help="MVSTER checkpoint (default: shipped)."),
+) -> None:
+    """Stage depth: an MVSTER depth + confidence map per image (OUT/depth/)."""
+    from .. import depth as stage
+
+    ws = _open(out)
+    cfg = _stage_config(config, "depth", stage.DepthConfig,
+                        {"max_image_size": max_image_size, "device": device, "num_views": num_views,
+                         "weights": str(weights) if weights else None})
+    stage.run(ws, cfg, overwrite=overwrite)
+
+
+def fuse(
+    out: Path = typer.Argument(..., help=OUT_HELP),
+    config: Optional[str] = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Redo fusion if the config changed."),
+    min_confidence: Optional[float] = typer.Option(None, "--min-confidence", help="Photometric threshold."),
+    min_views: Optional[int] = typer.Option(None, "--min-views", help="Agreeing source views needed (static)."),
+    geometric: Optional[str] = typer.Option(None, "--geometric", help="static or dynamic consistency."),
+    masks: Optional[Path] = typer.Option(None, "--masks", help="Folder of per-image masks (non-zero = keep)."),
+    bbox: Optional[str] = typer.Option(None, "--bbox", help="xmin,ymin,zmin,xmax,ymax,zmax world crop."),
+) -> None:
+    """Stage fuse: filter the depth maps and fuse them into OUT/fused/fused.ply."""
+    from .. import fusion as stage
+    from ..errors import ConfigError
+
+    ws = _open(out)
+    box = None
+    if bbox is not None:
+        try:
+            box = [float(v) for v in bbox.split(",")]
+        except ValueError:
+            raise ConfigError(f"--bbox must be six comma-separated numbers, got '{bbox}'") from None
+    cfg = _stage_config(config, "fuse", stage.FuseConfig,
+                        {"min_confidence": min_confidence, "min_views": min_views, "geometric": geometric,
+                         "mask_dir": str(masks) if masks else None, "bbox": box})
+    summary = stage.run(ws, cfg, overwrite=overwrite)
+    typer.echo(f"{summary.get('points', 0)} points -> {ws.fused_ply_path}")
+
+
+def mesh(
+    out: Path = typer.Argument(..., help=OUT_HELP),
+    config: Optional[str] = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Redo the mesh if the config changed."),
+    depth: Optional[int] = typer.Option(None, "--depth", help="Poisson octree depth."),
+    formats: Optional[list[str]] = typer.Option(None, "--format", help="Extra format: obj or glb (repeatable)."),
+) -> None:
+    """Stage mesh: screened Poisson mesh of the fused cloud (OUT/mesh/mesh.ply)."""
+    from .. import mesh as stage
+
+    ws = _open(out)
+    cfg = _stage_config(config, "mesh", stage.MeshConfig, {"depth": depth, "exports": formats or None})
+    summary = stage.run(ws, cfg, overwrite=overwrite)
+    typer.echo(f"{summary.get('vertices', 0)} vertices, {summary.get('triangles', 0)} triangles -> "
+               f"{ws.mesh_ply_path}")
+
+
+def export(
+    out: Path = typer.Argument(..., help=OUT_HELP),
+    fmt: str = typer.Option(..., "--format", "-f", help="colmap (dense workspace) or mvsnet (cams/, pair.txt)."),
+    to: Optional[Path] = typer.Option(None, "--to", help="Destination folder (default OUT/export/<format>)."),
+    min_confidence: float = typer.Option(0.0, "--min-confidence", help="Zero depth where confidence <= this."),
+    filtered: bool = typer.Option(False, "--filtered", help="Apply the fuse stage's per-image filter masks."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty destination."),
+) -> None:
+    """Export the depth maps as a COLMAP dense workspace or in the MVSNet layout."""
+    from ..export import export as run_export
+
+    ws = _open(out)
+    res = run_export(ws, fmt, to, min_confidence=min_confidence, filtered=filtered, overwrite=overwrite)
+    typer.echo(f"exported {res['images']} images -> {res['path']}")
+
+
+def eval_cloud(
+    pred: Path = typer.Argument(..., help="Predicted point cloud (PLY), e.g. OUT/fused/fused.ply."),
+    gt: Path = typer.Argument(..., help="Ground-truth cloud or mesh; with --dtu the DTU evaluation folder."),
+    threshold: Optional[list[float]] = typer.Option(None, "--threshold", "-t",
+                                                    help="F-score distance threshold (repeatable)."),
+    max_dist: Optional[float] = typer.Option(None, "--max-dist", help="Leave distances >= this out of the means."),
+    pred_cameras: Optional[Path] = typer.Option(None, "--pred-cameras",
+                                                help="COLMAP model of the prediction (e.g. OUT/sfm/sparse)."),
+    gt_cameras: Optional[Path] = typer.Option(None, "--gt-cameras",
+                                              help="GT camera centres: COLMAP model or text 'name x y z' lines."),
+    dtu: bool = typer.Option(False, "--dtu", help="DTU protocol: GT is the folder with Points/stl and ObsMask."),
+    scan: Optional[int] = typer.Option(None, "--scan", help="DTU scan number (with --dtu)."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the metrics to this JSON file."),
+    samples: int = typer.Option(1_000_000, "--samples", help="Points sampled from a GT mesh."),
+) -> None:
+    """Point-cloud accuracy / completeness / F-score against a GT cloud or mesh (or DTU's GT)."""
+    from ..errors import InputError
+    from ..evaluation import pointcloud as pc
+    from ..log import setup_console
+
+    setup_console()
+    points = pc.load_points(pred)
+    info: dict[str, Any] = {"pred": str(pred), "gt": str(gt)}
+    if (pred_cameras is None) != (gt_cameras is None):
+        raise InputError("alignment needs both --pred-cameras and --gt-cameras")
+    if pred_cameras is not None:
+        common, a, b = _camera_pairs(pred_cameras, gt_cameras)
+        points, (s, _, _) = pc.align_to_cameras(points, a, b)
+        info["alignment"] = {"cameras": len(common), "scale": s}
+    if dtu:
+        if scan is None:
+            raise InputError("--dtu needs --scan N (the DTU scan number)")
+        metrics = pc.evaluate_dtu(points, pc.load_dtu_gt(gt, scan), max_dist=max_dist or 20.0,
+                                  thresholds=tuple(threshold or (1.0, 2.0)))
+        info["protocol"] = f"DTU scan {scan} (mm; 0.2 mm reduction, ObsMask, Plane, distances < 20 mm)"
+    else:
+        gt_points = pc.load_points(gt, mesh_samples=samples)
+        if not threshold:
+            ext = gt_points.max(0) - gt_points.min(0)
+            threshold = [round(float(0.005 * (ext ** 2).sum() ** 0.5), 6)]
+            info["threshold_note"] = "default threshold = 0.5% of the GT bounding-box diagonal"
+        metrics = pc.cloud_metrics(points, gt_points, threshold, max_dist=max_dist)
+    result = {**info, **metrics.as_dict()}
+    typer.echo(_format_metrics(metrics))
+    if json_out is not None:
+        from ..io.atomic import write_text_atomic
+
+        write_text_atomic(json_out, json.dumps(result, indent=2))
+
+
+def _camera_pairs(pred_cameras: Path, gt_cameras: Path):
+    import numpy as np
+
+    from ..errors import InputError
+    from ..io.colmap import read_sparse_model
+
+    def centres(path: Path) -> dict[str, np.ndarray]:
+        if path.is_dir():
+            return {n: c.center for n, c in read_sparse_model(path, with_points=False).cameras.items()}
+        out = {}
+        for line in path.read_text(encoding="utf-8").splitlines():
+            parts = line.split()
+            if len(parts) >= 4 and not line.startswith("#"):
+                try:
+                    out[parts[0]] = np.array([float(v) for v in parts[1:4]])
+                except ValueError:
+                    raise InputError(f"{path}: bad camera line '{line}' (expected 'name x y z')") from None
+        return out
+
+    a, b = centres(pred_cameras), centres(gt_cameras)
+    common = sorted(set(a) & set(b))
+    if len(common) < 3:
+        raise InputError(f"only {len(common)} camera names in common between {pred_cameras} and {gt_cameras}; "
+                         "alignment needs 3")
+    return common, np.stack([a[n] for n in common]), np.stack([b[n] for n in common])
+
+
+def _format_metrics(m) -> str:
+    lines = [f"accuracy     mean {m.accuracy_mean:.4g}  median {m.accuracy_median:.4g}  ({m.num_pred} points)",
+             f"completeness mean {m.completeness_mean:.4g}  median {m.completeness_median:.4g}  ({m.num_gt} points)",
+             f"overall      {m.overall:.4g}"]
+    for t in m.precision:
+        lines.append(f"@{t:g}: precision {m.precision[t]:.4f}  recall {m.recall[t]:.4f}  F {m.fscore[t]:.4f}")
+    return "\n".join(lines)
