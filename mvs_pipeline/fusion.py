@@ -30,7 +30,7 @@ import torch
 
 from .config import to_dict
 from .errors import ConfigError, InputError, StageError
-from .geometry.consistency import dynamic_keep, dynamic_levels, forward_backward, static_agreement
+from .geometry.consistency import dynamic_keep, dynamic_levels, forward_backward, prepare_depth, static_agreement
 from .geometry.normals import normals_from_depth
 from .io.atomic import write_bytes_atomic
 from .io.colmap import PinholeCamera, read_sparse_model
@@ -92,6 +92,11 @@ class _View:
     depth: torch.Tensor          # [h,w]
     K: torch.Tensor              # [3,3] at (h,w)
     cam_from_world: torch.Tensor  # [4,4]
+    prepared: torch.Tensor | None = None  # [1,2,h,w] depth + validity for sampling
+
+    def __post_init__(self) -> None:
+        if self.prepared is None:
+            self.prepared = prepare_depth(self.depth)
 
 
 def scaled_K(camera: PinholeCamera, height: int, width: int) -> np.ndarray:
@@ -207,7 +212,7 @@ def filter_reference(ref: _View, conf: np.ndarray, sources: list[_View], cfg: Fu
         if len(idx) == 0:
             break
         src_from_ref = (src.cam_from_world.double() @ world_from_ref).float()
-        rep = forward_backward(uv, d_ref, ref.K.float(), src.K.float(), src_from_ref, src.depth)
+        rep = forward_backward(uv, d_ref, ref.K.float(), src.K.float(), src_from_ref, src.prepared)
         if cfg.geometric == "dynamic":
             level_counts += dynamic_levels(rep, levels, cfg.dynamic_px_per_level, cfg.dynamic_rel_per_level)
             ok = static_agreement(rep, loosest * cfg.dynamic_px_per_level, loosest * cfg.dynamic_rel_per_level)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 
@@ -52,12 +52,12 @@ def _open(out: Path):
 
 def depth(
     out: Path = typer.Argument(..., help=OUT_HELP),
-    config: Optional[str] = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    config: str | None = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo depth maps if the config changed."),
-    max_image_size: Optional[int] = typer.Option(None, "--max-image-size", help="Longest side for inference."),
-    device: Optional[str] = typer.Option(None, "--device", help="auto, cpu or cuda."),
-    num_views: Optional[int] = typer.Option(None, "--num-views", help="Views per depth map incl. reference."),
-    weights: Optional[Path] = typer.Option(None, "--weights", help="MVSTER checkpoint (default: shipped)."),
+    max_image_size: int | None = typer.Option(None, "--max-image-size", help="Longest side for inference."),
+    device: str | None = typer.Option(None, "--device", help="auto, cpu or cuda."),
+    num_views: int | None = typer.Option(None, "--num-views", help="Views per depth map incl. reference."),
+    weights: Path | None = typer.Option(None, "--weights", help="MVSTER checkpoint (default: shipped)."),
 ) -> None:
     """Stage depth: an MVSTER depth + confidence map per image (OUT/depth/)."""
     from .. import depth as stage
@@ -71,13 +71,13 @@ def depth(
 
 def fuse(
     out: Path = typer.Argument(..., help=OUT_HELP),
-    config: Optional[str] = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    config: str | None = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo fusion if the config changed."),
-    min_confidence: Optional[float] = typer.Option(None, "--min-confidence", help="Photometric threshold."),
-    min_views: Optional[int] = typer.Option(None, "--min-views", help="Agreeing source views needed (static)."),
-    geometric: Optional[str] = typer.Option(None, "--geometric", help="static or dynamic consistency."),
-    masks: Optional[Path] = typer.Option(None, "--masks", help="Folder of per-image masks (non-zero = keep)."),
-    bbox: Optional[str] = typer.Option(None, "--bbox", help="xmin,ymin,zmin,xmax,ymax,zmax world crop."),
+    min_confidence: float | None = typer.Option(None, "--min-confidence", help="Photometric threshold."),
+    min_views: int | None = typer.Option(None, "--min-views", help="Agreeing source views needed (static)."),
+    geometric: str | None = typer.Option(None, "--geometric", help="static or dynamic consistency."),
+    masks: Path | None = typer.Option(None, "--masks", help="Folder of per-image masks (non-zero = keep)."),
+    bbox: str | None = typer.Option(None, "--bbox", help="xmin,ymin,zmin,xmax,ymax,zmax world crop."),
 ) -> None:
     """Stage fuse: filter the depth maps and fuse them into OUT/fused/fused.ply."""
     from .. import fusion as stage
@@ -99,10 +99,10 @@ def fuse(
 
 def mesh(
     out: Path = typer.Argument(..., help=OUT_HELP),
-    config: Optional[str] = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    config: str | None = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo the mesh if the config changed."),
-    depth: Optional[int] = typer.Option(None, "--depth", help="Poisson octree depth."),
-    formats: Optional[list[str]] = typer.Option(None, "--format", help="Extra format: obj or glb (repeatable)."),
+    depth: int | None = typer.Option(None, "--depth", help="Poisson octree depth."),
+    formats: list[str] | None = typer.Option(None, "--format", help="Extra format: obj or glb (repeatable)."),
 ) -> None:
     """Stage mesh: screened Poisson mesh of the fused cloud (OUT/mesh/mesh.ply)."""
     from .. import mesh as stage
@@ -117,7 +117,7 @@ def mesh(
 def export(
     out: Path = typer.Argument(..., help=OUT_HELP),
     fmt: str = typer.Option(..., "--format", "-f", help="colmap (dense workspace) or mvsnet (cams/, pair.txt)."),
-    to: Optional[Path] = typer.Option(None, "--to", help="Destination folder (default OUT/export/<format>)."),
+    to: Path | None = typer.Option(None, "--to", help="Destination folder (default OUT/export/<format>)."),
     min_confidence: float = typer.Option(0.0, "--min-confidence", help="Zero depth where confidence <= this."),
     filtered: bool = typer.Option(False, "--filtered", help="Apply the fuse stage's per-image filter masks."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty destination."),
@@ -133,16 +133,16 @@ def export(
 def eval_cloud(
     pred: Path = typer.Argument(..., help="Predicted point cloud (PLY), e.g. OUT/fused/fused.ply."),
     gt: Path = typer.Argument(..., help="Ground-truth cloud or mesh; with --dtu the DTU evaluation folder."),
-    threshold: Optional[list[float]] = typer.Option(None, "--threshold", "-t",
+    threshold: list[float] | None = typer.Option(None, "--threshold", "-t",
                                                     help="F-score distance threshold (repeatable)."),
-    max_dist: Optional[float] = typer.Option(None, "--max-dist", help="Leave distances >= this out of the means."),
-    pred_cameras: Optional[Path] = typer.Option(None, "--pred-cameras",
+    max_dist: float | None = typer.Option(None, "--max-dist", help="Leave distances >= this out of the means."),
+    pred_cameras: Path | None = typer.Option(None, "--pred-cameras",
                                                 help="COLMAP model of the prediction (e.g. OUT/sfm/sparse)."),
-    gt_cameras: Optional[Path] = typer.Option(None, "--gt-cameras",
+    gt_cameras: Path | None = typer.Option(None, "--gt-cameras",
                                               help="GT camera centres: COLMAP model or text 'name x y z' lines."),
     dtu: bool = typer.Option(False, "--dtu", help="DTU protocol: GT is the folder with Points/stl and ObsMask."),
-    scan: Optional[int] = typer.Option(None, "--scan", help="DTU scan number (with --dtu)."),
-    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the metrics to this JSON file."),
+    scan: int | None = typer.Option(None, "--scan", help="DTU scan number (with --dtu)."),
+    json_out: Path | None = typer.Option(None, "--json", help="Also write the metrics to this JSON file."),
     samples: int = typer.Option(1_000_000, "--samples", help="Points sampled from a GT mesh."),
 ) -> None:
     """Point-cloud accuracy / completeness / F-score against a GT cloud or mesh (or DTU's GT)."""

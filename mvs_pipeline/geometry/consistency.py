@@ -64,14 +64,45 @@ def sample_bilinear(image: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> tu
     return value, inside
 
 
+def prepare_depth(depth: torch.Tensor) -> torch.Tensor:
+    """Depth [H,W] stacked with its validity (depth > 0) as [1,2,H,W], the input :func:`sample_depth`
+    and :func:`forward_backward` take to avoid rebuilding it for every reference."""
+    return torch.stack([depth, (depth > 0).to(depth.dtype)])[None]
+
+
+def sample_depth(depth: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bilinear samples of a depth map [H,W] at float pixel coords u, v [N] -> (values [N], ok [N] bool).
+
+    One fused ``grid_sample`` over the depth and its validity (depth > 0): a sample is ``ok`` when every
+    neighbour with non-zero weight is valid and it lies inside the map, so invalid depth (0) never
+    blends into a sample. Same values as :func:`sample_bilinear` where both are defined.
+
+    >>> d = torch.tensor([[1.0, 2.0], [3.0, 0.0]])
+    >>> val, ok = sample_depth(d, torch.tensor([0.5, 0.0]), torch.tensor([0.0, 0.5]))
+    >>> val.tolist(), ok.tolist()
+    ([1.5, 2.0], [True, True])
+    """
+    stack = prepare_depth(depth) if depth.ndim == 2 else depth
+    if stack.ndim != 4 or stack.shape[:2] != (1, 2):
+        raise ValueError(f"sample_depth expects a [H,W] map or prepare_depth's [1,2,H,W], got {tuple(depth.shape)}")
+    H, W = stack.shape[-2:]
+    grid = torch.stack([u * (2.0 / max(W - 1, 1)) - 1.0, v * (2.0 / max(H - 1, 1)) - 1.0], -1)
+    grid = torch.nan_to_num(grid, nan=-2.0, posinf=-2.0, neginf=-2.0).to(stack.dtype)
+    out = torch.nn.functional.grid_sample(stack, grid[None, None], mode="bilinear", padding_mode="zeros",
+                                          align_corners=True)[0, :, 0]  # [2,N]
+    inside = (u >= 0) & (v >= 0) & (u <= W - 1) & (v <= H - 1)
+    return out[0], inside & (out[1] > 1.0 - 1e-4)
+
+
 def forward_backward(uv_ref: torch.Tensor, depth_ref: torch.Tensor, K_ref: torch.Tensor,
                      K_src: torch.Tensor, src_from_ref: torch.Tensor, depth_src: torch.Tensor) -> Reprojection:
     """Carry reference pixels into a source view and back through the source's depth.
 
     uv_ref [N,2] pixel coordinates with depths depth_ref [N] (> 0); K_ref, K_src [3,3] at the
     resolution of their maps; src_from_ref [4,4] = src cam_from_world @ ref world_from_cam;
-    depth_src [H,W] (0 = invalid). The reference point is projected into the source, the source
-    depth is sampled there (bilinear), that source point is projected back into the reference.
+    depth_src [H,W] (0 = invalid) or its :func:`prepare_depth` form [1,2,H,W]. The reference point is projected into the source, the source
+    depth is sampled there (bilinear, :func:`sample_depth`), that source point is projected back into
+    the reference. ``dist``, ``rel`` and ``depth_back`` are meaningful only where ``valid``.
 
     >>> K = torch.tensor([[10.0, 0, 5], [0, 10.0, 5], [0, 0, 1]])
     >>> uv = torch.tensor([[5.0, 5.0]]); d = torch.tensor([2.0])
@@ -82,40 +113,37 @@ def forward_backward(uv_ref: torch.Tensor, depth_ref: torch.Tensor, K_ref: torch
     if uv_ref.ndim != 2 or uv_ref.shape[1] != 2 or depth_ref.shape != uv_ref.shape[:1]:
         raise ValueError(f"forward_backward expects uv [N,2] and depth [N], got {tuple(uv_ref.shape)}, "
                          f"{tuple(depth_ref.shape)}")
-    dtype = depth_ref.dtype
-    K_ref = K_ref.to(dtype)
-    K_src = K_src.to(dtype)
-    T = src_from_ref.to(dtype)
-    Kr_inv = torch.linalg.inv(K_ref)
-    Ks_inv = torch.linalg.inv(K_src)
-    u, v = uv_ref[:, 0], uv_ref[:, 1]
-    # reference camera point = d * K_ref^-1 [u v 1]; fold K_ref^-1, R and K_src into one 3x3
-    M = K_src @ T[:3, :3] @ Kr_inv
-    m = K_src @ T[:3, 3]
-    ps = (M[:, 0:1].T * u[:, None] + M[:, 1:2].T * v[:, None] + M[:, 2:3].T) * depth_ref[:, None] + m
-    zs = ps[:, 2]
-    front = zs > 1e-9
-    zs_safe = torch.where(front, zs, torch.ones_like(zs))
-    us = ps[:, 0] / zs_safe
-    vs = ps[:, 1] / zs_safe
-    d_src, inside = sample_bilinear(depth_src, us, vs)
-    # back: source camera point = d_src * K_src^-1 [us vs 1] -> ref pixel = K_ref T^-1 (...)
+    T = src_from_ref.double()
+    # ref pixel -> src: p = d * (K_src R K_ref^-1) [u v 1] + K_src t; back: q = d_s * (K_ref R^T K_src^-1) [us vs 1]
+    # + K_ref (-R^T t). Composite 3x3s are folded in double once; per-pixel work is a few fused passes.
+    A = (K_src.double() @ T[:3, :3] @ torch.linalg.inv(K_ref.double())).tolist()
+    a = (K_src.double() @ T[:3, 3]).tolist()
     R_inv = T[:3, :3].T
-    t_inv = -R_inv @ T[:3, 3]
-    M2 = K_ref @ R_inv @ Ks_inv
-    m2 = K_ref @ t_inv
-    pr = (M2[:, 0:1].T * us[:, None] + M2[:, 1:2].T * vs[:, None] + M2[:, 2:3].T) * d_src[:, None] + m2
-    zr = pr[:, 2]
+    B = (K_ref.double() @ R_inv @ torch.linalg.inv(K_src.double())).tolist()
+    b = (K_ref.double() @ (-R_inv @ T[:3, 3])).tolist()
+    u = uv_ref[:, 0].contiguous()
+    v = uv_ref[:, 1].contiguous()
+    d = depth_ref
+
+    def affine(row: list[float], x: torch.Tensor, y: torch.Tensor, scale: torch.Tensor, offset: float):
+        out = x * row[0]
+        out.add_(y, alpha=row[1]).add_(row[2]).mul_(scale).add_(offset)
+        return out
+
+    zs = affine(A[2], u, v, d, a[2])
+    front = zs > 1e-9
+    inv_z = zs.clamp_(min=1e-9).reciprocal_()
+    us = affine(A[0], u, v, d, a[0]).mul_(inv_z)
+    vs = affine(A[1], u, v, d, a[1]).mul_(inv_z)
+    d_src, ok = sample_depth(depth_src, us, vs)
+    zr = affine(B[2], us, vs, d_src, b[2])
     back = zr > 1e-9
-    zr_safe = torch.where(back, zr, torch.ones_like(zr))
-    du = pr[:, 0] / zr_safe - u
-    dv = pr[:, 1] / zr_safe - v
-    dist = torch.sqrt(du * du + dv * dv)
-    rel = (zr - depth_ref).abs() / depth_ref
-    valid = front & inside & back
-    inf = torch.full_like(dist, float("inf"))
-    return Reprojection(torch.where(valid, dist, inf), torch.where(valid, rel, inf),
-                        torch.where(valid, zr, torch.zeros_like(zr)), valid)
+    inv_zr = zr.clamp(min=1e-9).reciprocal_()
+    du = affine(B[0], us, vs, d_src, b[0]).mul_(inv_zr).sub_(u)
+    dv = affine(B[1], us, vs, d_src, b[1]).mul_(inv_zr).sub_(v)
+    dist = du.mul_(du).addcmul_(dv, dv).sqrt_()
+    rel = (zr - d).abs_().div_(d)
+    return Reprojection(dist, rel, zr, front & ok & back)
 
 
 def static_agreement(rep: Reprojection, max_reproj_px: float = 1.0, max_rel_depth: float = 0.01) -> torch.Tensor:

@@ -101,7 +101,7 @@ class PointPlyWriter:
         for name, dt in (scalars or {}).items():
             fields.append((name, np.dtype(dt).newbyteorder("<")))
         self.dtype = np.dtype(fields)
-        self._colors, self._normals, self._scalars = colors, normals, list((scalars or {}))
+        self._colors, self._normals, self._scalars = colors, normals, list(scalars or {})
         self.count = 0
         self._spill = tempfile.NamedTemporaryFile(prefix=f".{self.path.name}.", suffix=".body",
                                                   dir=self.path.parent, delete=False)

@@ -1,0 +1,63 @@
+"""Mesh stage: Poisson mesh of a fused rendered object lies on the true surface."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+import trimesh
+from scenes import render_scene, write_workspace
+
+from mvs_pipeline.errors import InputError
+from mvs_pipeline.fusion import FuseConfig
+from mvs_pipeline.fusion import run as fuse
+from mvs_pipeline.mesh import MeshConfig, run
+
+
+@pytest.fixture(scope="module")
+def obj():
+    return render_scene("object", num_cams=16, width=240, height=180)
+
+
+def test_mesh_of_closed_object_is_on_the_surface(obj, tmp_path):
+    ws = write_workspace(obj, tmp_path / "ws")
+    # Two rings of 8 cameras around a torus: each surface point is seen by only a few views, so the
+    # test asks for 2 agreeing sources (the mesh, not the filter, is under test here).
+    fuse(ws, FuseConfig(min_views=2))
+    summary = run(ws, MeshConfig(depth=8, exports=["obj", "glb"]))
+    mesh = o3d.io.read_triangle_mesh(str(ws.mesh_ply_path))
+    assert len(mesh.triangles) == summary["triangles"] > 1000
+    assert mesh.has_vertex_colors()
+    truth = o3d.t.geometry.RaycastingScene()
+    truth.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(obj.mesh))
+    samples = np.asarray(mesh.sample_points_uniformly(number_of_points=30000).points, np.float32)
+    dist = truth.compute_distance(o3d.core.Tensor(samples)).numpy()
+    assert np.median(dist) < 0.01 * obj.scene_size, np.median(dist) / obj.scene_size
+    assert np.quantile(dist, 0.9) < 0.03 * obj.scene_size
+    for fmt in ("obj", "glb"):
+        tm = trimesh.load(summary["exports"][fmt], force="mesh")
+        assert len(tm.faces) > 1000
+
+
+def test_trimming_removes_low_density_surface(obj, tmp_path):
+    ws = write_workspace(obj, tmp_path / "ws")
+    fuse(ws, FuseConfig(min_views=2))
+    untrimmed = run(ws, MeshConfig(depth=7, trim_quantile=0.0, min_component_fraction=0.0))
+    trimmed = run(ws, MeshConfig(depth=7, trim_quantile=0.2), overwrite=True)
+    assert trimmed["vertices"] < 0.9 * untrimmed["vertices"]
+
+
+def test_mesh_without_fused_cloud_is_a_clear_error(obj, tmp_path):
+    ws = write_workspace(obj, tmp_path / "ws")
+    with pytest.raises(InputError, match="no fused cloud"):
+        run(ws, MeshConfig())
+
+
+def test_bad_mesh_config_is_rejected():
+    from mvs_pipeline.config import from_dict
+    from mvs_pipeline.errors import ConfigError
+
+    with pytest.raises(ConfigError):
+        from_dict(MeshConfig, {"exports": ["stl"]})
+    with pytest.raises(ConfigError):
+        from_dict(MeshConfig, {"depth": 30})
