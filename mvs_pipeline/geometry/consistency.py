@@ -100,9 +100,10 @@ def forward_backward(uv_ref: torch.Tensor, depth_ref: torch.Tensor, K_ref: torch
 
     uv_ref [N,2] pixel coordinates with depths depth_ref [N] (> 0); K_ref, K_src [3,3] at the
     resolution of their maps; src_from_ref [4,4] = src cam_from_world @ ref world_from_cam;
-    depth_src [H,W] (0 = invalid) or its :func:`prepare_depth` form [1,2,H,W]. The reference point is projected into the source, the source
-    depth is sampled there (bilinear, :func:`sample_depth`), that source point is projected back into
-    the reference. ``dist``, ``rel`` and ``depth_back`` are meaningful only where ``valid``.
+    depth_src [H,W] (0 = invalid) or its :func:`prepare_depth` form [1,2,H,W]. The reference point
+    is projected into the source, the source depth is sampled there (bilinear, :func:`sample_depth`),
+    that source point is projected back into the reference. ``dist``, ``rel`` and ``depth_back``
+    are meaningful only where ``valid``.
 
     >>> K = torch.tensor([[10.0, 0, 5], [0, 10.0, 5], [0, 0, 1]])
     >>> uv = torch.tensor([[5.0, 5.0]]); d = torch.tensor([2.0])

@@ -13,8 +13,9 @@ def normals_from_depth(depth: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tens
     """Camera-frame normals [H,W,3] and validity [H,W] of a depth map [H,W] with intrinsics K [3,3].
 
     Cross product of one-sided differences of the back-projected points along x and y, each taken
-    on the side with the smaller depth jump (so object edges do not bend towards the background). Pixels whose neighbourhood has no valid
-    depth get the direction towards the camera (-ray) and validity False.
+    on the side with the smaller depth jump (so object edges do not bend towards the background).
+    Pixels whose neighbourhood has no valid depth get the direction towards the camera (-ray) and
+    validity False.
 
     >>> K = torch.tensor([[10.0, 0, 2], [0, 10.0, 2], [0, 0, 1]])
     >>> n, ok = normals_from_depth(torch.full((5, 5), 3.0), K)
