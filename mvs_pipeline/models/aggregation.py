@@ -1,0 +1,74 @@
+"""Epipolar-transformer aggregation of source volumes into one cost volume (no learned parameters).
+
+Shape key: B batch, V views, C channels, G groups, D hypotheses, H, W stage size.
+
+For each source view i: warp its features onto the reference hypotheses, group-wise correlation
+s_i [B,G,D,H,W] = mean over each group's C/G channels of ref * warped; attention over depth
+w_i = softmax_D(sum_g s_i / t_e) / sqrt(C); cost = sum_i w_i s_i / (sum_i w_i + 1e-8).
+(The 1/sqrt(C) cancels except against the 1e-8; kept so outputs match the official code.)
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from ..geometry.warping import warp_grid
+
+
+def group_correlation(ref: torch.Tensor, warped: torch.Tensor, groups: int, inplace: bool = False
+                      ) -> torch.Tensor:
+    """ref [B,C,H,W], warped [B,C,D,H,W] -> group-wise mean correlation [B,G,D,H,W]."""
+    B, C, D, H, W = warped.shape
+    if C % groups:
+        raise ValueError(f"{C} channels cannot be split into {groups} groups")
+    prod = warped.mul_(ref.unsqueeze(2)) if inplace else warped * ref.unsqueeze(2)
+    return prod.view(B, groups, C // groups, D, H, W).mean(2)
+
+
+def depth_attention(correlation: torch.Tensor, temperature: float) -> torch.Tensor:
+    """Attention over hypotheses [B,D,H,W] (sums to 1 over D) from correlation [B,G,D,H,W]."""
+    return torch.softmax(correlation.sum(1) / temperature, dim=1)
+
+
+def aggregate(ref: torch.Tensor, sources: list[torch.Tensor], relative: list[tuple[torch.Tensor, torch.Tensor]],
+              hypotheses: torch.Tensor, groups: int, temperature: float = 2.0,
+              return_attention: bool = False):
+    """Cost volume [B,G,D,H,W] from ref features [B,C,H,W] and source features (list of [B,C,h,w]).
+
+    relative: per source view (M [B,3,3], t [B,3]) from ``geometry.warping.relative_projection``;
+    hypotheses [B,D,H,W]. With ``return_attention`` also returns the per-view attention list.
+    Works under autograd; without gradients it reuses buffers in place.
+    """
+    B, C, H, W = ref.shape
+    D = hypotheses.shape[1]
+    inplace = not torch.is_grad_enabled()
+    acc = None
+    weight_sum = None
+    attentions = []
+    scale = 1.0 / math.sqrt(C)
+    for src, (M, t) in zip(sources, relative, strict=True):
+        grid = warp_grid(M, t, hypotheses, src.shape[-2:])
+        warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+        cor = group_correlation(ref, warped.view(B, C, D, H, W), groups, inplace=inplace)
+        del warped, grid
+        att = depth_attention(cor, temperature)
+        if return_attention:
+            attentions.append(att)
+        w = att * scale
+        if acc is None:
+            acc = cor.mul_(w.unsqueeze(1)) if inplace else cor * w.unsqueeze(1)
+            weight_sum = w
+        elif inplace:
+            acc.addcmul_(cor, w.unsqueeze(1))
+            weight_sum.add_(w)
+        else:
+            acc = acc + cor * w.unsqueeze(1)
+            weight_sum = weight_sum + w
+    if acc is None:
+        raise ValueError("aggregation needs at least one source view")
+    denom = (weight_sum + 1e-8).unsqueeze(1)
+    cost = acc.div_(denom) if inplace else acc / denom
+    return (cost, attentions) if return_attention else cost

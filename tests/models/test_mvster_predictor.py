@@ -1,0 +1,111 @@
+import numpy as np
+import pytest
+import torch
+from mvster_helpers import randomise_batchnorm
+
+from mvs_pipeline.errors import InputError, MVSError
+from mvs_pipeline.geometry.plane_scene import render_plane_scene
+from mvs_pipeline.models import DEFAULT_WEIGHTS, MVSTER, DepthPredictor, load_checkpoint, save_checkpoint
+from mvs_pipeline.models.predictor import working_size
+
+
+def _photos(H, W, V=3):
+    s = render_plane_scene(H, W, V, seed=4)
+    imgs = (s.images.permute(0, 2, 3, 1).numpy() * 255).astype(np.uint8)
+    return imgs, s.K.numpy().astype(np.float64), s.cam_from_world.numpy().astype(np.float64), s
+
+
+def test_working_size():
+    assert working_size(1200, 1600, 1600) == (1152, 1600)
+    assert working_size(1200, 1600, 1152) == (832, 1152)
+    assert working_size(100, 150, 640) == (64, 128)
+    with pytest.raises(InputError):
+        working_size(50, 300, 640)
+
+
+def test_predictor_handles_odd_sizes_and_rescales_K():
+    imgs, K, T, s = _photos(100, 150)
+    pred = DepthPredictor(MVSTER(), device="cpu", max_image_size=640)
+    res = pred.predict(imgs, K, T, s.depth_min, s.depth_max)
+    assert res.size == (64, 128) and res.photo_size == (100, 150)
+    assert res.depth.shape == (64, 128) and res.depth.dtype == np.float32
+    assert res.confidence.shape == (64, 128)
+    assert res.K[0, 0] == pytest.approx(K[0, 0, 0] * 128 / 150)
+    assert res.K[1, 2] == pytest.approx(K[0, 1, 2] * 64 / 100)
+    assert np.isfinite(res.depth).all() and (res.depth > 0).all()
+
+
+def test_predictor_matches_model_at_native_size():
+    imgs, K, T, s = _photos(64, 128)
+    model = MVSTER()
+    randomise_batchnorm(model)
+    pred = DepthPredictor(model, device="cpu", max_image_size=640)
+    res = pred.predict(imgs, K, T, s.depth_min, s.depth_max)
+    x = torch.from_numpy(imgs).permute(0, 3, 1, 2).float()[None] / 255
+    with torch.inference_mode():
+        out = model.eval()(x, torch.from_numpy(K).float()[None], torch.from_numpy(T).float()[None],
+                           torch.tensor([s.depth_min]), torch.tensor([s.depth_max]))
+    assert np.allclose(res.depth, out["depth"][0].numpy())
+
+
+def test_predictor_bad_input():
+    imgs, K, T, s = _photos(64, 64, 2)
+    pred = DepthPredictor(MVSTER(), device="cpu")
+    with pytest.raises(InputError):
+        pred.predict(imgs[:1], K[:1], T[:1], 1.0, 2.0)
+    with pytest.raises(InputError):
+        pred.predict(imgs, K, T, 2.0, 1.0)
+    with pytest.raises(MVSError):
+        DepthPredictor(MVSTER(), device="tpu")
+
+
+def test_estimate_memory_grows_with_size_and_views():
+    pred = DepthPredictor(MVSTER(), device="cpu", max_image_size=1600)
+    a = pred.estimate_memory(512, 640, 5)
+    assert pred.estimate_memory(1152, 1600, 5) > a > pred.estimate_memory(512, 640, 3) > 0
+
+
+def test_from_weights_none_without_shipped_weights():
+    if DEFAULT_WEIGHTS.is_file():
+        pytest.skip("default weights are shipped")
+    with pytest.raises(MVSError, match="no default MVSTER weights"):
+        DepthPredictor.from_weights(None)
+
+
+def test_checkpoint_roundtrip_official_and_ours(tmp_path):
+    model = MVSTER(mono=True)
+    randomise_batchnorm(model)
+    sd = model.state_dict()
+    official = tmp_path / "official.ckpt"
+    torch.save({"epoch": 9, "model": sd, "optimizer": {}}, official)
+    loaded, info = load_checkpoint(official)
+    assert info["format"] == "official" and info["epoch"] == 9 and loaded.mono and not loaded.training
+    assert all(torch.equal(loaded.state_dict()[k], v) for k, v in sd.items())
+    released = tmp_path / "released.ckpt"  # no mono keys, as the published DTU file
+    torch.save({"epoch": 9, "model": {k: v for k, v in sd.items() if not k.startswith("mono")}}, released)
+    loaded, info = load_checkpoint(released)
+    assert not loaded.mono
+    ours = tmp_path / "ours.pt"
+    small = MVSTER(ndepths=(4, 4, 2, 2))
+    save_checkpoint(ours, small, meta={"trained_on": "test"}, step=5)
+    loaded, info = load_checkpoint(ours)
+    assert info["format"] == "mvs_pipeline" and info["meta"]["trained_on"] == "test" and info["step"] == 5
+    assert loaded.ndepths == (4, 4, 2, 2)
+    loaded, _ = load_checkpoint(ours, ndepths=(8, 8, 4, 4))
+    assert loaded.ndepths == (8, 8, 4, 4)
+    assert not list(tmp_path.glob(".*tmp"))  # atomic write leaves no temp file
+    pred = DepthPredictor.from_weights(ours, device="cpu", max_image_size=128)
+    assert pred.info["format"] == "mvs_pipeline"
+
+
+def test_load_checkpoint_errors(tmp_path):
+    with pytest.raises(InputError, match="not found"):
+        load_checkpoint(tmp_path / "missing.pt")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="cannot read"):
+        load_checkpoint(bad)
+    wrong = tmp_path / "wrong.pt"
+    torch.save({"model": {"feature.conv0.0.conv.weight": torch.zeros(1)}}, wrong)
+    with pytest.raises(InputError, match="does not match"):
+        load_checkpoint(wrong)
