@@ -1,0 +1,131 @@
+"""Depth stage: a randomly initialised MVSTER end to end, resume, config refusal, memory refusal,
+and depth -> fuse with a predictor that returns the rendered ground truth."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from scenes import render_scene, write_workspace
+
+from mvs_pipeline.depth import DepthConfig, check_memory, run
+from mvs_pipeline.errors import ConfigError, InputError
+from mvs_pipeline.evaluation.pointcloud import precision_recall
+from mvs_pipeline.fusion import FuseConfig
+from mvs_pipeline.fusion import run as fuse
+from mvs_pipeline.io.depthmap import load_map
+from mvs_pipeline.io.ply import read_point_ply
+from mvs_pipeline.models.mvster import MVSTER
+from mvs_pipeline.models.predictor import DepthPrediction, DepthPredictor, working_size
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return render_scene("table", num_cams=8, width=240, height=180)
+
+
+@pytest.fixture(scope="module")
+def predictor():
+    torch.manual_seed(0)
+    return DepthPredictor(MVSTER(), device="cpu", max_image_size=256)
+
+
+class CountingPredictor:
+    """Wraps a predictor and counts calls."""
+
+    def __init__(self, inner):
+        self.inner, self.calls = inner, 0
+        self.max_image_size, self.device = inner.max_image_size, inner.device
+
+    def working_size(self, h, w):
+        return self.inner.working_size(h, w)
+
+    def estimate_memory(self, h, w, v):
+        return self.inner.estimate_memory(h, w, v)
+
+    def predict(self, *args):
+        self.calls += 1
+        return self.inner.predict(*args)
+
+
+class GroundTruthPredictor:
+    """Returns the rendered depth of the reference (found by its pose) at the working size."""
+
+    device = "cpu"
+
+    def __init__(self, scene, max_image_size=256):
+        self.scene, self.max_image_size = scene, max_image_size
+
+    def working_size(self, h, w):
+        return working_size(h, w, self.max_image_size)
+
+    def estimate_memory(self, h, w, v):
+        return 1
+
+    def predict(self, images, K, cam_from_world, depth_min, depth_max):
+        name = next(n for n in self.scene.names if np.allclose(self.scene.cam_from_world[n], cam_from_world[0]))
+        h, w = images[0].shape[:2]
+        # nearest resize of the rendered depth: close to (not exactly) the depth for the scaled K
+        d = cv2.resize(self.scene.depths[name], (w, h), interpolation=cv2.INTER_NEAREST)
+        return DepthPrediction(d, (d > 0).astype(np.float32), K[0], (h, w), images[0].shape[:2])
+
+
+def test_depth_stage_with_random_mvster(scene, predictor, tmp_path):
+    ws = write_workspace(scene, tmp_path / "ws", with_depth=False)
+    counting = CountingPredictor(predictor)
+    summary = run(ws, DepthConfig(num_views=3, max_image_size=256), predictor=counting)
+    assert counting.calls == len(scene.names) and summary["num_images"] == len(scene.names)
+    h, w = working_size(scene.height, scene.width, 256)
+    for name in scene.names:
+        d, c = load_map(ws.depth_path(name)), load_map(ws.conf_path(name))
+        assert d.shape == c.shape == (h, w)
+        assert np.isfinite(d).all() and (c >= 0).all() and (c <= 1).all()
+        prev = cv2.imread(str(ws.depth_preview_path(name)))
+        assert prev is not None and max(prev.shape[:2]) <= 320
+        assert cv2.imread(str(ws.conf_preview_path(name))) is not None
+    assert len(summary["images"][scene.names[0]]["sources"]) == 2
+    # resume: nothing recomputed; one missing map -> only that one
+    again = CountingPredictor(predictor)
+    run(ws, DepthConfig(num_views=3, max_image_size=256), predictor=again)
+    assert again.calls == 0
+    ws.depth_path(scene.names[2]).unlink()
+    ws.clear_done("depth")
+    run(ws, DepthConfig(num_views=3, max_image_size=256, device="cpu"), predictor=again)
+    assert again.calls == 1
+    # a changed config is refused without --overwrite
+    with pytest.raises(ConfigError, match="different config"):
+        run(ws, DepthConfig(num_views=4, max_image_size=256), predictor=again)
+
+
+def test_memory_refusal_suggests_a_size(scene, predictor, tmp_path):
+    big = DepthPredictor(predictor.model, device="cpu", max_image_size=1152)
+    limit = big.estimate_memory(1200, 1600, 5) // 2
+    with pytest.raises(InputError, match="--max-image-size") as err:
+        check_memory(big, 1200, 1600, 5, limit)
+    size = int(str(err.value).rsplit(" ", 1)[1])
+    assert size < 1152 and big.max_image_size == 1152
+    assert DepthPredictor(big.model, max_image_size=size).estimate_memory(1200, 1600, 5) <= limit
+    assert DepthPredictor(big.model, max_image_size=size + 64).estimate_memory(1200, 1600, 5) > limit
+    ws = write_workspace(scene, tmp_path / "ws", with_depth=False)
+    with pytest.raises(InputError, match="needs about"):
+        run(ws, DepthConfig(memory_limit_gb=0.01), predictor=predictor)
+    assert not ws.depth_path(scene.names[0]).exists()
+
+
+def test_gt_predictor_depth_then_fuse(scene, tmp_path):
+    ws = write_workspace(scene, tmp_path / "ws", with_depth=False)
+    run(ws, DepthConfig(num_views=5, max_image_size=256), predictor=GroundTruthPredictor(scene))
+    summary = fuse(ws, FuseConfig(min_views=2))
+    assert summary["points"] > 10000
+    ply = read_point_ply(ws.fused_ply_path)
+    pts = np.stack([ply[k] for k in "xyz"], 1)
+    p, _, _ = precision_recall(pts, scene.visible_surface_points(min_views=3), 0.01 * scene.scene_size)
+    assert p > 0.97
+
+
+def test_depth_stage_without_views_is_a_clear_error(scene, predictor, tmp_path):
+    ws = write_workspace(scene, tmp_path / "ws", with_depth=False)
+    ws.pairs_json_path.unlink()
+    with pytest.raises(InputError, match="views"):
+        run(ws, DepthConfig(), predictor=predictor)
