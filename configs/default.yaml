@@ -2,6 +2,13 @@
 # Sections are stage names; each overrides that stage's defaults (see README "Configuration").
 sfm: {}
 views: {}
-depth: {}
-fuse: {}
-mesh: {}
+depth:
+  num_views: 5          # reference + 4 ranked sources (paper)
+  max_image_size: 1152  # MVSTER's default test size; ~12 s per image on 2 CPU cores
+fuse:
+  min_confidence: 0.5   # paper's DTU setting
+  geometric: static     # 1 px / 1 % with >= min_views agreeing sources; 'dynamic' for large outdoor scenes
+  min_views: 4
+mesh:
+  depth: 9
+  trim_quantile: 0.05

@@ -2,6 +2,10 @@
 base: default
 sfm: {}
 views: {}
-depth: {}
-fuse: {}
-mesh: {}
+depth:
+  num_views: 4
+  max_image_size: 640
+fuse:
+  min_views: 3
+mesh:
+  depth: 8

@@ -2,6 +2,10 @@
 base: default
 sfm: {}
 views: {}
-depth: {}
-fuse: {}
-mesh: {}
+depth:
+  num_views: 5
+  max_image_size: 1600
+fuse:
+  min_views: 4
+mesh:
+  depth: 10
