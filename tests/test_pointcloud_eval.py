@@ -117,3 +117,23 @@ def test_eval_cloud_cli(tmp_path, capsys):
     assert main(["eval", "cloud", str(tmp_path / "dtu_pred.ply"), str(root), "--dtu", "--scan", "24"]) == 0
     assert "overall" in capsys.readouterr().out
     assert main(["eval", "cloud", str(tmp_path / "missing.ply"), str(tmp_path / "gt.ply")]) != 0
+
+
+def test_eval_cloud_cli_aligns_by_camera_centres(tmp_path):
+    from mvs_pipeline.cli import main
+
+    gt = _plane(60)
+    rng = np.random.default_rng(1)
+    centres = rng.normal(size=(5, 3))
+    R = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    write_point_ply(tmp_path / "gt.ply", gt)
+    write_point_ply(tmp_path / "pred.ply", apply_similarity(2.0, R, np.ones(3), gt))
+    for name, pts in (("gt_cams.txt", centres), ("pred_cams.txt", apply_similarity(2.0, R, np.ones(3), centres))):
+        (tmp_path / name).write_text("".join(f"img{i}.png {x} {y} {z}\n" for i, (x, y, z) in enumerate(pts)))
+    out = tmp_path / "m.json"
+    assert main(["eval", "cloud", str(tmp_path / "pred.ply"), str(tmp_path / "gt.ply"), "-t", "0.001",
+                 "--pred-cameras", str(tmp_path / "pred_cams.txt"), "--gt-cameras", str(tmp_path / "gt_cams.txt"),
+                 "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["alignment"]["scale"] == pytest.approx(0.5, rel=1e-6)
+    assert data["accuracy_mean"] < 1e-5 and data["thresholds"]["0.001"]["fscore"] == 1.0
