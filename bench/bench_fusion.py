@@ -80,7 +80,8 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=1600)
     ap.add_argument("--height", type=int, default=1200)
     ap.add_argument("--sources", type=int, default=10)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads (1: robust on a shared machine; OpenMP oversubscription stalls at 2)")
     ap.add_argument("--workdir", type=Path, default=None, help="Reuse / keep the generated workspace here.")
     ap.add_argument("--keep", action="store_true", help="Keep the generated workspace.")
     args = ap.parse_args()

@@ -47,6 +47,9 @@ STEPS = ("pixels", "after_photometric", "after_geometric", "after_mask_bbox")
 class FuseConfig:
     min_confidence: float = 0.5
     """Photometric filter: keep pixels whose confidence is above this (paper, DTU: 0.5)."""
+    photometric: Literal["fixed", "mean"] = "fixed"
+    """'fixed': confidence > min_confidence; 'mean': also > the image's mean confidence (as the public
+    Tanks-and-Temples dynamic fusion scripts do)."""
     geometric: Literal["static", "dynamic"] = "static"
     """'static': fixed thresholds + min_views; 'dynamic': thresholds that loosen with the number of
     agreeing views (the paper's Tanks and Temples mode)."""
@@ -195,7 +198,10 @@ def filter_reference(ref: _View, conf: np.ndarray, sources: list[_View], cfg: Fu
         raise InputError(f"confidence map is {conf.shape[1]}x{conf.shape[0]} but depth map is {w}x{h}")
     counts = {"pixels": int((depth > 0).sum())}
     conf_t = torch.from_numpy(np.nan_to_num(conf, nan=0.0))
-    alive = (depth > 0) & (conf_t > cfg.min_confidence)
+    threshold = cfg.min_confidence
+    if cfg.photometric == "mean" and counts["pixels"] > 0:
+        threshold = max(threshold, float(conf_t[depth > 0].mean()))
+    alive = (depth > 0) & (conf_t > threshold)
     counts["after_photometric"] = int(alive.sum())
     idx = torch.nonzero(alive.reshape(-1)).squeeze(1)
     d_ref = depth.reshape(-1)[idx]

@@ -101,6 +101,15 @@ def test_photometric_filter_uses_confidence(table, tmp_path):
     assert per["after_photometric"] < per["pixels"]
 
 
+def test_photometric_mean_mode(table, tmp_path):
+    rng = np.random.default_rng(0)
+    confs = {n: np.where(table.depths[n] > 0, rng.uniform(0.6, 1.0, table.depths[n].shape), 0).astype(np.float32)
+             for n in table.names}
+    ws = write_workspace(table, tmp_path / "ws", confs=confs)
+    per = run(ws, FuseConfig(photometric="mean"))["images"][table.names[0]]
+    assert 0.4 < per["after_photometric"] / per["pixels"] < 0.6
+
+
 def test_depth_maps_at_lower_resolution_than_images(table, gt_points, tmp_path):
     ws = write_workspace(table, tmp_path / "ws", depth_scale=0.5)
     run(ws, FuseConfig())
