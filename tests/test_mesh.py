@@ -61,3 +61,15 @@ def test_bad_mesh_config_is_rejected():
         from_dict(MeshConfig, {"exports": ["stl"]})
     with pytest.raises(ConfigError):
         from_dict(MeshConfig, {"depth": 30})
+
+
+def test_cli_fuse_then_mesh(obj, tmp_path, capsys):
+    from mvs_pipeline.cli import main
+
+    ws = write_workspace(obj, tmp_path / "ws")
+    assert main(["fuse", str(ws.root), "--min-views", "2", "--config", "fast"]) == 0
+    assert main(["mesh", str(ws.root), "--depth", "7", "--format", "obj"]) == 0
+    assert ws.mesh_ply_path.is_file() and ws.mesh_ply_path.with_suffix(".obj").is_file()
+    assert "triangles" in capsys.readouterr().out
+    assert main(["mesh", str(ws.root), "--depth", "8"]) != 0  # changed config without --overwrite
+    assert "different config" in capsys.readouterr().err
