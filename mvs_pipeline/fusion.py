@@ -316,6 +316,9 @@ def run(ws: Workspace, cfg: FuseConfig | None = None, overwrite: bool = False) -
         totals = dict.fromkeys(STEPS, 0)
         per_image: dict[str, dict[str, Any]] = {}
         notes: list[str] = []
+        without = len(views) - len(names)
+        if without:
+            notes.append(f"{without} image(s) of the view selection have no depth map; they are skipped")
         with PointPlyWriter(ws.fused_ply_path, scalars={"confidence": "float32", "views": "uint8"}) as writer:
             for name in progress(names, desc="fuse"):
                 ref = cache.get(name)
