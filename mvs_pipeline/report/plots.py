@@ -1,0 +1,158 @@
+"""Images for the report: colour-mapped maps, thumbnails, PNG/JPEG encoding and the camera plots.
+
+matplotlib runs on the Agg backend (no display). Shape key: N points, C cameras, H height, W width.
+"""
+
+from __future__ import annotations
+
+import io
+
+import cv2
+import numpy as np
+
+from .render import SceneFrame
+
+INVALID_GREY = np.array([200, 200, 200], dtype=np.uint8)
+
+
+def encode_png(img: np.ndarray) -> bytes:
+    """PNG bytes of an RGB [H,W,3] or grey [H,W] uint8 image."""
+    arr = np.ascontiguousarray(img)
+    if arr.ndim == 3:
+        arr = cv2.cvtColor(arr, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".png", arr)
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def encode_jpeg(img: np.ndarray, quality: int = 85) -> bytes:
+    arr = np.ascontiguousarray(img)
+    if arr.ndim == 3:
+        arr = cv2.cvtColor(arr, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".jpg", arr, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def read_rgb(path) -> np.ndarray | None:
+    """An image file as RGB uint8 [H,W,3] (8-bit or 16-bit, grey or colour); None if unreadable."""
+    arr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if arr is None:
+        return None
+    if arr.dtype == np.uint16:
+        arr = (arr / 257).astype(np.uint8)
+    elif arr.dtype != np.uint8:
+        arr = np.clip(arr, 0, 255).astype(np.uint8)
+    if arr.ndim == 2:
+        return cv2.cvtColor(arr, cv2.COLOR_GRAY2RGB)
+    if arr.shape[2] == 4:
+        return cv2.cvtColor(arr, cv2.COLOR_BGRA2RGB)
+    return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
+
+
+def resize_width(img: np.ndarray, width: int, nearest: bool = False) -> np.ndarray:
+    """Resize [H,W,...] to the given width keeping the aspect ratio (never upsamples more than 4x)."""
+    h, w = img.shape[:2]
+    if w == width or w == 0:
+        return img
+    height = max(1, round(h * width / w))
+    interp = cv2.INTER_NEAREST if nearest else (cv2.INTER_AREA if width < w else cv2.INTER_LINEAR)
+    return cv2.resize(img, (width, height), interpolation=interp)
+
+
+def _cmap(name: str):
+    from matplotlib import colormaps
+
+    return colormaps[name]
+
+
+def colorize(values: np.ndarray, vmin: float, vmax: float, cmap: str = "turbo",
+             valid: np.ndarray | None = None) -> np.ndarray:
+    """Colour-map a float map [H,W] over [vmin, vmax] -> RGB uint8 [H,W,3]; invalid pixels grey."""
+    values = np.asarray(values, np.float64)
+    if valid is None:
+        valid = np.isfinite(values)
+    span = vmax - vmin if vmax > vmin else 1.0
+    norm = np.clip((np.nan_to_num(values) - vmin) / span, 0, 1)
+    rgb = (_cmap(cmap)(norm)[..., :3] * 255).astype(np.uint8)
+    rgb[~valid] = INVALID_GREY
+    return rgb
+
+
+def css_gradient(cmap: str = "turbo", stops: int = 11) -> str:
+    """A CSS ``linear-gradient`` that draws the colour map as a scale bar without an image."""
+    cm = _cmap(cmap)
+    parts = []
+    for i in range(stops):
+        r, g, b, _ = cm(i / (stops - 1))
+        parts.append(f"rgb({int(r * 255)},{int(g * 255)},{int(b * 255)}) {100 * i / (stops - 1):.0f}%")
+    return "linear-gradient(to right, " + ", ".join(parts) + ")"
+
+
+def robust_range(values: np.ndarray, valid: np.ndarray, lo: float = 2.0, hi: float = 98.0) -> tuple[float, float]:
+    v = np.asarray(values)[valid]
+    if v.size == 0:
+        return 0.0, 1.0
+    a, b = np.percentile(v, [lo, hi])
+    if b <= a:
+        a, b = float(v.min()), float(v.max())
+    return float(a), float(b if b > a else a + 1e-6)
+
+
+def _figure_png(fig) -> bytes:
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def camera_plots(frame: SceneFrame, centers: np.ndarray, view_dirs: np.ndarray,
+                 points: np.ndarray, colors: np.ndarray | None, max_points: int = 30000) -> dict[str, bytes]:
+    """Top-down and side PNG plots of camera centres [C,3] (arrows along view_dirs [C,3]) and
+    sparse points [N,3] (colors [N,3] uint8), in the scene frame (right, front, up)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    basis = np.stack([frame.right, frame.front, frame.up])  # rows: plot axes
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    col = None if colors is None or len(colors) != len(pts) else np.asarray(colors).reshape(-1, 3) / 255.0
+    if len(pts) > max_points:
+        idx = np.random.default_rng(0).choice(len(pts), max_points, replace=False)
+        pts, col = pts[idx], (None if col is None else col[idx])
+    p = (pts - frame.center) @ basis.T
+    c = (np.asarray(centers, np.float64).reshape(-1, 3) - frame.center) @ basis.T
+    d = np.asarray(view_dirs, np.float64).reshape(-1, 3) @ basis.T
+    arrow = 0.12 * (np.ptp(c, axis=0).max() if len(c) > 1 else frame.radius) + 1e-9
+    out = {}
+    for key, (i, j), (xl, yl) in (("top", (0, 1), ("right", "front (towards cameras)")),
+                                  ("side", (1, 2), ("front (towards cameras)", "up"))):
+        fig, ax = plt.subplots(figsize=(5.2, 4.2))
+        if len(p):
+            ax.scatter(p[:, i], p[:, j], s=1.2, c=col if col is not None else "#607080", linewidths=0,
+                       label=f"{len(pts):,} sparse points")
+        if len(c):
+            ax.scatter(c[:, i], c[:, j], s=16, c="#d62728", marker="o", label=f"{len(c)} cameras", zorder=3)
+            ax.quiver(c[:, i], c[:, j], d[:, i] * arrow, d[:, j] * arrow, angles="xy", scale_units="xy",
+                      scale=1, color="#d62728", width=0.004, zorder=3)
+        box = np.vstack([np.percentile(p[:, [i, j]], [1, 99], axis=0) if len(p) > 10 else np.zeros((0, 2)),
+                         c[:, [i, j]] if len(c) else np.zeros((0, 2))])
+        if len(box):
+            lo, hi = box.min(0), box.max(0)
+            pad = 0.08 * max(float((hi - lo).max()), 1e-6)
+            ax.set_xlim(lo[0] - pad, hi[0] + pad)
+            ax.set_ylim(lo[1] - pad, hi[1] + pad)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel(xl)
+        ax.set_ylabel(yl)
+        ax.set_title("top-down" if key == "top" else "side")
+        ax.grid(True, alpha=0.3)
+        if len(p) or len(c):
+            ax.legend(loc="best", fontsize=8, markerscale=3)
+        out[key] = _figure_png(fig)
+    return out

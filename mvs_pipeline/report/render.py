@@ -1,0 +1,253 @@
+"""Headless preview renders of point clouds and meshes: no GPU, no display.
+
+Point clouds are splatted with a numpy z-buffer; meshes are ray cast with Open3D's CPU
+``RaycastingScene`` (falling back to splatting the vertices when Open3D is unavailable). Both use
+the same virtual pinhole cameras, so the cloud and mesh previews of a viewpoint line up.
+
+Shape key: N points, F faces, H height, W width.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..log import logger
+
+BACKGROUND = np.array([246, 247, 249], dtype=np.uint8)
+
+
+@dataclass
+class SceneFrame:
+    """Where the scene is and which way is up, for placing virtual cameras and plot axes.
+
+    ``front`` points from ``center`` towards the side the photos were taken from; ``right``
+    completes the right-handed frame (right, front, up).
+    """
+
+    center: np.ndarray  # [3]
+    radius: float
+    up: np.ndarray  # [3] unit
+    front: np.ndarray  # [3] unit, orthogonal to up
+
+    @property
+    def right(self) -> np.ndarray:
+        return np.cross(self.front, self.up)
+
+
+@dataclass
+class ViewCamera:
+    """A virtual pinhole camera: K [3,3], cam_from_world [4,4] (x right, y down, z forward)."""
+
+    name: str
+    K: np.ndarray
+    cam_from_world: np.ndarray
+    width: int
+    height: int
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v)
+    return v / n if n > 1e-12 else v
+
+
+def scene_frame(points: np.ndarray | None, cam_centers: np.ndarray | None = None,
+                cam_rotations: np.ndarray | None = None) -> SceneFrame:
+    """Estimate centre, radius, up and front from points [N,3] and/or cameras.
+
+    cam_centers [C,3] world camera centres; cam_rotations [C,3,3] rotations of cam_from_world.
+    Up is the mean of the cameras' image-up axes (photos are mostly taken upright); without
+    cameras it is the cloud's axis of least spread.
+    """
+    pts = np.zeros((0, 3)) if points is None else np.asarray(points, np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(1)]
+    cams = np.zeros((0, 3)) if cam_centers is None else np.asarray(cam_centers, np.float64).reshape(-1, 3)
+    if len(pts) == 0 and len(cams) == 0:
+        return SceneFrame(np.zeros(3), 1.0, np.array([0.0, 0.0, 1.0]), np.array([0.0, -1.0, 0.0]))
+    center = np.median(pts, axis=0) if len(pts) else cams.mean(0)
+    if len(pts) >= 2:
+        radius = float(np.percentile(np.linalg.norm(pts - center, axis=1), 95)) * 1.1
+    else:
+        radius = float(np.linalg.norm(cams - center, axis=1).max()) * 0.5 if len(cams) else 1.0
+    radius = radius if radius > 1e-9 else 1.0
+
+    up = None
+    if cam_rotations is not None and len(cam_rotations):
+        # row 1 of R is the camera's y axis (image down) in world coordinates
+        cand = -np.asarray(cam_rotations)[:, 1, :].mean(0)
+        if np.linalg.norm(cand) > 0.3:
+            up = _unit(cand)
+    if up is None:
+        spread = pts if len(pts) >= 3 else np.vstack([pts, cams])
+        if len(spread) >= 3:
+            _, vecs = np.linalg.eigh(np.cov((spread - spread.mean(0)).T))
+            up = vecs[:, 0]
+        else:
+            up = np.array([0.0, 0.0, 1.0])
+
+    front = None
+    if len(cams):
+        cand = cams.mean(0) - center
+        cand = cand - up * (cand @ up)
+        if np.linalg.norm(cand) < 0.2 * radius:  # cameras all around: face the first one
+            cand = cams[0] - center
+            cand = cand - up * (cand @ up)
+        if np.linalg.norm(cand) > 1e-9:
+            front = _unit(cand)
+    if front is None:
+        helper = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        front = _unit(np.cross(up, helper))
+    return SceneFrame(center, radius, up, front)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """cam_from_world [4,4] of a camera at eye [3] looking at target [3] with image-up ~ up [3]."""
+    z = _unit(np.asarray(target, np.float64) - eye)
+    x = np.cross(-np.asarray(up, np.float64), z)
+    if np.linalg.norm(x) < 1e-9:  # looking along up: any right vector will do
+        x = np.cross(z, np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0]))
+    x = _unit(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z])
+    T[:3, 3] = -T[:3, :3] @ eye
+    return T
+
+
+def preview_cameras(frame: SceneFrame, width: int = 480, height: int = 360,
+                    fov_deg: float = 40.0) -> list[ViewCamera]:
+    """Three viewpoints: front (where the photos were taken), side (90 deg about up), top."""
+    f = 0.5 * min(width, height) / np.tan(np.deg2rad(fov_deg) / 2)
+    K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]])
+    dist = frame.radius / np.sin(np.deg2rad(fov_deg) / 2)
+    elev = np.deg2rad(20.0)
+    front = np.cos(elev) * frame.front + np.sin(elev) * frame.up
+    side = np.cos(elev) * frame.right + np.sin(elev) * frame.up
+    views = [("front", front, frame.up), ("side", side, frame.up), ("top", frame.up, -frame.front)]
+    return [ViewCamera(name, K, look_at(frame.center + d * dist, frame.center, u), width, height)
+            for name, d, u in views]
+
+
+def splat_points(cam: ViewCamera, xyz: np.ndarray, colors: np.ndarray | None = None,
+                 normals: np.ndarray | None = None, radius_px: int | None = None,
+                 max_points: int = 1_500_000) -> np.ndarray:
+    """Z-buffered splat render of points xyz [N,3] (colors [N,3] uint8, normals [N,3]) -> [H,W,3] uint8.
+
+    Each point covers a (2r+1)^2 square; the nearest point wins every pixel. Normals, when given,
+    add headlight shading so that the shape reads even where colours are flat.
+    """
+    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+    n = len(xyz)
+    img = np.empty((cam.height, cam.width, 3), np.uint8)
+    img[:] = BACKGROUND
+    if n == 0:
+        return img
+    keep = np.arange(n)
+    if n > max_points:
+        keep = np.sort(np.random.default_rng(0).choice(n, max_points, replace=False))
+    xyz = xyz[keep]
+    col = (np.full((len(xyz), 3), 150.0) if colors is None
+           else np.asarray(colors, np.float64).reshape(-1, 3)[keep])
+    R, t = cam.cam_from_world[:3, :3], cam.cam_from_world[:3, 3]
+    pc = xyz @ R.T + t
+    front = pc[:, 2] > 1e-6
+    pc, col = pc[front], col[front]
+    if normals is not None:
+        nrm = np.asarray(normals, np.float64).reshape(-1, 3)[keep][front] @ R.T
+        view = -pc / np.linalg.norm(pc, axis=1, keepdims=True)
+        shade = 0.45 + 0.55 * np.abs(np.sum(nrm * view, axis=1) / (np.linalg.norm(nrm, axis=1) + 1e-12))
+        col = col * shade[:, None]
+    u = np.rint(cam.K[0, 0] * pc[:, 0] / pc[:, 2] + cam.K[0, 2]).astype(np.int64)
+    v = np.rint(cam.K[1, 1] * pc[:, 1] / pc[:, 2] + cam.K[1, 2]).astype(np.int64)
+    if radius_px is None:
+        radius_px = int(np.clip(round(np.sqrt(0.5 * cam.width * cam.height / max(len(pc), 1)) / 2 + 0.25), 0, 3))
+    r = radius_px
+    offsets = [(dx, dy) for dy in range(-r, r + 1) for dx in range(-r, r + 1)]
+    us = np.concatenate([u + dx for dx, _ in offsets])
+    vs = np.concatenate([v + dy for _, dy in offsets])
+    zs = np.tile(pc[:, 2], len(offsets))
+    ids = np.tile(np.arange(len(pc)), len(offsets))
+    inside = (us >= 0) & (us < cam.width) & (vs >= 0) & (vs < cam.height)
+    pix = vs[inside] * cam.width + us[inside]
+    zs, ids = zs[inside], ids[inside]
+    order = np.lexsort((zs, pix))  # by pixel, nearest first
+    pix_sorted = pix[order]
+    first = np.ones(len(order), bool)
+    first[1:] = pix_sorted[1:] != pix_sorted[:-1]
+    winners = order[first]
+    img.reshape(-1, 3)[pix[winners]] = np.clip(col[ids[winners]], 0, 255).astype(np.uint8)
+    return img
+
+
+def camera_rays(cam: ViewCamera) -> np.ndarray:
+    """World-space rays [H,W,6] (origin, unit direction) through every pixel centre of cam."""
+    v, u = np.meshgrid(np.arange(cam.height, dtype=np.float64), np.arange(cam.width, dtype=np.float64),
+                       indexing="ij")
+    d_cam = np.stack([(u - cam.K[0, 2]) / cam.K[0, 0], (v - cam.K[1, 2]) / cam.K[1, 1], np.ones_like(u)], -1)
+    R, t = cam.cam_from_world[:3, :3], cam.cam_from_world[:3, 3]
+    d_world = d_cam @ R  # R^T d for row vectors
+    d_world /= np.linalg.norm(d_world, axis=-1, keepdims=True)
+    origin = np.broadcast_to(-R.T @ t, d_world.shape)
+    return np.concatenate([origin, d_world], -1)
+
+
+def raycast_mesh(cam: ViewCamera, vertices: np.ndarray, faces: np.ndarray,
+                 vertex_colors: np.ndarray | None = None) -> np.ndarray:
+    """Ray-cast render of a triangle mesh (vertices [N,3], faces [F,3] int, vertex_colors [N,3] uint8)
+    with Open3D's CPU RaycastingScene -> [H,W,3] uint8. Smooth headlight shading."""
+    import open3d as o3d
+
+    vertices = np.ascontiguousarray(vertices, np.float32)
+    faces = np.ascontiguousarray(faces, np.uint32)
+    img = np.empty((cam.height, cam.width, 3), np.uint8)
+    img[:] = BACKGROUND
+    if len(faces) == 0:
+        return img
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(faces))
+    rays = camera_rays(cam).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))
+    t_hit = hit["t_hit"].numpy()
+    ok = np.isfinite(t_hit)
+    if not ok.any():
+        return img
+    prim = hit["primitive_ids"].numpy()[ok].astype(np.int64)
+    uv = hit["primitive_uvs"].numpy()[ok].astype(np.float64)
+    bary = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], -1)  # weights of the face's 3 vertices
+    tri = faces[prim].astype(np.int64)
+    vnormals = _vertex_normals(vertices.astype(np.float64), faces.astype(np.int64))
+    nrm = np.einsum("nk,nkc->nc", bary, vnormals[tri])
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-12
+    direction = rays[ok][:, 3:].astype(np.float64)
+    shade = 0.3 + 0.7 * np.abs(np.sum(nrm * direction, axis=1))
+    if vertex_colors is not None and len(vertex_colors) == len(vertices):
+        col = np.einsum("nk,nkc->nc", bary, np.asarray(vertex_colors, np.float64)[tri])
+    else:
+        col = np.full((len(prim), 3), 190.0)
+    img[ok] = np.clip(col * shade[:, None], 0, 255).astype(np.uint8)
+    return img
+
+
+def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals [N,3] of vertices [N,3], faces [F,3]."""
+    fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    out = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(out, faces[:, k], fn)
+    return out / (np.linalg.norm(out, axis=1, keepdims=True) + 1e-12)
+
+
+def render_mesh(cam: ViewCamera, vertices: np.ndarray, faces: np.ndarray,
+                vertex_colors: np.ndarray | None = None) -> np.ndarray:
+    """Mesh preview [H,W,3] uint8: Open3D ray casting, or vertex splats when Open3D cannot load."""
+    try:
+        return raycast_mesh(cam, vertices, faces, vertex_colors)
+    except (ImportError, OSError) as exc:  # open3d missing, or a system library it needs (libusb)
+        logger.warning("open3d unavailable (%s); mesh preview shows splatted vertices", exc)
+        return splat_points(cam, vertices, vertex_colors)
+
+
+def coverage(img: np.ndarray) -> float:
+    """Fraction of pixels of a render [H,W,3] that differ from the background."""
+    return float(np.any(img != BACKGROUND, axis=-1).mean())

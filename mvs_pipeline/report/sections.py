@@ -1,0 +1,373 @@
+"""One function per report section. Each takes the gathered :class:`RunData` and returns HTML,
+showing what exists and saying plainly what is missing."""
+
+from __future__ import annotations
+
+import json
+import platform
+import sys
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..workspace import STAGES, Workspace, stem
+from . import plots, render
+from .data import Cloud, Mesh, SparseInfo, flat_items, stage_outputs, timing
+from .html import Assets, Html, badge, details, esc, figure, fmt, kv_table, note, pre, table, tag
+
+THUMB_W = 240
+STAGE_TITLES = {"sfm": "SfM", "views": "view selection", "depth": "depth", "fuse": "fusion", "mesh": "mesh"}
+
+
+@dataclass
+class RunData:
+    ws: Workspace
+    assets: Assets
+    summaries: dict[str, dict[str, Any] | None]
+    sparse: SparseInfo | None
+    sparse_error: str | None
+    views: dict[str, dict[str, Any]] | None
+    views_error: str | None
+    names: list[str]
+    cloud: Cloud | None
+    cloud_error: str | None
+    mesh: Mesh | None
+    mesh_error: str | None
+    frame: render.SceneFrame
+
+
+def _missing_stage(ws: Workspace, stage: str, what: str) -> Html:
+    return note(f"The {STAGE_TITLES[stage]} stage has not produced {what} yet "
+                f"(nothing at {ws.stage_dir(stage).relative_to(ws.root)}/). Run or resume the pipeline "
+                f"(`mvs-recon PHOTOS {ws.root}`) and rebuild the report.")
+
+
+def _unfinished(ws: Workspace, stage: str, summaries) -> Html:
+    if summaries.get(stage) is None and stage_outputs(ws, stage):
+        return note(f"The {STAGE_TITLES[stage]} stage has not finished (no summary.json): "
+                    "showing the partial output.", "warn")
+    return ""
+
+
+# --- overview / timings ------------------------------------------------------------------------
+def overview(d: RunData) -> Html:
+    rows = []
+    total_wall, peak = 0.0, 0.0
+    missing = []
+    for stage in STAGES:
+        summary = d.summaries.get(stage)
+        outputs = stage_outputs(d.ws, stage)
+        if summary is not None:
+            status = badge("done", "ok")
+        elif outputs:
+            status = badge("partial", "warn")
+        else:
+            status = badge("not run", "bad")
+            missing.append(STAGE_TITLES[stage])
+        wall, rss = timing(summary)
+        total_wall += wall or 0.0
+        peak = max(peak, rss or 0.0)
+        rows.append([esc(stage), status, esc(outputs or "-"),
+                     tag("span", esc(fmt(wall) if wall is not None else "-")),
+                     esc(fmt(rss) if rss is not None else "-")])
+    rows.append([tag("b", "all"), "", "", tag("b", esc(fmt(round(total_wall, 2)))),
+                 tag("b", esc(fmt(peak) if peak else "-"))])
+    body = table(["stage", "status", "outputs", "wall time [s]", "peak memory [MiB]"], rows)
+    if missing:
+        body = note("Partial run: no output yet from " + ", ".join(missing) + ".", "warn") + body
+    return body
+
+
+# --- SfM ---------------------------------------------------------------------------------------
+def sfm(d: RunData) -> Html:
+    ws, summary, sp = d.ws, d.summaries.get("sfm") or {}, d.sparse
+    if sp is None and not summary:
+        return note(d.sparse_error, "missing") if d.sparse_error else _missing_stage(ws, "sfm", "a model")
+    out = [_unfinished(ws, "sfm", d.summaries)]
+    if d.sparse_error:
+        out.append(note(d.sparse_error))
+    registered = summary.get("registered", len(sp.names) if sp else None)
+    total = summary.get("total")
+    missing = summary.get("missing")
+    items: list[tuple[str, Any]] = []
+    if registered is not None:
+        items.append(("images registered", f"{fmt(registered)} / {fmt(total)}" if total is not None
+                      else f"{fmt(registered)} (total unknown: no 'total' in sfm/summary.json)"))
+    if sp is not None:
+        items += [("mean reprojection error [px]", sp.mean_reprojection_error),
+                  ("mean track length [images]", sp.mean_track_length),
+                  ("sparse points", len(sp.points)),
+                  ("observations", sp.num_observations),
+                  ("camera models", ", ".join(sp.camera_models))]
+    items += [(k, v) for k, v in flat_items(summary, skip=("registered", "total", "missing"))]
+    out.append(kv_table(items))
+    if isinstance(missing, list) and missing:
+        out.append(note(f"{len(missing)} image(s) not registered: " + ", ".join(map(str, missing)), "warn"))
+    elif isinstance(missing, list):
+        out.append(note("Every image registered.", "info"))
+    elif total is not None and registered is not None and total != registered:
+        out.append(note(f"{fmt(total - registered)} image(s) not registered (names not recorded).", "warn"))
+    if sp is not None and (len(sp.names) or len(sp.points)):
+        frame = render.scene_frame(sp.points, sp.centers, sp.rotations)
+        pngs = plots.camera_plots(frame, sp.centers, sp.view_dirs, sp.points, sp.colors)
+        out.append(tag("div", "".join(
+            figure(d.assets.add(f"sfm_{k}.png", png), esc(cap), alt=f"SfM {k} view", cls="plot")
+            for k, png, cap in (("top", pngs["top"], "top-down: camera centres (red, arrows = viewing direction) "
+                                 "and sparse points"),
+                                ("side", pngs["side"], "side view: same, seen along the right axis"))),
+            cls="row"))
+    elif sp is None:
+        out.append(note("No sparse model at sfm/sparse: camera plots unavailable."))
+    return "".join(out)
+
+
+# --- views -------------------------------------------------------------------------------------
+def views(d: RunData) -> Html:
+    if d.views is None:
+        return note(d.views_error) if d.views_error else _missing_stage(d.ws, "views", "pairs.json")
+    out = [_unfinished(d.ws, "views", d.summaries)]
+    rows = []
+    fallback = 0
+    for name in sorted(d.views):
+        v = d.views[name]
+        srcs = v.get("sources") or []
+        scores = v.get("scores") or []
+        src_html = ", ".join(
+            esc(s) + (tag("span", f" ({fmt(float(sc))})", cls="muted") if isinstance(sc, (int, float)) else "")
+            for s, sc in zip(srcs, list(scores) + [None] * (len(srcs) - len(scores)), strict=False))
+        rs = v.get("range_source")
+        flag = ""
+        if rs == "fallback":
+            fallback += 1
+            flag = " " + badge("fallback range")
+        lo, hi = v.get("depth_min"), v.get("depth_max")
+        rng = f"{fmt(lo)} – {fmt(hi)}" if lo is not None or hi is not None else "-"
+        notes = v.get("notes") or []
+        extra = {k: val for k, val in v.items()
+                 if k not in ("sources", "scores", "depth_min", "depth_max", "range_source", "num_points", "notes")}
+        notes_txt = "; ".join(map(str, notes if isinstance(notes, list) else [notes]))
+        if extra:
+            notes_txt += ("; " if notes_txt else "") + ", ".join(f"{k}={fmt(x)}" for k, x in extra.items())
+        rows.append([esc(name), src_html or badge("no sources", "bad"), esc(rng),
+                     esc(rs if rs is not None else "-") + flag, esc(fmt(v.get("num_points"))), esc(notes_txt)])
+    msg = f"{len(d.views)} reference images."
+    if fallback:
+        msg += f" {fallback} use a fallback depth range (too few sparse points seen): check those depth maps."
+    out.append(note(msg, "warn" if fallback else "info"))
+    out.append(table(["image", "source views (score)", "depth range", "range from", "sparse points", "notes"],
+                     rows))
+    summary = d.summaries.get("views")
+    if summary:
+        out.append(kv_table(flat_items(summary)))
+    return "".join(out)
+
+
+# --- depth -------------------------------------------------------------------------------------
+def _depth_files(ws: Workspace, name: str):
+    return ws.depth_path(name), ws.conf_path(name), ws.depth_preview_path(name), ws.filter_mask_path(name)
+
+
+def _map_thumb(assets: Assets, key: str, values: np.ndarray, cmap: str, label: str,
+               fixed: tuple[float, float] | None = None) -> Html:
+    valid = np.isfinite(values) & (values > 0)
+    lo, hi = fixed if fixed is not None else plots.robust_range(values, valid)
+    rgb = plots.resize_width(plots.colorize(values, lo, hi, cmap, valid), THUMB_W, nearest=True)
+    src = assets.add(key, plots.encode_png(rgb))
+    bar = (tag("div", "", cls="scalebar", style=f"background: {plots.css_gradient(cmap)}")
+           + tag("div", tag("span", esc(fmt(lo))) + tag("span", esc(label)) + tag("span", esc(fmt(hi))),
+                 cls="scalelabels"))
+    cap = f"{100 * valid.mean():.0f}% valid, {values.shape[1]}×{values.shape[0]}"
+    return (f'<figure class="thumb"><img src="{esc(src)}" alt="{esc(label)}">{bar}'
+            f"<figcaption>{esc(cap)}</figcaption></figure>")
+
+
+def _placeholder(text: str) -> Html:
+    return tag("div", esc(text), cls="broken", style="border-color:#d9dee4;color:#5d6773")
+
+
+def _steps_table(steps: dict[str, Any]) -> Html:
+    numeric = [(k, v) for k, v in steps.items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    if not numeric:
+        return kv_table(steps.items())
+    first = numeric[0][1] or None
+    rows = [[esc(k.replace("_", " ")), tag("span", esc(fmt(v))),
+             esc(f"{100 * v / first:.1f}%" if first else "")] for k, v in numeric]
+    rows += [[esc(k), esc(fmt(v)), ""] for k, v in steps.items() if (k, v) not in numeric]
+    return table(["step", "points kept", "of pixels"], rows, cls="data steps")
+
+
+def depth(d: RunData) -> Html:
+    ws = d.ws
+    fuse_images = (d.summaries.get("fuse") or {}).get("images")
+    fuse_images = fuse_images if isinstance(fuse_images, dict) else {}
+    out = [_unfinished(ws, "depth", d.summaries)]
+    if not ws.depth_dir.is_dir() and d.summaries.get("depth") is None:
+        if not fuse_images:
+            return _missing_stage(ws, "depth", "depth maps")
+        out = [_missing_stage(ws, "depth", "depth maps")]
+    summary = d.summaries.get("depth")
+    if summary:
+        out.append(kv_table(flat_items(summary, skip=("images",))))
+    if fuse_images:
+        totals: dict[str, float] = {}
+        for steps in fuse_images.values():
+            for k, v in (steps or {}).items():
+                if isinstance(v, (int, float)) and not isinstance(v, bool):
+                    totals[k] = totals.get(k, 0) + v
+        if totals:
+            out.append(tag("h3", "Points kept per filter step, all images") + _steps_table(totals))
+    elif d.summaries.get("fuse") is None:
+        out.append(note("Fusion has not run: no filter masks or per-step counts yet.", "info"))
+    no_depth = []
+    for name in d.names:
+        depth_p, conf_p, preview_p, mask_p = _depth_files(ws, name)
+        key = stem(name)
+        cells = []
+        photo = plots.read_rgb(ws.images_dir / name)
+        photo_small = plots.resize_width(photo, THUMB_W) if photo is not None else None
+        if photo_small is not None:
+            cells.append(figure(d.assets.add(f"photo_{key}.jpg", plots.encode_jpeg(photo_small)),
+                                esc(f"photo {photo.shape[1]}×{photo.shape[0]}"), alt="photo", cls="thumb"))
+        else:
+            cells.append(_placeholder(f"photo not found in images/{name}"))
+        if depth_p.is_file():
+            dm = np.load(depth_p, allow_pickle=False).astype(np.float32)
+            cells.append(_map_thumb(d.assets, f"depth_{key}.png", dm, "turbo", "depth"))
+        elif preview_p.is_file():
+            cells.append(figure(d.assets.add(f"depth_{key}.png", preview_p.read_bytes()), "depth preview",
+                                cls="thumb"))
+        else:
+            no_depth.append(name)
+            cells.append(_placeholder("no depth map"))
+        if conf_p.is_file():
+            cm = np.load(conf_p, allow_pickle=False).astype(np.float32)
+            fixed = (0.0, 1.0) if np.nanmax(cm, initial=0) <= 1.0 else None
+            cells.append(_map_thumb(d.assets, f"conf_{key}.png", cm, "viridis", "confidence", fixed))
+        elif depth_p.is_file():
+            cells.append(_placeholder("no confidence map"))
+        if mask_p.is_file():
+            mask = plots.read_rgb(mask_p)
+            if mask is not None:
+                cells.append(_mask_thumb(d.assets, key, mask[..., 0] > 127, photo))
+        elif fuse_images or d.summaries.get("fuse") is not None:
+            cells.append(_placeholder("no filter mask"))
+        steps = fuse_images.get(name)
+        if isinstance(steps, dict) and steps:
+            cells.append(tag("div", _steps_table(steps)))
+        out.append(tag("div", tag("h3", esc(name)) + tag("div", "".join(cells), cls="row"), cls="depthrow"))
+    if not d.names:
+        out.append(note("No images known yet (no SfM model, view selection or depth maps)."))
+    if no_depth and d.names:
+        out.insert(1, note(f"{len(no_depth)} of {len(d.names)} images have no depth map: "
+                           + ", ".join(no_depth[:20]) + (" ..." if len(no_depth) > 20 else ""), "warn"))
+    return "".join(out)
+
+
+def _mask_thumb(assets: Assets, key: str, kept: np.ndarray, photo: np.ndarray | None) -> Html:
+    """Filter mask over the photo: kept pixels in colour, dropped ones dimmed and tinted red."""
+    if photo is not None:
+        import cv2
+
+        base = cv2.resize(photo, (kept.shape[1], kept.shape[0]), interpolation=cv2.INTER_AREA).astype(np.float32)
+        dropped = base * 0.3 + np.array([110, 0, 0], np.float32)
+        rgb = np.where(kept[..., None], base, dropped).clip(0, 255).astype(np.uint8)
+    else:
+        rgb = np.where(kept[..., None], 255, 40).astype(np.uint8).repeat(3, -1)
+    small = plots.resize_width(rgb, THUMB_W, nearest=True)
+    src = assets.add(f"mask_{key}.png", plots.encode_png(small))
+    return figure(src, esc(f"final filter mask: {100 * kept.mean():.0f}% kept (red = dropped)"),
+                  alt="filter mask", cls="thumb")
+
+
+# --- fusion and mesh ---------------------------------------------------------------------------
+def _renders(assets: Assets, prefix: str, frame: render.SceneFrame, draw) -> Html:
+    figs = []
+    for cam in render.preview_cameras(frame):
+        img = draw(cam)
+        figs.append(figure(assets.add(f"{prefix}_{cam.name}.png", plots.encode_png(img)),
+                           esc(f"{cam.name} ({100 * render.coverage(img):.0f}% of the frame covered)"),
+                           alt=f"{prefix} {cam.name}", cls="render"))
+    return tag("div", "".join(figs), cls="row")
+
+
+def fusion(d: RunData) -> Html:
+    ws, summary = d.ws, d.summaries.get("fuse")
+    if d.cloud is None and summary is None:
+        return note(d.cloud_error) if d.cloud_error else _missing_stage(ws, "fuse", "fused.ply")
+    out = [_unfinished(ws, "fuse", d.summaries)]
+    if summary:
+        out.append(tag("h3", "Totals") + kv_table(flat_items(summary, skip=("images",))))
+    if d.cloud is None:
+        out.append(note(d.cloud_error or "fused/fused.ply is missing: no cloud preview."))
+        return "".join(out)
+    c = d.cloud
+    items: list[tuple[str, Any]] = [("points in fused.ply", len(c.xyz)),
+                                    ("colours", c.colors is not None), ("normals", c.normals is not None)]
+    if len(c.xyz):
+        ext = np.percentile(c.xyz, 99, axis=0) - np.percentile(c.xyz, 1, axis=0)
+        items.append(("extent (1-99 percentile) x, y, z", [round(float(e), 4) for e in ext]))
+    for k, v in c.scalars.items():
+        if len(v):
+            items.append((f"{k}: mean / median", f"{fmt(float(np.mean(v)))} / {fmt(float(np.median(v)))}"))
+    out.append(tag("h3", "fused.ply") + kv_table(items))
+    out.append(tag("h3", "Fused cloud previews")
+               + _renders(d.assets, "cloud", d.frame, lambda cam: render.splat_points(cam, c.xyz, c.colors, c.normals)))
+    return "".join(out)
+
+
+def mesh(d: RunData) -> Html:
+    ws, summary = d.ws, d.summaries.get("mesh")
+    if d.mesh is None and summary is None:
+        return note(d.mesh_error) if d.mesh_error else _missing_stage(ws, "mesh", "mesh.ply")
+    out = [_unfinished(ws, "mesh", d.summaries)]
+    if summary:
+        out.append(kv_table(flat_items(summary)))
+    if d.mesh is None:
+        out.append(note(d.mesh_error or "mesh/mesh.ply is missing: no mesh preview."))
+        return "".join(out)
+    m = d.mesh
+    out.append(kv_table([("vertices", len(m.vertices)), ("triangles", len(m.faces)),
+                         ("vertex colours", m.vertex_colors is not None)]))
+    out.append(tag("h3", "Mesh previews")
+               + _renders(d.assets, "mesh", d.frame,
+                          lambda cam: render.render_mesh(cam, m.vertices, m.faces, m.vertex_colors)))
+    return "".join(out)
+
+
+# --- versions and configs ----------------------------------------------------------------------
+def _version(dist: str) -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def versions(d: RunData) -> Html:
+    from .. import __version__
+
+    cv = _version("opencv-python-headless")
+    items = [("mvs_pipeline", __version__), ("python", sys.version.split()[0]),
+             ("platform", platform.platform()), ("torch", _version("torch")), ("pycolmap", _version("pycolmap")),
+             ("open3d", _version("open3d")), ("numpy", _version("numpy")),
+             ("opencv", cv if cv != "not installed" else _version("opencv-python")),
+             ("trimesh", _version("trimesh")), ("matplotlib", _version("matplotlib"))]
+    return kv_table(items) + note("Versions of the environment that built this report.", "info")
+
+
+def configs(d: RunData) -> Html:
+    out = []
+    for stage in STAGES:
+        path = d.ws.stage_config_path(stage)
+        body = pre(path.read_text(encoding="utf-8")) if path.is_file() else note(
+            f"no {path.relative_to(d.ws.root)} (stage not started)", "info")
+        summary = d.summaries.get(stage)
+        if summary is not None:
+            text = json.dumps(summary, indent=1, default=str)
+            body += details("summary.json", pre(text[:20000] + ("\n..." if len(text) > 20000 else "")))
+        out.append(details(f"{stage}: {STAGE_TITLES[stage]}", body, open_=path.is_file()))
+    if d.ws.log_path.is_file():
+        out.append(note(f"Full log: {d.ws.log_path.relative_to(d.ws.root)}", "info"))
+    return "".join(out)
