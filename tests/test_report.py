@@ -118,8 +118,11 @@ def write_fake_workspace(root: Path, width: int = 96, height: int = 72, num_cams
         rec.update_point_3d_errors()
         ws.sparse_dir.mkdir(parents=True, exist_ok=True)
         rec.write(str(ws.sparse_dir))
-        ws.write_summary("sfm", {"registered": num_cams, "total": num_cams + 1, "missing": missing,
-                                 "matcher": "exhaustive", "timing": timing(12.5)})
+        ws.write_summary("sfm", {"method": "sfm", "num_images": num_cams + 1, "num_registered": num_cams,
+                                 "registered": names, "left_out": missing, "unreadable": [],
+                                 "matcher": "exhaustive", "num_points": len(pts),
+                                 "mean_reprojection_error": round(rec.compute_mean_reprojection_error(), 4),
+                                 "timing": timing(12.5)})
     if "views" in stages:
         claim("views", {"num_views": 3})
         views = {}
@@ -137,7 +140,7 @@ def write_fake_workspace(root: Path, width: int = 96, height: int = 72, num_cams
         for n in names:
             rgb, depth, normal = traced[n]
             v, u = np.mgrid[0:height, 0:width]
-            conf = np.where(depth > 0, 0.55 + 0.45 * np.cos(u / width * 3) * np.cos(v / height * 2), 0)
+            conf = np.where(depth > 0, 0.75 + 0.25 * np.cos(u / width * 6) * np.cos(v / height * 4), 0)
             conf = conf.astype(np.float32)
             np.save(ws.depth_path(n), depth)
             np.save(ws.conf_path(n), conf)
@@ -148,7 +151,8 @@ def write_fake_workspace(root: Path, width: int = 96, height: int = 72, num_cams
                 cv2.imwrite(str(mask_path), (kept * 255).astype(np.uint8))
             pix = width * height
             per_image[n] = {"pixels": pix, "after_photometric": int((conf > 0.6).sum()),
-                            "after_geometric": int(kept.sum()), "after_mask_bbox": int(kept.sum() * 0.97)}
+                            "after_geometric": int(kept.sum()), "after_mask_bbox": int(kept.sum() * 0.97),
+                            "sources": 3, "min_views": 2}
             z = depth[kept]
             cam_pts = np.stack([(u[kept] - K[0, 2]) / K[0, 0] * z, (v[kept] - K[1, 2]) / K[1, 1] * z, z], 1)
             R, t = poses[n][:3, :3], poses[n][:3, 3]
@@ -163,9 +167,11 @@ def write_fake_workspace(root: Path, width: int = 96, height: int = 72, num_cams
         write_point_ply(ws.fused_ply_path, xyz, np.concatenate(fused_rgb), np.concatenate(fused_n),
                         confidence=np.concatenate(fused_conf).astype(np.float32),
                         views=rng.integers(2, num_cams + 1, len(xyz)).astype(np.uint8))
-        ws.write_summary("fuse", {"images": per_image, "points": len(xyz),
-                                  "totals": {"pixels": sum(p["pixels"] for p in per_image.values())},
-                                  "timing": timing(8.0)})
+        steps = ("pixels", "after_photometric", "after_geometric", "after_mask_bbox")
+        ws.write_summary("fuse", {"points": len(xyz), "images": per_image,
+                                  "totals": {k: sum(p[k] for p in per_image.values()) for k in steps},
+                                  "notes": [f"{names[-1]}: only 2 source(s); min_views lowered to 2"],
+                                  "geometric": "dynamic", "timing": timing(8.0)})
     if "mesh" in stages:
         claim("mesh", {"depth": 8})
         sphere = trimesh.creation.icosphere(subdivisions=3, radius=SPHERE_R)
@@ -279,6 +285,17 @@ def test_empty_workspace_and_unknown_keys(tmp_path):
     html = build_report(ws).read_text(encoding="utf-8")
     assert "extra.nested" in _section(html, "sfm") and "after x" in _section(html, "depth")
     assert "could not be built" not in html
+
+
+def test_sfm_summary_key_variants(tmp_path):
+    """Counts given as ints with total/missing (or nothing at all) work as well as name lists."""
+    ws = write_fake_workspace(tmp_path, stages=("sfm",))
+    ws.write_summary("sfm", {"registered": 4, "total": 6, "missing": ["a.jpg", "b.jpg"]})
+    sfm = _section(build_report(ws).read_text(encoding="utf-8"), "sfm")
+    assert "4 / 6" in sfm and "a.jpg, b.jpg" in sfm
+    ws.write_summary("sfm", {})
+    sfm = _section(build_report(ws).read_text(encoding="utf-8"), "sfm")
+    assert "4 (total unknown" in sfm and "mean track length" in sfm
 
 
 def test_inline_report_is_one_file(tmp_path):

@@ -53,7 +53,7 @@ def gather(ws: Workspace, assets: Assets) -> sections.RunData:
         scene_pts = sparse.points if sparse is not None else np.zeros((0, 3))
     frame = render.scene_frame(scene_pts, sparse.centers if sparse else None, sparse.rotations if sparse else None)
     return sections.RunData(ws, assets, summaries, sparse, sparse_err, views, views_err, names,
-                            cloud, cloud_err, mesh, mesh_err, frame)
+                            cloud, cloud_err, mesh, mesh_err, frame, np.asarray(scene_pts).reshape(-1, 3))
 
 
 def build_report(ws: Workspace | str | Path, inline: bool = False) -> Path:

@@ -194,10 +194,11 @@ def timing(summary: dict[str, Any] | None) -> tuple[float | None, float | None]:
 
 
 def flat_items(summary: dict[str, Any] | None, skip: tuple[str, ...] = ()) -> list[tuple[str, Any]]:
-    """Scalar entries of a summary, nested dicts flattened one level as ``a.b``; big ones skipped."""
+    """Scalar entries of a summary, nested dicts flattened one level as ``a.b``; big ones skipped.
+    ``timing`` and ``notes`` have their own places in the report."""
     out: list[tuple[str, Any]] = []
     for key, value in (summary or {}).items():
-        if key in skip or key == "timing":
+        if key in skip or key in ("timing", "notes"):
             continue
         if isinstance(value, dict):
             if len(value) <= 30:

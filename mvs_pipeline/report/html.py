@@ -157,7 +157,7 @@ figure img { display: block; max-width: 100%; border: 1px solid var(--line); bac
 figcaption { font-size: 12px; color: var(--muted); margin-top: 2px; }
 figure.thumb img { width: 240px; }
 figure.plot img { width: 520px; }
-figure.render img { width: 400px; }
+figure.render img { width: 380px; }
 .depthrow { border-top: 1px solid var(--line); padding: 8px 0; }
 .depthrow h3 { margin: 0 0 4px; font-size: 14px; }
 .scalebar { width: 240px; height: 10px; border: 1px solid var(--line); margin-top: 3px; }

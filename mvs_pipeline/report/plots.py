@@ -147,7 +147,7 @@ def camera_plots(frame: SceneFrame, centers: np.ndarray, view_dirs: np.ndarray,
             pad = 0.08 * max(float((hi - lo).max()), 1e-6)
             ax.set_xlim(lo[0] - pad, hi[0] + pad)
             ax.set_ylim(lo[1] - pad, hi[1] + pad)
-        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel(xl)
         ax.set_ylabel(yl)
         ax.set_title("top-down" if key == "top" else "side")

@@ -74,10 +74,7 @@ def scene_frame(points: np.ndarray | None, cam_centers: np.ndarray | None = None
 
     up = None
     if cam_rotations is not None and len(cam_rotations):
-        # row 1 of R is the camera's y axis (image down) in world coordinates
-        cand = -np.asarray(cam_rotations)[:, 1, :].mean(0)
-        if np.linalg.norm(cand) > 0.3:
-            up = _unit(cand)
+        up = _camera_up(np.asarray(cam_rotations, np.float64))
     if up is None:
         spread = pts if len(pts) >= 3 else np.vstack([pts, cams])
         if len(spread) >= 3:
@@ -101,6 +98,22 @@ def scene_frame(points: np.ndarray | None, cam_centers: np.ndarray | None = None
     return SceneFrame(center, radius, up, front)
 
 
+def _camera_up(rotations: np.ndarray) -> np.ndarray | None:
+    """World up [3] from camera rotations [C,3,3] (cam_from_world), or None when they disagree.
+
+    Upright photos have horizontal image x axes (rows 0 of R), so up is the direction most
+    orthogonal to all of them; the mean image-up axis (minus row 1) picks its sign and is the
+    answer when the x axes do not span a plane (e.g. all cameras parallel).
+    """
+    mean_up = -rotations[:, 1, :].mean(0)
+    xs = rotations[:, 0, :]
+    vals, vecs = np.linalg.eigh(xs.T @ xs / len(xs))
+    if vals[1] > 0.05 and vals[0] < 0.25 * vals[1]:
+        up = vecs[:, 0]
+        return up if up @ mean_up >= 0 else -up
+    return _unit(mean_up) if np.linalg.norm(mean_up) > 0.3 else None
+
+
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
     """cam_from_world [4,4] of a camera at eye [3] looking at target [3] with image-up ~ up [3]."""
     z = _unit(np.asarray(target, np.float64) - eye)
@@ -115,18 +128,48 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
     return T
 
 
-def preview_cameras(frame: SceneFrame, width: int = 480, height: int = 360,
-                    fov_deg: float = 40.0) -> list[ViewCamera]:
-    """Three viewpoints: front (where the photos were taken), side (90 deg about up), top."""
+def preview_cameras(frame: SceneFrame, points: np.ndarray | None = None, width: int = 480,
+                    height: int = 360, fov_deg: float = 40.0) -> list[ViewCamera]:
+    """Three viewpoints: front (where the photos were taken), side (90 deg about up), top.
+
+    With points [N,3], each camera is re-aimed and moved so that 98% of them fill the frame;
+    otherwise the frame's bounding sphere is fitted.
+    """
     f = 0.5 * min(width, height) / np.tan(np.deg2rad(fov_deg) / 2)
     K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]])
-    dist = frame.radius / np.sin(np.deg2rad(fov_deg) / 2)
     elev = np.deg2rad(20.0)
     front = np.cos(elev) * frame.front + np.sin(elev) * frame.up
     side = np.cos(elev) * frame.right + np.sin(elev) * frame.up
     views = [("front", front, frame.up), ("side", side, frame.up), ("top", frame.up, -frame.front)]
-    return [ViewCamera(name, K, look_at(frame.center + d * dist, frame.center, u), width, height)
-            for name, d, u in views]
+    pts = None if points is None else np.asarray(points, np.float64).reshape(-1, 3)
+    if pts is not None:
+        pts = pts[np.isfinite(pts).all(1)]
+        if len(pts) > 50_000:
+            pts = pts[np.random.default_rng(0).choice(len(pts), 50_000, replace=False)]
+    cams = []
+    for name, d, u in views:
+        T = look_at(frame.center + d * frame.radius / np.sin(np.deg2rad(fov_deg) / 2), frame.center, u)
+        if pts is not None and len(pts) >= 10:
+            T = _fit_view(T, pts, frame.center, 0.9 * (width / 2) / f, 0.9 * (height / 2) / f)
+        cams.append(ViewCamera(name, K, T, width, height))
+    return cams
+
+
+def _fit_view(T: np.ndarray, pts: np.ndarray, center: np.ndarray, tan_x: float, tan_y: float) -> np.ndarray:
+    """Keep the viewing direction of cam_from_world T [4,4]; centre it on the 1-99% box of pts [N,3]
+    and pull it back just far enough that 98% of them are inside the half-angle tangents."""
+    R = T[:3, :3]
+    p = (pts - center) @ R.T  # x right, y down, z away from the camera
+    lo, hi = np.percentile(p, 1, axis=0), np.percentile(p, 99, axis=0)
+    mid = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, 0.0])
+    p = p - mid
+    need = np.maximum(np.abs(p[:, 0]) / tan_x, np.abs(p[:, 1]) / tan_y) - p[:, 2]
+    dist = max(float(np.percentile(need, 98)), float(np.percentile(-p[:, 2], 99)) * 1.2, 1e-6)
+    target = center + mid @ R
+    out = np.eye(4)
+    out[:3, :3] = R
+    out[:3, 3] = -R @ (target - R[2] * dist)
+    return out
 
 
 def splat_points(cam: ViewCamera, xyz: np.ndarray, colors: np.ndarray | None = None,

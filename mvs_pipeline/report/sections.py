@@ -35,6 +35,7 @@ class RunData:
     mesh: Mesh | None
     mesh_error: str | None
     frame: render.SceneFrame
+    scene_points: np.ndarray  # [N,3] subsample of the cloud (or mesh vertices) that previews frame
 
 
 def _missing_stage(ws: Workspace, stage: str, what: str) -> Html:
@@ -87,27 +88,32 @@ def sfm(d: RunData) -> Html:
     out = [_unfinished(ws, "sfm", d.summaries)]
     if d.sparse_error:
         out.append(note(d.sparse_error))
-    registered = summary.get("registered", len(sp.names) if sp else None)
-    total = summary.get("total")
-    missing = summary.get("missing")
+    registered, total, missing = _registration(summary, sp)
     items: list[tuple[str, Any]] = []
     if registered is not None:
         items.append(("images registered", f"{fmt(registered)} / {fmt(total)}" if total is not None
-                      else f"{fmt(registered)} (total unknown: no 'total' in sfm/summary.json)"))
+                      else f"{fmt(registered)} (total unknown: not in sfm/summary.json)"))
+    shown = {"registered", "num_registered", "total", "num_images", "missing", "left_out", "unreadable", "notes"}
     if sp is not None:
         items += [("mean reprojection error [px]", sp.mean_reprojection_error),
                   ("mean track length [images]", sp.mean_track_length),
                   ("sparse points", len(sp.points)),
                   ("observations", sp.num_observations),
                   ("camera models", ", ".join(sp.camera_models))]
-    items += [(k, v) for k, v in flat_items(summary, skip=("registered", "total", "missing"))]
+        shown |= {"mean_reprojection_error", "mean_track_length", "num_points"}
+    items += flat_items(summary, skip=tuple(shown))
     out.append(kv_table(items))
-    if isinstance(missing, list) and missing:
+    if missing:
         out.append(note(f"{len(missing)} image(s) not registered: " + ", ".join(map(str, missing)), "warn"))
-    elif isinstance(missing, list):
+    elif missing is not None:
         out.append(note("Every image registered.", "info"))
     elif total is not None and registered is not None and total != registered:
         out.append(note(f"{fmt(total - registered)} image(s) not registered (names not recorded).", "warn"))
+    unreadable = summary.get("unreadable")
+    if isinstance(unreadable, list) and unreadable:
+        out.append(note(f"{len(unreadable)} file(s) could not be read as photos: "
+                        + ", ".join(map(str, unreadable[:30])), "warn"))
+    out.append(_notes(summary))
     if sp is not None and (len(sp.names) or len(sp.points)):
         frame = render.scene_frame(sp.points, sp.centers, sp.rotations)
         pngs = plots.camera_plots(frame, sp.centers, sp.view_dirs, sp.points, sp.colors)
@@ -120,6 +126,42 @@ def sfm(d: RunData) -> Html:
     elif sp is None:
         out.append(note("No sparse model at sfm/sparse: camera plots unavailable."))
     return "".join(out)
+
+
+def _count(value: Any) -> int | None:
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        return value
+    if isinstance(value, (list, tuple, dict)):
+        return len(value)
+    return None
+
+
+def _registration(summary: dict[str, Any], sp: SparseInfo | None) -> tuple[int | None, int | None, list | None]:
+    """(registered count, total photos, names not registered) from whichever keys the summary has:
+    ``num_registered`` / ``registered`` (count or list of names), ``num_images`` / ``total``,
+    ``left_out`` / ``missing``; the model's image count when the summary says nothing."""
+    registered = _count(summary.get("num_registered"))
+    if registered is None:
+        registered = _count(summary.get("registered"))
+    if registered is None and sp is not None:
+        registered = len(sp.names)
+    total = _count(summary.get("num_images"))
+    if total is None:
+        total = _count(summary.get("total"))
+    missing = next((summary[k] for k in ("left_out", "missing") if isinstance(summary.get(k), list)), None)
+    if total is None and registered is not None and missing is not None:
+        total = registered + len(missing)
+    return registered, total, missing
+
+
+def _notes(summary: dict[str, Any] | None) -> Html:
+    notes = (summary or {}).get("notes")
+    if not isinstance(notes, list) or not notes:
+        return ""
+    items = "".join(tag("li", esc(n)) for n in notes[:200])
+    return details(f"{len(notes)} note(s) from the stage", tag("ul", items), open_=len(notes) <= 5)
 
 
 # --- views -------------------------------------------------------------------------------------
@@ -159,7 +201,7 @@ def views(d: RunData) -> Html:
                      rows))
     summary = d.summaries.get("views")
     if summary:
-        out.append(kv_table(flat_items(summary)))
+        out.append(kv_table(flat_items(summary)) + _notes(summary))
     return "".join(out)
 
 
@@ -186,15 +228,24 @@ def _placeholder(text: str) -> Html:
     return tag("div", esc(text), cls="broken", style="border-color:#d9dee4;color:#5d6773")
 
 
+def _is_num(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _is_step(key: str) -> bool:
+    """Filter-step counts are ``pixels`` then ``after_<step>`` (points left after each filter)."""
+    return key == "pixels" or key.startswith("after_")
+
+
 def _steps_table(steps: dict[str, Any]) -> Html:
-    numeric = [(k, v) for k, v in steps.items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
-    if not numeric:
+    chain = [(k, v) for k, v in steps.items() if _is_step(k) and _is_num(v)]
+    if not chain:
         return kv_table(steps.items())
-    first = numeric[0][1] or None
-    rows = [[esc(k.replace("_", " ")), tag("span", esc(fmt(v))),
-             esc(f"{100 * v / first:.1f}%" if first else "")] for k, v in numeric]
-    rows += [[esc(k), esc(fmt(v)), ""] for k, v in steps.items() if (k, v) not in numeric]
-    return table(["step", "points kept", "of pixels"], rows, cls="data steps")
+    first = chain[0][1] or None
+    rows = [[esc(k.replace("_", " ")), esc(fmt(v)), esc(f"{100 * v / first:.1f}%" if first else "")]
+            for k, v in chain]
+    rows += [[esc(k.replace("_", " ")), esc(fmt(v)), ""] for k, v in steps.items() if (k, v) not in chain]
+    return table(["filter step", "points kept", f"of {chain[0][0].replace('_', ' ')}"], rows, cls="data steps")
 
 
 def depth(d: RunData) -> Html:
@@ -210,11 +261,13 @@ def depth(d: RunData) -> Html:
     if summary:
         out.append(kv_table(flat_items(summary, skip=("images",))))
     if fuse_images:
-        totals: dict[str, float] = {}
-        for steps in fuse_images.values():
-            for k, v in (steps or {}).items():
-                if isinstance(v, (int, float)) and not isinstance(v, bool):
-                    totals[k] = totals.get(k, 0) + v
+        totals = (d.summaries.get("fuse") or {}).get("totals")
+        if not isinstance(totals, dict) or not totals:
+            totals = {}
+            for steps in fuse_images.values():
+                for k, v in (steps if isinstance(steps, dict) else {}).items():
+                    if _is_step(k) and _is_num(v):
+                        totals[k] = totals.get(k, 0) + v
         if totals:
             out.append(tag("h3", "Points kept per filter step, all images") + _steps_table(totals))
     elif d.summaries.get("fuse") is None:
@@ -281,9 +334,10 @@ def _mask_thumb(assets: Assets, key: str, kept: np.ndarray, photo: np.ndarray | 
 
 
 # --- fusion and mesh ---------------------------------------------------------------------------
-def _renders(assets: Assets, prefix: str, frame: render.SceneFrame, draw) -> Html:
-    figs = []
-    for cam in render.preview_cameras(frame):
+def _renders(d: RunData, prefix: str, draw) -> Html:
+    """The same three viewpoints for the cloud and the mesh, so their previews compare directly."""
+    figs, assets = [], d.assets
+    for cam in render.preview_cameras(d.frame, d.scene_points):
         img = draw(cam)
         figs.append(figure(assets.add(f"{prefix}_{cam.name}.png", plots.encode_png(img)),
                            esc(f"{cam.name} ({100 * render.coverage(img):.0f}% of the frame covered)"),
@@ -297,7 +351,7 @@ def fusion(d: RunData) -> Html:
         return note(d.cloud_error) if d.cloud_error else _missing_stage(ws, "fuse", "fused.ply")
     out = [_unfinished(ws, "fuse", d.summaries)]
     if summary:
-        out.append(tag("h3", "Totals") + kv_table(flat_items(summary, skip=("images",))))
+        out.append(tag("h3", "Totals") + kv_table(flat_items(summary, skip=("images",))) + _notes(summary))
     if d.cloud is None:
         out.append(note(d.cloud_error or "fused/fused.ply is missing: no cloud preview."))
         return "".join(out)
@@ -312,26 +366,26 @@ def fusion(d: RunData) -> Html:
             items.append((f"{k}: mean / median", f"{fmt(float(np.mean(v)))} / {fmt(float(np.median(v)))}"))
     out.append(tag("h3", "fused.ply") + kv_table(items))
     out.append(tag("h3", "Fused cloud previews")
-               + _renders(d.assets, "cloud", d.frame, lambda cam: render.splat_points(cam, c.xyz, c.colors, c.normals)))
+               + _renders(d, "cloud", lambda cam: render.splat_points(cam, c.xyz, c.colors, c.normals)))
     return "".join(out)
 
 
 def mesh(d: RunData) -> Html:
-    ws, summary = d.ws, d.summaries.get("mesh")
-    if d.mesh is None and summary is None:
+    ws, summary, m = d.ws, d.summaries.get("mesh"), d.mesh
+    if m is None and summary is None:
         return note(d.mesh_error) if d.mesh_error else _missing_stage(ws, "mesh", "mesh.ply")
     out = [_unfinished(ws, "mesh", d.summaries)]
-    if summary:
-        out.append(kv_table(flat_items(summary)))
-    if d.mesh is None:
+    items = flat_items(summary)
+    if m is None:
+        out.append(kv_table(items) + _notes(summary))
         out.append(note(d.mesh_error or "mesh/mesh.ply is missing: no mesh preview."))
         return "".join(out)
-    m = d.mesh
-    out.append(kv_table([("vertices", len(m.vertices)), ("triangles", len(m.faces)),
-                         ("vertex colours", m.vertex_colors is not None)]))
+    items = [("vertices in mesh.ply", len(m.vertices)), ("triangles in mesh.ply", len(m.faces)),
+             ("vertex colours", m.vertex_colors is not None)] + [
+                 (k, v) for k, v in items if k not in ("vertices", "triangles")]
+    out.append(kv_table(items) + _notes(summary))
     out.append(tag("h3", "Mesh previews")
-               + _renders(d.assets, "mesh", d.frame,
-                          lambda cam: render.render_mesh(cam, m.vertices, m.faces, m.vertex_colors)))
+               + _renders(d, "mesh", lambda cam: render.render_mesh(cam, m.vertices, m.faces, m.vertex_colors)))
     return "".join(out)
 
 
