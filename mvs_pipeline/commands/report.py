@@ -10,7 +10,7 @@ import typer
 def register(app: typer.Typer) -> None:
     @app.command("report")
     def report(
-        out: Path = typer.Argument(..., help="Output folder of a (possibly partial) run."),
+        out: Path = typer.Argument(..., metavar="OUT", help="Output folder of a (possibly partial) run."),
         inline: bool = typer.Option(False, "--inline", help="Put the images inside report.html "
                                     "(one file to share) instead of OUT/report/."),
     ) -> None:

@@ -155,18 +155,19 @@ td.num { text-align: right; font-variant-numeric: tabular-nums; }
 figure { margin: 0; }
 figure img { display: block; max-width: 100%; border: 1px solid var(--line); background: #fafafa; }
 figcaption { font-size: 12px; color: var(--muted); margin-top: 2px; }
-figure.thumb img { width: 240px; }
+figure.thumb { width: 212px; }
+figure.thumb img { width: 210px; }
 figure.plot img { width: 520px; }
 figure.render img { width: 380px; }
 .depthrow { border-top: 1px solid var(--line); padding: 8px 0; }
 .depthrow h3 { margin: 0 0 4px; font-size: 14px; }
-.scalebar { width: 240px; height: 10px; border: 1px solid var(--line); margin-top: 3px; }
-.scalelabels { width: 240px; display: flex; justify-content: space-between; font-size: 11px; color: var(--muted); }
-.steps td { padding: 1px 6px; font-size: 12px; }
+.scalebar { width: 210px; height: 10px; border: 1px solid var(--line); margin-top: 3px; }
+.scalelabels { width: 210px; display: flex; justify-content: space-between; font-size: 11px; color: var(--muted); }
+.steps td, .steps th { padding: 1px 6px; font-size: 12px; }
 pre { background: var(--panel); padding: 8px; overflow-x: auto; font-size: 12px; max-height: 420px; }
 details { margin: 4px 0; }
 summary { cursor: pointer; color: #21527a; }
-.broken { color: var(--bad); font-size: 12px; padding: 20px 6px; border: 1px dashed var(--bad); width: 240px; }
+.broken { color: var(--bad); font-size: 12px; padding: 20px 6px; border: 1px dashed var(--bad); width: 210px; }
 """
 
 # Counts images that loaded and replaces broken ones with a visible message (e.g. when report.html

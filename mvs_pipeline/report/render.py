@@ -174,7 +174,7 @@ def _fit_view(T: np.ndarray, pts: np.ndarray, center: np.ndarray, tan_x: float, 
 
 def splat_points(cam: ViewCamera, xyz: np.ndarray, colors: np.ndarray | None = None,
                  normals: np.ndarray | None = None, radius_px: int | None = None,
-                 max_points: int = 1_500_000) -> np.ndarray:
+                 max_points: int = 1_000_000) -> np.ndarray:
     """Z-buffered splat render of points xyz [N,3] (colors [N,3] uint8, normals [N,3]) -> [H,W,3] uint8.
 
     Each point covers a (2r+1)^2 square; the nearest point wins every pixel. Normals, when given,
@@ -214,7 +214,9 @@ def splat_points(cam: ViewCamera, xyz: np.ndarray, colors: np.ndarray | None = N
     inside = (us >= 0) & (us < cam.width) & (vs >= 0) & (vs < cam.height)
     pix = vs[inside] * cam.width + us[inside]
     zs, ids = zs[inside], ids[inside]
-    order = np.lexsort((zs, pix))  # by pixel, nearest first
+    # one sort on pixel index + depth scaled into [0, 0.5): by pixel, nearest first
+    zn = (zs - zs.min()) / (np.ptp(zs) * 2 + 1e-12) if len(zs) else zs
+    order = np.argsort(pix + zn, kind="stable")
     pix_sorted = pix[order]
     first = np.ones(len(order), bool)
     first[1:] = pix_sorted[1:] != pix_sorted[:-1]
@@ -235,60 +237,65 @@ def camera_rays(cam: ViewCamera) -> np.ndarray:
     return np.concatenate([origin, d_world], -1)
 
 
-def raycast_mesh(cam: ViewCamera, vertices: np.ndarray, faces: np.ndarray,
-                 vertex_colors: np.ndarray | None = None) -> np.ndarray:
-    """Ray-cast render of a triangle mesh (vertices [N,3], faces [F,3] int, vertex_colors [N,3] uint8)
-    with Open3D's CPU RaycastingScene -> [H,W,3] uint8. Smooth headlight shading."""
-    import open3d as o3d
+class MeshRenderer:
+    """Ray-cast renders of one triangle mesh (vertices [N,3], faces [F,3] int, vertex_colors [N,3]
+    uint8) with Open3D's CPU RaycastingScene; the scene (and its BVH) is built once for all views."""
 
-    vertices = np.ascontiguousarray(vertices, np.float32)
-    faces = np.ascontiguousarray(faces, np.uint32)
-    img = np.empty((cam.height, cam.width, 3), np.uint8)
-    img[:] = BACKGROUND
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndarray | None = None) -> None:
+        import open3d as o3d
+
+        self._o3d = o3d
+        self.vertices = np.ascontiguousarray(vertices, np.float64).reshape(-1, 3)
+        self.faces = np.ascontiguousarray(faces, np.int64).reshape(-1, 3)
+        ok = vertex_colors is not None and len(vertex_colors) == len(self.vertices)
+        self.colors = np.asarray(vertex_colors, np.float64).reshape(-1, 3) if ok else None
+        self.normals = vertex_normals(self.vertices, self.faces)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        if len(self.faces):
+            self.scene.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)),
+                                     o3d.core.Tensor(self.faces.astype(np.uint32)))
+
+    def render(self, cam: ViewCamera) -> np.ndarray:
+        """[H,W,3] uint8 with smooth headlight shading."""
+        img = np.empty((cam.height, cam.width, 3), np.uint8)
+        img[:] = BACKGROUND
+        if len(self.faces) == 0:
+            return img
+        rays = camera_rays(cam).astype(np.float32)
+        hit = self.scene.cast_rays(self._o3d.core.Tensor(rays))
+        ok = np.isfinite(hit["t_hit"].numpy())
+        if not ok.any():
+            return img
+        prim = hit["primitive_ids"].numpy()[ok].astype(np.int64)
+        uv = hit["primitive_uvs"].numpy()[ok].astype(np.float64)
+        bary = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], -1)  # weights of the face's 3 vertices
+        tri = self.faces[prim]
+        nrm = np.einsum("nk,nkc->nc", bary, self.normals[tri])
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-12
+        shade = 0.3 + 0.7 * np.abs(np.sum(nrm * rays[ok][:, 3:], axis=1))
+        col = (np.einsum("nk,nkc->nc", bary, self.colors[tri]) if self.colors is not None
+               else np.full((len(prim), 3), 190.0))
+        img[ok] = np.clip(col * shade[:, None], 0, 255).astype(np.uint8)
+        return img
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals [N,3] of vertices [N,3], faces [F,3]."""
     if len(faces) == 0:
-        return img
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(faces))
-    rays = camera_rays(cam).astype(np.float32)
-    hit = scene.cast_rays(o3d.core.Tensor(rays))
-    t_hit = hit["t_hit"].numpy()
-    ok = np.isfinite(t_hit)
-    if not ok.any():
-        return img
-    prim = hit["primitive_ids"].numpy()[ok].astype(np.int64)
-    uv = hit["primitive_uvs"].numpy()[ok].astype(np.float64)
-    bary = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], -1)  # weights of the face's 3 vertices
-    tri = faces[prim].astype(np.int64)
-    vnormals = _vertex_normals(vertices.astype(np.float64), faces.astype(np.int64))
-    nrm = np.einsum("nk,nkc->nc", bary, vnormals[tri])
-    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-12
-    direction = rays[ok][:, 3:].astype(np.float64)
-    shade = 0.3 + 0.7 * np.abs(np.sum(nrm * direction, axis=1))
-    if vertex_colors is not None and len(vertex_colors) == len(vertices):
-        col = np.einsum("nk,nkc->nc", bary, np.asarray(vertex_colors, np.float64)[tri])
-    else:
-        col = np.full((len(prim), 3), 190.0)
-    img[ok] = np.clip(col * shade[:, None], 0, 255).astype(np.uint8)
-    return img
-
-
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted vertex normals [N,3] of vertices [N,3], faces [F,3]."""
+        return np.zeros_like(vertices)
     fn = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
-    out = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(out, faces[:, k], fn)
+    idx = faces.reshape(-1)
+    out = np.stack([np.bincount(idx, np.repeat(fn[:, c], 3), minlength=len(vertices)) for c in range(3)], 1)
     return out / (np.linalg.norm(out, axis=1, keepdims=True) + 1e-12)
 
 
-def render_mesh(cam: ViewCamera, vertices: np.ndarray, faces: np.ndarray,
-                vertex_colors: np.ndarray | None = None) -> np.ndarray:
-    """Mesh preview [H,W,3] uint8: Open3D ray casting, or vertex splats when Open3D cannot load."""
+def mesh_renderer(vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndarray | None = None):
+    """A function cam -> [H,W,3] uint8: Open3D ray casting, or vertex splats when Open3D cannot load."""
     try:
-        return raycast_mesh(cam, vertices, faces, vertex_colors)
+        return MeshRenderer(vertices, faces, vertex_colors).render
     except (ImportError, OSError) as exc:  # open3d missing, or a system library it needs (libusb)
         logger.warning("open3d unavailable (%s); mesh preview shows splatted vertices", exc)
-        return splat_points(cam, vertices, vertex_colors)
+        return lambda cam: splat_points(cam, vertices, vertex_colors)
 
 
 def coverage(img: np.ndarray) -> float:

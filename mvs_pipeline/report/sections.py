@@ -385,7 +385,7 @@ def mesh(d: RunData) -> Html:
                  (k, v) for k, v in items if k not in ("vertices", "triangles")]
     out.append(kv_table(items) + _notes(summary))
     out.append(tag("h3", "Mesh previews")
-               + _renders(d, "mesh", lambda cam: render.render_mesh(cam, m.vertices, m.faces, m.vertex_colors)))
+               + _renders(d, "mesh", render.mesh_renderer(m.vertices, m.faces, m.vertex_colors)))
     return "".join(out)
 
 
