@@ -261,12 +261,14 @@ def test_partial_workspace_names_missing_stages(tmp_path):
     # a depth stage that was interrupted: one map, no summary
     ws.depth_dir.mkdir()
     np.save(ws.depth_path("img_00.png"), np.full((72, 96), 3.0, np.float32))
+    np.save(ws.depth_path("img_01.png"), np.zeros((2, 3, 4), np.float32))  # not a [H,W] map
     html = build_report(ws).read_text(encoding="utf-8")
     overview = _section(html, "overview")
     assert "badge warn" in overview and overview.count("not run") == 2
     assert "Partial run" in overview
     depth = _section(html, "depth")
-    assert "has not finished" in depth and "3 of 4 images have no depth map" in depth
+    assert "has not finished" in depth and "2 of 4 images have no depth map" in depth
+    assert "could not show img_01.png" in depth and "<h3>img_02.png</h3>" in depth
     for anchor in ("fusion", "mesh"):
         assert "has not produced" in _section(html, anchor)
     assert "4 / 5" in _section(html, "sfm")

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from ..io.depthmap import load_map
 from ..workspace import STAGES, Workspace, stem
 from . import plots, render
 from .data import Cloud, Mesh, SparseInfo, flat_items, stage_outputs, timing
@@ -273,41 +274,14 @@ def depth(d: RunData) -> Html:
     elif d.summaries.get("fuse") is None:
         out.append(note("Fusion has not run: no filter masks or per-step counts yet.", "info"))
     no_depth = []
+    fuse_ran = bool(fuse_images) or d.summaries.get("fuse") is not None
     for name in d.names:
-        depth_p, conf_p, preview_p, mask_p = _depth_files(ws, name)
-        key = stem(name)
-        cells = []
-        photo = plots.read_rgb(ws.images_dir / name)
-        photo_small = plots.resize_width(photo, THUMB_W) if photo is not None else None
-        if photo_small is not None:
-            cells.append(figure(d.assets.add(f"photo_{key}.jpg", plots.encode_jpeg(photo_small)),
-                                esc(f"photo {photo.shape[1]}×{photo.shape[0]}"), alt="photo", cls="thumb"))
-        else:
-            cells.append(_placeholder(f"photo not found in images/{name}"))
-        if depth_p.is_file():
-            dm = np.load(depth_p, allow_pickle=False).astype(np.float32)
-            cells.append(_map_thumb(d.assets, f"depth_{key}.png", dm, "turbo", "depth"))
-        elif preview_p.is_file():
-            cells.append(figure(d.assets.add(f"depth_{key}.png", preview_p.read_bytes()), "depth preview",
-                                cls="thumb"))
-        else:
+        try:
+            cells, has_depth = _depth_row(d, name, fuse_images, fuse_ran)
+        except Exception as exc:  # noqa: BLE001 - one unreadable map must not hide the other images
+            cells, has_depth = [note(f"could not show {name}: {type(exc).__name__}: {exc}")], True
+        if not has_depth:
             no_depth.append(name)
-            cells.append(_placeholder("no depth map"))
-        if conf_p.is_file():
-            cm = np.load(conf_p, allow_pickle=False).astype(np.float32)
-            fixed = (0.0, 1.0) if np.nanmax(cm, initial=0) <= 1.0 else None
-            cells.append(_map_thumb(d.assets, f"conf_{key}.png", cm, "viridis", "confidence", fixed))
-        elif depth_p.is_file():
-            cells.append(_placeholder("no confidence map"))
-        if mask_p.is_file():
-            mask = plots.read_rgb(mask_p)
-            if mask is not None:
-                cells.append(_mask_thumb(d.assets, key, mask[..., 0] > 127, photo))
-        elif fuse_images or d.summaries.get("fuse") is not None:
-            cells.append(_placeholder("no filter mask"))
-        steps = fuse_images.get(name)
-        if isinstance(steps, dict) and steps:
-            cells.append(tag("div", _steps_table(steps)))
         out.append(tag("div", tag("h3", esc(name)) + tag("div", "".join(cells), cls="row"), cls="depthrow"))
     if not d.names:
         out.append(note("No images known yet (no SfM model, view selection or depth maps)."))
@@ -315,6 +289,46 @@ def depth(d: RunData) -> Html:
         out.insert(1, note(f"{len(no_depth)} of {len(d.names)} images have no depth map: "
                            + ", ".join(no_depth[:20]) + (" ..." if len(no_depth) > 20 else ""), "warn"))
     return "".join(out)
+
+
+def _depth_row(d: RunData, name: str, fuse_images: dict, fuse_ran: bool) -> tuple[list[Html], bool]:
+    """Thumbnails of one image (photo, depth, confidence, filter mask, step counts); has it depth?"""
+    ws = d.ws
+    depth_p, conf_p, preview_p, mask_p = _depth_files(ws, name)
+    key = stem(name)
+    cells = []
+    photo = plots.read_rgb(ws.images_dir / name)
+    if photo is not None:
+        small = plots.resize_width(photo, THUMB_W)
+        cells.append(figure(d.assets.add(f"photo_{key}.jpg", plots.encode_jpeg(small)),
+                            esc(f"photo {photo.shape[1]}×{photo.shape[0]}"), alt="photo", cls="thumb"))
+    else:
+        cells.append(_placeholder(f"photo not found in images/{name}"))
+    has_depth = True
+    if depth_p.is_file():
+        cells.append(_map_thumb(d.assets, f"depth_{key}.png", load_map(depth_p), "turbo", "depth"))
+    elif preview_p.is_file():
+        cells.append(figure(d.assets.add(f"depth_{key}.png", preview_p.read_bytes()), "depth preview",
+                            alt="depth preview", cls="thumb"))
+    else:
+        has_depth = False
+        cells.append(_placeholder("no depth map"))
+    if conf_p.is_file():
+        cm = load_map(conf_p)
+        fixed = (0.0, 1.0) if np.nanmax(cm, initial=0) <= 1.0 else None
+        cells.append(_map_thumb(d.assets, f"conf_{key}.png", cm, "viridis", "confidence", fixed))
+    elif depth_p.is_file():
+        cells.append(_placeholder("no confidence map"))
+    if mask_p.is_file():
+        mask = plots.read_rgb(mask_p)
+        cells.append(_mask_thumb(d.assets, key, mask[..., 0] > 127, photo) if mask is not None
+                     else _placeholder(f"unreadable filter mask {mask_p.name}"))
+    elif fuse_ran:
+        cells.append(_placeholder("no filter mask"))
+    steps = fuse_images.get(name)
+    if isinstance(steps, dict) and steps:
+        cells.append(tag("div", _steps_table(steps)))
+    return cells, has_depth
 
 
 def _mask_thumb(assets: Assets, key: str, kept: np.ndarray, photo: np.ndarray | None) -> Html:
@@ -422,6 +436,9 @@ def configs(d: RunData) -> Html:
             text = json.dumps(summary, indent=1, default=str)
             body += details("summary.json", pre(text[:20000] + ("\n..." if len(text) > 20000 else "")))
         out.append(details(f"{stage}: {STAGE_TITLES[stage]}", body, open_=path.is_file()))
-    if d.ws.log_path.is_file():
-        out.append(note(f"Full log: {d.ws.log_path.relative_to(d.ws.root)}", "info"))
+    logs = [p for p in (d.ws.log_path, d.ws.colmap_log_path) if p.is_file()]
+    if logs:
+        links = ", ".join(tag("a", esc(p.relative_to(d.ws.root)), href=p.relative_to(d.ws.root).as_posix())
+                          for p in logs)
+        out.append(tag("p", "Logs: " + links, cls="note info"))
     return "".join(out)
