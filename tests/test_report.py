@@ -343,3 +343,35 @@ def test_look_at_conventions():
     assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3))
     assert np.allclose(T[:3, :3] @ np.zeros(3) + T[:3, 3], [0, 0, 3])  # target straight ahead
     assert (T[:3, :3] @ np.array([0, 0, 1.0]))[1] < 0  # world up is image up (negative y)
+
+
+def _ring(n: int, roll_deg: float, elevation: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+    """Centres [n,3] on a ring around the origin (world up = z) and rotations [n,3,3] looking in,
+    each photo rolled by roll_deg about its optical axis."""
+    centers, rots = [], []
+    c, s = np.cos(np.deg2rad(roll_deg)), np.sin(np.deg2rad(roll_deg))
+    roll = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    for a in np.linspace(0, 2 * np.pi, n, endpoint=False):
+        eye = 3 * np.array([np.cos(a), np.sin(a), elevation])
+        centers.append(eye)
+        rots.append(roll @ _look_at(eye, np.zeros(3))[:3, :3])
+    return np.array(centers), np.array(rots)
+
+
+@pytest.mark.parametrize("roll", [0.0, 90.0, -90.0])
+def test_scene_up_from_cameras(roll):
+    """Up is world z for upright photos and for a ring whose photos are all rotated (Middlebury)."""
+    centers, rots = _ring(12, roll)
+    pts = np.random.default_rng(1).normal(size=(500, 3)) * [0.3, 0.3, 0.5]
+    frame = render.scene_frame(pts, centers, rots)
+    assert frame.up @ np.array([0, 0, 1.0]) > 0.95
+    assert abs(frame.front @ frame.up) < 1e-6
+
+
+def test_scene_up_forward_facing_grid():
+    """Cameras on a plane all looking along its normal: the plane normal is not up."""
+    xs, zs = np.meshgrid(np.linspace(-1, 1, 4), np.linspace(0, 1, 3))
+    centers = np.stack([xs.ravel(), np.full(xs.size, -4.0), zs.ravel() + 1], 1)
+    rots = np.array([_look_at(c, c + [0, 1, 0])[:3, :3] for c in centers])
+    frame = render.scene_frame(np.random.default_rng(2).normal(size=(200, 3)), centers, rots)
+    assert frame.up @ np.array([0, 0, 1.0]) > 0.95

@@ -145,14 +145,19 @@ def camera_plots(frame: SceneFrame, centers: np.ndarray, view_dirs: np.ndarray,
         if len(box):
             lo, hi = box.min(0), box.max(0)
             pad = 0.08 * max(float((hi - lo).max()), 1e-6)
-            ax.set_xlim(lo[0] - pad, hi[0] + pad)
-            ax.set_ylim(lo[1] - pad, hi[1] + pad)
+            lo, hi = lo - pad, hi + pad
+            short = 0.45 * (hi[0] - lo[0]) - (hi[1] - lo[1])
+            if short > 0:  # a flat scene would give a sliver of a plot
+                lo[1], hi[1] = lo[1] - short / 2, hi[1] + short / 2
+            ax.set_xlim(lo[0], hi[0])
+            ax.set_ylim(lo[1], hi[1])
         ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel(xl)
         ax.set_ylabel(yl)
         ax.set_title("top-down" if key == "top" else "side")
         ax.grid(True, alpha=0.3)
         if len(p) or len(c):
-            ax.legend(loc="best", fontsize=8, markerscale=3)
+            ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, fontsize=8, markerscale=2,
+                      frameon=False)
         out[key] = _figure_png(fig)
     return out

@@ -57,8 +57,8 @@ def scene_frame(points: np.ndarray | None, cam_centers: np.ndarray | None = None
     """Estimate centre, radius, up and front from points [N,3] and/or cameras.
 
     cam_centers [C,3] world camera centres; cam_rotations [C,3,3] rotations of cam_from_world.
-    Up is the mean of the cameras' image-up axes (photos are mostly taken upright); without
-    cameras it is the cloud's axis of least spread.
+    Up comes from the cameras (see :func:`_camera_up`); without them it is the cloud's axis of
+    least spread.
     """
     pts = np.zeros((0, 3)) if points is None else np.asarray(points, np.float64).reshape(-1, 3)
     pts = pts[np.isfinite(pts).all(1)]
@@ -73,8 +73,8 @@ def scene_frame(points: np.ndarray | None, cam_centers: np.ndarray | None = None
     radius = radius if radius > 1e-9 else 1.0
 
     up = None
-    if cam_rotations is not None and len(cam_rotations):
-        up = _camera_up(np.asarray(cam_rotations, np.float64))
+    if cam_rotations is not None and len(cam_rotations) and len(cam_rotations) == len(cams):
+        up = _camera_up(np.asarray(cam_rotations, np.float64), cams, center)
     if up is None:
         spread = pts if len(pts) >= 3 else np.vstack([pts, cams])
         if len(spread) >= 3:
@@ -98,19 +98,37 @@ def scene_frame(points: np.ndarray | None, cam_centers: np.ndarray | None = None
     return SceneFrame(center, radius, up, front)
 
 
-def _camera_up(rotations: np.ndarray) -> np.ndarray | None:
-    """World up [3] from camera rotations [C,3,3] (cam_from_world), or None when they disagree.
+def _camera_up(rotations: np.ndarray, centers: np.ndarray, target: np.ndarray) -> np.ndarray | None:
+    """World up [3] from cameras (rotations [C,3,3] of cam_from_world, centres [C,3]) around
+    target [3], or None when the cameras give no clear answer.
 
-    Upright photos have horizontal image x axes (rows 0 of R), so up is the direction most
-    orthogonal to all of them; the mean image-up axis (minus row 1) picks its sign and is the
-    answer when the x axes do not span a plane (e.g. all cameras parallel).
+    1. Upright photos have horizontal image x axes (rows 0 of R): up is the direction most
+       orthogonal to all of them, when they span a plane.
+    2. Otherwise (e.g. every photo rotated by 90 degrees, as in Middlebury's rings) cameras on a
+       ring or cap around the object: up is the normal of the plane of their centres, unless they
+       look along it (a forward-facing grid).
+    3. Otherwise the mean image-up axis (minus rows 1 of R).
+    The sign follows the mean image-up axis, or puts the cameras above the target when that is
+    ambiguous.
     """
     mean_up = -rotations[:, 1, :].mean(0)
+    above = centers.mean(0) - target
+
+    def signed(v: np.ndarray) -> np.ndarray:
+        ref = mean_up if abs(v @ mean_up) > 0.2 else above
+        return v if v @ ref >= 0 else -v
+
     xs = rotations[:, 0, :]
     vals, vecs = np.linalg.eigh(xs.T @ xs / len(xs))
     if vals[1] > 0.05 and vals[0] < 0.25 * vals[1]:
-        up = vecs[:, 0]
-        return up if up @ mean_up >= 0 else -up
+        return signed(vecs[:, 0])
+    if len(centers) >= 3:
+        spread = centers - centers.mean(0)
+        w, v = np.linalg.eigh(spread.T @ spread / len(centers))
+        normal = v[:, 0]
+        looks_along = np.abs(rotations[:, 2, :] @ normal).mean()
+        if w[1] > 0.05 * w[2] and w[0] < 0.2 * w[1] and looks_along < 0.7:
+            return signed(normal)
     return _unit(mean_up) if np.linalg.norm(mean_up) > 0.3 else None
 
 
