@@ -134,10 +134,9 @@ def camera_plots(frame: SceneFrame, centers: np.ndarray, view_dirs: np.ndarray,
                                   ("side", (1, 2), ("front (towards cameras)", "up"))):
         fig, ax = plt.subplots(figsize=(5.2, 4.2))
         if len(p):
-            ax.scatter(p[:, i], p[:, j], s=1.2, c=col if col is not None else "#607080", linewidths=0,
-                       label=f"{len(pts):,} sparse points")
+            ax.scatter(p[:, i], p[:, j], s=1.2, c=col if col is not None else "#607080", linewidths=0)
         if len(c):
-            ax.scatter(c[:, i], c[:, j], s=16, c="#d62728", marker="o", label=f"{len(c)} cameras", zorder=3)
+            ax.scatter(c[:, i], c[:, j], s=16, c="#d62728", marker="o", zorder=3)
             ax.quiver(c[:, i], c[:, j], d[:, i] * arrow, d[:, j] * arrow, angles="xy", scale_units="xy",
                       scale=1, color="#d62728", width=0.004, zorder=3)
         box = np.vstack([np.percentile(p[:, [i, j]], [1, 99], axis=0) if len(p) > 10 else np.zeros((0, 2)),
@@ -154,10 +153,8 @@ def camera_plots(frame: SceneFrame, centers: np.ndarray, view_dirs: np.ndarray,
         ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel(xl)
         ax.set_ylabel(yl)
-        ax.set_title("top-down" if key == "top" else "side")
+        ax.set_title(f"{'top-down' if key == 'top' else 'side'}: {len(c)} cameras, {len(points):,} points",
+                     fontsize=10)
         ax.grid(True, alpha=0.3)
-        if len(p) or len(c):
-            ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, fontsize=8, markerscale=2,
-                      frameon=False)
         out[key] = _figure_png(fig)
     return out
