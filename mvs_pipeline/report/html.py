@@ -39,6 +39,8 @@ def fmt(value: Any) -> str:
         return f"{value:.4g}"
     if value is None:
         return "-"
+    if isinstance(value, (list, tuple, dict)) and len(value) == 0:
+        return "none"
     if isinstance(value, (list, tuple)):
         if all(isinstance(v, (int, float, str)) for v in value) and len(value) <= 12:
             return ", ".join(fmt(v) for v in value)
@@ -142,7 +144,8 @@ table { border-collapse: collapse; margin: 6px 0 10px; }
 th, td { border: 1px solid var(--line); padding: 3px 8px; text-align: left; vertical-align: top; }
 th { background: var(--panel); font-weight: 600; }
 table.kv td:first-child { color: var(--muted); }
-td.num { text-align: right; font-variant-numeric: tabular-nums; }
+.muted { color: var(--muted); }
+.unused { color: #9aa3ad; }
 .note { padding: 6px 10px; border-radius: 4px; margin: 6px 0; }
 .note.missing { background: var(--badbg); color: var(--bad); }
 .note.warn { background: var(--warnbg); color: var(--warn); }

@@ -170,15 +170,21 @@ def views(d: RunData) -> Html:
     if d.views is None:
         return note(d.views_error) if d.views_error else _missing_stage(d.ws, "views", "pairs.json")
     out = [_unfinished(d.ws, "views", d.summaries)]
+    summary = d.summaries.get("views")
+    num_views = (summary or {}).get("num_views")
+    used = num_views - 1 if isinstance(num_views, int) and not isinstance(num_views, bool) else None
     rows = []
     fallback = 0
     for name in sorted(d.views):
         v = d.views[name]
         srcs = v.get("sources") or []
-        scores = v.get("scores") or []
-        src_html = ", ".join(
-            esc(s) + (tag("span", f" ({fmt(float(sc))})", cls="muted") if isinstance(sc, (int, float)) else "")
-            for s, sc in zip(srcs, list(scores) + [None] * (len(srcs) - len(scores)), strict=False))
+        scores = list(v.get("scores") or [])
+        scores += [None] * (len(srcs) - len(scores))
+        cells = []
+        for k, (src, sc) in enumerate(zip(srcs, scores, strict=False)):
+            txt = esc(src) + (tag("span", f" ({fmt(float(sc))})", cls="muted") if _is_num(sc) else "")
+            cells.append(tag("span", txt, cls="unused") if used is not None and k >= used else txt)
+        src_html = ", ".join(cells)
         rs = v.get("range_source")
         flag = ""
         if rs == "fallback":
@@ -195,12 +201,14 @@ def views(d: RunData) -> Html:
         rows.append([esc(name), src_html or badge("no sources", "bad"), esc(rng),
                      esc(rs if rs is not None else "-") + flag, esc(fmt(v.get("num_points"))), esc(notes_txt)])
     msg = f"{len(d.views)} reference images."
+    if used is not None:
+        msg += (f" With num_views = {num_views} (reference included), depth maps use the first {used} sources;"
+                " the others are greyed.")
     if fallback:
         msg += f" {fallback} use a fallback depth range (too few sparse points seen): check those depth maps."
     out.append(note(msg, "warn" if fallback else "info"))
     out.append(table(["image", "source views (score)", "depth range", "range from", "sparse points", "notes"],
                      rows))
-    summary = d.summaries.get("views")
     if summary:
         out.append(kv_table(flat_items(summary)) + _notes(summary))
     return "".join(out)
