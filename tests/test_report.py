@@ -96,6 +96,9 @@ def write_fake_workspace(root: Path, width: int = 96, height: int = 72, num_cams
 
     if "sfm" in stages:
         claim("sfm", {"matcher": "exhaustive", "max_image_size": 1600})
+        staged = getattr(ws, "sfm_input_dir", ws.sfm_dir / "input")  # the sfm stage's copies of the photos
+        staged.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(staged / missing[0]), cv2.GaussianBlur(traced[names[0]][0], (0, 0), 4)[..., ::-1])
         # sparse points: surface samples seen by every camera, with pixel noise
         lon, z = rng.uniform(-np.pi, 0, 200), rng.uniform(-0.9, 0.9, 200)
         sph = SPHERE_C + SPHERE_R * np.stack([np.sqrt(1 - z**2) * np.cos(lon), np.sqrt(1 - z**2) * np.sin(lon), z], 1)
@@ -212,7 +215,8 @@ def test_full_report_sections_and_images(full_report):
     # no external resources: every src is a relative file inside OUT/report
     assert not re.search(r'(src|href)="(https?:)?//', html)
     srcs = _img_srcs(html)
-    assert len(srcs) == 2 + 4 * 4 + 3 + 3  # sfm plots, 4 thumbnails x 4 images, 3 cloud + 3 mesh renders
+    # sfm plots (+ the unregistered photo), 4 thumbnails x 4 images, 3 cloud + 3 mesh renders
+    assert len(srcs) == 2 + hasattr(Workspace, "sfm_input_dir") + 4 * 4 + 3 + 3
     for src in srcs:
         assert src.startswith("report/")
         file = ws.root / src
@@ -228,6 +232,8 @@ def test_full_report_contents(full_report):
     err = float(re.search(r"mean reprojection error \[px\]</td><td>([0-9.]+)", sfm).group(1))
     assert 0.2 < err < 1.0  # keypoints carry 0.4 px noise per axis
     assert re.search(r"mean track length \[images\]</td><td>4<", sfm)
+    if hasattr(Workspace, "sfm_input_dir"):  # declared by the sfm stage's branch
+        assert 'src="report/unregistered_img_blurry.jpg"' in sfm
     views = _section(html, "views")
     assert views.count("fallback range") == 1 and "img_03.png" in views
     assert "2 – 5" in views

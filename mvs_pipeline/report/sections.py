@@ -106,6 +106,7 @@ def sfm(d: RunData) -> Html:
     out.append(kv_table(items))
     if missing:
         out.append(note(f"{len(missing)} image(s) not registered: " + ", ".join(map(str, missing)), "warn"))
+        out.append(_unregistered_thumbs(d, [str(m) for m in missing]))
     elif missing is not None:
         out.append(note("Every image registered.", "info"))
     elif total is not None and registered is not None and total != registered:
@@ -127,6 +128,20 @@ def sfm(d: RunData) -> Html:
     elif sp is None:
         out.append(note("No sparse model at sfm/sparse: camera plots unavailable."))
     return "".join(out)
+
+
+def _unregistered_thumbs(d: RunData, names: list[str], limit: int = 12) -> Html:
+    """Thumbnails of photos SfM could not register, from the sfm stage's staged input copies."""
+    folder = getattr(d.ws, "sfm_input_dir", None)
+    if folder is None or not folder.is_dir():
+        return ""
+    figs = []
+    for name in names[:limit]:
+        photo = plots.read_rgb(folder / name)
+        if photo is not None:
+            src = d.assets.add(f"unregistered_{stem(name)}.jpg", plots.encode_jpeg(plots.resize_width(photo, THUMB_W)))
+            figs.append(figure(src, esc(f"{name} (not registered)"), alt=name, cls="thumb"))
+    return tag("div", "".join(figs), cls="row") if figs else ""
 
 
 def _count(value: Any) -> int | None:
