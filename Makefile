@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 EXAMPLE ?= examples/toy_orbit/images
 DEMO_OUT ?= demo_out
 
-.PHONY: demo test test-slow lint deps venv clean
+.PHONY: demo test test-slow lint deps test-deps venv clean
 
 # open3d needs libusb-1.0 at import time; install it if apt is available, otherwise say what is missing.
 deps:
@@ -19,6 +19,10 @@ $(BIN)/mvs-recon: pyproject.toml
 
 venv: deps $(BIN)/mvs-recon
 
+# headless Chromium for the report screenshot test (skipped with a reason when it cannot be installed)
+test-deps:
+	@bash scripts/install_test_deps.sh
+
 demo: venv
 	$(BIN)/mvs-recon $(EXAMPLE) $(DEMO_OUT) --config fast
 	@echo "Demo done: open $(DEMO_OUT)/fused/fused.ply (and $(DEMO_OUT)/report.html if present)"
@@ -26,7 +30,7 @@ demo: venv
 lint: venv
 	$(BIN)/ruff check mvs_pipeline tests bench scripts
 
-test: venv
+test: venv test-deps
 	$(BIN)/ruff check mvs_pipeline tests bench scripts
 	$(BIN)/python -m pytest -q
 

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+# numpy and cv2 before pycolmap: importing pycolmap first in a fresh process makes a later
+# cv2.imencode('.png') abort with 'free(): invalid pointer' (seen with pycolmap 4.2.1).
+import cv2  # noqa: F401
+import numpy  # noqa: F401
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
