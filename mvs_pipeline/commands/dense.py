@@ -6,6 +6,9 @@ import json
 from pathlib import Path
 from typing import Any
 
+# cv2 before anything imports pycolmap: with pycolmap 4.2.1 loaded first, every later zlib deflate
+# (cv2/PIL PNG writing, even Python's zlib) aborts the process with 'free(): invalid pointer'.
+import cv2  # noqa: F401
 import typer
 
 from . import eval_app
