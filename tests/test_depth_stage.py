@@ -129,3 +129,22 @@ def test_depth_stage_without_views_is_a_clear_error(scene, predictor, tmp_path):
     ws.pairs_json_path.unlink()
     with pytest.raises(InputError, match="views"):
         run(ws, DepthConfig(), predictor=predictor)
+
+
+def test_depth_cli_with_weights_file(scene, predictor, tmp_path, capsys):
+    from mvs_pipeline.cli import main
+    from mvs_pipeline.models.checkpoint import save_checkpoint
+
+    ckpt = tmp_path / "random.pt"
+    save_checkpoint(ckpt, predictor.model)
+    ws = write_workspace(scene, tmp_path / "ws", with_depth=False)
+    args = ["depth", str(ws.root), "--weights", str(ckpt), "--device", "cpu", "--max-image-size", "192",
+            "--num-views", "3"]
+    assert main(args) == 0
+    assert all(ws.depth_path(n).is_file() for n in scene.names)
+    assert load_map(ws.depth_path(scene.names[0])).shape == working_size(scene.height, scene.width, 192)
+    assert main(["depth", str(ws.root), "--num-views", "4"]) != 0  # changed config, no --overwrite
+    assert "different config" in capsys.readouterr().err
+    ws2 = write_workspace(scene, tmp_path / "ws2", with_depth=False)
+    assert main(["depth", str(ws2.root), "--weights", str(tmp_path / "missing.pt")]) != 0
+    assert "checkpoint not found" in capsys.readouterr().err
