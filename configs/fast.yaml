@@ -5,7 +5,11 @@ sfm:
   feature_max_image_size: 800
   max_num_features: 4096
 views:
-  num_views: 5
-depth: {}
-fuse: {}
-mesh: {}
+  num_views: 4                  # same as depth.num_views
+depth:
+  num_views: 4
+  max_image_size: 640
+fuse:
+  min_views: 3
+mesh:
+  depth: 8

@@ -8,6 +8,10 @@ sfm:
 views:
   num_views: 5
   max_sources: 10
-depth: {}
-fuse: {}
-mesh: {}
+depth:
+  num_views: 5
+  max_image_size: 1600
+fuse:
+  min_views: 4
+mesh:
+  depth: 10

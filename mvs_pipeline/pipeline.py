@@ -112,7 +112,7 @@ def _override_sections(overrides: dict[str, Any]) -> dict[str, dict[str, Any]]:
 def cli_overrides(max_image_size: int | None = None, device: str | None = None, num_views: int | None = None,
                   weights: Path | str | None = None) -> dict[str, Any]:
     """The shared CLI options as overrides: --max-image-size sets sfm and depth, --device and --weights
-    the depth section, --num-views the views section. Options left at None are not set."""
+    the depth section, --num-views the views and depth sections. Options left at None are not set."""
     out: dict[str, Any] = {}
     if max_image_size is not None:
         out["sfm.max_image_size"] = max_image_size
@@ -123,6 +123,7 @@ def cli_overrides(max_image_size: int | None = None, device: str | None = None, 
         out["depth.weights"] = str(weights)
     if num_views is not None:
         out["views.num_views"] = num_views
+        out["depth.num_views"] = num_views
     return out
 
 

@@ -33,7 +33,8 @@ def test_fast_is_smaller_than_high():
 
 def test_overrides_and_cli_mapping():
     over = cli_overrides(max_image_size=640, num_views=3)
-    assert over == {"sfm.max_image_size": 640, "depth.max_image_size": 640, "views.num_views": 3}
+    assert over == {"sfm.max_image_size": 640, "depth.max_image_size": 640, "views.num_views": 3,
+                    "depth.num_views": 3}
     assert cli_overrides(device="cpu", weights="w.pt") == {"depth.device": "cpu", "depth.weights": "w.pt"}
     cfgs = load_pipeline_config("default", {"sfm.max_image_size": 640, "views": {"num_views": 3}})
     assert cfgs["sfm"].max_image_size == 640 and cfgs["views"].num_views == 3
