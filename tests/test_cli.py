@@ -155,3 +155,31 @@ def test_full_run_stops_clearly_or_continues(finished, tmp_path):
         pytest.skip("depth stage present: covered by the end-to-end tests")
     proc = mvs_recon(finished / "scan", out)
     assert_clean_error(proc, r"stopped after views \(sfm, views done\).*depth")
+
+
+def test_end_to_end_until_depth_on_rendered_photos(tmp_path):
+    """Photos -> sfm -> views -> depth through `mvs-recon PHOTOS OUT` (random MVSTER weights: this checks the
+    wiring and the files, not depth quality)."""
+    import torch
+    from frame_fixtures import render_orbit
+
+    from mvs_pipeline.pipeline import stage_module
+
+    if stage_module("depth") is None:
+        pytest.skip("depth stage not in this build")
+    from mvs_pipeline.models.checkpoint import save_checkpoint
+    from mvs_pipeline.models.mvster import MVSTER
+
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "random.pt", MVSTER())
+    cams, _ = render_orbit(tmp_path / "photos", n=6)
+    out = tmp_path / "out"
+    proc = mvs_recon(tmp_path / "photos", out, "--config", "fast", "--max-image-size", "192", "--num-views", "3",
+                     "--weights", tmp_path / "random.pt", "--device", "cpu", "--until", "depth")
+    assert proc.returncode == 0, proc.stderr
+    ws = Workspace(out)
+    assert all(ws.is_done(s) for s in ("sfm", "views", "depth"))
+    assert ws.read_summary("depth")["num_views"] == 3 and ws.read_summary("views")["num_views"] == 3
+    assert all(ws.depth_path(c.name).is_file() for c in cams)
+    info = mvs_recon("info", out)
+    assert "registered 6/6" in info.stdout and "depth  done" in info.stdout

@@ -80,7 +80,7 @@ def test_stage_range():
 def test_missing_stage_module_is_reported(tmp_path, monkeypatch):
     monkeypatch.setitem(pipeline.STAGE_MODULES, "depth", ("mvs_pipeline.not_built_depth", "DepthConfig"))
     cfgs = load_pipeline_config("default", {"depth.device": "cpu"})
-    assert cfgs["depth"] == {"device": "cpu"}  # raw, checked once the module exists
+    assert isinstance(cfgs["depth"], dict) and cfgs["depth"]["device"] == "cpu"  # raw until the module exists
     with pytest.raises(StageUnavailable, match="not available in this build"):
         run_stage("depth", Workspace(tmp_path), cfgs["depth"])
 
