@@ -41,7 +41,7 @@ def test_temple_small_registers_and_aligns(temple_small):
     data, ws, summary = temple_small
     assert summary["num_images"] == 16
     assert summary["num_registered"] >= 15, summary["left_out"]
-    assert summary["unreadable"] == {}
+    assert summary["unreadable"] == []
     errors = center_errors(ws.sparse_dir, middlebury_centers(data / "templeSR_par.txt"))
     assert errors["rms_pct"] < 3.0, errors
     rec = load_reconstruction(ws.sparse_dir)
