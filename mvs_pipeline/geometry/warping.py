@@ -47,13 +47,15 @@ def warp_grid(M: torch.Tensor, t: torch.Tensor, hypotheses: torch.Tensor, src_hw
     B, D, H, W = hypotheses.shape
     pix = pixel_grid(H, W, device=hypotheses.device, dtype=hypotheses.dtype).reshape(3, H * W)
     rays = M @ pix  # [B,3,HW]
-    xyz = rays[:, :, None, :] * hypotheses.reshape(B, 1, D, H * W) + t[:, :, None, None]  # [B,3,D,HW]
-    z = xyz[:, 2]
-    z = torch.where(z == 0, torch.full_like(z, 1e-4), z)
+    d = hypotheses.reshape(B, D, H * W)
     h, w = src_hw
-    gx = xyz[:, 0] / z / ((w - 1) / 2) - 1
-    gy = xyz[:, 1] / z / ((h - 1) / 2) - 1
-    return torch.stack([gx, gy], dim=-1).reshape(B, D * H, W, 2)
+    # planar [B,D,HW] arithmetic (vectorises well), one interleave at the end
+    z = torch.addcmul(t[:, 2, None, None], rays[:, None, 2], d)
+    z = z.masked_fill(z == 0, 1e-4)
+    inv_z = z.reciprocal()
+    gx = torch.addcmul(t[:, 0, None, None], rays[:, None, 0], d) * inv_z * (2.0 / (w - 1)) - 1.0
+    gy = torch.addcmul(t[:, 1, None, None], rays[:, None, 1], d) * inv_z * (2.0 / (h - 1)) - 1.0
+    return torch.stack([gx, gy], dim=-1).view(B, D * H, W, 2)
 
 
 def homography_warp(src_feat: torch.Tensor, M: torch.Tensor, t: torch.Tensor,

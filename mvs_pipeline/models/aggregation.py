@@ -45,6 +45,7 @@ def aggregate(ref: torch.Tensor, sources: list[torch.Tensor], relative: list[tup
     B, C, H, W = ref.shape
     D = hypotheses.shape[1]
     inplace = not torch.is_grad_enabled()
+    ref = ref.contiguous()  # grid_sample returns NCHW even for channels-last input
     acc = None
     weight_sum = None
     attentions = []

@@ -17,6 +17,37 @@ def _up2(x: torch.Tensor) -> torch.Tensor:
     return F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=True)
 
 
+def _shift_sum(x: torch.Tensor, dim: int, tap_dim: int) -> torch.Tensor:
+    """Sum over a tap axis of size 3 (``tap_dim`` > ``dim``) with the tap's offset applied along
+    ``dim`` and zero fill: out[i] = x[i-1, tap 0] + x[i, tap 1] + x[i+1, tap 2]."""
+    n = x.shape[dim]
+    out = x.select(tap_dim, 1).clone(memory_format=torch.contiguous_format)
+    out.narrow(dim, 1, n - 1).add_(x.select(tap_dim, 0).narrow(dim, 0, n - 1))
+    out.narrow(dim, 0, n - 1).add_(x.select(tap_dim, 2).narrow(dim, 1, n - 1))
+    return out
+
+
+def up2_conv3x3(x: torch.Tensor, taps_weight: torch.Tensor, out_channels: int) -> torch.Tensor:
+    """conv3x3(upsample2x(x)) (bilinear, align_corners=True; zero padding) without forming the
+    upsampled input: channel mixing commutes with resampling and shifts, and the bilinear upsample
+    is separable, so mix to 9*Co tap channels at low resolution, upsample along x, sum the x taps,
+    upsample along y, sum the y taps. Exact up to float rounding.
+
+    x [N,C,h,w]; taps_weight [9*Co,C,1,1] (channel (ky*3+kx)*Co + o); returns [N,Co,2h,2w] channels-last.
+    """
+    N, _, h, w = x.shape
+    Co = out_channels
+    z = F.conv2d(x.contiguous(memory_format=torch.channels_last), taps_weight)
+    zx = F.interpolate(z, size=(h, 2 * w), mode="bilinear", align_corners=True)  # along x only
+    zx = zx.permute(0, 2, 3, 1).reshape(N, h, 2 * w, 3, 3, Co)  # [N,h,2w,ky,kx,Co]
+    rx = _shift_sum(zx, 2, 4)  # [N,h,2w,ky,Co]
+    ry = rx.view(N, h, 2 * w, 3 * Co).permute(0, 3, 1, 2)
+    ry = F.interpolate(ry, size=(2 * h, 2 * w), mode="bilinear", align_corners=True)  # along y
+    ry = ry.permute(0, 2, 3, 1).reshape(N, 2 * h, 2 * w, 3, Co)
+    out = _shift_sum(ry, 1, 3)  # [N,2h,2w,Co]
+    return out.permute(0, 3, 1, 2)
+
+
 class FPN4(nn.Module):
     """Four-scale FPN: 3x3 / 5x5-stride-2 Conv-BN-ReLU encoder, bilinear top-down path with 1x1 laterals."""
 
@@ -59,9 +90,16 @@ class FPN4(nn.Module):
         for name in ("conv0", "conv1", "conv2", "conv3"):
             for i, block in enumerate(getattr(self, name)):
                 fz[f"{name}.{i}"] = block.fused_params()
-        for name in ("out1", "inner1", "inner2", "inner3", "out2", "out3", "out4"):
+        for name in ("out1", "inner1", "inner2", "out2", "out3"):
             conv = getattr(self, name)
             fz[name] = (conv.weight, conv.bias)
+        # finest level: out4(up(intra) + inner3(c0)) = out4(up(intra)) + out4(inner3(c0)) by linearity
+        # (zero padding included); the second term is one small 3x3 conv on c0 plus a bias field.
+        w4, w3, b3 = self.out4.weight, self.inner3.weight[:, :, 0, 0], self.inner3.bias
+        Co = w4.shape[0]
+        fz["out4_taps"] = (w4.permute(2, 3, 0, 1).reshape(9 * Co, -1, 1, 1), None)
+        fz["out4_inner3"] = (torch.einsum("ocyx,ci->oiyx", w4, w3), None)
+        fz["out4_bias"] = (torch.einsum("ocyx,c->oyx", w4, b3)[:, None], None)
         return {k: (w.detach().contiguous(), None if b is None else b.detach().contiguous())
                 for k, (w, b) in fz.items()}
 
@@ -87,7 +125,9 @@ class FPN4(nn.Module):
         intra = F.conv2d(c1, *fz["inner2"]).add_(_up2(intra))
         del c1
         out3 = F.conv2d(intra, *fz["out3"], padding=1)
-        intra = F.conv2d(c0, *fz["inner3"]).add_(_up2(intra))
-        del c0
-        out4 = F.conv2d(intra, *fz["out4"], padding=1)
+        out4 = up2_conv3x3(intra, fz["out4_taps"][0], self.out4.out_channels)
+        del intra
+        out4.add_(F.conv2d(c0, fz["out4_inner3"][0], padding=1))
+        ones = c0.new_ones(1, 1, *c0.shape[-2:])
+        out4.add_(F.conv2d(ones, fz["out4_bias"][0], padding=1))
         return [out1, out2, out3, out4]

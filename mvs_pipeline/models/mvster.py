@@ -26,6 +26,7 @@ from ..geometry.hypotheses import inverse_depth_hypotheses, propagate_inverse_ra
 from ..geometry.warping import relative_projection
 from .aggregation import aggregate
 from .feature import FPN4
+from .layers import to_channels_last
 from .mono import MonoDepthDecoder
 from .regularization import Reg2D
 
@@ -141,7 +142,8 @@ class MVSTER(nn.Module):
 
         per_view = []  # V lists of 4 maps
         for v in range(V):
-            img = images[:, v].contiguous()
+            img = images[:, v]
+            img = img.contiguous() if self.impl == "reference" else to_channels_last(img)
             per_view.append(self.feature.forward_fused(img, fused["feature"]) if fused else self.feature(img))
 
         stages = []
@@ -167,7 +169,9 @@ class MVSTER(nn.Module):
             if self.impl == "reference":
                 logits = self.reg[s](cost)
             else:
-                folded = cost.transpose(1, 2).reshape(B * D, cost.shape[1], h, w)
+                G = cost.shape[1]
+                # [B,G,D,h,w] -> [B*D,G,h,w] in channels-last memory ([B,D,h,w,G] contiguous)
+                folded = cost.permute(0, 2, 3, 4, 1).reshape(B * D, h, w, G).permute(0, 3, 1, 2)
                 del cost
                 if fused:
                     logits = self.reg[s].forward_fused(folded, D, fused["reg"][s])

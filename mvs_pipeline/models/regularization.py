@@ -12,7 +12,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .layers import ConvBnReLU3D, DeconvBnReLU3D, conv333_as_2d_weight, stack_depth_neighbours
+from .layers import ConvBnReLU3D, DeconvBnReLU3D, combine_depth_taps, conv333_taps_weight
 
 _DOWN = dict(kernel=(1, 3, 3), stride=(1, 2, 2), pad=(0, 1, 1))
 _FLAT = dict(kernel=(1, 3, 3), stride=(1, 1, 1), pad=(0, 1, 1))
@@ -64,7 +64,10 @@ class Reg2D(nn.Module):
         fz = {}
         for name in ("conv0", "conv1", "conv2", "conv3", "conv4", "conv5", "conv6"):
             w, b = getattr(self, name).fused_params()
-            w = conv333_as_2d_weight(w) if w.shape[2] == 3 else w[:, :, 0]
+            if w.shape[2] == 3:  # bias only on the middle tap's outputs
+                w, b = conv333_taps_weight(w), torch.cat([torch.zeros_like(b), b, torch.zeros_like(b)])
+            else:
+                w = w[:, :, 0]
             fz[name] = (w, b)
         for name in ("conv7", "conv9", "conv11"):
             w, b = getattr(self, name).fused_params()
@@ -79,7 +82,7 @@ class Reg2D(nn.Module):
             return F.conv2d(y, *fz[name], stride=stride, padding=1).relu_()
 
         def cube(name, y):
-            return F.conv2d(stack_depth_neighbours(y, depth), *fz[name], padding=1).relu_()
+            return combine_depth_taps(F.conv2d(y, *fz[name], padding=1), depth).relu_()
 
         def up(name, y, skip):
             return F.conv_transpose2d(y, *fz[name], stride=2, padding=1, output_padding=1).relu_().add_(skip)
