@@ -37,6 +37,25 @@ def relative_projection(K_src: torch.Tensor, src_from_world: torch.Tensor, K_ref
     return M.to(dt), t.to(dt)
 
 
+def reference_rays(M: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """M @ (u, v, 1) for every reference pixel: [B,3,H*W] (the depth-1 source point, homogeneous)."""
+    pix = pixel_grid(height, width, device=M.device, dtype=M.dtype).reshape(3, height * width)
+    return M @ pix
+
+
+def grid_from_rays(rays: torch.Tensor, t: torch.Tensor, depth: torch.Tensor, src_hw: tuple[int, int]
+                   ) -> torch.Tensor:
+    """Sampling grid [B,D,N,2] for depths [B,D,N] along rays [B,3,N] (see :func:`warp_grid`)."""
+    h, w = src_hw
+    # planar [B,D,N] arithmetic (vectorises well), one interleave at the end
+    z = torch.addcmul(t[:, 2, None, None], rays[:, None, 2], depth)
+    z = z.masked_fill(z == 0, 1e-4)
+    inv_z = z.reciprocal()
+    gx = torch.addcmul(t[:, 0, None, None], rays[:, None, 0], depth) * inv_z * (2.0 / (w - 1)) - 1.0
+    gy = torch.addcmul(t[:, 1, None, None], rays[:, None, 1], depth) * inv_z * (2.0 / (h - 1)) - 1.0
+    return torch.stack([gx, gy], dim=-1)
+
+
 def warp_grid(M: torch.Tensor, t: torch.Tensor, hypotheses: torch.Tensor, src_hw: tuple[int, int]) -> torch.Tensor:
     """Normalised sampling grid [B,D*H,W,2] for ``grid_sample`` (align_corners=True).
 
@@ -45,17 +64,8 @@ def warp_grid(M: torch.Tensor, t: torch.Tensor, hypotheses: torch.Tensor, src_hw
     points behind the camera are not masked (also as the official code).
     """
     B, D, H, W = hypotheses.shape
-    pix = pixel_grid(H, W, device=hypotheses.device, dtype=hypotheses.dtype).reshape(3, H * W)
-    rays = M @ pix  # [B,3,HW]
-    d = hypotheses.reshape(B, D, H * W)
-    h, w = src_hw
-    # planar [B,D,HW] arithmetic (vectorises well), one interleave at the end
-    z = torch.addcmul(t[:, 2, None, None], rays[:, None, 2], d)
-    z = z.masked_fill(z == 0, 1e-4)
-    inv_z = z.reciprocal()
-    gx = torch.addcmul(t[:, 0, None, None], rays[:, None, 0], d) * inv_z * (2.0 / (w - 1)) - 1.0
-    gy = torch.addcmul(t[:, 1, None, None], rays[:, None, 1], d) * inv_z * (2.0 / (h - 1)) - 1.0
-    return torch.stack([gx, gy], dim=-1).view(B, D * H, W, 2)
+    rays = reference_rays(M, H, W)
+    return grid_from_rays(rays, t, hypotheses.reshape(B, D, H * W), src_hw).view(B, D * H, W, 2)
 
 
 def homography_warp(src_feat: torch.Tensor, M: torch.Tensor, t: torch.Tensor,

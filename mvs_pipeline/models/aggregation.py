@@ -15,7 +15,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-from ..geometry.warping import warp_grid
+from ..geometry.warping import grid_from_rays, reference_rays, warp_grid
 
 
 def group_correlation(ref: torch.Tensor, warped: torch.Tensor, groups: int, inplace: bool = False
@@ -26,6 +26,19 @@ def group_correlation(ref: torch.Tensor, warped: torch.Tensor, groups: int, inpl
         raise ValueError(f"{C} channels cannot be split into {groups} groups")
     prod = warped.mul_(ref.unsqueeze(2)) if inplace else warped * ref.unsqueeze(2)
     return prod.view(B, groups, C // groups, D, H, W).mean(2)
+
+
+def group_correlation_slice(ref: torch.Tensor, warped: torch.Tensor, groups: int) -> torch.Tensor:
+    """Inference form of :func:`group_correlation` for one hypothesis: ref, warped [B,C,H,W] ->
+    [B,G,H,W], accumulated channel by channel (no full-size product temporary)."""
+    B, C, H, W = ref.shape
+    k = C // groups
+    r = ref.view(B, groups, k, H, W)
+    w = warped.view(B, groups, k, H, W)
+    out = r[:, :, 0] * w[:, :, 0]
+    for i in range(1, k):
+        out.addcmul_(r[:, :, i], w[:, :, i])
+    return out.mul_(1.0 / k)
 
 
 def depth_attention(correlation: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -46,6 +59,8 @@ def aggregate(ref: torch.Tensor, sources: list[torch.Tensor], relative: list[tup
     D = hypotheses.shape[1]
     inplace = not torch.is_grad_enabled()
     ref = ref.contiguous()  # grid_sample returns NCHW even for channels-last input
+    if inplace and not return_attention:
+        return _aggregate_inference(ref, sources, relative, hypotheses, groups, temperature)
     acc = None
     weight_sum = None
     attentions = []
@@ -73,3 +88,27 @@ def aggregate(ref: torch.Tensor, sources: list[torch.Tensor], relative: list[tup
     denom = (weight_sum + 1e-8).unsqueeze(1)
     cost = acc.div_(denom) if inplace else acc / denom
     return (cost, attentions) if return_attention else cost
+
+
+def _aggregate_inference(ref: torch.Tensor, sources: list[torch.Tensor],
+                         relative: list[tuple[torch.Tensor, torch.Tensor]], hypotheses: torch.Tensor, groups: int,
+                         temperature: float) -> torch.Tensor:
+    """Same result as :func:`aggregate` without autograd, one hypothesis slice at a time so the
+    warped features stay in cache, with buffers reused across views."""
+    B, C, H, W = ref.shape
+    D = hypotheses.shape[1]
+    depth = hypotheses.reshape(B, D, H * W)
+    cor = ref.new_empty(B, groups, D, H, W)
+    acc = torch.zeros_like(cor)
+    weight_sum = ref.new_zeros(B, D, H, W)
+    scale = 1.0 / math.sqrt(C)
+    for src, (M, t) in zip(sources, relative, strict=True):
+        rays = reference_rays(M, H, W)
+        for d in range(D):
+            grid = grid_from_rays(rays, t, depth[:, d:d + 1], src.shape[-2:]).view(B, H, W, 2)
+            warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+            cor[:, :, d] = group_correlation_slice(ref, warped, groups)
+        w = torch.softmax(cor.sum(1).div_(temperature), dim=1).mul_(scale)
+        acc.addcmul_(cor, w.unsqueeze(1))
+        weight_sum.add_(w)
+    return acc.div_(weight_sum.add_(1e-8).unsqueeze(1))

@@ -27,6 +27,17 @@ def _shift_sum(x: torch.Tensor, dim: int, tap_dim: int) -> torch.Tensor:
     return out
 
 
+def conv1x1(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """1x1 convolution as one GEMM on channels-last memory: [N,C,H,W] -> [N,Co,H,W] channels-last.
+
+    (CPU conv2d drops to a slow non-oneDNN kernel for some of these 1x1 shapes.)"""
+    N, C, H, W = x.shape
+    xm = x.permute(0, 2, 3, 1).reshape(-1, C)
+    wm = weight.reshape(weight.shape[0], C).t()
+    y = xm @ wm if bias is None else torch.addmm(bias, xm, wm)
+    return y.view(N, H, W, -1).permute(0, 3, 1, 2)
+
+
 def up2_conv3x3(x: torch.Tensor, taps_weight: torch.Tensor, out_channels: int) -> torch.Tensor:
     """conv3x3(upsample2x(x)) (bilinear, align_corners=True; zero padding) without forming the
     upsampled input: channel mixing commutes with resampling and shifts, and the bilinear upsample
@@ -37,11 +48,13 @@ def up2_conv3x3(x: torch.Tensor, taps_weight: torch.Tensor, out_channels: int) -
     """
     N, _, h, w = x.shape
     Co = out_channels
-    z = F.conv2d(x.contiguous(memory_format=torch.channels_last), taps_weight)
-    zx = F.interpolate(z, size=(h, 2 * w), mode="bilinear", align_corners=True)  # along x only
-    zx = zx.permute(0, 2, 3, 1).reshape(N, h, 2 * w, 3, 3, Co)  # [N,h,2w,ky,kx,Co]
-    rx = _shift_sum(zx, 2, 4)  # [N,h,2w,ky,Co]
-    ry = rx.view(N, h, 2 * w, 3 * Co).permute(0, 3, 1, 2)
+    rows = []
+    for ky in range(3):  # one kernel row at a time keeps the tap tensors small (cache-resident)
+        z = conv1x1(x, taps_weight[ky * 3 * Co:(ky + 1) * 3 * Co])  # [N,3Co,h,w], taps kx
+        zx = F.interpolate(z, size=(h, 2 * w), mode="bilinear", align_corners=True)  # along x only
+        zx = zx.permute(0, 2, 3, 1).reshape(N, h, 2 * w, 3, Co)
+        rows.append(_shift_sum(zx, 2, 3))  # [N,h,2w,Co]
+    ry = torch.stack(rows, dim=3).view(N, h, 2 * w, 3 * Co).permute(0, 3, 1, 2)
     ry = F.interpolate(ry, size=(2 * h, 2 * w), mode="bilinear", align_corners=True)  # along y
     ry = ry.permute(0, 2, 3, 1).reshape(N, 2 * h, 2 * w, 3, Co)
     out = _shift_sum(ry, 1, 3)  # [N,2h,2w,Co]
@@ -118,11 +131,11 @@ class FPN4(nn.Module):
         c1 = block("conv1", 3, c0)
         c2 = block("conv2", 3, c1)
         c3 = block("conv3", 3, c2)
-        out1 = F.conv2d(c3, *fz["out1"])
-        intra = F.conv2d(c2, *fz["inner1"]).add_(_up2(c3))
+        out1 = conv1x1(c3, *fz["out1"])
+        intra = conv1x1(c2, *fz["inner1"]).add_(_up2(c3))
         del c3, c2
         out2 = F.conv2d(intra, *fz["out2"], padding=1)
-        intra = F.conv2d(c1, *fz["inner2"]).add_(_up2(intra))
+        intra = conv1x1(c1, *fz["inner2"]).add_(_up2(intra))
         del c1
         out3 = F.conv2d(intra, *fz["out3"], padding=1)
         out4 = up2_conv3x3(intra, fz["out4_taps"][0], self.out4.out_channels)
