@@ -68,6 +68,23 @@ def warp_grid(M: torch.Tensor, t: torch.Tensor, hypotheses: torch.Tensor, src_hw
     return grid_from_rays(rays, t, hypotheses.reshape(B, D, H * W), src_hw).view(B, D * H, W, 2)
 
 
+def warp_grid_straight(M: torch.Tensor, t: torch.Tensor, hypotheses: torch.Tensor, src_hw: tuple[int, int]
+                       ) -> torch.Tensor:
+    """:func:`warp_grid` computed the way the official code does (points [B,3,D,HW] by broadcasting,
+    then divide and normalise); same values, kept as the straight-port baseline."""
+    B, D, H, W = hypotheses.shape
+    pix = pixel_grid(H, W, device=hypotheses.device, dtype=hypotheses.dtype).reshape(1, 3, H * W).expand(B, 3, -1)
+    rot = torch.matmul(M, pix)  # [B,3,HW]
+    xyz = rot.unsqueeze(2).repeat(1, 1, D, 1) * hypotheses.reshape(B, 1, D, H * W) + t.reshape(B, 3, 1, 1)
+    z = xyz[:, 2:3]
+    z = torch.where(z == 0, torch.full_like(z, 1e-4), z)
+    xy = xyz[:, :2] / z
+    h, w = src_hw
+    gx = xy[:, 0] / ((w - 1) / 2) - 1
+    gy = xy[:, 1] / ((h - 1) / 2) - 1
+    return torch.stack([gx, gy], dim=3).reshape(B, D * H, W, 2)
+
+
 def homography_warp(src_feat: torch.Tensor, M: torch.Tensor, t: torch.Tensor,
                     hypotheses: torch.Tensor) -> torch.Tensor:
     """Warp source features [B,C,h,w] onto reference hypotheses [B,D,H,W] -> [B,C,D,H,W].

@@ -15,7 +15,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-from ..geometry.warping import grid_from_rays, reference_rays, warp_grid
+from ..geometry.warping import grid_from_rays, reference_rays, warp_grid, warp_grid_straight
 
 
 def group_correlation(ref: torch.Tensor, warped: torch.Tensor, groups: int, inplace: bool = False
@@ -28,13 +28,13 @@ def group_correlation(ref: torch.Tensor, warped: torch.Tensor, groups: int, inpl
     return prod.view(B, groups, C // groups, D, H, W).mean(2)
 
 
-def group_correlation_slice(ref: torch.Tensor, warped: torch.Tensor, groups: int) -> torch.Tensor:
-    """Inference form of :func:`group_correlation` for one hypothesis: ref, warped [B,C,H,W] ->
-    [B,G,H,W], accumulated channel by channel (no full-size product temporary)."""
-    B, C, H, W = ref.shape
+def group_correlation_accumulate(ref: torch.Tensor, warped: torch.Tensor, groups: int) -> torch.Tensor:
+    """Inference form of :func:`group_correlation`: ref [B,C,H,W], warped [B,C,d,H,W] -> [B,G,d,H,W],
+    accumulated channel by channel (no full-size product temporary)."""
+    B, C, d, H, W = warped.shape
     k = C // groups
-    r = ref.view(B, groups, k, H, W)
-    w = warped.view(B, groups, k, H, W)
+    r = ref.view(B, groups, k, 1, H, W)
+    w = warped.view(B, groups, k, d, H, W)
     out = r[:, :, 0] * w[:, :, 0]
     for i in range(1, k):
         out.addcmul_(r[:, :, i], w[:, :, i])
@@ -48,16 +48,17 @@ def depth_attention(correlation: torch.Tensor, temperature: float) -> torch.Tens
 
 def aggregate(ref: torch.Tensor, sources: list[torch.Tensor], relative: list[tuple[torch.Tensor, torch.Tensor]],
               hypotheses: torch.Tensor, groups: int, temperature: float = 2.0,
-              return_attention: bool = False):
+              return_attention: bool = False, straight: bool = False):
     """Cost volume [B,G,D,H,W] from ref features [B,C,H,W] and source features (list of [B,C,h,w]).
 
     relative: per source view (M [B,3,3], t [B,3]) from ``geometry.warping.relative_projection``;
     hypotheses [B,D,H,W]. With ``return_attention`` also returns the per-view attention list.
-    Works under autograd; without gradients it reuses buffers in place.
+    Works under autograd; without gradients it reuses buffers in place. ``straight`` computes it
+    as the official code does (whole volume per view, out-of-place): the benchmark baseline.
     """
     B, C, H, W = ref.shape
     D = hypotheses.shape[1]
-    inplace = not torch.is_grad_enabled()
+    inplace = not torch.is_grad_enabled() and not straight
     ref = ref.contiguous()  # grid_sample returns NCHW even for channels-last input
     if inplace and not return_attention:
         return _aggregate_inference(ref, sources, relative, hypotheses, groups, temperature)
@@ -66,7 +67,7 @@ def aggregate(ref: torch.Tensor, sources: list[torch.Tensor], relative: list[tup
     attentions = []
     scale = 1.0 / math.sqrt(C)
     for src, (M, t) in zip(sources, relative, strict=True):
-        grid = warp_grid(M, t, hypotheses, src.shape[-2:])
+        grid = (warp_grid_straight if straight else warp_grid)(M, t, hypotheses, src.shape[-2:])
         warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
         cor = group_correlation(ref, warped.view(B, C, D, H, W), groups, inplace=inplace)
         del warped, grid
@@ -90,13 +91,19 @@ def aggregate(ref: torch.Tensor, sources: list[torch.Tensor], relative: list[tup
     return (cost, attentions) if return_attention else cost
 
 
+# Hypotheses per warping chunk are chosen so one chunk of warped features has about this many
+# elements (16 MB of float32: stays in this CPU's 32 MB L3 while it is correlated).
+_CHUNK_ELEMENTS = 4 * 1024 * 1024
+
+
 def _aggregate_inference(ref: torch.Tensor, sources: list[torch.Tensor],
                          relative: list[tuple[torch.Tensor, torch.Tensor]], hypotheses: torch.Tensor, groups: int,
                          temperature: float) -> torch.Tensor:
-    """Same result as :func:`aggregate` without autograd, one hypothesis slice at a time so the
-    warped features stay in cache, with buffers reused across views."""
+    """Same result as :func:`aggregate` without autograd, a few hypotheses at a time so the warped
+    features stay in cache, with buffers reused across views."""
     B, C, H, W = ref.shape
     D = hypotheses.shape[1]
+    step = max(1, min(D, _CHUNK_ELEMENTS // max(1, B * C * H * W)))
     depth = hypotheses.reshape(B, D, H * W)
     cor = ref.new_empty(B, groups, D, H, W)
     acc = torch.zeros_like(cor)
@@ -104,10 +111,11 @@ def _aggregate_inference(ref: torch.Tensor, sources: list[torch.Tensor],
     scale = 1.0 / math.sqrt(C)
     for src, (M, t) in zip(sources, relative, strict=True):
         rays = reference_rays(M, H, W)
-        for d in range(D):
-            grid = grid_from_rays(rays, t, depth[:, d:d + 1], src.shape[-2:]).view(B, H, W, 2)
+        for d0 in range(0, D, step):
+            n = min(step, D - d0)
+            grid = grid_from_rays(rays, t, depth[:, d0:d0 + n], src.shape[-2:]).view(B, n * H, W, 2)
             warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-            cor[:, :, d] = group_correlation_slice(ref, warped, groups)
+            cor[:, :, d0:d0 + n] = group_correlation_accumulate(ref, warped.view(B, C, n, H, W), groups)
         w = torch.softmax(cor.sum(1).div_(temperature), dim=1).mul_(scale)
         acc.addcmul_(cor, w.unsqueeze(1))
         weight_sum.add_(w)

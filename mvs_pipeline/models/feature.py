@@ -10,7 +10,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .layers import ConvBnReLU
+from .layers import ConvBnReLU, conv1x1
 
 
 def _up2(x: torch.Tensor) -> torch.Tensor:
@@ -25,17 +25,6 @@ def _shift_sum(x: torch.Tensor, dim: int, tap_dim: int) -> torch.Tensor:
     out.narrow(dim, 1, n - 1).add_(x.select(tap_dim, 0).narrow(dim, 0, n - 1))
     out.narrow(dim, 0, n - 1).add_(x.select(tap_dim, 2).narrow(dim, 1, n - 1))
     return out
-
-
-def conv1x1(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
-    """1x1 convolution as one GEMM on channels-last memory: [N,C,H,W] -> [N,Co,H,W] channels-last.
-
-    (CPU conv2d drops to a slow non-oneDNN kernel for some of these 1x1 shapes.)"""
-    N, C, H, W = x.shape
-    xm = x.permute(0, 2, 3, 1).reshape(-1, C)
-    wm = weight.reshape(weight.shape[0], C).t()
-    y = xm @ wm if bias is None else torch.addmm(bias, xm, wm)
-    return y.view(N, H, W, -1).permute(0, 3, 1, 2)
 
 
 def up2_conv3x3(x: torch.Tensor, taps_weight: torch.Tensor, out_channels: int) -> torch.Tensor:
@@ -94,6 +83,21 @@ class FPN4(nn.Module):
         intra = _up2(intra) + self.inner2(c1)
         out3 = self.out3(intra)
         intra = _up2(intra) + self.inner3(c0)
+        out4 = self.out4(intra)
+        return [out1, out2, out3, out4]
+
+    def forward_cl(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """:meth:`forward` for channels-last input with the 1x1 convolutions as GEMMs (trains too)."""
+        c0 = self.conv0(x)
+        c1 = self.conv1(c0)
+        c2 = self.conv2(c1)
+        c3 = self.conv3(c2)
+        out1 = conv1x1(c3, self.out1.weight)
+        intra = _up2(c3) + conv1x1(c2, self.inner1.weight, self.inner1.bias)
+        out2 = self.out2(intra)
+        intra = _up2(intra) + conv1x1(c1, self.inner2.weight, self.inner2.bias)
+        out3 = self.out3(intra)
+        intra = _up2(intra) + conv1x1(c0, self.inner3.weight, self.inner3.bias)
         out4 = self.out4(intra)
         return [out1, out2, out3, out4]
 

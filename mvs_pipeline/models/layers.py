@@ -61,6 +61,17 @@ def combine_depth_taps(y: torch.Tensor, depth: int) -> torch.Tensor:
     return out.view(BD, H, W, Co).permute(0, 3, 1, 2)
 
 
+def conv1x1(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """1x1 convolution as one GEMM on channels-last memory: [N,C,H,W] -> [N,Co,H,W] channels-last.
+
+    (CPU conv2d drops to a slow non-oneDNN kernel for some of these 1x1 shapes.)"""
+    N, C, H, W = x.shape
+    xm = x.permute(0, 2, 3, 1).reshape(-1, C)
+    wm = weight.reshape(weight.shape[0], C).t()
+    y = xm @ wm if bias is None else torch.addmm(bias, xm, wm)
+    return y.view(N, H, W, -1).permute(0, 3, 1, 2)
+
+
 def to_channels_last(x: torch.Tensor) -> torch.Tensor:
     return x.contiguous(memory_format=torch.channels_last)
 

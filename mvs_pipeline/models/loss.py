@@ -20,11 +20,13 @@ _LOG_ZERO = -1e4
 
 def sinkhorn_plan(log_p: torch.Tensor, log_q: torch.Tensor, cost: torch.Tensor, eps: float = 1.0,
                   iters: int = 10) -> torch.Tensor:
-    """Entropic OT plan [N,D,D] between distributions with log-weights log_p [N,D] (rows) and log_q
-    [N,D] (columns) for cost [D,D]: log-domain Sinkhorn, ``iters`` (row, column) updates."""
+    """Entropic OT plan [N,D,M] between distributions with log-weights log_p [N,D] (rows) and log_q
+    [N,M] (columns) for cost [D,M] or [N,D,M]: log-domain Sinkhorn, ``iters`` (row, column) updates."""
     log_p = log_p.clamp_min(_LOG_ZERO)
     log_q = log_q.clamp_min(_LOG_ZERO)
-    log_k = (-cost / eps).unsqueeze(0)  # [1,D,D]
+    log_k = -cost / eps
+    if log_k.dim() == 2:
+        log_k = log_k.unsqueeze(0)
     f = torch.zeros_like(log_p)
     g = torch.zeros_like(log_q)
     for _ in range(iters):
@@ -45,6 +47,22 @@ def sinkhorn_wasserstein(log_p: torch.Tensor, log_q: torch.Tensor, eps: float = 
     D = log_p.shape[-1]
     idx = torch.arange(D, device=log_p.device, dtype=log_p.dtype)
     cost = (idx[:, None] - idx[None, :]).abs()
+    plan = sinkhorn_plan(log_p, log_q, cost, eps, iters)
+    return (plan * cost).sum(dim=(1, 2))
+
+
+def sinkhorn_wasserstein_to_bin(log_p: torch.Tensor, bins: torch.Tensor, eps: float = 1.0, iters: int = 10
+                                ) -> torch.Tensor:
+    """Transport cost [N] from log_p [N,D] to one-hot targets at ``bins`` [N] (bin-unit cost).
+
+    The same entropic OT problem as :func:`sinkhorn_wasserstein` with a one-hot target, solved on
+    the target's support (columns with zero mass carry no plan), so each iteration costs O(D)
+    instead of O(D^2) per pixel: this is what keeps the training loss cheap on a CPU.
+    """
+    D = log_p.shape[-1]
+    idx = torch.arange(D, device=log_p.device, dtype=log_p.dtype)
+    cost = (idx[None, :, None] - bins.to(log_p.dtype)[:, None, None]).abs()  # [N,D,1]
+    log_q = log_p.new_zeros(log_p.shape[0], 1)
     plan = sinkhorn_plan(log_p, log_q, cost, eps, iters)
     return (plan * cost).sum(dim=(1, 2))
 
@@ -98,15 +116,12 @@ def mvster_loss(out: dict, depth_gt: torch.Tensor, mask: torch.Tensor, mono_weig
         else:
             with torch.no_grad():
                 bins = gt_bins(hyp, gt)
-                D = hyp.shape[1]
-                log_q = torch.full((n_valid, D), _LOG_ZERO, dtype=log_p.dtype, device=log_p.device)
-                log_q.scatter_(1, bins[valid].unsqueeze(1), 0.0)
                 step = (hyp[:, 1] - hyp[:, 0]).abs()
                 lo = hyp.min(dim=1).values - step
                 hi = hyp.max(dim=1).values + step
                 oor.append(float(((gt < lo) | (gt > hi))[valid].float().mean()))
             lp = log_p.permute(0, 2, 3, 1)[valid]  # [N,D]
-            stage_loss = sinkhorn_wasserstein(lp, log_q, ot_eps, ot_iters).mean()
+            stage_loss = sinkhorn_wasserstein_to_bin(lp, bins[valid], ot_eps, ot_iters).mean()
         terms[f"stage{s + 1}"] = float(stage_loss.detach())
         ot_sum = ot_sum + stage_weights[s] * stage_loss
         if "mono_depth" in st:

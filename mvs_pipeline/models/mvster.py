@@ -143,8 +143,12 @@ class MVSTER(nn.Module):
         per_view = []  # V lists of 4 maps
         for v in range(V):
             img = images[:, v]
-            img = img.contiguous() if self.impl == "reference" else to_channels_last(img)
-            per_view.append(self.feature.forward_fused(img, fused["feature"]) if fused else self.feature(img))
+            if self.impl == "reference":
+                per_view.append(self.feature(img.contiguous()))
+            elif fused:
+                per_view.append(self.feature.forward_fused(to_channels_last(img), fused["feature"]))
+            else:
+                per_view.append(self.feature.forward_cl(to_channels_last(img)))
 
         stages = []
         depth = hypotheses = None
@@ -163,7 +167,8 @@ class MVSTER(nn.Module):
             else:
                 inv_near, inv_far = propagate_inverse_range(depth, hypotheses, self.depth_interval_ratios[s - 1])
                 hypotheses = range_hypotheses(inv_near, inv_far, D, h, w)
-            cost = aggregate(feats[0], feats[1:], relative, hypotheses, self.group_channels[s], self.attn_temp)
+            cost = aggregate(feats[0], feats[1:], relative, hypotheses, self.group_channels[s], self.attn_temp,
+                             straight=self.impl == "reference")
             ref_feat = feats[0]
             del feats
             if self.impl == "reference":

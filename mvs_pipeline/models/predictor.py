@@ -16,12 +16,12 @@ import torch.nn.functional as F
 from ..errors import InputError, MVSError
 from .mvster import MVSTER, SIZE_MULTIPLE
 
-# Peak-memory model of inference (float32, fast path, CPU), fitted to measured peak RSS of
-# `DepthPredictor.predict` in fresh processes (see docs/model.md): bytes above the idle process
-# = _MEM_PER_PIXEL * h * w + _MEM_PER_VIEW_PIXEL * V * h * w, plus the resident process itself.
-_MEM_BASE = 450e6
-_MEM_PER_PIXEL = 500.0
-_MEM_PER_VIEW_PIXEL = 180.0
+# Peak-memory model of inference (float32, fast path, CPU): peak RSS of the whole process =
+# base + h*w*(per_pixel + per_view_pixel*V), fitted by bench/bench_memory.py to fresh-process
+# measurements at 256x320 and 512x640 with 3 and 5 views (274 MB, 904 B, 67 B), rounded up ~5%.
+_MEM_BASE = 290e6
+_MEM_PER_PIXEL = 950.0
+_MEM_PER_VIEW_PIXEL = 75.0
 
 
 @dataclass

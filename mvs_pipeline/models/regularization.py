@@ -12,7 +12,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .layers import ConvBnReLU3D, DeconvBnReLU3D, combine_depth_taps, conv333_taps_weight
+from .layers import ConvBnReLU3D, DeconvBnReLU3D, combine_depth_taps, conv1x1, conv333_taps_weight
 
 _DOWN = dict(kernel=(1, 3, 3), stride=(1, 2, 2), pad=(0, 1, 1))
 _FLAT = dict(kernel=(1, 3, 3), stride=(1, 1, 1), pad=(0, 1, 1))
@@ -56,8 +56,8 @@ class Reg2D(nn.Module):
         y = c4 + self.conv7.forward_folded(y, depth)
         y = c2 + self.conv9.forward_folded(y, depth)
         y = c0 + self.conv11.forward_folded(y, depth)
-        y = F.conv2d(y, self.prob.weight[:, :, 0], self.prob.bias)
-        return y.view(-1, depth, *y.shape[-2:])
+        y = conv1x1(y, self.prob.weight[:, :, 0], self.prob.bias)
+        return y.reshape(-1, depth, *y.shape[-2:])
 
     def fuse(self) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
         """BN-folded 2D weights for :meth:`forward_fused` (3x3x3 kernels reshaped for stacked slices)."""
@@ -97,5 +97,5 @@ class Reg2D(nn.Module):
         del c2
         y = up("conv11", y, c0)
         del c0
-        y = F.conv2d(y, *fz["prob"])
-        return y.view(-1, depth, *y.shape[-2:])
+        y = conv1x1(y, *fz["prob"])
+        return y.reshape(-1, depth, *y.shape[-2:])

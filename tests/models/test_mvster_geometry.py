@@ -99,3 +99,12 @@ def test_range_propagation_subdivides_winning_bin():
     up = range_hypotheses(inv_near, inv_far, 4, 4, 4)
     assert up.shape == (1, 4, 4, 4)
     assert torch.allclose(up[:, :, 0, 0], range_hypotheses(inv_near, inv_far, 4, 2, 2)[:, :, 0, 0])
+
+
+def test_straight_and_fast_warp_grids_agree():
+    from mvs_pipeline.geometry.warping import warp_grid_straight
+
+    K = torch.tensor([[[30.0, 0, 15.5], [0, 30.0, 11.5], [0, 0, 1]]])
+    M, t = relative_projection(K, _pose(0.1, [0.3, 0.05, 0.0])[None], K, torch.eye(4)[None])
+    hyp = torch.rand(1, 3, 24, 32) * 4 + 1
+    assert torch.allclose(warp_grid(M, t, hyp, (24, 32)), warp_grid_straight(M, t, hyp, (24, 32)), atol=1e-5)

@@ -78,3 +78,13 @@ def test_mvster_loss_terms_and_masking():
     _, terms = mvster_loss(out, torch.full((1, 4, 4), 20.0), torch.ones(1, 4, 4, dtype=torch.bool),
                            stage_weights=(1.0,))
     assert terms["out_of_range"] == 1.0
+
+
+def test_support_restricted_sinkhorn_equals_full_problem():
+    from mvs_pipeline.models.loss import sinkhorn_wasserstein_to_bin
+
+    torch.manual_seed(1)
+    logp = torch.log_softmax(torch.randn(20, 8, dtype=torch.float64), 1)
+    bins = torch.randint(0, 8, (20,))
+    full = sinkhorn_wasserstein(logp, _onehot_log(bins.tolist(), 8).double(), eps=1.0, iters=10)
+    assert torch.allclose(sinkhorn_wasserstein_to_bin(logp, bins, eps=1.0, iters=10), full, atol=1e-9)
