@@ -25,12 +25,14 @@ OFFICIAL = {"512x640": (4.85, 1.2), "832x1152": (12.3, 1.9), "1152x1600": (25.0,
 
 
 def _worker(args: argparse.Namespace) -> None:
+    import importlib
     import resource
 
+    sys.path.insert(0, str(REPO))
+    importlib.import_module("mvs_pipeline")  # first, so any process-level setting of the package applies
     import torch
     import torch.nn.functional as F
 
-    sys.path.insert(0, str(REPO))
     from mvs_pipeline.geometry.plane_scene import render_plane_scene
     from mvs_pipeline.models.mvster import MVSTER
 
@@ -72,6 +74,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--thp", choices=["inherit", "on", "off"], default="inherit",
+                    help="THP_MEM_ALLOC_ENABLE for the workers (huge pages for big tensors; fewer page faults)")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--size", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -79,8 +83,12 @@ def main() -> None:
         _worker(args)
         return
     impls = ["reference", "fast"] if args.impl == "both" else [args.impl]
+    env = dict(os.environ)
+    if args.thp != "inherit":
+        env["THP_MEM_ALLOC_ENABLE"] = "1" if args.thp == "on" else "0"
     print(f"MVSTER inference, {args.views} views, float32, {args.threads} threads, "
-          f"median of {args.repeats} after {args.warmup} warm-up")
+          f"median of {args.repeats} after {args.warmup} warm-up, THP_MEM_ALLOC_ENABLE="
+          f"{env.get('THP_MEM_ALLOC_ENABLE', 'unset')}")
     header = (f"{'size':>10} {'impl':>9} {'median s':>9} {'cpu s':>7} {'peak RSS MB':>12} {'params':>9} "
               f"{'speed-up':>9}  official (notes)")
     print(header)
@@ -90,7 +98,7 @@ def main() -> None:
         for impl in impls:
             cmd = [sys.executable, __file__, "--worker", "--size", size, "--impl", impl, "--views", str(args.views),
                    "--repeats", str(args.repeats), "--warmup", str(args.warmup), "--threads", str(args.threads)]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
+            proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
             if proc.returncode != 0:
                 print(f"{size:>10} {impl:>9} FAILED: {proc.stderr.strip().splitlines()[-1:]}")
                 continue
