@@ -37,10 +37,11 @@ def up2_conv3x3(x: torch.Tensor, taps_weight: torch.Tensor, out_channels: int) -
     """
     N, _, h, w = x.shape
     Co = out_channels
+    zp = conv1x1(x, taps_weight).permute(0, 2, 3, 1)  # [N,h,w,9Co]: one GEMM for all taps
     rows = []
-    for ky in range(3):  # one kernel row at a time keeps the tap tensors small (cache-resident)
-        z = conv1x1(x, taps_weight[ky * 3 * Co:(ky + 1) * 3 * Co])  # [N,3Co,h,w], taps kx
-        zx = F.interpolate(z, size=(h, 2 * w), mode="bilinear", align_corners=True)  # along x only
+    for ky in range(3):  # one kernel row at a time keeps the upsampled tap tensors small
+        zk = zp[..., ky * 3 * Co:(ky + 1) * 3 * Co].contiguous().permute(0, 3, 1, 2)  # [N,3Co,h,w], taps kx
+        zx = F.interpolate(zk, size=(h, 2 * w), mode="bilinear", align_corners=True)  # along x only
         zx = zx.permute(0, 2, 3, 1).reshape(N, h, 2 * w, 3, Co)
         rows.append(_shift_sum(zx, 2, 3))  # [N,h,2w,Co]
     ry = torch.stack(rows, dim=3).view(N, h, 2 * w, 3 * Co).permute(0, 3, 1, 2)
