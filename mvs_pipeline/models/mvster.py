@@ -26,6 +26,7 @@ from ..geometry.hypotheses import inverse_depth_hypotheses, propagate_inverse_ra
 from ..geometry.warping import relative_projection
 from .aggregation import aggregate
 from .feature import FPN4
+from .layers import to_channels_last
 from .mono import MonoDepthDecoder
 from .regularization import Reg2D
 
@@ -141,8 +142,13 @@ class MVSTER(nn.Module):
 
         per_view = []  # V lists of 4 maps
         for v in range(V):
-            img = images[:, v].contiguous()
-            per_view.append(self.feature.forward_fused(img, fused["feature"]) if fused else self.feature(img))
+            img = images[:, v]
+            if self.impl == "reference":
+                per_view.append(self.feature(img.contiguous()))
+            elif fused:
+                per_view.append(self.feature.forward_fused(to_channels_last(img), fused["feature"]))
+            else:
+                per_view.append(self.feature.forward_cl(to_channels_last(img)))
 
         stages = []
         depth = hypotheses = None
@@ -161,13 +167,16 @@ class MVSTER(nn.Module):
             else:
                 inv_near, inv_far = propagate_inverse_range(depth, hypotheses, self.depth_interval_ratios[s - 1])
                 hypotheses = range_hypotheses(inv_near, inv_far, D, h, w)
-            cost = aggregate(feats[0], feats[1:], relative, hypotheses, self.group_channels[s], self.attn_temp)
+            cost = aggregate(feats[0], feats[1:], relative, hypotheses, self.group_channels[s], self.attn_temp,
+                             straight=self.impl == "reference")
             ref_feat = feats[0]
             del feats
             if self.impl == "reference":
                 logits = self.reg[s](cost)
             else:
-                folded = cost.transpose(1, 2).reshape(B * D, cost.shape[1], h, w)
+                G = cost.shape[1]
+                # [B,G,D,h,w] -> [B*D,G,h,w] in channels-last memory ([B,D,h,w,G] contiguous)
+                folded = cost.permute(0, 2, 3, 4, 1).reshape(B * D, h, w, G).permute(0, 3, 1, 2)
                 del cost
                 if fused:
                     logits = self.reg[s].forward_fused(folded, D, fused["reg"][s])

@@ -12,7 +12,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .layers import ConvBnReLU3D, DeconvBnReLU3D, conv333_as_2d_weight, stack_depth_neighbours
+from .layers import ConvBnReLU3D, DeconvBnReLU3D, combine_depth_taps, conv1x1, conv333_taps_weight
 
 _DOWN = dict(kernel=(1, 3, 3), stride=(1, 2, 2), pad=(0, 1, 1))
 _FLAT = dict(kernel=(1, 3, 3), stride=(1, 1, 1), pad=(0, 1, 1))
@@ -56,15 +56,18 @@ class Reg2D(nn.Module):
         y = c4 + self.conv7.forward_folded(y, depth)
         y = c2 + self.conv9.forward_folded(y, depth)
         y = c0 + self.conv11.forward_folded(y, depth)
-        y = F.conv2d(y, self.prob.weight[:, :, 0], self.prob.bias)
-        return y.view(-1, depth, *y.shape[-2:])
+        y = conv1x1(y, self.prob.weight[:, :, 0], self.prob.bias)
+        return y.reshape(-1, depth, *y.shape[-2:])
 
     def fuse(self) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
         """BN-folded 2D weights for :meth:`forward_fused` (3x3x3 kernels reshaped for stacked slices)."""
         fz = {}
         for name in ("conv0", "conv1", "conv2", "conv3", "conv4", "conv5", "conv6"):
             w, b = getattr(self, name).fused_params()
-            w = conv333_as_2d_weight(w) if w.shape[2] == 3 else w[:, :, 0]
+            if w.shape[2] == 3:  # bias only on the middle tap's outputs
+                w, b = conv333_taps_weight(w), torch.cat([torch.zeros_like(b), b, torch.zeros_like(b)])
+            else:
+                w = w[:, :, 0]
             fz[name] = (w, b)
         for name in ("conv7", "conv9", "conv11"):
             w, b = getattr(self, name).fused_params()
@@ -79,7 +82,7 @@ class Reg2D(nn.Module):
             return F.conv2d(y, *fz[name], stride=stride, padding=1).relu_()
 
         def cube(name, y):
-            return F.conv2d(stack_depth_neighbours(y, depth), *fz[name], padding=1).relu_()
+            return combine_depth_taps(F.conv2d(y, *fz[name], padding=1), depth).relu_()
 
         def up(name, y, skip):
             return F.conv_transpose2d(y, *fz[name], stride=2, padding=1, output_padding=1).relu_().add_(skip)
@@ -94,5 +97,5 @@ class Reg2D(nn.Module):
         del c2
         y = up("conv11", y, c0)
         del c0
-        y = F.conv2d(y, *fz["prob"])
-        return y.view(-1, depth, *y.shape[-2:])
+        y = conv1x1(y, *fz["prob"])
+        return y.reshape(-1, depth, *y.shape[-2:])
