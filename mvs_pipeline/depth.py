@@ -159,6 +159,12 @@ def _clear_outputs(ws: Workspace) -> None:
                 path.unlink()
 
 
+def _load_predictor(cfg: DepthConfig):
+    from .models.predictor import DepthPredictor
+
+    return DepthPredictor.from_weights(cfg.weights, device=cfg.device, max_image_size=cfg.max_image_size)
+
+
 def run(ws: Workspace, cfg: DepthConfig | None = None, overwrite: bool = False, predictor=None) -> dict[str, Any]:
     """Depth and confidence maps for every image with views in ``ws``; returns the summary.
 
@@ -168,6 +174,10 @@ def run(ws: Workspace, cfg: DepthConfig | None = None, overwrite: bool = False, 
     """
     cfg = cfg or DepthConfig()
     resolved = to_dict(cfg)
+    if predictor is None and not ws.is_done("depth"):
+        # load the weights before the config is recorded: a missing or bad --weights must not lock
+        # the stage to a config that never produced anything
+        predictor = _load_predictor(cfg)
     restart = ws.claim_stage("depth", resolved, overwrite, ignore_keys=_IGNORED)
     if restart:
         _clear_outputs(ws)
@@ -185,10 +195,7 @@ def run(ws: Workspace, cfg: DepthConfig | None = None, overwrite: bool = False, 
         need, (h, w), device = 0, (0, 0), str(getattr(predictor, "device", cfg.device))
         if todo:
             if predictor is None:
-                from .models.predictor import DepthPredictor
-
-                predictor = DepthPredictor.from_weights(cfg.weights, device=cfg.device,
-                                                        max_image_size=cfg.max_image_size)
+                predictor = _load_predictor(cfg)
             if cfg.num_threads > 0:
                 import torch
 

@@ -225,5 +225,19 @@ def run_pipeline(photos: Path | str | None, out: Path | str, config: str | Path 
                 last = names[names.index(name) - 1] if summaries else "start"
                 raise StageUnavailable(f"stopped after {last} ({', '.join(summaries) or 'nothing'} done): {exc}; "
                                        f"results so far are in {ws.root}") from None
+        if names[-1] in ("fuse", "mesh"):
+            _write_report(ws)
         logger.info("mvs-recon: done (%s); see `mvs-recon info %s`", ", ".join(summaries), ws.root)
     return summaries
+
+
+def _write_report(ws: Workspace) -> None:
+    """OUT/report.html at the end of a full run; a report problem never fails the reconstruction."""
+    from .report import build_report
+
+    try:
+        path = build_report(ws)
+    except Exception as exc:  # noqa: BLE001 - the reconstruction is done; say why the report is missing
+        logger.warning("report: could not write the run report: %s", exc)
+        return
+    logger.info("report: %s", path)

@@ -148,3 +148,8 @@ def test_depth_cli_with_weights_file(scene, predictor, tmp_path, capsys):
     ws2 = write_workspace(scene, tmp_path / "ws2", with_depth=False)
     assert main(["depth", str(ws2.root), "--weights", str(tmp_path / "missing.pt")]) != 0
     assert "checkpoint not found" in capsys.readouterr().err
+    # the failed run recorded nothing, so the user's fix (another --weights) is not refused
+    assert ws2.read_stage_config("depth") is None
+    args2 = ["depth", str(ws2.root), "--weights", str(ckpt), "--device", "cpu", "--max-image-size", "192",
+             "--num-views", "3"]
+    assert main(args2) == 0
