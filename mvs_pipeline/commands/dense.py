@@ -25,32 +25,31 @@ def register(app: typer.Typer) -> None:
     eval_app.command("cloud")(eval_cloud)
 
 
-def _stage_config(config: str | None, stage: str, cls: type, overrides: dict[str, Any]) -> Any:
-    """Stage dataclass from a preset / YAML section plus command-line overrides (None = not given)."""
-    from ..config import from_dict, load_config_file
+def _run_stage(out: Path, config: str | None, stage: str, overrides: dict[str, Any], overwrite: bool):
+    """Run one dense stage through the pipeline helpers (same config checks, log file and
+    invalidation of later stages as ``mvs-recon run``); options left at None are not overrides."""
+    from ..pipeline import load_pipeline_config, open_workspace, run_stage
 
-    data = load_config_file(config)
-    section = data.get(stage) or {}
-    if not isinstance(section, dict):
-        from ..errors import ConfigError
+    _check_workspace(out)
+    cfgs = load_pipeline_config(config, {f"{stage}.{k}": v for k, v in overrides.items() if v is not None})
+    with open_workspace(out) as ws:
+        return ws, run_stage(stage, ws, cfgs[stage], overwrite)
 
-        raise ConfigError(f"section '{stage}' of config '{config or 'default'}' must be a mapping")
-    section = {**section, **{k: v for k, v in overrides.items() if v is not None}}
-    return from_dict(cls, section, where=f"config '{config or 'default'}' section '{stage}'")
+
+def _check_workspace(out: Path) -> None:
+    from ..errors import InputError
+    from ..log import setup_console
+
+    setup_console()
+    if not Path(out).is_dir():
+        raise InputError(f"workspace {out} does not exist; run `mvs-recon PHOTOS {out}` first")
 
 
 def _open(out: Path):
-    from ..errors import InputError
-    from ..log import add_file_log, setup_console
-    from ..workspace import Workspace
+    from ..pipeline import open_workspace
 
-    setup_console()
-    ws = Workspace(out)
-    if not ws.root.is_dir():
-        raise InputError(f"workspace {out} does not exist; run `mvs-recon PHOTOS {out}` first")
-    ws.check_writable()
-    add_file_log(ws.log_path)
-    return ws
+    _check_workspace(out)
+    return open_workspace(out)
 
 
 def depth(
@@ -63,13 +62,8 @@ def depth(
     weights: Path | None = typer.Option(None, "--weights", help="MVSTER checkpoint (default: shipped)."),
 ) -> None:
     """Stage depth: an MVSTER depth + confidence map per image (OUT/depth/)."""
-    from .. import depth as stage
-
-    ws = _open(out)
-    cfg = _stage_config(config, "depth", stage.DepthConfig,
-                        {"max_image_size": max_image_size, "device": device, "num_views": num_views,
-                         "weights": str(weights) if weights else None})
-    stage.run(ws, cfg, overwrite=overwrite)
+    _run_stage(out, config, "depth", {"max_image_size": max_image_size, "device": device, "num_views": num_views,
+                                      "weights": str(weights) if weights else None}, overwrite)
 
 
 def fuse(
@@ -83,20 +77,17 @@ def fuse(
     bbox: str | None = typer.Option(None, "--bbox", help="xmin,ymin,zmin,xmax,ymax,zmax world crop."),
 ) -> None:
     """Stage fuse: filter the depth maps and fuse them into OUT/fused/fused.ply."""
-    from .. import fusion as stage
     from ..errors import ConfigError
 
-    ws = _open(out)
     box = None
     if bbox is not None:
         try:
             box = [float(v) for v in bbox.split(",")]
         except ValueError:
             raise ConfigError(f"--bbox must be six comma-separated numbers, got '{bbox}'") from None
-    cfg = _stage_config(config, "fuse", stage.FuseConfig,
-                        {"min_confidence": min_confidence, "min_views": min_views, "geometric": geometric,
-                         "mask_dir": str(masks) if masks else None, "bbox": box})
-    summary = stage.run(ws, cfg, overwrite=overwrite)
+    ws, summary = _run_stage(out, config, "fuse",
+                             {"min_confidence": min_confidence, "min_views": min_views, "geometric": geometric,
+                              "mask_dir": str(masks) if masks else None, "bbox": box}, overwrite)
     typer.echo(f"{summary.get('points', 0)} points -> {ws.fused_ply_path}")
 
 
@@ -108,11 +99,7 @@ def mesh(
     formats: list[str] | None = typer.Option(None, "--format", help="Extra format: obj or glb (repeatable)."),
 ) -> None:
     """Stage mesh: screened Poisson mesh of the fused cloud (OUT/mesh/mesh.ply)."""
-    from .. import mesh as stage
-
-    ws = _open(out)
-    cfg = _stage_config(config, "mesh", stage.MeshConfig, {"depth": depth, "exports": formats or None})
-    summary = stage.run(ws, cfg, overwrite=overwrite)
+    ws, summary = _run_stage(out, config, "mesh", {"depth": depth, "exports": formats or None}, overwrite)
     typer.echo(f"{summary.get('vertices', 0)} vertices, {summary.get('triangles', 0)} triangles -> "
                f"{ws.mesh_ply_path}")
 
@@ -128,8 +115,8 @@ def export(
     """Export the depth maps as a COLMAP dense workspace or in the MVSNet layout."""
     from ..export import export as run_export
 
-    ws = _open(out)
-    res = run_export(ws, fmt, to, min_confidence=min_confidence, filtered=filtered, overwrite=overwrite)
+    with _open(out) as ws:
+        res = run_export(ws, fmt, to, min_confidence=min_confidence, filtered=filtered, overwrite=overwrite)
     typer.echo(f"exported {res['images']} images -> {res['path']}")
 
 
