@@ -1,0 +1,1 @@
+"""Classical baselines to compare the learned depth against (plane-sweep NCC)."""

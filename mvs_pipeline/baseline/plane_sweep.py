@@ -1,0 +1,134 @@
+"""Classical plane-sweep stereo with windowed NCC over inverse-depth hypotheses, winner-take-all.
+
+The learned model's reference point: the same inputs (reference first), the same depth range and
+inverse-depth sampling, no learning. Two schedules:
+
+* ``flat``: D fronto-parallel planes uniform in inverse depth over [depth_min, depth_max];
+* ``cascade``: MVSTER's own schedule (default 8, 8, 4, 4 hypotheses, each stage subdividing the
+  winning inverse-depth bin of the previous one), here all at full resolution.
+
+Shape key: V views, D hypotheses, H, W. Vectorised torch; planes are processed in chunks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+
+from ..geometry import pixel_grid
+
+
+@dataclass
+class PlaneSweepConfig:
+    """Options of the NCC plane-sweep baseline."""
+
+    schedule: str = "flat"
+    """'flat' (num_planes planes) or 'cascade' (MVSTER's per-stage hypotheses at full resolution)."""
+    num_planes: int = 192
+    """Planes of the flat schedule."""
+    stage_planes: list[int] = field(default_factory=lambda: [8, 8, 4, 4])
+    """Hypotheses per stage of the cascade schedule."""
+    window: int = 7
+    """NCC window side (odd)."""
+    top_k: int = 2
+    """Average the best k source views per pixel and hypothesis (occlusion robustness)."""
+    chunk: int = 16
+    """Hypotheses warped at once (memory vs speed)."""
+
+
+def _gray(images: torch.Tensor) -> torch.Tensor:
+    w = torch.tensor([0.299, 0.587, 0.114], dtype=images.dtype, device=images.device)
+    return (images * w[None, :, None, None]).sum(1, keepdim=True)
+
+
+def _box(x: torch.Tensor, window: int) -> torch.Tensor:
+    """Window mean over [N,C,H,W] ignoring the zero padding (normalised by the in-image count;
+    the count_include_pad=True kernel is several times faster on CPU than the False one)."""
+    H, W = x.shape[-2:]
+    ones = torch.ones(1, 1, H, W, dtype=x.dtype, device=x.device)
+    pool = F.avg_pool2d(ones, window, stride=1, padding=window // 2)
+    return F.avg_pool2d(x, window, stride=1, padding=window // 2) / pool
+
+
+def inverse_depth_planes(depth_min: float, depth_max: float, num: int) -> torch.Tensor:
+    """[D] depths uniform in inverse depth, far to near (index 0 = depth_max), endpoints included."""
+    inv = torch.linspace(1.0 / depth_max, 1.0 / depth_min, num, dtype=torch.float64)
+    return (1.0 / inv).float()
+
+
+def ncc_scores(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, hyp: torch.Tensor,
+               cfg: PlaneSweepConfig) -> torch.Tensor:
+    """Aggregated NCC [D,H,W] in [-1,1] of per-pixel depth hypotheses hyp [D,H,W] for the reference
+    view of images [V,3,H,W] (K [V,3,3], cam_from_world [V,4,4]); -1 where a source sees nothing."""
+    V, _, H, W = images.shape
+    gray = _gray(images)
+    ref = gray[:1]
+    mu_r = _box(ref, cfg.window)
+    var_r = (_box(ref * ref, cfg.window) - mu_r ** 2).clamp(min=0)
+    rays = torch.linalg.inv(K[0].double()) @ pixel_grid(H, W, dtype=torch.float64).reshape(3, -1)
+    R0, t0 = cam_from_world[0, :3, :3].double(), cam_from_world[0, :3, 3].double()
+    out = torch.empty(hyp.shape, dtype=torch.float32)
+    for c0 in range(0, hyp.shape[0], cfg.chunk):
+        d = hyp[c0:c0 + cfg.chunk].float().reshape(-1, 1, H * W)  # [Dc,1,HW]
+        per_src = []
+        for j in range(1, V):
+            R_rel = cam_from_world[j, :3, :3].double() @ R0.T
+            t_rel = cam_from_world[j, :3, 3].double() - R_rel @ t0
+            A = (K[j].double() @ R_rel @ rays).float()  # [3,HW]
+            b = (K[j].double() @ t_rel).float()
+            p = A[None] * d + b[None, :, None]  # [Dc,3,HW]
+            z = p[:, 2]
+            ok = z > 1e-6
+            u = p[:, 0] / z.clamp(min=1e-6)
+            v = p[:, 1] / z.clamp(min=1e-6)
+            grid = torch.stack([2 * u / (W - 1) - 1, 2 * v / (H - 1) - 1], dim=-1).reshape(-1, H, W, 2)
+            warped = F.grid_sample(gray[j:j + 1].expand(grid.shape[0], -1, -1, -1), grid, mode="bilinear",
+                                   padding_mode="zeros", align_corners=True)
+            inside = (ok & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)).reshape(-1, 1, H, W).float()
+            stats = _box(torch.cat([warped, warped * warped, warped * ref, inside], dim=1), cfg.window)
+            mu_s, inside = stats[:, :1], stats[:, 3:]
+            var_s = (stats[:, 1:2] - mu_s ** 2).clamp(min=0)
+            cov = stats[:, 2:3] - mu_s * mu_r
+            ncc = cov / torch.sqrt((var_s + 1e-7) * (var_r + 1e-7))
+            valid = inside > 0.99
+            per_src.append(torch.where(valid, ncc, torch.full_like(ncc, -1.0))[:, 0])
+        stack = torch.stack(per_src, 0)  # [S,Dc,H,W]
+        k = max(1, min(cfg.top_k, stack.shape[0]))
+        out[c0:c0 + cfg.chunk] = stack.topk(k, dim=0).values.mean(0)
+    return out
+
+
+@torch.no_grad()
+def plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth_min: float,
+                depth_max: float, cfg: PlaneSweepConfig | None = None) -> dict[str, torch.Tensor]:
+    """Winner-take-all depth of the reference view.
+
+    images [V,3,H,W] in [0,1] (reference first), K [V,3,3], cam_from_world [V,4,4].
+    Returns ``{"depth": [H,W], "confidence": [H,W] (best NCC), "hypotheses_total": int}``.
+    """
+    cfg = cfg or PlaneSweepConfig()
+    images, K, cam_from_world = images.float(), K.float(), cam_from_world.float()
+    _, _, H, W = images.shape
+    if cfg.schedule == "flat":
+        planes = inverse_depth_planes(depth_min, depth_max, cfg.num_planes)
+        hyp = planes[:, None, None].expand(-1, H, W)
+        scores = ncc_scores(images, K, cam_from_world, hyp, cfg)
+        best, idx = scores.max(0)
+        depth = planes[idx]
+        return {"depth": depth, "confidence": best, "hypotheses_total": cfg.num_planes}
+    if cfg.schedule != "cascade":
+        raise ValueError(f"unknown plane-sweep schedule {cfg.schedule!r}; use flat or cascade")
+    inv_lo = torch.full((H, W), 1.0 / depth_max, dtype=torch.float64)
+    inv_hi = torch.full((H, W), 1.0 / depth_min, dtype=torch.float64)
+    for n in cfg.stage_planes:
+        steps = torch.linspace(0, 1, n, dtype=torch.float64)[:, None, None]
+        inv = inv_lo[None] + (inv_hi - inv_lo)[None] * steps  # far to near
+        scores = ncc_scores(images, K, cam_from_world, (1.0 / inv).float(), cfg)
+        best, idx = scores.max(0)
+        inv_best = inv.gather(0, idx[None])[0]
+        itv = (inv_hi - inv_lo) / max(n - 1, 1)
+        inv_lo, inv_hi = (inv_best - 0.5 * itv).clamp(min=1e-12), inv_best + 0.5 * itv
+    depth = (1.0 / inv_best).float()
+    return {"depth": depth, "confidence": best, "hypotheses_total": int(sum(cfg.stage_planes))}

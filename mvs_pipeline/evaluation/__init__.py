@@ -1,0 +1,1 @@
+"""Evaluation: depth-map metrics against ground truth (depth) and point-cloud metrics (pointcloud)."""

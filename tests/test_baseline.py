@@ -1,0 +1,42 @@
+import numpy as np
+import pytest
+import torch
+
+from mvs_pipeline.baseline.plane_sweep import PlaneSweepConfig, inverse_depth_planes, plane_sweep
+
+
+def _fronto_parallel_views(depth: float, H: int = 48, W: int = 64):
+    """A textured plane at z = depth seen by 3 cameras translated along x: image j is the texture
+    shifted by the disparity f * b_j / depth."""
+    rng = np.random.default_rng(0)
+    f, baselines = 200.0, [0.0, 50.0, -50.0]
+    tex = torch.from_numpy(rng.random((1, 1, H, W + 64))).float()
+    tex = torch.nn.functional.avg_pool2d(tex, 3, 1, 1)
+    images, poses = [], []
+    for b in baselines:
+        shift = f * b / depth
+        xs = torch.arange(W).float() + 32 + shift
+        grid = torch.stack(torch.meshgrid(torch.arange(H).float(), xs, indexing="ij")[::-1], -1)
+        grid = torch.stack([2 * grid[..., 0] / (W + 63) - 1, 2 * grid[..., 1] / (H - 1) - 1], -1)[None]
+        img = torch.nn.functional.grid_sample(tex, grid, align_corners=True)[0].expand(3, -1, -1)
+        images.append(img)
+        T = torch.eye(4)
+        T[0, 3] = -b
+        poses.append(T)
+    K = torch.tensor([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]]).expand(3, 3, 3).clone()
+    return torch.stack(images), K, torch.stack(poses)
+
+
+@pytest.mark.parametrize("schedule", ["flat", "cascade"])
+def test_plane_sweep_recovers_a_fronto_parallel_plane(schedule):
+    images, K, poses = _fronto_parallel_views(500.0)
+    res = plane_sweep(images, K, poses, 300.0, 900.0, PlaneSweepConfig(schedule=schedule, num_planes=64, window=5))
+    d = res["depth"][4:-4, 23:-23]  # columns seen by both sources (disparity 20 px)
+    assert (torch.abs(d - 500.0) < 0.02 * 500).float().mean() > 0.9
+    assert res["confidence"].shape == (48, 64)
+
+
+def test_inverse_depth_planes_far_to_near():
+    p = inverse_depth_planes(100.0, 400.0, 4)
+    inv = 1 / 400 + (1 / 100 - 1 / 400) * np.arange(4) / 3
+    assert np.allclose(p.numpy(), 1 / inv, rtol=1e-5) and p[0] == 400.0
