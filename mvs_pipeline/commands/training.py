@@ -55,6 +55,38 @@ def register(app: typer.Typer) -> None:
                           orbit_elevation=orbit_elevation)
         generate(outdir, scenes, seed, cfg, start=start)
 
+    @app.command()
+    def train(
+        config: str = typer.Option("train_synthetic", "--config", "-c",
+                                   help="Training preset (configs/<name>.yaml) or YAML path."),
+        resume: bool = typer.Option(False, "--resume", help="Continue the run in train.out_dir exactly."),
+        device: str = typer.Option(None, "--device", help="auto, cpu or cuda (overrides train.device)."),
+        steps: int = typer.Option(None, "--steps", help="Override train.steps (the schedule scales with it)."),
+        out_dir: str = typer.Option(None, "--out", help="Override train.out_dir."),
+        time_limit: float = typer.Option(None, "--time-limit", help="Override train.time_limit_s (seconds)."),
+        export: Path = typer.Option(None, "--export", help="At the end, ship the weights to this .pt path "
+                                    "(float32, no optimiser) with its .json and log CSV beside it."),
+    ) -> None:
+        """Train MVSTER (synthetic scenes by default; DTU / BlendedMVS with their presets)."""
+        from ..log import add_file_log
+        from ..models.predictor import resolve_device
+        from ..training import Trainer, export_weights, load_train_config
+
+        setup_console()
+        cfg = load_train_config(config)
+        if steps is not None:
+            cfg.train.steps = steps
+        if out_dir is not None:
+            cfg.train.out_dir = out_dir
+        if time_limit is not None:
+            cfg.train.time_limit_s = time_limit
+        dev = resolve_device(device or cfg.train.device)
+        add_file_log(Path(cfg.train.out_dir) / "train.log")
+        trainer = Trainer(cfg, dev)
+        trainer.run(resume=resume)
+        if export is not None:
+            export_weights(Path(cfg.train.out_dir), export)
+
     @eval_app.command("depth")
     def eval_depth(
         pred_dir: Path = typer.Argument(..., help="Predicted depth maps (<name>.npy or .pfm)."),

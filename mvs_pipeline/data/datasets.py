@@ -214,6 +214,8 @@ def find_scenes(cfg: DataConfig) -> list:
         raise InputError(f"unknown dataset kind '{cfg.kind}'; use synthetic, dtu or blendedmvs")
     names = cfg.scenes or sorted(p.name for p in root.iterdir()
                                  if p.is_dir() and ((p / "pair.txt").exists() or (p / "cams" / "pair.txt").exists()))
+    if cfg.kind == "synthetic" and not cfg.scenes and any((root / n / "scene.json").exists() for n in names):
+        names = [n for n in names if (root / n / "scene.json").exists()]  # skip scenes still being written
     if not names:
         raise InputError(f"no scenes with pair.txt under {root}")
     return [MVSScene(root / n) for n in names]

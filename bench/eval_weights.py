@@ -1,0 +1,217 @@
+"""Must-show evaluation of the shipped weights (docs/training.md):
+
+1. held-out synthetic scenes (exact GT): EPE, e1, e3, >1 %, >3 % (final and per stage) for the
+   shipped weights, a randomly initialised MVSTER and the NCC plane-sweep baseline;
+2. DTU scan24 with its calibrated cameras (no GT depth): geometric consistency (share of masked
+   object pixels whose depth agrees with >= 2 neighbouring views: reprojection < 1 px and relative
+   depth difference < 1 %) and coverage (share of masked object pixels with a confident depth).
+
+    python bench/eval_weights.py --synth data/synth_test --dtu ../shared/datasets/dtu_scan24 \
+        [--weights mvs_pipeline/weights/mvster_synth_v1.pt] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from mvs_pipeline.baseline.plane_sweep import PlaneSweepConfig, plane_sweep
+from mvs_pipeline.data.datasets import DataConfig, MVSDataset, collate, find_scenes
+from mvs_pipeline.evaluation.depth import DepthMetrics, format_table
+from mvs_pipeline.geometry import backproject_depth, invert_pose, project_points, transform_points
+from mvs_pipeline.models import DEFAULT_WEIGHTS, MVSTER, load_checkpoint
+from mvs_pipeline.models.predictor import DepthPredictor
+
+
+def methods(weights: Path, ps_flat: int) -> dict:
+    trained, _ = load_checkpoint(weights)
+    torch.manual_seed(0)
+    random_model = MVSTER().eval()
+    return {"MVSTER shipped weights": trained, "MVSTER random init": random_model,
+            "plane sweep NCC cascade 8-8-4-4": PlaneSweepConfig(schedule="cascade"),
+            f"plane sweep NCC flat {ps_flat}": PlaneSweepConfig(schedule="flat", num_planes=ps_flat)}
+
+
+@torch.no_grad()
+def eval_synthetic(root: Path, weights: Path, count: int, views: int, ps_flat: int) -> dict:
+    cfg = DataConfig(root=str(root), num_views=views, crop=[256, 320])
+    ds = MVSDataset(find_scenes(cfg), cfg, train=False)
+    idx = np.unique(np.linspace(0, len(ds) - 1, min(count, len(ds))).round().astype(int))
+    rows, times = {}, {}
+    for name, m in methods(weights, ps_flat).items():
+        metrics = DepthMetrics()
+        t0 = time.perf_counter()
+        for i in idx:
+            s = collate([ds.get(int(i))])
+            if isinstance(m, torch.nn.Module):
+                out = m(s["images"], s["K"], s["cam_from_world"], s["depth_min"], s["depth_max"])
+                metrics.add_output(out, s["depth"], s["mask"])
+            else:
+                r = plane_sweep(s["images"][0], s["K"][0], s["cam_from_world"][0], float(s["depth_min"][0]),
+                                float(s["depth_max"][0]), m)
+                metrics.add("final", r["depth"][None], s["depth"], s["mask"])
+        res = metrics.result()
+        times[name] = (time.perf_counter() - t0) / len(idx)
+        rows[name] = res["final"]
+        for k in ("stage1", "stage2", "stage3"):
+            if k in res:
+                rows[f"  {k}"] = res[k]
+        print(f"  {name}: {times[name]:.1f} s/view", flush=True)
+    print(format_table(rows, f"Synthetic held-out set {root} ({len(idx)} reference views, {views} views each, "
+                             "256x320)"))
+    return {"rows": rows, "seconds_per_view": times, "views": len(idx)}
+
+
+# ---------------------------------------------------------------------------- DTU scan24
+
+
+def load_dtu(root: Path):
+    cams = np.load(root / "cameras_sphere.npz")
+    n = len([k for k in cams.files if k.startswith("world_mat_") and "inv" not in k])
+    Ks, poses = [], []
+    for i in range(n):
+        P = cams[f"world_mat_{i}"][:3, :4]
+        K, R, c = cv2.decomposeProjectionMatrix(P)[:3]
+        K = K / K[2, 2]
+        c = (c[:3] / c[3]).reshape(3)
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = -R @ c
+        Ks.append(K)
+        poses.append(T)
+    return np.stack(Ks), np.stack(poses)
+
+
+def neighbours(poses: np.ndarray, ref: int, k: int) -> list[int]:
+    """The k views whose optical axes are closest to the reference's (excluding itself)."""
+    axes = poses[:, 2, :3]
+    cos = axes @ axes[ref]
+    order = [int(i) for i in np.argsort(-cos) if i != ref]
+    return order[:k]
+
+
+def consistency(depths: dict, Ks: dict, poses: dict, ref: int, others: list[int], rel: float = 0.01,
+                px: float = 1.0) -> torch.Tensor:
+    """Per-pixel count [h,w] of views among ``others`` whose depth agrees with the reference's
+    (forward-backward reprojection < px pixels and relative depth difference < rel)."""
+    d0 = torch.from_numpy(depths[ref]).double()[None]
+    h, w = d0.shape[-2:]
+    K0 = torch.from_numpy(Ks[ref]).double()[None]
+    T0 = torch.from_numpy(poses[ref]).double()[None]
+    pts_ref = backproject_depth(d0, K0).reshape(1, -1, 3)
+    world = transform_points(invert_pose(T0), pts_ref)
+    count = torch.zeros(h, w, dtype=torch.int32)
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    for j in others:
+        dj = torch.from_numpy(depths[j]).double()
+        Kj = torch.from_numpy(Ks[j]).double()[None]
+        Tj = torch.from_numpy(poses[j]).double()[None]
+        uv, z = project_points(transform_points(Tj, world), Kj)
+        hj, wj = dj.shape
+        grid = torch.stack([2 * uv[0, :, 0] / (wj - 1) - 1, 2 * uv[0, :, 1] / (hj - 1) - 1], -1).reshape(1, h, w, 2)
+        dj_s = F.grid_sample(dj[None, None], grid, mode="nearest", align_corners=True)[0, 0]
+        # back: the source's depth at that pixel, lifted and projected into the reference
+        pj = backproject_depth(torch.ones(1, h, w, dtype=torch.float64), Kj).reshape(1, -1, 3)
+        pix_j = torch.cat([uv[0], torch.ones_like(uv[0, :, :1])], -1)
+        rays_j = pix_j @ torch.linalg.inv(Kj[0]).T
+        back_world = transform_points(invert_pose(Tj), rays_j[None] * dj_s.reshape(1, -1, 1))
+        uv0, z0 = project_points(transform_points(T0, back_world), K0)
+        del pj
+        dist = torch.hypot(uv0[0, :, 0].reshape(h, w) - u, uv0[0, :, 1].reshape(h, w) - v)
+        ok = (z.reshape(h, w) > 0) & (dj_s > 0) & (dist < px) & \
+             ((z0.reshape(h, w) - d0[0]).abs() < rel * d0[0]) & (d0[0] > 0)
+        count += ok.int()
+    return count
+
+
+@torch.no_grad()
+def eval_dtu(root: Path, weights: Path, refs: list[int], max_size: int, ps_flat: int) -> dict:
+    Ks_full, poses_all = load_dtu(root)
+    dmin, dmax = 425.0, 935.0
+    needed = sorted(set(refs))
+    images = {}
+
+    def image(i):
+        if i not in images:
+            images[i] = cv2.cvtColor(cv2.imread(str(root / "images" / f"{i:06d}.png")), cv2.COLOR_BGR2RGB)
+        return images[i]
+
+    results = {}
+    for name, m in methods(weights, ps_flat).items():
+        t0 = time.perf_counter()
+        depths, confs, Ks = {}, {}, {}
+        pred = DepthPredictor(m, device="cpu", max_image_size=max_size) if isinstance(m, torch.nn.Module) else None
+        for i in needed:
+            views = [i] + neighbours(poses_all, i, 4)
+            imgs = np.stack([image(v) for v in views])
+            if pred is not None:
+                r = pred.predict(imgs, Ks_full[views], poses_all[views], dmin, dmax)
+                depths[i], confs[i], Ks[i] = r.depth, r.confidence, r.K
+                conf_thr = 0.5
+            else:
+                H, W = imgs.shape[1:3]
+                s = max_size / max(H, W)
+                h, w = int(H * s) // 64 * 64, int(W * s) // 64 * 64
+                small = torch.from_numpy(np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA)
+                                                   for im in imgs])).permute(0, 3, 1, 2).float() / 255
+                K = Ks_full[views].copy()
+                K[:, 0] *= w / W
+                K[:, 1] *= h / H
+                r = plane_sweep(small, torch.from_numpy(K).float(), torch.from_numpy(poses_all[views]).float(),
+                                dmin, dmax, m)
+                depths[i], confs[i], Ks[i] = r["depth"].numpy(), r["confidence"].numpy(), K[0]
+                conf_thr = 0.5
+        cons_shares, cov_shares = [], []
+        for i in needed:
+            h, w = depths[i].shape
+            mask = cv2.resize(cv2.imread(str(root / "mask" / f"{i:03d}.png"), cv2.IMREAD_GRAYSCALE), (w, h),
+                              interpolation=cv2.INTER_NEAREST) > 127
+            others = [j for j in needed if j != i]
+            cnt = consistency(depths, Ks, {j: poses_all[j] for j in needed}, i, others).numpy()
+            cons_shares.append(float(((cnt >= 2) & mask).sum() / max(mask.sum(), 1)))
+            cov_shares.append(float(((confs[i] > conf_thr) & mask).sum() / max(mask.sum(), 1)))
+        results[name] = {"consistent_pct": 100 * float(np.mean(cons_shares)),
+                         "confident_pct": 100 * float(np.mean(cov_shares)),
+                         "seconds_per_view": (time.perf_counter() - t0) / len(needed),
+                         "size": list(depths[needed[0]].shape)}
+        print(f"  {name}: {results[name]}", flush=True)
+    print(f"DTU scan24 ({len(needed)} views {needed}, each with its 4 nearest views, max side {max_size}; "
+          "consistency among these views; MVSTER confident = stage-4 probability > 0.5, plane sweep = NCC > 0.5)")
+    print(f"{'':34s} {'consistent >=2 views %':>22s} {'confident %':>12s} {'s/view':>7s}")
+    for name, r in results.items():
+        print(f"{name:34s} {r['consistent_pct']:22.1f} {r['confident_pct']:12.1f} {r['seconds_per_view']:7.1f}")
+    return results
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS)
+    ap.add_argument("--synth", type=Path, default=None, help="held-out synthetic set (mvs-recon synth, other seed)")
+    ap.add_argument("--synth-views", type=int, default=24, help="reference views evaluated")
+    ap.add_argument("--dtu", type=Path, default=None, help="../shared/datasets/dtu_scan24")
+    ap.add_argument("--dtu-refs", default="21,22,23,24,25,31,32", help="DTU views (consistency among them)")
+    ap.add_argument("--max-size", type=int, default=640)
+    ap.add_argument("--ps-flat", type=int, default=96, help="planes of the flat plane-sweep baseline")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    out = {"weights": str(args.weights)}
+    if args.synth:
+        out["synthetic"] = eval_synthetic(args.synth, args.weights, args.synth_views, 5, args.ps_flat)
+    if args.dtu:
+        out["dtu_scan24"] = eval_dtu(args.dtu, args.weights, [int(x) for x in args.dtu_refs.split(",")],
+                                     args.max_size, args.ps_flat)
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
