@@ -6,7 +6,7 @@ data:
   kind: synthetic
   root: data/synth_train
   num_views: 3            # reference + 2 sources: the cheapest setting that still learns to aggregate
-  crop: [128, 192]        # see docs/training.md for the measured step times behind this choice
+  crop: [128, 192]        # small crops, many samples: see docs/training.md for the measured step times
   resize_range: [0.55, 1.0]
   random_sources: true
   scale_range: [0.8, 1.25]
@@ -20,14 +20,14 @@ model:
   mono_weight: 0.0        # the official code's effective value; 0 also skips the mono decoder
 optim:
   lr: 0.001
-  warmup_steps: 100
+  warmup_steps: 50
   milestones: [0.6, 0.8, 0.9]
 train:
-  steps: 3000
-  batch_size: 2
+  steps: 520              # ~55 min on a busy 2-core CPU; the schedule scales with this
+  batch_size: 4
   out_dir: runs/synth
-  checkpoint_every: 200
-  log_every: 10
-  val_every: 500
-  val_samples: 16
-  threads: 2
+  checkpoint_every: 50
+  log_every: 5
+  val_every: 130
+  val_samples: 12
+  threads: 1              # measured 2x faster than 2 threads on an oversubscribed 2-core machine
