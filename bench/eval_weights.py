@@ -29,23 +29,30 @@ from mvs_pipeline.geometry import backproject_depth, invert_pose, project_points
 from mvs_pipeline.models import DEFAULT_WEIGHTS, MVSTER, load_checkpoint
 from mvs_pipeline.models.predictor import DepthPredictor
 
+METHODS = ("trained", "random", "ps_cascade", "ps_flat")
 
-def methods(weights: Path, ps_flat: int) -> dict:
-    trained, _ = load_checkpoint(weights)
-    torch.manual_seed(0)
-    random_model = MVSTER().eval()
-    return {"MVSTER shipped weights": trained, "MVSTER random init": random_model,
-            "plane sweep NCC cascade 8-8-4-4": PlaneSweepConfig(schedule="cascade"),
-            f"plane sweep NCC flat {ps_flat}": PlaneSweepConfig(schedule="flat", num_planes=ps_flat)}
+
+def methods(weights: Path, ps_flat: int, which: tuple[str, ...] = METHODS) -> dict:
+    out = {}
+    if "trained" in which:
+        out["MVSTER shipped weights"] = load_checkpoint(weights)[0]
+    if "random" in which:
+        torch.manual_seed(0)
+        out["MVSTER random init"] = MVSTER().eval()
+    if "ps_cascade" in which:
+        out["plane sweep NCC cascade 8-8-4-4"] = PlaneSweepConfig(schedule="cascade")
+    if "ps_flat" in which:
+        out[f"plane sweep NCC flat {ps_flat}"] = PlaneSweepConfig(schedule="flat", num_planes=ps_flat)
+    return out
 
 
 @torch.no_grad()
-def eval_synthetic(root: Path, weights: Path, count: int, views: int, ps_flat: int) -> dict:
+def eval_synthetic(root: Path, weights: Path, count: int, views: int, ps_flat: int, which: tuple[str, ...]) -> dict:
     cfg = DataConfig(root=str(root), num_views=views, crop=[256, 320])
     ds = MVSDataset(find_scenes(cfg), cfg, train=False)
     idx = np.unique(np.linspace(0, len(ds) - 1, min(count, len(ds))).round().astype(int))
     rows, times = {}, {}
-    for name, m in methods(weights, ps_flat).items():
+    for name, m in methods(weights, ps_flat, which).items():
         metrics = DepthMetrics()
         t0 = time.perf_counter()
         for i in idx:
@@ -62,7 +69,7 @@ def eval_synthetic(root: Path, weights: Path, count: int, views: int, ps_flat: i
         rows[name] = res["final"]
         for k in ("stage1", "stage2", "stage3"):
             if k in res:
-                rows[f"  {k}"] = res[k]
+                rows[f"  {name.split()[-1]} {k}"] = res[k]
         print(f"  {name}: {times[name]:.1f} s/view", flush=True)
     print(format_table(rows, f"Synthetic held-out set {root} ({len(idx)} reference views, {views} views each, "
                              "256x320)"))
@@ -132,7 +139,8 @@ def consistency(depths: dict, Ks: dict, poses: dict, ref: int, others: list[int]
 
 
 @torch.no_grad()
-def eval_dtu(root: Path, weights: Path, refs: list[int], max_size: int, ps_flat: int) -> dict:
+def eval_dtu(root: Path, weights: Path, refs: list[int], max_size: int, ps_flat: int, which: tuple[str, ...]
+             ) -> dict:
     Ks_full, poses_all = load_dtu(root)
     dmin, dmax = 425.0, 935.0
     needed = sorted(set(refs))
@@ -144,7 +152,7 @@ def eval_dtu(root: Path, weights: Path, refs: list[int], max_size: int, ps_flat:
         return images[i]
 
     results = {}
-    for name, m in methods(weights, ps_flat).items():
+    for name, m in methods(weights, ps_flat, which).items():
         t0 = time.perf_counter()
         depths, confs, Ks = {}, {}, {}
         pred = DepthPredictor(m, device="cpu", max_image_size=max_size) if isinstance(m, torch.nn.Module) else None
@@ -196,19 +204,24 @@ def main() -> None:
     ap.add_argument("--synth", type=Path, default=None, help="held-out synthetic set (mvs-recon synth, other seed)")
     ap.add_argument("--synth-views", type=int, default=24, help="reference views evaluated")
     ap.add_argument("--dtu", type=Path, default=None, help="../shared/datasets/dtu_scan24")
-    ap.add_argument("--dtu-refs", default="21,22,23,24,25,31,32", help="DTU views (consistency among them)")
+    ap.add_argument("--dtu-refs", default="23,15,22,24,33", help="DTU views (consistency among them)")
     ap.add_argument("--max-size", type=int, default=640)
     ap.add_argument("--ps-flat", type=int, default=96, help="planes of the flat plane-sweep baseline")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--methods", default=",".join(METHODS), help=f"subset of {','.join(METHODS)}")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     out = {"weights": str(args.weights)}
+    which = tuple(m for m in args.methods.split(",") if m)
+    unknown = set(which) - set(METHODS)
+    if unknown:
+        ap.error(f"unknown methods {sorted(unknown)}; choose from {','.join(METHODS)}")
     if args.synth:
-        out["synthetic"] = eval_synthetic(args.synth, args.weights, args.synth_views, 5, args.ps_flat)
+        out["synthetic"] = eval_synthetic(args.synth, args.weights, args.synth_views, 5, args.ps_flat, which)
     if args.dtu:
         out["dtu_scan24"] = eval_dtu(args.dtu, args.weights, [int(x) for x in args.dtu_refs.split(",")],
-                                     args.max_size, args.ps_flat)
+                                     args.max_size, args.ps_flat, which)
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
 
