@@ -82,3 +82,21 @@ def test_schedule_and_presets_load():
     assert load_train_config("train_blendedmvs").data.num_views == 7
     with pytest.raises(ConfigError):
         load_train_config("train_nope")
+
+
+def test_resume_allows_a_longer_budget_only_while_the_schedule_is_unchanged(tiny_sets, tmp_path):
+    t = Trainer(_cfg(tiny_sets, tmp_path / "c", steps=4), torch.device("cpu"))
+    t.paths.root.mkdir(parents=True)
+    t.step = 2  # steps 0 and 1 ran at warm-up rates that do not depend on the budget
+    t.save_state()
+    longer = Trainer(_cfg(tiny_sets, tmp_path / "c", steps=100), torch.device("cpu"))
+    longer.load_state()
+    assert longer.step == 2
+    t.step = 3  # step 2 was already past the first halving (0.6 * 4): a new budget would change it
+    t.save_state()
+    with pytest.raises(ConfigError, match="diverged"):
+        Trainer(_cfg(tiny_sets, tmp_path / "c", steps=100), torch.device("cpu")).load_state()
+    fewer = Trainer(_cfg(tiny_sets, tmp_path / "c", steps=4), torch.device("cpu"))
+    fewer.train_set.samples = fewer.train_set.samples[:-1]
+    with pytest.raises(ConfigError, match="training data"):
+        fewer.load_state()

@@ -208,6 +208,7 @@ class Trainer:
             "val_history": list(self.val_history),
             "torch_rng": torch.get_rng_state(),
             "config": train_config_dict(self.cfg),
+            "data_fingerprint": self.data_fingerprint(),
         }
         if self.device.type == "cuda":
             state["cuda_rng"] = torch.cuda.get_rng_state(self.device)
@@ -219,6 +220,10 @@ class Trainer:
         write_bytes_atomic(self.paths.state, buf.getvalue())
         save_checkpoint(self.paths.weights, self.model, meta=self.meta())
 
+    def data_fingerprint(self) -> dict:
+        """What the data order depends on: the sample count and the scenes."""
+        return {"samples": len(self.train_set), "scenes": [sc.name for sc in self.train_set.scenes]}
+
     def load_state(self) -> None:
         try:
             state = torch.load(self.paths.state, map_location="cpu", weights_only=False)
@@ -227,9 +232,25 @@ class Trainer:
         saved = state.get("config", {})
         now = train_config_dict(self.cfg)
         changed = [k for k in ("data", "model", "optim") if saved.get(k) != now[k]]
-        for key in ("batch_size", "seed", "steps"):
+        for key in ("batch_size", "seed"):
             if saved.get("train", {}).get(key) != getattr(self.cfg.train, key):
                 changed.append(f"train.{key}")
+        old_steps = saved.get("train", {}).get("steps")
+        if old_steps != self.cfg.train.steps:
+            # a new step budget rescales the schedule; allowed only while every step done so far had
+            # the same learning rate under both budgets (then the resumed run is exact)
+            done = int(state["step"])
+            same = all(learning_rate(i, old_steps, self.cfg.optim) == learning_rate(i, self.cfg.train.steps,
+                                                                                   self.cfg.optim)
+                       for i in range(done))
+            if not same or done > self.cfg.train.steps:
+                changed.append("train.steps (the schedule already diverged)")
+            else:
+                logger.info("train: step budget %d -> %d (schedule identical for the %d steps done)",
+                            old_steps, self.cfg.train.steps, done)
+        if state.get("data_fingerprint", self.data_fingerprint()) != self.data_fingerprint():
+            changed.append(f"the training data ({state['data_fingerprint']['samples']} samples then, "
+                           f"{len(self.train_set)} now)")
         if changed:
             raise ConfigError(f"cannot resume {self.paths.root}: the config changed in {', '.join(changed)}; "
                               "use the original config or a new train.out_dir")
