@@ -1,7 +1,21 @@
 # Default preset: balanced quality and time on a laptop CPU.
 # Sections are stage names; each overrides that stage's defaults (see README "Configuration").
-sfm: {}
-views: {}
-depth: {}
-fuse: {}
-mesh: {}
+sfm:
+  max_image_size: 1600          # working resolution of OUT/images (longest side)
+  feature_max_image_size: 1600
+  max_num_features: 8192
+  matcher: auto                 # exhaustive up to 60 images, else sequential
+  intrinsics: auto              # shared when all photos have one size
+views:
+  num_views: 5                  # reference + 4 sources for depth
+  max_sources: 10               # ranked sources kept for fusion
+depth:
+  num_views: 5          # reference + 4 ranked sources (paper)
+  max_image_size: 1152  # MVSTER's default test size; ~12 s per image on 2 CPU cores
+fuse:
+  min_confidence: 0.5   # paper's DTU setting
+  geometric: static     # 1 px / 1 % with >= min_views agreeing sources; 'dynamic' for large outdoor scenes
+  min_views: 4
+mesh:
+  depth: 9
+  trim_quantile: 0.05

@@ -1,7 +1,15 @@
 # Fast preset: small images, for previews and the bundled demo.
 base: default
-sfm: {}
-views: {}
-depth: {}
-fuse: {}
-mesh: {}
+sfm:
+  max_image_size: 800
+  feature_max_image_size: 800
+  max_num_features: 4096
+views:
+  num_views: 4                  # same as depth.num_views
+depth:
+  num_views: 4
+  max_image_size: 640
+fuse:
+  min_views: 3
+mesh:
+  depth: 8
