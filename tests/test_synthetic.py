@@ -87,3 +87,11 @@ def test_pair_scores_prefer_overlapping_views(scene):
     for ref, srcs in pairs.items():
         scores = [s for _, s in srcs]
         assert scores == sorted(scores, reverse=True) and ref not in [v for v, _ in srcs]
+
+
+def test_synth_command(tmp_path):
+    from mvs_pipeline.cli import main
+
+    assert main(["synth", str(tmp_path), "--scenes", "1", "--views", "2", "--size", "32x48", "--supersample", "1"]) == 0
+    assert (tmp_path / "scene_00000" / "scene.json").exists()
+    assert main(["synth", str(tmp_path), "--size", "big"]) != 0

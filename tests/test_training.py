@@ -100,3 +100,17 @@ def test_resume_allows_a_longer_budget_only_while_the_schedule_is_unchanged(tiny
     fewer.train_set.samples = fewer.train_set.samples[:-1]
     with pytest.raises(ConfigError, match="training data"):
         fewer.load_state()
+
+
+def test_train_command_runs_and_exports(tiny_sets, tmp_path):
+    from mvs_pipeline.cli import main
+
+    cfg = tmp_path / "t.yaml"
+    cfg.write_text(f"""
+data: {{root: {tiny_sets / 'train'}, num_views: 2, crop: [64, 64]}}
+val: {{root: {tiny_sets / 'val'}}}
+train: {{steps: 1, batch_size: 1, out_dir: {tmp_path / 'run'}, val_samples: 1, threads: 1}}
+""")
+    assert main(["train", "--config", str(cfg), "--device", "cpu", "--export", str(tmp_path / "w.pt")]) == 0
+    assert (tmp_path / "w.json").exists()
+    assert main(["train", "--config", str(cfg)]) != 0  # state exists: needs --resume

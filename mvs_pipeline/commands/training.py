@@ -23,7 +23,7 @@ def _parse_size(size: str) -> tuple[int, int]:
 def register(app: typer.Typer) -> None:
     from . import eval_app
 
-    @app.command()
+    @app.command("synth")
     def synth(
         outdir: Path = typer.Argument(..., help="Folder for the scenes (scene_00000, ...)."),
         scenes: int = typer.Option(100, "--scenes", help="Number of scenes."),
@@ -55,7 +55,7 @@ def register(app: typer.Typer) -> None:
                           orbit_elevation=orbit_elevation)
         generate(outdir, scenes, seed, cfg, start=start)
 
-    @app.command()
+    @app.command("train")
     def train(
         config: str = typer.Option("train_synthetic", "--config", "-c",
                                    help="Training preset (configs/<name>.yaml) or YAML path."),

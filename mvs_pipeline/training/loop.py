@@ -130,6 +130,7 @@ class Trainer:
         self.ema: dict[str, float] = {}
         self.val_history: list[dict] = []
         self._perm_cache: dict[int, np.ndarray] = {}
+        self._commit = git_commit()  # the code this session runs (HEAD may move while it trains)
 
     # ------------------------------------------------------------------ data order
     def _perm(self, epoch: int) -> np.ndarray:
@@ -269,7 +270,7 @@ class Trainer:
 
     def meta(self) -> dict:
         return {"steps": self.step, "samples_seen": self.step * self.cfg.train.batch_size,
-                "wall_s": round(self.wall_s, 1), "machine": machine_info(self.device), "git_commit": git_commit(),
+                "wall_s": round(self.wall_s, 1), "machine": machine_info(self.device), "git_commit": self._commit,
                 "config": train_config_dict(self.cfg),
                 "validation": self.val_history[-1] if self.val_history else None}
 
