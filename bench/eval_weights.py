@@ -60,13 +60,19 @@ def eval_synthetic(root: Path, weights: Path, count: int, views: int, ps_flat: i
             if isinstance(m, torch.nn.Module):
                 out = m(s["images"], s["K"], s["cam_from_world"], s["depth_min"], s["depth_max"])
                 metrics.add_output(out, s["depth"], s["mask"])
+                depth = out["depth"]
             else:
                 r = plane_sweep(s["images"][0], s["K"][0], s["cam_from_world"][0], float(s["depth_min"][0]),
                                 float(s["depth_max"][0]), m)
                 metrics.add("final", r["depth"][None], s["depth"], s["mask"])
+                depth = r["depth"][None]
+            # EPE is a mean: a few pixels beyond the range (far half-bins) can dominate it
+            clamped = depth.clamp(float(s["depth_min"][0]), float(s["depth_max"][0]))
+            metrics.add("clamped", clamped, s["depth"], s["mask"])
         res = metrics.result()
         times[name] = (time.perf_counter() - t0) / len(idx)
         rows[name] = res["final"]
+        rows[f"  {name.split()[-1]} clamped to range"] = res["clamped"]
         for k in ("stage1", "stage2", "stage3"):
             if k in res:
                 rows[f"  {name.split()[-1]} {k}"] = res[k]

@@ -129,6 +129,8 @@ def plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Ten
         best, idx = scores.max(0)
         inv_best = inv.gather(0, idx[None])[0]
         itv = (inv_hi - inv_lo) / max(n - 1, 1)
-        inv_lo, inv_hi = (inv_best - 0.5 * itv).clamp(min=1e-12), inv_best + 0.5 * itv
+        # stay inside the given range: the far half-bin of a wide range would reach infinite depth
+        inv_lo = (inv_best - 0.5 * itv).clamp(min=1.0 / depth_max)
+        inv_hi = (inv_best + 0.5 * itv).clamp(max=1.0 / depth_min)
     depth = (1.0 / inv_best).float()
     return {"depth": depth, "confidence": best, "hypotheses_total": int(sum(cfg.stage_planes))}
