@@ -28,7 +28,9 @@ register_all(app)
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``mvs-recon`` console script."""
     args = list(sys.argv[1:] if argv is None else argv)
-    commands = {c.name for c in app.registered_commands} | {g.name for g in app.registered_groups}
+    # a command registered without an explicit name takes its function's name, as typer does
+    commands = {c.name or c.callback.__name__.replace("_", "-") for c in app.registered_commands}
+    commands |= {g.name for g in app.registered_groups}
     if args and not args[0].startswith("-") and args[0] not in commands and "run" in commands:
         args = ["run", *args]
     try:
