@@ -49,6 +49,11 @@ class DepthConfig:
     """Images kept in memory (LRU) at the working size; bounds memory on large sets."""
     num_threads: int = 0
     """torch threads on CPU (0 = leave torch's setting)."""
+    method: Literal["mvster", "planesweep"] = "mvster"
+    """'mvster' (the network, default) or 'planesweep': the classical NCC plane sweep of
+    mvs_pipeline.baseline, a fallback that needs no weights (slower, no learned prior)."""
+    planes: int = 96
+    """Inverse-depth planes of the plane sweep (method 'planesweep' only)."""
 
     def __post_init__(self) -> None:
         if self.num_views < 2:
@@ -160,6 +165,12 @@ def _clear_outputs(ws: Workspace) -> None:
 
 
 def _load_predictor(cfg: DepthConfig):
+    if cfg.method == "planesweep":
+        from .baseline.plane_sweep import PlaneSweepConfig
+        from .baseline.predictor import PlaneSweepPredictor
+
+        return PlaneSweepPredictor(PlaneSweepConfig(num_planes=cfg.planes), device=cfg.device,
+                                   max_image_size=cfg.max_image_size)
     from .models.predictor import DepthPredictor
 
     return DepthPredictor.from_weights(cfg.weights, device=cfg.device, max_image_size=cfg.max_image_size)
@@ -256,6 +267,8 @@ def run(ws: Workspace, cfg: DepthConfig | None = None, overwrite: bool = False, 
             raise StageError("the depth stage produced no depth map (no image has a usable source view)")
     summary = {"images": per_image, "num_images": len(done), "computed": len(todo), "resumed": len(names) - len(todo),
                "num_views": cfg.num_views, "working_size_max": [h, w], "estimated_peak_gb": round(need / 1e9, 2),
-               "device": device, "weights": cfg.weights or "default", "notes": notes, "timing": timer.as_dict()}
+               "device": device, "method": cfg.method,
+               "weights": (cfg.weights or "default") if cfg.method == "mvster" else None, "notes": notes,
+               "timing": timer.as_dict()}
     ws.write_summary("depth", summary)
     return summary

@@ -110,7 +110,7 @@ def _override_sections(overrides: dict[str, Any]) -> dict[str, dict[str, Any]]:
 
 
 def cli_overrides(max_image_size: int | None = None, device: str | None = None, num_views: int | None = None,
-                  weights: Path | str | None = None) -> dict[str, Any]:
+                  weights: Path | str | None = None, depth_method: str | None = None) -> dict[str, Any]:
     """The shared CLI options as overrides: --max-image-size sets sfm and depth, --device and --weights
     the depth section, --num-views the views and depth sections. Options left at None are not set."""
     out: dict[str, Any] = {}
@@ -121,6 +121,8 @@ def cli_overrides(max_image_size: int | None = None, device: str | None = None, 
         out["depth.device"] = device
     if weights is not None:
         out["depth.weights"] = str(weights)
+    if depth_method is not None:
+        out["depth.method"] = depth_method
     if num_views is not None:
         out["views.num_views"] = num_views
         out["depth.num_views"] = num_views

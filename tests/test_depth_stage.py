@@ -153,3 +153,18 @@ def test_depth_cli_with_weights_file(scene, predictor, tmp_path, capsys):
     args2 = ["depth", str(ws2.root), "--weights", str(ckpt), "--device", "cpu", "--max-image-size", "192",
              "--num-views", "3"]
     assert main(args2) == 0
+
+
+def test_planesweep_method_needs_no_weights_and_finds_the_surface(scene, tmp_path):
+    ws = write_workspace(scene, tmp_path / "ws", with_depth=False)
+    summary = run(ws, DepthConfig(num_views=3, max_image_size=192, method="planesweep", planes=48, device="cpu"))
+    assert summary["method"] == "planesweep" and summary["weights"] is None
+    close = []
+    for name in scene.names:
+        d, c = load_map(ws.depth_path(name)), load_map(ws.conf_path(name))
+        gt = cv2.resize(scene.depths[name], (d.shape[1], d.shape[0]), interpolation=cv2.INTER_NEAREST)
+        valid = (gt > 0) & (c > 0.5)
+        assert (c >= 0).all() and (c <= 1).all() and valid.mean() > 0.2
+        close.append(float((np.abs(d[valid] - gt[valid]) < 0.05 * gt[valid]).mean()))
+    # textured rendered scene at 192 px: confident plane-sweep depths are mostly within 5% of the truth
+    assert np.median(close) > 0.6, close

@@ -60,10 +60,11 @@ def depth(
     device: str | None = typer.Option(None, "--device", help="auto, cpu or cuda."),
     num_views: int | None = typer.Option(None, "--num-views", help="Views per depth map incl. reference."),
     weights: Path | None = typer.Option(None, "--weights", help="MVSTER checkpoint (default: shipped)."),
+    method: str | None = typer.Option(None, "--method", help="mvster (default) or planesweep (classical NCC)."),
 ) -> None:
     """Stage depth: an MVSTER depth + confidence map per image (OUT/depth/)."""
     _run_stage(out, config, "depth", {"max_image_size": max_image_size, "device": device, "num_views": num_views,
-                                      "weights": str(weights) if weights else None}, overwrite)
+                                      "weights": str(weights) if weights else None, "method": method}, overwrite)
 
 
 def fuse(

@@ -36,6 +36,8 @@ def run(
     mesh: bool = typer.Option(True, "--mesh/--no-mesh", help="Run the Poisson mesh stage."),
     sfm_model: Path | None = typer.Option(None, "--sfm-model", help="Existing COLMAP model: skip SfM."),
     weights: Path | None = typer.Option(None, "--weights", help="MVSTER checkpoint (default: shipped)."),
+    depth_method: str | None = typer.Option(None, "--depth-method",
+                                            help="mvster (default) or planesweep (classical NCC fallback)."),
 ) -> None:
     """Photos to point cloud (and mesh): sfm, views, depth, fuse, mesh."""
     from ..pipeline import cli_overrides, run_pipeline
@@ -43,7 +45,7 @@ def run(
     setup_console()
     run_pipeline(photos, out, config=config,
                  overrides=cli_overrides(max_image_size=max_image_size, device=device, num_views=num_views,
-                                         weights=weights),
+                                         weights=weights, depth_method=depth_method),
                  from_stage=from_stage, until_stage=until_stage, overwrite=overwrite, mesh=mesh,
                  sfm_model=sfm_model)
 

@@ -1,0 +1,53 @@
+"""The NCC plane sweep behind the depth stage's predictor interface (``depth.method: planesweep``).
+
+A classical fallback for the depth stage: same inputs, working size and outputs as
+:class:`~mvs_pipeline.models.predictor.DepthPredictor`, no learned weights. Confidence is the best
+NCC score clamped to [0, 1], so the fuse stage's photometric threshold reads "NCC above c".
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..models.predictor import DepthPrediction, DepthPredictor, resolve_device
+from .plane_sweep import PlaneSweepConfig, plane_sweep
+
+
+class PlaneSweepPredictor(DepthPredictor):
+    """Winner-take-all NCC plane sweep over ``num_planes`` inverse-depth planes."""
+
+    def __init__(self, cfg: PlaneSweepConfig | None = None, device: str | torch.device = "auto",
+                 max_image_size: int = 1152):
+        self.cfg = cfg or PlaneSweepConfig()
+        self.device = resolve_device(device)
+        self.model = None
+        self.max_image_size = int(max_image_size)
+        self.autocast = False
+        self.info = {"method": "planesweep", "num_planes": self.cfg.num_planes, "window": self.cfg.window}
+
+    def estimate_memory(self, height: int, width: int, num_views: int) -> int:
+        """Peak bytes: warped chunk of sources plus their windowed statistics (float32), and the score volume."""
+        h, w = self.working_size(height, width)
+        per_pixel = 4 * (self.cfg.chunk * num_views * 8 + self.cfg.num_planes + 32)
+        return int(300e6 + h * w * per_pixel)
+
+    def predict(self, images, K, cam_from_world, depth_min: float, depth_max: float) -> DepthPrediction:
+        """Depth and NCC confidence of view 0 (same arguments as DepthPredictor.predict)."""
+        K = np.asarray(K, dtype=np.float64)
+        cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
+        if len(images) < 2:
+            raise InputError("depth prediction needs a reference view and at least one source view")
+        if not (0 < depth_min < depth_max):
+            raise InputError(f"invalid depth range [{depth_min}, {depth_max}]; need 0 < min < max")
+        H, W = np.asarray(images[0]).shape[:2]
+        size = self.working_size(H, W)
+        with torch.inference_mode():
+            imgs, Ks = self._prepare(images, K, size)
+            out = plane_sweep(imgs[0], torch.from_numpy(Ks).float().to(self.device),
+                              torch.from_numpy(cam_from_world).float().to(self.device),
+                              float(depth_min), float(depth_max), self.cfg)
+        depth = out["depth"].float().cpu().numpy().astype(np.float32)
+        conf = out["confidence"].float().clamp(0, 1).cpu().numpy().astype(np.float32)
+        return DepthPrediction(depth=depth, confidence=conf, K=Ks[0], size=size, photo_size=(H, W))
