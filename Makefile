@@ -23,8 +23,12 @@ venv: deps $(BIN)/mvs-recon
 test-deps:
 	@bash scripts/install_test_deps.sh
 
+# The shipped MVSTER weights are undertrained (README "Weights"), so the demo's depth maps come from
+# the classical plane sweep; `make demo DEPTH_METHOD=mvster` runs the network instead.
+DEPTH_METHOD ?= planesweep
+
 demo: venv
-	$(BIN)/mvs-recon $(EXAMPLE) $(DEMO_OUT) --config fast
+	$(BIN)/mvs-recon $(EXAMPLE) $(DEMO_OUT) --config fast --depth-method $(DEPTH_METHOD)
 	@echo "Demo done: open $(DEMO_OUT)/fused/fused.ply (and $(DEMO_OUT)/report.html if present)"
 
 lint: venv
