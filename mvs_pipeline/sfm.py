@@ -308,6 +308,19 @@ def _match(ws: Workspace, cfg: SfmConfig, names: list[str], matcher: str) -> Non
                 "on" if guided else "off")
     if len(todo) < len(pairs):
         logger.info("sfm: %d of %d pairs already matched", len(pairs) - len(todo), len(pairs))
+    if any(any(c.isspace() for c in a + b) for a, b in todo):
+        # COLMAP's pair-list file separates names by whitespace, so such names cannot go in it: let
+        # pycolmap pair the images itself (by id, same pairs; no per-chunk progress or resume)
+        logger.info("sfm: image names with spaces: matching with pycolmap's own %s pairing", matcher)
+        with colmap_log(ws.colmap_log_path):
+            if matcher == "exhaustive":
+                pycolmap.match_exhaustive(ws.database_path, matching_options=matching, device=pycolmap.Device.cpu)
+            else:
+                seq = pycolmap.SequentialPairingOptions()
+                seq.overlap = cfg.sequential_overlap
+                pycolmap.match_sequential(ws.database_path, matching_options=matching, pairing_options=seq,
+                                          device=pycolmap.Device.cpu)
+        return
     chunk = 64
     list_path = ws.sfm_dir / "pairs.tmp.txt"
     bar = progress(range(len(todo)), desc="sfm: matching", total=len(todo), unit="pair")

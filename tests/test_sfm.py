@@ -265,3 +265,17 @@ def test_rendered_orbit_sfm_and_depth_ranges(tmp_path):
         z = depths[name][np.isfinite(depths[name])]
         inside = ((z >= v.depth_min * s) & (z <= v.depth_max * s)).mean()
         assert v.range_source == "sparse" and inside > 0.8, (name, inside)
+
+
+def test_names_with_spaces_are_matched(tmp_path):
+    """COLMAP's pair-list file splits on whitespace: such names go through pycolmap's own pairing."""
+    example = Path(__file__).resolve().parent.parent / "examples" / "toy_orbit" / "images"
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for src in sorted(example.glob("*.jpg"))[:8]:
+        (photos / f"my photo {src.name}").write_bytes(src.read_bytes())
+    ws = Workspace(tmp_path / "out")
+    cfg = from_dict(sfm.SfmConfig, {"max_image_size": 480, "feature_max_image_size": 480, "max_num_features": 2048})
+    summary = sfm.run(ws, cfg, photos=photos)
+    assert summary["num_registered"] >= 6
+    assert all(name.startswith("my photo ") for name in read_sparse_model(ws.sparse_dir).cameras)
