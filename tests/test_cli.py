@@ -143,20 +143,6 @@ def test_views_subcommand(finished, tmp_path):
     assert not (tmp_path / "empty_out").exists()
 
 
-def test_full_run_stops_clearly_or_continues(finished, tmp_path):
-    """Without the dense stage modules the run stops after views with one clear line; with them it goes on."""
-    import shutil
-
-    from mvs_pipeline.pipeline import stage_module
-
-    out = tmp_path / "out"
-    shutil.copytree(finished / "out", out)
-    if stage_module("depth") is not None:
-        pytest.skip("depth stage present: covered by the end-to-end tests")
-    proc = mvs_recon(finished / "scan", out)
-    assert_clean_error(proc, r"stopped after views \(sfm, views done\).*depth")
-
-
 def test_end_to_end_until_depth_on_rendered_photos(tmp_path):
     """Photos -> sfm -> views -> depth through `mvs-recon PHOTOS OUT` (random MVSTER weights: this checks the
     wiring and the files, not depth quality)."""

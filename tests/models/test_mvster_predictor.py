@@ -65,11 +65,19 @@ def test_estimate_memory_grows_with_size_and_views():
     assert pred.estimate_memory(1152, 1600, 5) > a > pred.estimate_memory(512, 640, 3) > 0
 
 
-def test_from_weights_none_without_shipped_weights():
-    if DEFAULT_WEIGHTS.is_file():
-        pytest.skip("default weights are shipped")
+def test_from_weights_none_without_shipped_weights(tmp_path, monkeypatch):
+    import mvs_pipeline.models.checkpoint as checkpoint
+
+    monkeypatch.setattr(checkpoint, "DEFAULT_WEIGHTS", tmp_path / "missing.pt")
     with pytest.raises(MVSError, match="no default MVSTER weights"):
         DepthPredictor.from_weights(None)
+
+
+def test_from_weights_none_loads_the_shipped_weights():
+    if not DEFAULT_WEIGHTS.is_file():
+        pytest.skip(f"no weights shipped at {DEFAULT_WEIGHTS}")
+    pred = DepthPredictor.from_weights(None, device="cpu")
+    assert sum(p.numel() for p in pred.model.parameters()) == 983_804
 
 
 def test_checkpoint_roundtrip_official_and_ours(tmp_path):
