@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mvs_pipeline.geometry.lookat import look_at as shared_look_at
 from mvs_pipeline.inputs import KnownCamera, write_pinhole_model
 from mvs_pipeline.io.mvsnet import MVSNetCam, write_cam_txt, write_pair_txt
 
@@ -14,17 +15,8 @@ WIDTH, HEIGHT, FOCAL = 160, 120, 150.0
 
 
 def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """cam_from_world [4,4] of a camera at ``center`` looking at ``target`` (y down)."""
-    z = target - center
-    z = z / np.linalg.norm(z)
-    x = np.cross(np.array([0.0, -1.0, 0.0]), z)
-    x = x / np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ center
-    return T
+    """cam_from_world of a camera at ``center`` looking at ``target``, world +y down in the image."""
+    return shared_look_at(center, target, up=np.array([0.0, 1.0, 0.0]))
 
 
 def ring_cameras(n: int = 8, radius: float = 4.0, step_deg: float = 20.0, prefix: str = "img") -> list[KnownCamera]:

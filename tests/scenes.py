@@ -16,6 +16,7 @@ import numpy as np
 import open3d as o3d
 import torch
 
+from mvs_pipeline.geometry.lookat import look_at
 from mvs_pipeline.io.depthmap import save_map
 from mvs_pipeline.io.views import ViewInfo, write_views
 from mvs_pipeline.workspace import Workspace
@@ -97,20 +98,6 @@ def _object_meshes() -> list[o3d.geometry.TriangleMesh]:
     return [torus]
 
 
-def _look_at(center: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """cam_from_world [4,4] of a camera at ``center`` looking at ``target`` (x right, y down, z forward)."""
-    z = target - center
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, float))
-    x = x / np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ center
-    return T
-
-
 def render_scene(kind: str = "table", num_cams: int = 12, width: int = 320, height: int = 240,
                  radius: float = 3.0) -> RenderedScene:
     meshes = _table_meshes() if kind == "table" else _object_meshes()
@@ -135,7 +122,7 @@ def render_scene(kind: str = "table", num_cams: int = 12, width: int = 320, heig
         for i in range(count):
             az = 2 * np.pi * (i + 0.5 * ring) / count
             c = target + radius * np.array([np.cos(az) * np.cos(elev), np.sin(az) * np.cos(elev), np.sin(elev)])
-            T = _look_at(c, target)
+            T = look_at(c, target)
             dirs = pix @ np.linalg.inv(K).T @ T[:3, :3]  # world rays with camera z-component 1
             rays = np.concatenate([np.broadcast_to(c, dirs.shape), dirs], 1).astype(np.float32)
             ans = scene.cast_rays(o3d.core.Tensor(rays))

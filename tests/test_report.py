@@ -14,6 +14,7 @@ import pytest
 import trimesh
 import yaml
 
+from mvs_pipeline.geometry.lookat import look_at
 from mvs_pipeline.io.ply import write_point_ply
 from mvs_pipeline.io.views import ViewInfo, write_views
 from mvs_pipeline.report import build_report, render
@@ -22,17 +23,6 @@ from mvs_pipeline.workspace import Workspace
 SPHERE_C = np.array([0.0, 0.0, 0.6])
 SPHERE_R = 0.6
 FLOOR = 1.4  # the floor is the square |x|, |y| < FLOOR at z = 0
-
-
-def _look_at(eye, target, up=(0, 0, 1.0)) -> np.ndarray:
-    z = np.asarray(target, float) - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(-np.asarray(up, float), z)
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, np.cross(z, x), z])
-    T[:3, 3] = -T[:3, :3] @ eye
-    return T
 
 
 def _trace(K, cam_from_world, width, height):
@@ -81,7 +71,7 @@ def write_fake_workspace(root: Path, width: int = 96, height: int = 72, num_cams
     for i, name in enumerate(names):
         az = np.deg2rad(-70 + 140 * i / max(num_cams - 1, 1))
         eye = 3.4 * np.array([np.sin(az) * np.cos(0.45), -np.cos(az) * np.cos(0.45), np.sin(0.45)])
-        poses[name] = _look_at(eye, SPHERE_C * 0.7)
+        poses[name] = look_at(eye, SPHERE_C * 0.7)
     traced = {n: _trace(K, poses[n], width, height) for n in names}
     ws.images_dir.mkdir(parents=True, exist_ok=True)
     for n in names:
@@ -360,7 +350,7 @@ def _ring(n: int, roll_deg: float, elevation: float = 0.3) -> tuple[np.ndarray, 
     for a in np.linspace(0, 2 * np.pi, n, endpoint=False):
         eye = 3 * np.array([np.cos(a), np.sin(a), elevation])
         centers.append(eye)
-        rots.append(roll @ _look_at(eye, np.zeros(3))[:3, :3])
+        rots.append(roll @ look_at(eye, np.zeros(3))[:3, :3])
     return np.array(centers), np.array(rots)
 
 
@@ -378,6 +368,6 @@ def test_scene_up_forward_facing_grid():
     """Cameras on a plane all looking along its normal: the plane normal is not up."""
     xs, zs = np.meshgrid(np.linspace(-1, 1, 4), np.linspace(0, 1, 3))
     centers = np.stack([xs.ravel(), np.full(xs.size, -4.0), zs.ravel() + 1], 1)
-    rots = np.array([_look_at(c, c + [0, 1, 0])[:3, :3] for c in centers])
+    rots = np.array([look_at(c, c + [0, 1, 0])[:3, :3] for c in centers])
     frame = render.scene_frame(np.random.default_rng(2).normal(size=(200, 3)), centers, rots)
     assert frame.up @ np.array([0, 0, 1.0]) > 0.95

@@ -22,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..geometry.lookat import look_at
 from ..io.atomic import atomic_path, save_npy_atomic, write_text_atomic
 from ..io.mvsnet import MVSNetCam, write_cam_txt, write_pair_txt
 from ..log import logger, progress
@@ -228,26 +229,6 @@ def build_scene(rng: np.random.Generator, layout: str, richness: float = 1.0) ->
 
 
 # --------------------------------------------------------------------------- cameras
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0]),
-            roll: float = 0.0) -> np.ndarray:
-    """cam_from_world [4,4] of an OpenCV camera at ``eye`` looking at ``target``."""
-    z = target - eye
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-6:
-        x = np.cross(z, np.array([0.0, 1.0, 0.0]))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R_wc = np.stack([x, y, z], axis=1)
-    if roll:
-        c, s = np.cos(roll), np.sin(roll)
-        R_wc = R_wc @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-    T = np.eye(4)
-    T[:3, :3] = R_wc.T
-    T[:3, 3] = -R_wc.T @ eye
-    return T
 
 
 def sample_cameras(rng: np.random.Generator, layout: str, views: int, height: int, width: int,
