@@ -7,6 +7,8 @@ import importlib
 
 import typer
 
+CONFIG_HELP = "Preset (fast, default, high) or a YAML file with sections sfm, views, depth, fuse, mesh."
+
 eval_app = typer.Typer(help="Evaluate depth maps or point clouds against ground truth.", no_args_is_help=True)
 
 # recon: run, sfm, views, info | dense: depth, fuse, mesh, export, eval cloud |

@@ -11,10 +11,9 @@ from typing import Any
 import cv2  # noqa: F401
 import typer
 
-from . import eval_app
+from . import CONFIG_HELP, eval_app
 
 OUT_HELP = "Output folder (workspace) of an earlier run."
-CONFIG_HELP = "Preset (fast, default, high) or a YAML file with sections sfm, views, depth, fuse, mesh."
 
 
 def register(app: typer.Typer) -> None:

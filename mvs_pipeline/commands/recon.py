@@ -9,10 +9,10 @@ import typer
 
 from ..log import setup_console
 from ..workspace import STAGES, Workspace
+from . import CONFIG_HELP
 
 PHOTOS_HELP = "Folder of photos (or an MVSNet folder with images/, cams/, pair.txt)."
 OUT_HELP = "Output folder (workspace); rerunning the same command resumes it."
-CONFIG_HELP = "Preset (fast, default, high) or a YAML file with sections sfm, views, depth, fuse, mesh."
 
 
 def register(app: typer.Typer) -> None:
