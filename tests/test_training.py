@@ -9,7 +9,7 @@ from mvs_pipeline.data.synthetic import SynthConfig, generate
 from mvs_pipeline.errors import ConfigError, InputError
 from mvs_pipeline.models import load_checkpoint
 from mvs_pipeline.training import Trainer, export_weights, load_train_config
-from mvs_pipeline.training.config import OptimConfig, TrainConfig, TrainLoopConfig
+from mvs_pipeline.training.config import ModelConfig, OptimConfig, TrainConfig, TrainLoopConfig
 from mvs_pipeline.training.schedule import learning_rate
 
 
@@ -22,10 +22,10 @@ def tiny_sets(tmp_path_factory):
     return root
 
 
-def _cfg(root, out, steps=4, **train):
+def _cfg(root, out, steps=4, model=None, **train):
     data = DataConfig(root=str(root / "train"), num_views=2, crop=[64, 64], augment=AugmentConfig(jpeg_prob=0.0))
     val = DataConfig(root=str(root / "val"), num_views=2, crop=[64, 64])
-    return TrainConfig(data=data, val=val, optim=OptimConfig(lr=1e-3, warmup_steps=2),
+    return TrainConfig(data=data, val=val, model=model or ModelConfig(), optim=OptimConfig(lr=1e-3, warmup_steps=2),
                        train=TrainLoopConfig(steps=steps, batch_size=1, out_dir=str(out), checkpoint_every=2,
                                              log_every=1, val_every=0, val_samples=2, threads=2, **train))
 
@@ -43,13 +43,15 @@ def test_repeated_steps_on_one_batch_decrease_the_loss(tiny_sets, tmp_path):
 
 
 def test_resume_reproduces_the_same_state(tiny_sets, tmp_path):
-    straight = Trainer(_cfg(tiny_sets, tmp_path / "a"), torch.device("cpu"))
+    # guided ranges draw from the torch RNG every step, so the RNG state must resume too
+    guided = ModelConfig(guided_ranges=0.5)
+    straight = Trainer(_cfg(tiny_sets, tmp_path / "a", model=guided), torch.device("cpu"))
     straight.run()
-    first = Trainer(_cfg(tiny_sets, tmp_path / "b"), torch.device("cpu"))
+    first = Trainer(_cfg(tiny_sets, tmp_path / "b", model=guided), torch.device("cpu"))
     first.run(stop_at=2)  # as if interrupted after the step-2 checkpoint
-    resumed = Trainer(_cfg(tiny_sets, tmp_path / "b"), torch.device("cpu"))
+    resumed = Trainer(_cfg(tiny_sets, tmp_path / "b", model=guided), torch.device("cpu"))
     with pytest.raises(ConfigError, match="config changed"):
-        Trainer(_cfg(tiny_sets, tmp_path / "b", steps=4, seed=5), torch.device("cpu")).run(resume=True)
+        Trainer(_cfg(tiny_sets, tmp_path / "b", steps=4, model=guided, seed=5), torch.device("cpu")).run(resume=True)
     resumed.run(resume=True)
     assert resumed.step == straight.step == 4
     for (k, a), b in zip(straight.model.state_dict().items(), resumed.model.state_dict().values(), strict=True):
@@ -60,7 +62,7 @@ def test_resume_reproduces_the_same_state(tiny_sets, tmp_path):
     assert [int(r["step"]) for r in rows] == [1, 2, 3, 4]
     assert (tmp_path / "b" / "val.csv").exists() and (tmp_path / "b" / "summary.json").exists()
     with pytest.raises(InputError, match="--resume"):
-        Trainer(_cfg(tiny_sets, tmp_path / "b", steps=4), torch.device("cpu")).run()
+        Trainer(_cfg(tiny_sets, tmp_path / "b", steps=4, model=guided), torch.device("cpu")).run()
 
 
 def test_export_ships_float32_weights_with_json_and_log(tiny_sets, tmp_path):

@@ -22,7 +22,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..geometry.hypotheses import inverse_depth_hypotheses, propagate_inverse_range, range_hypotheses
+from ..geometry.hypotheses import MIN_INVERSE_DEPTH, inverse_depth_hypotheses, propagate_inverse_range, range_hypotheses
 from ..geometry.warping import relative_projection
 from .aggregation import aggregate
 from .feature import FPN4
@@ -121,11 +121,14 @@ class MVSTER(nn.Module):
                              f"and {tuple(depth_max.shape)}")
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
-                depth_min: torch.Tensor, depth_max: torch.Tensor) -> dict:
+                depth_min: torch.Tensor, depth_max: torch.Tensor, range_guide: torch.Tensor | None = None) -> dict:
         """Depth of the reference view.
 
         Inputs: images [B,V,3,H,W] RGB in [0,1] (reference first, H and W multiples of 64),
         K [B,V,3,3] at input resolution, cam_from_world [B,V,4,4], depth_min / depth_max [B] (> 0).
+        ``range_guide`` [B,H,W] (training only, optional): a ground-truth depth (0 = unknown). Where it
+        is known, the ranges of stages 2-4 are moved onto it, as if the previous stage had been right
+        (see :func:`guided_hypotheses`).
 
         Returns a dict: ``depth`` [B,H,W] (winner-take-all stage-4 depth), ``confidence`` [B,H,W]
         (stage-4 max probability), ``stages``: 4 dicts with ``depth`` [B,h,w], ``hypotheses``
@@ -167,6 +170,8 @@ class MVSTER(nn.Module):
             else:
                 inv_near, inv_far = propagate_inverse_range(depth, hypotheses, self.depth_interval_ratios[s - 1])
                 hypotheses = range_hypotheses(inv_near, inv_far, D, h, w)
+                if range_guide is not None:
+                    hypotheses = guided_hypotheses(hypotheses, range_guide)
             cost = aggregate(feats[0], feats[1:], relative, hypotheses, self.group_channels[s], self.attn_temp,
                              straight=self.impl == "reference")
             ref_feat = feats[0]
@@ -176,7 +181,9 @@ class MVSTER(nn.Module):
             else:
                 G = cost.shape[1]
                 # [B,G,D,h,w] -> [B*D,G,h,w] in channels-last memory ([B,D,h,w,G] contiguous)
+                # (with B = 1 the reshape is a view with G strided by D*h*w: force the copy)
                 folded = cost.permute(0, 2, 3, 4, 1).reshape(B * D, h, w, G).permute(0, 3, 1, 2)
+                folded = folded.contiguous(memory_format=torch.channels_last)
                 del cost
                 if fused:
                     logits = self.reg[s].forward_fused(folded, D, fused["reg"][s])
@@ -201,3 +208,28 @@ class MVSTER(nn.Module):
             confidence = F.interpolate(confidence[:, None], size=(H, W), mode="bilinear",
                                        align_corners=True)[:, 0]
         return {"depth": stages[-1]["depth"], "confidence": confidence, "stages": stages}
+
+
+def guided_hypotheses(hypotheses: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
+    """Hypotheses [B,D,h,w] shifted in inverse depth so that, where ``guide`` [B,H,W] (> 0 = known) is
+    known, the range holds the guide at a random position (a smooth uniform field over the middle 90 %).
+
+    The range keeps its width, so this is what a correct previous stage would have produced. A training
+    aid (``model.guided_ranges`` in the training config): while stage 1 is still mostly wrong, the later
+    stages would otherwise only see ranges that miss the surface and learn nothing. The guide is resized
+    to h, w by nearest neighbour; the offsets come from the global torch RNG.
+    """
+    with torch.no_grad():
+        B, _, h, w = hypotheses.shape
+        g = guide.to(hypotheses.dtype)
+        if g.shape[-2:] != (h, w):
+            g = F.interpolate(g[:, None], size=(h, w), mode="nearest")[:, 0]
+        inv = 1.0 / hypotheses
+        width = inv[:, -1] - inv[:, 0]
+        centre = 0.5 * (inv[:, -1] + inv[:, 0])
+        coarse = torch.rand(B, 1, max(2, h // 8), max(2, w // 8), device=g.device, dtype=g.dtype) - 0.5
+        u = 0.9 * F.interpolate(coarse, size=(h, w), mode="bilinear", align_corners=True)[:, 0]
+        target = 1.0 / g.clamp_min(1e-12) + u * width
+        shift = torch.where(g > 0, target - centre, torch.zeros_like(centre))
+        shifted = (inv + shift[:, None]).clamp_min(MIN_INVERSE_DEPTH)
+        return 1.0 / shifted

@@ -33,6 +33,10 @@ class ModelConfig:
     mono_weight: float = 0.0
     """Weight of the monocular L1 term (paper 3e-4; the official code effectively 0). > 0 builds the
     mono decoder (training only)."""
+    guided_ranges: float = 0.0
+    """Share of training samples whose stages 2-4 subdivide the previous stage's bin nearest to the GT
+    depth instead of the predicted one (0 = the official behaviour). Speeds up learning of the later
+    stages while stage 1 is still poor; inference never uses it."""
     init: str = ""
     """Start from these weights (ours or official); empty = random initialisation."""
 

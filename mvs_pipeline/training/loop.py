@@ -159,7 +159,13 @@ class Trainer:
         lr = learning_rate(self.step, cfg.train.steps, cfg.optim)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
-        out = self.model(b["images"], b["K"], b["cam_from_world"], b["depth_min"], b["depth_max"])
+        guide = None
+        if cfg.model.guided_ranges > 0:
+            pick = torch.rand(b["depth"].shape[0]) < cfg.model.guided_ranges  # torch RNG: resumes exactly
+            guide = torch.where(b["mask"] & pick.to(self.device)[:, None, None], b["depth"],
+                                torch.zeros_like(b["depth"]))
+        out = self.model(b["images"], b["K"], b["cam_from_world"], b["depth_min"], b["depth_max"],
+                         range_guide=guide)
         loss, terms = mvster_loss(out, b["depth"], b["mask"], mono_weight=cfg.model.mono_weight)
         if not torch.isfinite(loss):
             raise InputError(f"non-finite loss at step {self.step}; lower optim.lr or check the data")

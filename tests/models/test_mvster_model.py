@@ -224,3 +224,22 @@ def test_up2_conv3x3_equals_conv_of_upsampled():
     got = up2_conv3x3(x, w.permute(2, 3, 0, 1).reshape(36, 16, 1, 1), 4)
     assert got.shape == expect.shape
     assert torch.allclose(got, expect, atol=1e-5)
+
+
+def test_range_guide_keeps_the_later_stages_on_the_surface():
+    """With the GT as range guide every stage's range brackets the GT (a random model alone misses it);
+    the guide changes which bin is subdivided, not what the stages predict from their inputs."""
+    from mvs_pipeline.models.loss import mvster_loss
+
+    torch.manual_seed(0)
+    model = MVSTER().train()
+    images, K, T, dmin, dmax, depth = scene_batch(128, 192, 3)
+    mask = depth > 0
+    with torch.no_grad():
+        free = model(images, K, T, dmin, dmax)
+        guided = model(images, K, T, dmin, dmax, range_guide=torch.where(mask, depth, 0))
+    _, t_free = mvster_loss(free, depth, mask)
+    _, t_guided = mvster_loss(guided, depth, mask)
+    assert t_guided["out_of_range"] < 0.02 < 0.2 < t_free["out_of_range"]
+    assert torch.equal(free["stages"][0]["probabilities"], guided["stages"][0]["probabilities"])
+    assert not torch.equal(free["stages"][1]["hypotheses"], guided["stages"][1]["hypotheses"])
