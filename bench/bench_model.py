@@ -7,6 +7,7 @@ Random weights (BN statistics randomised) on a rendered plane scene; times do no
 
     python bench/bench_model.py                      # 512x640, 832x1152, 1152x1600
     python bench/bench_model.py --sizes 512x640 --repeats 3
+    python bench/bench_model.py --malloc reuse       # the straight port with the allocator setting too
 """
 
 from __future__ import annotations
@@ -30,6 +31,13 @@ def _worker(args: argparse.Namespace) -> None:
 
     sys.path.insert(0, str(REPO))
     importlib.import_module("mvs_pipeline")  # first, so any process-level setting of the package applies
+    from mvs_pipeline.runtime import reuse_freed_memory
+
+    # the fast path runs the way DepthPredictor runs it (freed memory kept for reuse); the straight port
+    # the way the official code runs (default allocator), unless --malloc says otherwise
+    if args.malloc == "reuse" or (args.malloc == "auto" and args.impl == "fast"):
+        if not reuse_freed_memory():
+            raise SystemExit("could not set the allocator (not Linux/glibc?); use --malloc default")
     import torch
     import torch.nn.functional as F
 
@@ -76,6 +84,10 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--thp", choices=["inherit", "on", "off"], default="inherit",
                     help="THP_MEM_ALLOC_ENABLE for the workers (huge pages for big tensors; fewer page faults)")
+    ap.add_argument("--malloc", choices=["auto", "reuse", "default"], default="auto",
+                    help="auto: the fast path keeps freed memory for reuse (mvs_pipeline.runtime, as DepthPredictor "
+                         "does), the straight port uses the default allocator (as the official code); reuse / "
+                         "default: the same for both")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--size", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -88,7 +100,7 @@ def main() -> None:
         env["THP_MEM_ALLOC_ENABLE"] = "1" if args.thp == "on" else "0"
     print(f"MVSTER inference, {args.views} views, float32, {args.threads} threads, "
           f"median of {args.repeats} after {args.warmup} warm-up, THP_MEM_ALLOC_ENABLE="
-          f"{env.get('THP_MEM_ALLOC_ENABLE', 'unset')}")
+          f"{env.get('THP_MEM_ALLOC_ENABLE', 'unset')}, malloc {args.malloc}")
     header = (f"{'size':>10} {'impl':>9} {'median s':>9} {'cpu s':>7} {'peak RSS MB':>12} {'params':>9} "
               f"{'speed-up':>9}  official (notes)")
     print(header)
@@ -97,6 +109,7 @@ def main() -> None:
         res = {}
         for impl in impls:
             cmd = [sys.executable, __file__, "--worker", "--size", size, "--impl", impl, "--views", str(args.views),
+                   "--malloc", args.malloc,
                    "--repeats", str(args.repeats), "--warmup", str(args.warmup), "--threads", str(args.threads)]
             proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
             if proc.returncode != 0:

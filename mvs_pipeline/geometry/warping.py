@@ -47,13 +47,15 @@ def grid_from_rays(rays: torch.Tensor, t: torch.Tensor, depth: torch.Tensor, src
                    ) -> torch.Tensor:
     """Sampling grid [B,D,N,2] for depths [B,D,N] along rays [B,3,N] (see :func:`warp_grid`)."""
     h, w = src_hw
-    # planar [B,D,N] arithmetic (vectorises well), one interleave at the end
+    # planar [B,D,N] arithmetic (vectorises well), one interleave at the end. The normalisation
+    # g = x * s / z - 1 is folded into the ray: g = (x * s - z) / z, so each coordinate is one
+    # addcmul and one multiply.
     z = torch.addcmul(t[:, 2, None, None], rays[:, None, 2], depth)
-    z = z.masked_fill(z == 0, 1e-4)
-    inv_z = z.reciprocal()
-    gx = torch.addcmul(t[:, 0, None, None], rays[:, None, 0], depth) * inv_z * (2.0 / (w - 1)) - 1.0
-    gy = torch.addcmul(t[:, 1, None, None], rays[:, None, 1], depth) * inv_z * (2.0 / (h - 1)) - 1.0
-    return torch.stack([gx, gy], dim=-1)
+    inv_z = z.masked_fill_(z == 0, 1e-4).reciprocal_()
+    sx, sy = 2.0 / (w - 1), 2.0 / (h - 1)
+    gx = torch.addcmul((t[:, 0] * sx - t[:, 2])[:, None, None], (rays[:, 0] * sx - rays[:, 2])[:, None], depth)
+    gy = torch.addcmul((t[:, 1] * sy - t[:, 2])[:, None, None], (rays[:, 1] * sy - rays[:, 2])[:, None], depth)
+    return torch.stack([gx.mul_(inv_z), gy.mul_(inv_z)], dim=-1)
 
 
 def warp_grid(M: torch.Tensor, t: torch.Tensor, hypotheses: torch.Tensor, src_hw: tuple[int, int]) -> torch.Tensor:

@@ -28,14 +28,15 @@ def group_correlation(ref: torch.Tensor, warped: torch.Tensor, groups: int, inpl
     return prod.view(B, groups, C // groups, D, H, W).mean(2)
 
 
-def group_correlation_accumulate(ref: torch.Tensor, warped: torch.Tensor, groups: int) -> torch.Tensor:
+def group_correlation_accumulate(ref: torch.Tensor, warped: torch.Tensor, groups: int,
+                                 out: torch.Tensor | None = None) -> torch.Tensor:
     """Inference form of :func:`group_correlation`: ref [B,C,H,W], warped [B,C,d,H,W] -> [B,G,d,H,W],
-    accumulated channel by channel (no full-size product temporary)."""
+    accumulated channel by channel (no full-size product temporary), into ``out`` when given."""
     B, C, d, H, W = warped.shape
     k = C // groups
     r = ref.view(B, groups, k, 1, H, W)
     w = warped.view(B, groups, k, d, H, W)
-    out = r[:, :, 0] * w[:, :, 0]
+    out = torch.mul(r[:, :, 0], w[:, :, 0], out=out)
     for i in range(1, k):
         out.addcmul_(r[:, :, i], w[:, :, i])
     return out.mul_(1.0 / k)
@@ -106,8 +107,7 @@ def _aggregate_inference(ref: torch.Tensor, sources: list[torch.Tensor],
     step = max(1, min(D, _CHUNK_ELEMENTS // max(1, B * C * H * W)))
     depth = hypotheses.reshape(B, D, H * W)
     cor = ref.new_empty(B, groups, D, H, W)
-    acc = torch.zeros_like(cor)
-    weight_sum = ref.new_zeros(B, D, H, W)
+    acc = weight_sum = None
     scale = 1.0 / math.sqrt(C)
     for src, (M, t) in zip(sources, relative, strict=True):
         rays = reference_rays(M, H, W)
@@ -115,8 +115,13 @@ def _aggregate_inference(ref: torch.Tensor, sources: list[torch.Tensor],
             n = min(step, D - d0)
             grid = grid_from_rays(rays, t, depth[:, d0:d0 + n], src.shape[-2:]).view(B, n * H, W, 2)
             warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-            cor[:, :, d0:d0 + n] = group_correlation_accumulate(ref, warped.view(B, C, n, H, W), groups)
+            group_correlation_accumulate(ref, warped.view(B, C, n, H, W), groups, out=cor[:, :, d0:d0 + n])
         w = torch.softmax(cor.sum(1).div_(temperature), dim=1).mul_(scale)
-        acc.addcmul_(cor, w.unsqueeze(1))
-        weight_sum.add_(w)
+        if acc is None:  # the first view initialises the sums (no zero-filled buffers)
+            acc, weight_sum = cor.mul(w.unsqueeze(1)), w
+        else:
+            acc.addcmul_(cor, w.unsqueeze(1))
+            weight_sum.add_(w)
+    if acc is None:
+        raise ValueError("aggregation needs at least one source view")
     return acc.div_(weight_sum.add_(1e-8).unsqueeze(1))

@@ -17,38 +17,33 @@ def _up2(x: torch.Tensor) -> torch.Tensor:
     return F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=True)
 
 
-def _shift_sum(x: torch.Tensor, dim: int, tap_dim: int) -> torch.Tensor:
-    """Sum over a tap axis of size 3 (``tap_dim`` > ``dim``) with the tap's offset applied along
-    ``dim`` and zero fill: out[i] = x[i-1, tap 0] + x[i, tap 1] + x[i+1, tap 2]."""
-    n = x.shape[dim]
-    out = x.select(tap_dim, 1).clone(memory_format=torch.contiguous_format)
-    out.narrow(dim, 1, n - 1).add_(x.select(tap_dim, 0).narrow(dim, 0, n - 1))
-    out.narrow(dim, 0, n - 1).add_(x.select(tap_dim, 2).narrow(dim, 1, n - 1))
-    return out
+def up2_conv3x3_weights(weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weights for :func:`up2_conv3x3` from a 3x3 kernel [Co,C,3,3]: the kernel rows as (1,3) kernels
+    [3*Co,C,1,3] (channel ky*Co + o) and the fixed 0/1 (3,1) kernel [Co,3*Co,3,1] that sums them."""
+    Co = weight.shape[0]
+    rows = weight.permute(2, 0, 1, 3).reshape(3 * Co, -1, 1, 3)
+    sum_rows = weight.new_zeros(Co, 3 * Co, 3, 1)
+    o = torch.arange(Co, device=weight.device)
+    for ky in range(3):
+        sum_rows[o, ky * Co + o, ky, 0] = 1.0
+    return rows.contiguous(), sum_rows
 
 
-def up2_conv3x3(x: torch.Tensor, taps_weight: torch.Tensor, out_channels: int) -> torch.Tensor:
-    """conv3x3(upsample2x(x)) (bilinear, align_corners=True; zero padding) without forming the
-    upsampled input: channel mixing commutes with resampling and shifts, and the bilinear upsample
-    is separable, so mix to 9*Co tap channels at low resolution, upsample along x, sum the x taps,
-    upsample along y, sum the y taps. Exact up to float rounding.
+def up2_conv3x3(x: torch.Tensor, rows: torch.Tensor, sum_rows: torch.Tensor) -> torch.Tensor:
+    """conv3x3(upsample2x(x)) (bilinear, align_corners=True; zero padding) without forming the 4x larger
+    upsampled input. The bilinear upsample is separable and channel mixing commutes with it, so:
+    upsample along x only, apply the kernel's three rows as (1,3) convolutions (C -> 3*Co channels),
+    upsample those along y, and sum the rows with their vertical offsets (a fixed (3,1) convolution).
+    Exact up to float rounding; on a 2-core CPU about 40 % faster than the direct form at 832x1152.
 
-    x [N,C,h,w]; taps_weight [9*Co,C,1,1] (channel (ky*3+kx)*Co + o); returns [N,Co,2h,2w] channels-last.
+    x [N,C,h,w]; rows, sum_rows from :func:`up2_conv3x3_weights`; returns [N,Co,2h,2w].
     """
-    N, _, h, w = x.shape
-    Co = out_channels
-    zp = conv1x1(x, taps_weight).permute(0, 2, 3, 1)  # [N,h,w,9Co]: one GEMM for all taps
-    rows = []
-    for ky in range(3):  # one kernel row at a time keeps the upsampled tap tensors small
-        zk = zp[..., ky * 3 * Co:(ky + 1) * 3 * Co].contiguous().permute(0, 3, 1, 2)  # [N,3Co,h,w], taps kx
-        zx = F.interpolate(zk, size=(h, 2 * w), mode="bilinear", align_corners=True)  # along x only
-        zx = zx.permute(0, 2, 3, 1).reshape(N, h, 2 * w, 3, Co)
-        rows.append(_shift_sum(zx, 2, 3))  # [N,h,2w,Co]
-    ry = torch.stack(rows, dim=3).view(N, h, 2 * w, 3 * Co).permute(0, 3, 1, 2)
-    ry = F.interpolate(ry, size=(2 * h, 2 * w), mode="bilinear", align_corners=True)  # along y
-    ry = ry.permute(0, 2, 3, 1).reshape(N, 2 * h, 2 * w, 3, Co)
-    out = _shift_sum(ry, 1, 3)  # [N,2h,2w,Co]
-    return out.permute(0, 3, 1, 2)
+    h, w = x.shape[-2:]
+    x = F.interpolate(x, size=(h, 2 * w), mode="bilinear", align_corners=True)
+    y = F.conv2d(x, rows, padding=(0, 1))
+    del x
+    y = F.interpolate(y, size=(2 * h, 2 * w), mode="bilinear", align_corners=True)
+    return F.conv2d(y, sum_rows, padding=(1, 0))
 
 
 class FPN4(nn.Module):
@@ -98,8 +93,13 @@ class FPN4(nn.Module):
         out2 = self.out2(intra)
         intra = _up2(intra) + conv1x1(c1, self.inner2.weight, self.inner2.bias)
         out3 = self.out3(intra)
-        intra = _up2(intra) + conv1x1(c0, self.inner3.weight, self.inner3.bias)
-        out4 = self.out4(intra)
+        # finest level as in fuse(): out4(up(intra)) + out4(inner3(c0)), never forming the 64-channel
+        # full-resolution map (differentiable: the composed weights are built here every call)
+        w4, w3, b3 = self.out4.weight, self.inner3.weight[:, :, 0, 0], self.inner3.bias
+        out4 = up2_conv3x3(intra, *up2_conv3x3_weights(w4))
+        out4 = out4 + F.conv2d(c0, torch.einsum("ocyx,ci->oiyx", w4, w3), padding=1)
+        ones = c0.new_ones(1, 1, *c0.shape[-2:])
+        out4 = out4 + F.conv2d(ones, torch.einsum("ocyx,c->oyx", w4, b3)[:, None], padding=1)
         return [out1, out2, out3, out4]
 
     def fuse(self) -> dict[str, tuple[torch.Tensor, torch.Tensor | None]]:
@@ -112,10 +112,11 @@ class FPN4(nn.Module):
             conv = getattr(self, name)
             fz[name] = (conv.weight, conv.bias)
         # finest level: out4(up(intra) + inner3(c0)) = out4(up(intra)) + out4(inner3(c0)) by linearity
-        # (zero padding included); the second term is one small 3x3 conv on c0 plus a bias field.
+        # (zero padding included); the first term is up2_conv3x3, the second one small 3x3 conv on c0
+        # plus a bias field.
         w4, w3, b3 = self.out4.weight, self.inner3.weight[:, :, 0, 0], self.inner3.bias
-        Co = w4.shape[0]
-        fz["out4_taps"] = (w4.permute(2, 3, 0, 1).reshape(9 * Co, -1, 1, 1), None)
+        rows, sum_rows = up2_conv3x3_weights(w4)
+        fz["out4_rows"], fz["out4_sum_rows"] = (rows, None), (sum_rows, None)
         fz["out4_inner3"] = (torch.einsum("ocyx,ci->oiyx", w4, w3), None)
         fz["out4_bias"] = (torch.einsum("ocyx,c->oyx", w4, b3)[:, None], None)
         return {k: (w.detach().contiguous(), None if b is None else b.detach().contiguous())
@@ -143,9 +144,20 @@ class FPN4(nn.Module):
         intra = conv1x1(c1, *fz["inner2"]).add_(_up2(intra))
         del c1
         out3 = F.conv2d(intra, *fz["out3"], padding=1)
-        out4 = up2_conv3x3(intra, fz["out4_taps"][0], self.out4.out_channels)
+        out4 = up2_conv3x3(intra, fz["out4_rows"][0], fz["out4_sum_rows"][0])
         del intra
         out4.add_(F.conv2d(c0, fz["out4_inner3"][0], padding=1))
-        ones = c0.new_ones(1, 1, *c0.shape[-2:])
-        out4.add_(F.conv2d(ones, fz["out4_bias"][0], padding=1))
+        out4.add_(_bias_field(fz, c0))
         return [out1, out2, out3, out4]
+
+
+def _bias_field(fz: dict, like: torch.Tensor) -> torch.Tensor:
+    """out4 applied to inner3's constant bias: [1,Co,H,W], constant inside, different on the border
+    (zero padding). The same for every view of a size, so it is kept in ``fz`` for the last size."""
+    key = (tuple(like.shape[-2:]), like.dtype, like.device)
+    cached = fz.get("_bias_field")
+    if cached is None or cached[0] != key:
+        ones = like.new_ones(1, 1, *like.shape[-2:])
+        field = F.conv2d(ones, fz["out4_bias"][0], padding=1).contiguous(memory_format=torch.channels_last)
+        fz["_bias_field"] = cached = (key, field)
+    return cached[1]

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import InputError, MVSError
+from ..runtime import reuse_freed_memory
 from .mvster import MVSTER, SIZE_MULTIPLE
 
 # Peak-memory model of inference (float32, fast path, CPU): peak RSS of the whole process =
@@ -86,6 +87,8 @@ class DepthPredictor:
     def __init__(self, model: MVSTER, device: str | torch.device = "auto", max_image_size: int = 1152,
                  autocast: bool = False):
         self.device = resolve_device(device)
+        if self.device.type == "cpu":
+            reuse_freed_memory()
         self.model = model.to(self.device).eval()
         self.max_image_size = int(max_image_size)
         self.autocast = bool(autocast) and self.device.type == "cuda"

@@ -30,6 +30,7 @@ from ..evaluation.depth import DepthMetrics
 from ..io.atomic import write_bytes_atomic, write_text_atomic
 from ..log import logger
 from ..models import MVSTER, load_checkpoint, mvster_loss, save_checkpoint
+from ..runtime import reuse_freed_memory
 from .config import TrainConfig, train_config_dict
 from .schedule import learning_rate
 
@@ -119,6 +120,7 @@ class Trainer:
         self.device = device
         self.paths = RunPaths(Path(cfg.train.out_dir))
         torch.set_num_threads(max(1, cfg.train.threads))
+        reuse_freed_memory()
         torch.manual_seed(cfg.train.seed)
         self.train_set = MVSDataset(find_scenes(cfg.data), cfg.data, train=True, seed=cfg.train.seed)
         self.val_set = MVSDataset(find_scenes(cfg.val), cfg.val, train=False) if cfg.val else None

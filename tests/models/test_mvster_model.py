@@ -215,13 +215,13 @@ def test_mono_branch_is_training_only():
 def test_up2_conv3x3_equals_conv_of_upsampled():
     import torch.nn.functional as F
 
-    from mvs_pipeline.models.feature import up2_conv3x3
+    from mvs_pipeline.models.feature import up2_conv3x3, up2_conv3x3_weights
 
     torch.manual_seed(0)
     x = torch.rand(2, 16, 5, 7)
     w = torch.randn(4, 16, 3, 3)
     expect = F.conv2d(F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=True), w, padding=1)
-    got = up2_conv3x3(x, w.permute(2, 3, 0, 1).reshape(36, 16, 1, 1), 4)
+    got = up2_conv3x3(x, *up2_conv3x3_weights(w))
     assert got.shape == expect.shape
     assert torch.allclose(got, expect, atol=1e-5)
 
