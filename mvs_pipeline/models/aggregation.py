@@ -30,12 +30,13 @@ def group_correlation(ref: torch.Tensor, warped: torch.Tensor, groups: int, inpl
 
 def group_correlation_accumulate(ref: torch.Tensor, warped: torch.Tensor, groups: int,
                                  out: torch.Tensor | None = None) -> torch.Tensor:
-    """Inference form of :func:`group_correlation`: ref [B,C,H,W], warped [B,C,d,H,W] -> [B,G,d,H,W],
-    accumulated channel by channel (no full-size product temporary), into ``out`` when given."""
-    B, C, d, H, W = warped.shape
+    """Inference form of :func:`group_correlation`: ref [B,C,*S], warped [B,C,d,*S] -> [B,G,d,*S]
+    (S: spatial dims, usually H, W), accumulated channel by channel (no full-size product temporary),
+    into ``out`` when given. Any strides."""
+    B, C, d = warped.shape[:3]
     k = C // groups
-    r = ref.view(B, groups, k, 1, H, W)
-    w = warped.view(B, groups, k, d, H, W)
+    r = ref.unflatten(1, (groups, k)).unsqueeze(3)
+    w = warped.unflatten(1, (groups, k))
     out = torch.mul(r[:, :, 0], w[:, :, 0], out=out)
     for i in range(1, k):
         out.addcmul_(r[:, :, i], w[:, :, i])
@@ -97,6 +98,14 @@ def aggregate(ref: torch.Tensor, sources: list[torch.Tensor], relative: list[tup
 _CHUNK_ELEMENTS = 4 * 1024 * 1024
 
 
+def _row_bands(n: int, height: int) -> int:
+    """Bands of rows per hypothesis so that n hypotheses x bands keep every torch thread busy."""
+    bands = max(1, -(-torch.get_num_threads() // n))
+    while height % bands:
+        bands -= 1
+    return bands
+
+
 def _aggregate_inference(ref: torch.Tensor, sources: list[torch.Tensor],
                          relative: list[tuple[torch.Tensor, torch.Tensor]], hypotheses: torch.Tensor, groups: int,
                          temperature: float) -> torch.Tensor:
@@ -105,6 +114,7 @@ def _aggregate_inference(ref: torch.Tensor, sources: list[torch.Tensor],
     B, C, H, W = ref.shape
     D = hypotheses.shape[1]
     step = max(1, min(D, _CHUNK_ELEMENTS // max(1, B * C * H * W)))
+    parts = {n: _row_bands(n, H) for n in {step, D % step or step}} if B == 1 else {}
     depth = hypotheses.reshape(B, D, H * W)
     cor = ref.new_empty(B, groups, D, H, W)
     acc = weight_sum = None
@@ -113,9 +123,20 @@ def _aggregate_inference(ref: torch.Tensor, sources: list[torch.Tensor],
         rays = reference_rays(M, H, W)
         for d0 in range(0, D, step):
             n = min(step, D - d0)
-            grid = grid_from_rays(rays, t, depth[:, d0:d0 + n], src.shape[-2:]).view(B, n * H, W, 2)
-            warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-            group_correlation_accumulate(ref, warped.view(B, C, n, H, W), groups, out=cor[:, :, d0:d0 + n])
+            grid = grid_from_rays(rays, t, depth[:, d0:d0 + n], src.shape[-2:])
+            if parts:
+                # grid_sample's CPU kernel gives each batch item to one thread: with one image, sample
+                # n hypotheses x `parts` bands of rows as a batch (the source broadcast, not copied)
+                p = parts[n]
+                warped = F.grid_sample(src.expand(n * p, -1, -1, -1), grid.view(n * p, H // p, W, 2),
+                                       mode="bilinear", padding_mode="zeros", align_corners=True)
+                warped = warped.view(n, p, C, H // p, W).permute(2, 0, 1, 3, 4)[None]  # [1,C,n,p,H/p,W]
+                group_correlation_accumulate(ref.unflatten(2, (p, H // p)), warped, groups,
+                                             out=cor[:, :, d0:d0 + n].unflatten(3, (p, H // p)))
+            else:
+                warped = F.grid_sample(src, grid.view(B, n * H, W, 2), mode="bilinear", padding_mode="zeros",
+                                       align_corners=True).view(B, C, n, H, W)
+                group_correlation_accumulate(ref, warped, groups, out=cor[:, :, d0:d0 + n])
         w = torch.softmax(cor.sum(1).div_(temperature), dim=1).mul_(scale)
         if acc is None:  # the first view initialises the sums (no zero-filled buffers)
             acc, weight_sum = cor.mul(w.unsqueeze(1)), w

@@ -82,17 +82,24 @@ class FPN4(nn.Module):
         out4 = self.out4(intra)
         return [out1, out2, out3, out4]
 
-    def forward_cl(self, x: torch.Tensor) -> list[torch.Tensor]:
-        """:meth:`forward` for channels-last input with the 1x1 convolutions as GEMMs (trains too)."""
+    def forward_cl(self, x: torch.Tensor, levels: int = 4) -> list[torch.Tensor]:
+        """:meth:`forward` for channels-last input with the 1x1 convolutions as GEMMs (trains too).
+        ``levels`` < 4 returns only the coarsest maps (a truncated training cascade)."""
         c0 = self.conv0(x)
         c1 = self.conv1(c0)
         c2 = self.conv2(c1)
         c3 = self.conv3(c2)
         out1 = conv1x1(c3, self.out1.weight)
+        if levels == 1:
+            return [out1]
         intra = _up2(c3) + conv1x1(c2, self.inner1.weight, self.inner1.bias)
         out2 = self.out2(intra)
+        if levels == 2:
+            return [out1, out2]
         intra = _up2(intra) + conv1x1(c1, self.inner2.weight, self.inner2.bias)
         out3 = self.out3(intra)
+        if levels == 3:
+            return [out1, out2, out3]
         # finest level as in fuse(): out4(up(intra)) + out4(inner3(c0)), never forming the 64-channel
         # full-resolution map (differentiable: the composed weights are built here every call)
         w4, w3, b3 = self.out4.weight, self.inner3.weight[:, :, 0, 0], self.inner3.bias

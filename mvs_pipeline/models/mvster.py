@@ -121,14 +121,17 @@ class MVSTER(nn.Module):
                              f"and {tuple(depth_max.shape)}")
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
-                depth_min: torch.Tensor, depth_max: torch.Tensor, range_guide: torch.Tensor | None = None) -> dict:
+                depth_min: torch.Tensor, depth_max: torch.Tensor, range_guide: torch.Tensor | None = None,
+                num_stages: int = NUM_STAGES) -> dict:
         """Depth of the reference view.
 
         Inputs: images [B,V,3,H,W] RGB in [0,1] (reference first, H and W multiples of 64),
         K [B,V,3,3] at input resolution, cam_from_world [B,V,4,4], depth_min / depth_max [B] (> 0).
         ``range_guide`` [B,H,W] (training only, optional): a ground-truth depth (0 = unknown). Where it
         is known, the ranges of stages 2-4 are moved onto it, as if the previous stage had been right
-        (see :func:`guided_hypotheses`).
+        (see :func:`guided_hypotheses`). ``num_stages`` < 4 (training only, a curriculum) stops the
+        cascade early and skips the finer feature levels; ``depth`` and ``confidence`` are then the
+        last stage's, upsampled by nearest neighbour.
 
         Returns a dict: ``depth`` [B,H,W] (winner-take-all stage-4 depth), ``confidence`` [B,H,W]
         (stage-4 max probability), ``stages``: 4 dicts with ``depth`` [B,h,w], ``hypotheses``
@@ -136,6 +139,10 @@ class MVSTER(nn.Module):
         ``confidence`` [B,h,w] and, in training with ``mono``, ``mono_depth`` [B,h,w] (stages 2-4).
         """
         self.check_inputs(images, K, cam_from_world, depth_min, depth_max)
+        if not 1 <= num_stages <= NUM_STAGES:
+            raise ValueError(f"num_stages must be 1..{NUM_STAGES}, got {num_stages}")
+        if num_stages < NUM_STAGES and not self.training:
+            raise ValueError("num_stages < 4 is a training curriculum; inference runs the whole cascade")
         B, V, _, H, W = images.shape
         dtype = images.dtype
         depth_min = depth_min.to(dtype)
@@ -151,11 +158,11 @@ class MVSTER(nn.Module):
             elif fused:
                 per_view.append(self.feature.forward_fused(to_channels_last(img), fused["feature"]))
             else:
-                per_view.append(self.feature.forward_cl(to_channels_last(img)))
+                per_view.append(self.feature.forward_cl(to_channels_last(img), levels=num_stages))
 
         stages = []
         depth = hypotheses = None
-        for s in range(NUM_STAGES):
+        for s in range(num_stages):
             feats = [per_view[v][s] for v in range(V)]
             for v in range(V):
                 per_view[v][s] = None  # free stage features once consumed
@@ -196,18 +203,20 @@ class MVSTER(nn.Module):
             stages.append({"depth": depth, "hypotheses": hypotheses, "probabilities": prob,
                            "log_probabilities": log_prob, "confidence": conf, "ref_feature": ref_feat})
 
-        if self.mono and self.training:
+        if self.mono and self.training and num_stages == NUM_STAGES:
             mono = self.mono_depth_decoder([st["ref_feature"] for st in stages], depth_min, depth_max)
             for s, md in zip(range(1, NUM_STAGES), mono, strict=True):
                 stages[s]["mono_depth"] = md
         for st in stages:
             del st["ref_feature"]
 
-        confidence = stages[-1]["confidence"]
+        confidence, depth = stages[-1]["confidence"], stages[-1]["depth"]
         if confidence.shape[-2:] != (H, W):
             confidence = F.interpolate(confidence[:, None], size=(H, W), mode="bilinear",
                                        align_corners=True)[:, 0]
-        return {"depth": stages[-1]["depth"], "confidence": confidence, "stages": stages}
+        if depth.shape[-2:] != (H, W):  # a truncated training cascade
+            depth = F.interpolate(depth[:, None], size=(H, W), mode="nearest")[:, 0]
+        return {"depth": depth, "confidence": confidence, "stages": stages}
 
 
 def guided_hypotheses(hypotheses: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:

@@ -37,6 +37,9 @@ class ModelConfig:
     """Share of training samples whose stages 2-4 subdivide the previous stage's bin nearest to the GT
     depth instead of the predicted one (0 = the official behaviour). Speeds up learning of the later
     stages while stage 1 is still poor; inference never uses it."""
+    train_stages: int = 4
+    """Cascade stages run in training (1-4). Fewer is a curriculum: stage 1 (and 2) learn at a fraction
+    of the step cost (no full-resolution work); validation always runs all four."""
     init: str = ""
     """Start from these weights (ours or official); empty = random initialisation."""
 

@@ -42,6 +42,10 @@ VAL_FIELDS = ["step", "samples", "wall_s", "epe", "e1", "e3", "rel1", "rel3",
 
 def build_model(cfg: TrainConfig) -> MVSTER:
     m = cfg.model
+    if not 1 <= m.train_stages <= 4:
+        raise ConfigError(f"model.train_stages must be 1..4, got {m.train_stages}")
+    if m.train_stages < 4 and m.mono_weight > 0:
+        raise ConfigError("the mono decoder needs all four stages: set model.mono_weight 0 or train_stages 4")
     model = MVSTER(ndepths=tuple(m.ndepths), depth_interval_ratios=tuple(m.depth_interval_ratios),
                    group_channels=tuple(m.group_channels), attn_temp=m.attn_temp, mono=m.mono_weight > 0)
     if m.init:
@@ -167,7 +171,7 @@ class Trainer:
             guide = torch.where(b["mask"] & pick.to(self.device)[:, None, None], b["depth"],
                                 torch.zeros_like(b["depth"]))
         out = self.model(b["images"], b["K"], b["cam_from_world"], b["depth_min"], b["depth_max"],
-                         range_guide=guide)
+                         range_guide=guide, num_stages=cfg.model.train_stages)
         loss, terms = mvster_loss(out, b["depth"], b["mask"], mono_weight=cfg.model.mono_weight)
         if not torch.isfinite(loss):
             raise InputError(f"non-finite loss at step {self.step}; lower optim.lr or check the data")

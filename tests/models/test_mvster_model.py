@@ -243,3 +243,20 @@ def test_range_guide_keeps_the_later_stages_on_the_surface():
     assert t_guided["out_of_range"] < 0.02 < 0.2 < t_free["out_of_range"]
     assert torch.equal(free["stages"][0]["probabilities"], guided["stages"][0]["probabilities"])
     assert not torch.equal(free["stages"][1]["hypotheses"], guided["stages"][1]["hypotheses"])
+
+
+def test_truncated_training_cascade():
+    from mvs_pipeline.models.loss import mvster_loss
+
+    torch.manual_seed(0)
+    model = MVSTER().train()
+    images, K, T, dmin, dmax, depth = scene_batch(64, 128, 2)
+    out = model(images, K, T, dmin, dmax, num_stages=2)
+    assert len(out["stages"]) == 2 and out["stages"][1]["depth"].shape[-2:] == (16, 32)
+    assert out["depth"].shape == (1, 64, 128) and out["confidence"].shape == (1, 64, 128)
+    total, terms = mvster_loss(out, depth, depth > 0)
+    total.backward()
+    assert "stage3" not in terms and model.feature.conv0[0].conv.weight.grad.abs().sum() > 0
+    assert model.reg[2].prob.weight.grad is None  # stages 3-4 untouched
+    with pytest.raises(ValueError, match="curriculum"), torch.no_grad():
+        model.eval()(images, K, T, dmin, dmax, num_stages=2)
