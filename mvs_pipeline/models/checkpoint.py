@@ -17,7 +17,7 @@ from ..errors import InputError
 from ..io.atomic import write_bytes_atomic
 from .mvster import MVSTER
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "mvster_synth_v1.pt"
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "mvster_synth_v2.pt"
 
 _CONFIG_KEYS = ("ndepths", "depth_interval_ratios", "group_channels", "attn_temp", "mono")
 

@@ -260,3 +260,31 @@ def test_truncated_training_cascade():
     assert model.reg[2].prob.weight.grad is None  # stages 3-4 untouched
     with pytest.raises(ValueError, match="curriculum"), torch.no_grad():
         model.eval()(images, K, T, dmin, dmax, num_stages=2)
+
+
+@pytest.mark.parametrize("threads,chunk", [(1, 1 << 22), (4, 1), (3, 2000)])
+def test_inference_aggregation_equals_the_straight_one(monkeypatch, threads, chunk):
+    """The in-place inference aggregation (hypothesis chunks, row bands for threads at batch 1)
+    computes what the straight autograd-friendly one does."""
+    from mvs_pipeline.geometry.warping import relative_projection
+    from mvs_pipeline.models import aggregation
+
+    torch.manual_seed(0)
+    B, C, G, D, H, W = 1, 8, 4, 5, 12, 10
+    K = torch.tensor([[[9.0, 0, 4.5], [0, 9.0, 6], [0, 0, 1]]])
+    T2 = torch.eye(4)[None].clone()
+    T2[0, 0, 3] = 0.3
+    rel = [relative_projection(K, T2, K, torch.eye(4)[None]), relative_projection(K, T2 * 0.9, K, torch.eye(4)[None])]
+    ref = torch.rand(B, C, H, W)
+    srcs = [torch.rand(B, C, H, W) for _ in rel]
+    hyp = torch.rand(B, D, H, W) * 3 + 2
+    expect = aggregate(ref, srcs, rel, hyp, G, 2.0, straight=True)
+    monkeypatch.setattr(aggregation, "_CHUNK_ELEMENTS", chunk)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        with torch.no_grad():
+            got = aggregate(ref, srcs, rel, hyp, G, 2.0)
+    finally:
+        torch.set_num_threads(before)
+    assert torch.allclose(got, expect, atol=1e-6), (got - expect).abs().max()
