@@ -78,7 +78,7 @@ def test_export_ships_float32_weights_with_json_and_log(tiny_sets, tmp_path):
 def test_schedule_and_presets_load():
     c = OptimConfig(lr=1e-3, warmup_steps=0, milestones=[0.5])
     assert learning_rate(0, 10, c) == 1e-3 and learning_rate(5, 10, c) == 5e-4
-    for preset in ("train_synthetic", "train_dtu", "train_blendedmvs"):
+    for preset in ("train_synthetic", "train_synthetic_stage12", "train_dtu", "train_blendedmvs"):
         cfg = load_train_config(preset)
         assert cfg.data.crop[0] % 64 == 0 and cfg.train.steps > 0
     assert load_train_config("train_blendedmvs").data.num_views == 7
