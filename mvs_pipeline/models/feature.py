@@ -100,14 +100,20 @@ class FPN4(nn.Module):
         out3 = self.out3(intra)
         if levels == 3:
             return [out1, out2, out3]
-        # finest level as in fuse(): out4(up(intra)) + out4(inner3(c0)), never forming the 64-channel
-        # full-resolution map (differentiable: the composed weights are built here every call)
-        w4, w3, b3 = self.out4.weight, self.inner3.weight[:, :, 0, 0], self.inner3.bias
-        out4 = up2_conv3x3(intra, *up2_conv3x3_weights(w4))
-        out4 = out4 + F.conv2d(c0, torch.einsum("ocyx,ci->oiyx", w4, w3), padding=1)
-        ones = c0.new_ones(1, 1, *c0.shape[-2:])
-        out4 = out4 + F.conv2d(ones, torch.einsum("ocyx,c->oyx", w4, b3)[:, None], padding=1)
+        # finest level by linearity (see _finest_level_weights), differentiable: the composed weights
+        # are rebuilt every call
+        rows, sum_rows, w_c0, w_bias = self._finest_level_weights()
+        out4 = up2_conv3x3(intra, rows, sum_rows) + F.conv2d(c0, w_c0, padding=1) + bias_field(w_bias, c0)
         return [out1, out2, out3, out4]
+
+    def _finest_level_weights(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """out4(up(intra) + inner3(c0)) = out4(up(intra)) + out4(inner3(c0)) by linearity (zero padding
+        included): the first term is :func:`up2_conv3x3`, the second one small 3x3 convolution on c0
+        plus a bias field. Returns (rows, sum_rows, out4*inner3 [Co,C0,3,3], out4*bias [Co,1,3,3])."""
+        w4, w3, b3 = self.out4.weight, self.inner3.weight[:, :, 0, 0], self.inner3.bias
+        rows, sum_rows = up2_conv3x3_weights(w4)
+        return (rows, sum_rows, torch.einsum("ocyx,ci->oiyx", w4, w3),
+                torch.einsum("ocyx,c->oyx", w4, b3)[:, None])
 
     def fuse(self) -> dict[str, tuple[torch.Tensor, torch.Tensor | None]]:
         """BN-folded (weight, bias) of every convolution, for :meth:`forward_fused`."""
@@ -118,14 +124,9 @@ class FPN4(nn.Module):
         for name in ("out1", "inner1", "inner2", "out2", "out3"):
             conv = getattr(self, name)
             fz[name] = (conv.weight, conv.bias)
-        # finest level: out4(up(intra) + inner3(c0)) = out4(up(intra)) + out4(inner3(c0)) by linearity
-        # (zero padding included); the first term is up2_conv3x3, the second one small 3x3 conv on c0
-        # plus a bias field.
-        w4, w3, b3 = self.out4.weight, self.inner3.weight[:, :, 0, 0], self.inner3.bias
-        rows, sum_rows = up2_conv3x3_weights(w4)
-        fz["out4_rows"], fz["out4_sum_rows"] = (rows, None), (sum_rows, None)
-        fz["out4_inner3"] = (torch.einsum("ocyx,ci->oiyx", w4, w3), None)
-        fz["out4_bias"] = (torch.einsum("ocyx,c->oyx", w4, b3)[:, None], None)
+        for name, w in zip(("out4_rows", "out4_sum_rows", "out4_inner3", "out4_bias"), self._finest_level_weights(),
+                           strict=True):
+            fz[name] = (w, None)
         return {k: (w.detach().contiguous(), None if b is None else b.detach().contiguous())
                 for k, (w, b) in fz.items()}
 
@@ -158,13 +159,18 @@ class FPN4(nn.Module):
         return [out1, out2, out3, out4]
 
 
+def bias_field(weight: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """A 3x3 convolution ``weight`` [Co,1,3,3] of a constant 1 map the size of ``like``: [1,Co,H,W],
+    constant inside, different on the border (zero padding)."""
+    ones = like.new_ones(1, 1, *like.shape[-2:])
+    return F.conv2d(ones, weight, padding=1)
+
+
 def _bias_field(fz: dict, like: torch.Tensor) -> torch.Tensor:
-    """out4 applied to inner3's constant bias: [1,Co,H,W], constant inside, different on the border
-    (zero padding). The same for every view of a size, so it is kept in ``fz`` for the last size."""
+    """:func:`bias_field` of out4*bias, the same for every view of a size: kept in ``fz`` for the last size."""
     key = (tuple(like.shape[-2:]), like.dtype, like.device)
     cached = fz.get("_bias_field")
     if cached is None or cached[0] != key:
-        ones = like.new_ones(1, 1, *like.shape[-2:])
-        field = F.conv2d(ones, fz["out4_bias"][0], padding=1).contiguous(memory_format=torch.channels_last)
+        field = bias_field(fz["out4_bias"][0], like).contiguous(memory_format=torch.channels_last)
         fz["_bias_field"] = cached = (key, field)
     return cached[1]
