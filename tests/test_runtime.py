@@ -1,3 +1,4 @@
+import os
 import subprocess
 import sys
 
@@ -7,8 +8,6 @@ CODE = "from mvs_pipeline.runtime import reuse_freed_memory as r; print(r(), r()
 
 
 def _run(env_extra: dict) -> str:
-    import os
-
     env = {**os.environ, **env_extra}
     out = subprocess.run([sys.executable, "-c", CODE], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stderr
