@@ -4,7 +4,7 @@ PyTorch's CPU allocator takes every tensor from ``malloc``. glibc serves blocks 
 threshold (at most 32 MB) with a fresh ``mmap`` and unmaps them on free, so every large temporary
 (a cost volume, an upsampled feature map) is page-faulted in again at each use. On MVSTER inference
 at 832x1152 that was about a fifth of the wall time on a 2-core CPU (``bench/bench_model.py
---default-malloc`` shows the difference). :func:`reuse_freed_memory` keeps freed blocks in the heap
+--malloc default`` / ``--malloc reuse`` show the difference). :func:`reuse_freed_memory` keeps freed blocks in the heap
 for reuse instead; peak RSS grows a little through fragmentation (the bench prints it).
 """
 

@@ -34,9 +34,9 @@ class ModelConfig:
     """Weight of the monocular L1 term (paper 3e-4; the official code effectively 0). > 0 builds the
     mono decoder (training only)."""
     guided_ranges: float = 0.0
-    """Share of training samples whose stages 2-4 subdivide the previous stage's bin nearest to the GT
-    depth instead of the predicted one (0 = the official behaviour). Speeds up learning of the later
-    stages while stage 1 is still poor; inference never uses it."""
+    """Share of training samples whose stage 2-4 ranges are moved onto the GT depth (same width, the GT
+    at a random position inside), as if the previous stage had been right (0 = the official behaviour).
+    Lets the later stages learn while stage 1 is still poor; inference never uses it."""
     train_stages: int = 4
     """Cascade stages run in training (1-4). Fewer is a curriculum: stage 1 (and 2) learn at a fraction
     of the step cost (no full-resolution work); validation always runs all four."""
