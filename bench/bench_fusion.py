@@ -33,10 +33,13 @@ import json, resource, sys, time
 sys.path.insert(0, {repo!r})
 import torch
 torch.set_num_threads({threads})
-from mvs_pipeline.fusion import FuseConfig, run
+from mvs_pipeline.pipeline import run_stage
+from mvs_pipeline.stages.fuse import FuseConfig
 from mvs_pipeline.workspace import Workspace
+ws = Workspace({root!r})
+ws.clear_done("fuse")  # a finished fusion with the same config would be skipped
 t = time.perf_counter()
-summary = run(Workspace({root!r}), FuseConfig(max_sources={sources}, write_masks=True), overwrite=True)
+summary = run_stage("fuse", ws, FuseConfig(max_sources={sources}, write_masks=True), overwrite=True)
 wall = time.perf_counter() - t
 print(json.dumps({{"wall_s": wall, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                   "points": summary["points"], "totals": summary["totals"]}}))

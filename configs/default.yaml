@@ -7,7 +7,6 @@ sfm:
   matcher: auto                 # exhaustive up to 60 images, else sequential
   intrinsics: auto              # shared when all photos have one size
 views:
-  num_views: 5                  # reference + 4 sources for depth
   max_sources: 10               # ranked sources kept for fusion
 depth:
   num_views: 5          # reference + 4 ranked sources (paper)

@@ -4,8 +4,6 @@ sfm:
   max_image_size: 800
   feature_max_image_size: 800
   max_num_features: 4096
-views:
-  num_views: 4                  # same as depth.num_views
 depth:
   num_views: 4
   max_image_size: 640

@@ -6,7 +6,6 @@ sfm:
   max_num_features: 16384
   extraction: {sift.estimate_affine_shape: true, sift.domain_size_pooling: true}  # slower, more robust
 views:
-  num_views: 5
   max_sources: 10
 depth:
   num_views: 5

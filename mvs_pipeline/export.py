@@ -19,7 +19,6 @@ import numpy as np
 import torch
 
 from .errors import InputError
-from .fusion import check_map_size, scaled_K
 from .geometry.normals import normals_from_depth
 from .io.atomic import write_text_atomic
 from .io.colmap import read_sparse_model
@@ -88,8 +87,8 @@ def export_colmap(ws: Workspace, dest: Path | str, min_confidence: float = 0.0, 
         (dest / "images" / name).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(src, dest / "images" / name)
         depth = _prepared_depth(ws, name, min_confidence, filtered)
-        check_map_size(name, cam, depth.shape)
-        K = torch.from_numpy(scaled_K(cam, *depth.shape)).float()
+        cam.check_map_size(depth.shape)
+        K = torch.from_numpy(cam.K_at(*depth.shape)).float()
         normals, _ = normals_from_depth(torch.from_numpy(depth), K)
         normals = normals.numpy() * (depth > 0)[..., None]
         write_colmap_array(stereo / "depth_maps" / f"{name}.geometric.bin", depth)
@@ -119,7 +118,7 @@ def export_mvsnet(ws: Workspace, dest: Path | str, min_confidence: float = 0.0, 
         cam = model.cameras[name]
         i = index[name]
         depth = _prepared_depth(ws, name, min_confidence, filtered)
-        check_map_size(name, cam, depth.shape)
+        cam.check_map_size(depth.shape)
         h, w = depth.shape
         conf = load_map(ws.conf_path(name)) if ws.conf_path(name).is_file() else (depth > 0).astype(np.float32)
         img = cv2.imread(str(ws.images_dir / name), cv2.IMREAD_COLOR)
@@ -131,7 +130,7 @@ def export_mvsnet(ws: Workspace, dest: Path | str, min_confidence: float = 0.0, 
         v = views[name]
         interval = (v.depth_max - v.depth_min) / max(depth_num - 1, 1)
         write_cam_txt(dest / "cams" / f"{i:08d}_cam.txt",
-                      MVSNetCam(scaled_K(cam, h, w), cam.cam_from_world, v.depth_min, interval, depth_num, v.depth_max))
+                      MVSNetCam(cam.K_at(h, w), cam.cam_from_world, v.depth_min, interval, depth_num, v.depth_max))
         write_pfm(dest / "depth_est" / f"{i:08d}.pfm", depth)
         write_pfm(dest / "confidence" / f"{i:08d}.pfm", conf.astype(np.float32))
     pairs = {index[n]: [(index[s], float(sc)) for s, sc in zip(views[n].sources, views[n].scores, strict=False)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .geometry.intrinsics import PinholeCamera, scale_intrinsics
 from .io.atomic import atomic_path
 from .io.mvsnet import read_cam_txt, read_pair_txt
 from .io.views import ViewInfo
@@ -179,19 +180,8 @@ def is_mvsnet_folder(folder: Path | str) -> bool:
     return (folder / "images").is_dir() and (folder / "cams").is_dir()
 
 
-@dataclass
-class KnownCamera:
-    """A camera given by the user: K [3,3] at (width, height), cam_from_world [4,4]."""
-
-    name: str
-    K: np.ndarray
-    cam_from_world: np.ndarray
-    width: int
-    height: int
-
-
 def import_mvsnet(folder: Path | str, images_dir: Path, sparse_dir: Path,
-                  max_image_size: int) -> tuple[list[KnownCamera], dict[str, ViewInfo]]:
+                  max_image_size: int) -> tuple[list[PinholeCamera], dict[str, ViewInfo]]:
     """Turn an MVSNet folder (``images/``, ``cams/<stem>_cam.txt``, optional ``pair.txt``) into a
     PINHOLE COLMAP model in ``sparse_dir`` and images in ``images_dir`` (downscaled to
     ``max_image_size`` with K scaled to match).
@@ -205,7 +195,7 @@ def import_mvsnet(folder: Path | str, images_dir: Path, sparse_dir: Path,
     folder = Path(folder)
     photos = find_photos(folder / "images")
     cams_dir = folder / "cams"
-    cams: list[KnownCamera] = []
+    cams: list[PinholeCamera] = []
     ranges: dict[str, tuple[float, float]] = {}
     missing = []
     for name in progress(photos.names, desc="sfm: import MVSNet cameras", total=len(photos.names)):
@@ -231,10 +221,8 @@ def import_mvsnet(folder: Path | str, images_dir: Path, sparse_dir: Path,
                 with atomic_path(target) as tmp:
                     shutil.copyfile(src, tmp)
             h, w = image.shape[:2]
-        K = cam.K.copy()
-        K[0] *= w / w0
-        K[1] *= h / h0
-        cams.append(KnownCamera(name, K, cam.cam_from_world.copy(), w, h))
+        K = scale_intrinsics(cam.K, w / w0, h / h0)
+        cams.append(PinholeCamera(name, K, cam.cam_from_world.copy(), w, h))
         ranges[name] = cam.depth_range()
     if missing:
         logger.warning("skipping %d image(s) without a cam file in %s: %s", len(missing), cams_dir,
@@ -268,7 +256,7 @@ def _apply_pair_txt(path: Path, names: list[str], views: dict[str, ViewInfo]) ->
         views[ref].notes.append("sources from pair.txt")
 
 
-def write_pinhole_model(model_dir: Path, cameras: list[KnownCamera],
+def write_pinhole_model(model_dir: Path, cameras: list[PinholeCamera],
                         points: np.ndarray | None = None, tracks: list[list[tuple[str, np.ndarray]]] | None = None,
                         colors: np.ndarray | None = None) -> None:
     """Write a COLMAP model (binary) with one PINHOLE camera per image, atomically (temp folder +

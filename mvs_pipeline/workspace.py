@@ -3,15 +3,18 @@
 Layout (documented in README.md)::
 
     OUT/mvs_pipeline.log                      log of every run
+    OUT/sfm/input/                            photos staged for SfM: upright, at the working resolution
     OUT/sfm/database.db, colmap.log           COLMAP database and pycolmap's log
+    OUT/sfm/model/                            largest SfM model before undistortion
     OUT/sfm/sparse/{cameras,images,points3D}.bin   COLMAP model of the undistorted PINHOLE images
-    OUT/sfm/config.yaml, summary.json         resolved config, what the stage decided
+    OUT/sfm/known_views.json                  (known cameras only) depth ranges / pairs given with them
     OUT/images/                               undistorted images used downstream
     OUT/views/pairs.json, pair.txt            source views, scores, depth range per image
     OUT/depth/<stem>.depth.npy, <stem>.conf.npy   float32 HxW, 0 = invalid
     OUT/fused/fused.ply                       fused coloured point cloud
     OUT/mesh/mesh.ply                         Poisson mesh
-    OUT/report.html                           run report
+    OUT/report.html, OUT/report/              run report and its images
+    OUT/<stage>/config.yaml, summary.json     resolved config of a stage; what it decided (marks it done)
 """
 
 from __future__ import annotations
@@ -81,6 +84,11 @@ class Workspace:
     @property
     def colmap_log_path(self) -> Path:
         return self.sfm_dir / "colmap.log"
+
+    @property
+    def sfm_model_dir(self) -> Path:
+        """The largest SfM model before undistortion (or the known model, filtered to the photos)."""
+        return self.sfm_dir / "model"
 
     @property
     def sparse_dir(self) -> Path:
@@ -170,29 +178,40 @@ class Workspace:
             return None
         return yaml.safe_load(path.read_text(encoding="utf-8"))
 
-    def claim_stage(self, stage: str, resolved: dict[str, Any], overwrite: bool,
-                    ignore_keys: tuple[str, ...] = ()) -> bool:
-        """Record the config a stage runs with, refusing a changed one unless ``overwrite``.
-
-        Returns True when the stage must (re)start from scratch (no earlier config, or overwrite
-        with a change), False when earlier partial or finished work may be reused. Keys in
-        ``ignore_keys`` (e.g. progress settings) do not invalidate earlier work.
-        """
+    def check_stage_config(self, stage: str, resolved: dict[str, Any], overwrite: bool,
+                           ignore_keys: tuple[str, ...] = ()) -> bool:
+        """Whether ``stage`` must start from scratch with config ``resolved``: True when it has no
+        recorded config or (with ``overwrite``) a different one; False when earlier partial or finished
+        work may be reused. A different config without ``overwrite`` raises ConfigError naming the
+        changed keys. Keys in ``ignore_keys`` (threads, caches, previews) never count as a change."""
         previous = self.read_stage_config(stage)
-        strip = lambda d: {k: v for k, v in (d or {}).items() if k not in ignore_keys}  # noqa: E731
-        changed = previous is not None and _normalise(strip(previous)) != _normalise(strip(resolved))
-        if changed and not overwrite:
-            diff = sorted(k for k in set(strip(previous)) | set(strip(resolved))
-                          if strip(previous).get(k) != strip(resolved).get(k))
+        if previous is None:
+            return True
+        old, new = _without(previous, ignore_keys), _without(resolved, ignore_keys)
+        if _normalise(old) == _normalise(new):
+            return False
+        if not overwrite:
+            diff = sorted(k for k in set(old) | set(new) if _normalise(old.get(k)) != _normalise(new.get(k)))
             raise ConfigError(
                 f"stage '{stage}' in {self.stage_dir(stage)} was run with a different config "
                 f"(changed: {', '.join(diff)}); rerun with --overwrite to redo it"
             )
+        return True
+
+    def record_stage_config(self, stage: str, resolved: dict[str, Any]) -> None:
+        """Store the config a stage runs with beside its output."""
         self.stage_dir(stage).mkdir(parents=True, exist_ok=True)
-        if previous is None or changed:
+        write_text_atomic(self.stage_config_path(stage), yaml.safe_dump(_normalise(resolved), sort_keys=True))
+
+    def claim_stage(self, stage: str, resolved: dict[str, Any], overwrite: bool,
+                    ignore_keys: tuple[str, ...] = ()) -> bool:
+        """:meth:`check_stage_config` then :meth:`record_stage_config` (a fresh start is no longer
+        done); returns whether to start fresh."""
+        fresh = self.check_stage_config(stage, resolved, overwrite, ignore_keys)
+        if fresh:
             self.clear_done(stage)
-        write_text_atomic(self.stage_config_path(stage), yaml.safe_dump(resolved, sort_keys=True))
-        return previous is None or changed
+        self.record_stage_config(stage, resolved)
+        return fresh
 
     def check_writable(self) -> None:
         """Create the root if needed and fail with one clear line when it is not writable."""
@@ -208,6 +227,10 @@ class Workspace:
 def stem(name: str) -> str:
     """File stem used for per-image outputs: the image name without extension, '/' -> '__'."""
     return Path(name).with_suffix("").as_posix().replace("/", "__")
+
+
+def _without(config: dict[str, Any], keys: tuple[str, ...]) -> dict[str, Any]:
+    return {k: v for k, v in config.items() if k not in keys}
 
 
 def _normalise(value: Any) -> Any:

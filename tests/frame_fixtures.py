@@ -7,8 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
+from mvs_pipeline.geometry.intrinsics import PinholeCamera
 from mvs_pipeline.geometry.lookat import look_at as shared_look_at
-from mvs_pipeline.inputs import KnownCamera, write_pinhole_model
+from mvs_pipeline.inputs import write_pinhole_model
 from mvs_pipeline.io.mvsnet import MVSNetCam, write_cam_txt, write_pair_txt
 
 WIDTH, HEIGHT, FOCAL = 160, 120, 150.0
@@ -19,18 +20,18 @@ def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
     return shared_look_at(center, target, up=np.array([0.0, 1.0, 0.0]))
 
 
-def ring_cameras(n: int = 8, radius: float = 4.0, step_deg: float = 20.0, prefix: str = "img") -> list[KnownCamera]:
+def ring_cameras(n: int = 8, radius: float = 4.0, step_deg: float = 20.0, prefix: str = "img") -> list[PinholeCamera]:
     """``n`` cameras on an arc (``step_deg`` apart) of a circle in the xz plane, all looking at the origin."""
     K = np.array([[FOCAL, 0, WIDTH / 2], [0, FOCAL, HEIGHT / 2], [0, 0, 1.0]])
     cams = []
     for i in range(n):
         a = np.radians(i * step_deg)
         C = np.array([radius * np.sin(a), -0.5, -radius * np.cos(a)])
-        cams.append(KnownCamera(f"{prefix}{i:03d}.png", K.copy(), look_at(C, np.zeros(3)), WIDTH, HEIGHT))
+        cams.append(PinholeCamera(f"{prefix}{i:03d}.png", K.copy(), look_at(C, np.zeros(3)), WIDTH, HEIGHT))
     return cams
 
 
-def project(cam: KnownCamera, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project(cam: PinholeCamera, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixel coords [P,2] and visibility mask [P] of world points X [P,3]."""
     x = X @ cam.cam_from_world[:3, :3].T + cam.cam_from_world[:3, 3]
     z = x[:, 2]
@@ -39,7 +40,7 @@ def project(cam: KnownCamera, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return uv, ok
 
 
-def write_model(model_dir: Path, cams: list[KnownCamera], points: np.ndarray,
+def write_model(model_dir: Path, cams: list[PinholeCamera], points: np.ndarray,
                 observed_by: dict[str, np.ndarray] | None = None) -> None:
     """COLMAP model of ``cams`` and ``points`` [P,3]; each point observed by every camera that sees it
     (or by the cameras whose mask in ``observed_by`` is True)."""
@@ -72,7 +73,7 @@ def write_images(folder: Path, names: list[str], width: int = WIDTH, height: int
         cv2.imwrite(str(folder / name), rng.integers(0, 255, size=(height, width, 3), dtype=np.uint8))
 
 
-def write_mvsnet_folder(root: Path, cams: list[KnownCamera], depth_range=(2.0, 6.0), with_pair: bool = True) -> None:
+def write_mvsnet_folder(root: Path, cams: list[PinholeCamera], depth_range=(2.0, 6.0), with_pair: bool = True) -> None:
     """MVSNet layout: images/0000000k.png, cams/0000000k_cam.txt, pair.txt (neighbours on the ring)."""
     names = [f"{i:08d}.png" for i in range(len(cams))]
     write_images(root / "images", names)
@@ -88,7 +89,7 @@ def write_mvsnet_folder(root: Path, cams: list[KnownCamera], depth_range=(2.0, 6
 
 
 def render_orbit(folder: Path, n: int = 12, step_deg: float = 15.0, width: int = 320, height: int = 240,
-                 focal: float = 300.0, seed: int = 0) -> tuple[list[KnownCamera], dict[str, np.ndarray]]:
+                 focal: float = 300.0, seed: int = 0) -> tuple[list[PinholeCamera], dict[str, np.ndarray]]:
     """Render a textured box, sphere and ground slab (open3d raycasting) from ``n`` cameras on an arc.
 
     The texture is random grey per 6 cm voxel, so SIFT finds stable corners. Writes ``folder/rNN.png``;
@@ -123,5 +124,5 @@ def render_orbit(folder: Path, n: int = 12, step_deg: float = 15.0, width: int =
         cv2.imwrite(str(folder / name), image)
         z = X @ T[2, :3] + T[2, 3]
         depths[name] = np.where(hit, z, np.inf)
-        cams.append(KnownCamera(name, K.copy(), T, width, height))
+        cams.append(PinholeCamera(name, K.copy(), T, width, height))
     return cams, depths

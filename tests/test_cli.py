@@ -81,7 +81,7 @@ def test_out_not_writable(tmp_path):
 
 @pytest.mark.parametrize("text, pattern", [
     ("sfm:\n  bogus: 1\n", "unknown key.*bogus.*valid keys"),
-    ("views:\n  num_views: many\n", "num_views.*expected an integer"),
+    ("views:\n  max_sources: many\n", "max_sources.*expected an integer"),
     ("sfm:\n  matcher: magic\n", "matcher.*expected one of"),
     ("nonsense: {}\n", "unknown section.*nonsense"),
     ("sfm: [1, 2\n", "not valid YAML"),
@@ -113,7 +113,7 @@ def test_nothing_lost_on_bad_rerun(finished):
     bad = finished / "bad.yaml"
     bad.write_text("views:\n  bogus: 1\n")
     assert_clean_error(mvs_recon(finished / "scan", finished / "out", "--config", bad), "bogus")
-    assert_clean_error(mvs_recon(finished / "scan", finished / "out", "--until", "views", "--num-views", "3"),
+    assert_clean_error(mvs_recon(finished / "scan", finished / "out", "--until", "views", "--max-image-size", "96"),
                        "different config.*--overwrite")
     assert {s: ws.stage_summary_path(s).read_text() for s in ("sfm", "views")} == before
 
@@ -128,7 +128,7 @@ def test_info_and_log(finished):
     assert format_info(ws, images=False).count("\n") < proc.stdout.count("\n")
     log = ws.log_path.read_text()
     assert "stage sfm" in log and "range [2, 6]" in log
-    assert json.loads(ws.stage_summary_path("views").read_text())["num_views"] == 5
+    assert json.loads(ws.stage_summary_path("views").read_text())["max_sources"] == 10
 
 
 def test_views_subcommand(finished, tmp_path):
@@ -136,9 +136,12 @@ def test_views_subcommand(finished, tmp_path):
 
     out = tmp_path / "out"
     shutil.copytree(finished / "out", out)
-    proc = mvs_recon("views", out, "--num-views", "3", "--overwrite")
+    cfg = tmp_path / "three.yaml"
+    cfg.write_text("views:\n  max_sources: 3\n")
+    assert_clean_error(mvs_recon("views", out, "--config", cfg), "different config.*--overwrite")
+    proc = mvs_recon("views", out, "--config", cfg, "--overwrite")
     assert proc.returncode == 0, proc.stderr
-    assert Workspace(out).read_summary("views")["num_views"] == 3
+    assert Workspace(out).read_summary("views")["max_sources"] == 3
     assert_clean_error(mvs_recon("views", tmp_path / "empty_out"), "no finished sfm stage")
     assert not (tmp_path / "empty_out").exists()
 
@@ -149,10 +152,6 @@ def test_end_to_end_until_depth_on_rendered_photos(tmp_path):
     import torch
     from frame_fixtures import render_orbit
 
-    from mvs_pipeline.pipeline import stage_module
-
-    if stage_module("depth") is None:
-        pytest.skip("depth stage not in this build")
     from mvs_pipeline.models.checkpoint import save_checkpoint
     from mvs_pipeline.models.mvster import MVSTER
 
@@ -165,7 +164,7 @@ def test_end_to_end_until_depth_on_rendered_photos(tmp_path):
     assert proc.returncode == 0, proc.stderr
     ws = Workspace(out)
     assert all(ws.is_done(s) for s in ("sfm", "views", "depth"))
-    assert ws.read_summary("depth")["num_views"] == 3 and ws.read_summary("views")["num_views"] == 3
+    assert ws.read_summary("depth")["num_views"] == 3
     assert all(ws.depth_path(c.name).is_file() for c in cams)
     info = mvs_recon("info", out)
     assert "registered 6/6" in info.stdout and "depth  done" in info.stdout

@@ -3,21 +3,26 @@ and depth -> fuse with a predictor that returns the rendered ground truth."""
 
 from __future__ import annotations
 
+from functools import partial
+
 import cv2
 import numpy as np
 import pytest
 import torch
 from scenes import render_scene, write_workspace
 
-from mvs_pipeline.depth import DepthConfig, check_memory, run
 from mvs_pipeline.errors import ConfigError, InputError
 from mvs_pipeline.evaluation.pointcloud import precision_recall
-from mvs_pipeline.fusion import FuseConfig
-from mvs_pipeline.fusion import run as fuse
 from mvs_pipeline.io.depthmap import load_map
 from mvs_pipeline.io.ply import read_point_ply
 from mvs_pipeline.models.mvster import MVSTER
 from mvs_pipeline.models.predictor import DepthPrediction, DepthPredictor, working_size
+from mvs_pipeline.pipeline import run_stage
+from mvs_pipeline.stages.depth import DepthConfig, check_memory
+from mvs_pipeline.stages.fuse import FuseConfig
+
+run = partial(run_stage, "depth")
+fuse = partial(run_stage, "fuse")
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +79,7 @@ class GroundTruthPredictor:
 def test_depth_stage_with_random_mvster(scene, predictor, tmp_path):
     ws = write_workspace(scene, tmp_path / "ws", with_depth=False)
     counting = CountingPredictor(predictor)
-    summary = run(ws, DepthConfig(num_views=3, max_image_size=256), predictor=counting)
+    summary = run(ws, DepthConfig(num_views=3, max_image_size=256), method=counting)
     assert counting.calls == len(scene.names) and summary["num_images"] == len(scene.names)
     h, w = working_size(scene.height, scene.width, 256)
     for name in scene.names:
@@ -87,15 +92,15 @@ def test_depth_stage_with_random_mvster(scene, predictor, tmp_path):
     assert len(summary["images"][scene.names[0]]["sources"]) == 2
     # resume: nothing recomputed; one missing map -> only that one
     again = CountingPredictor(predictor)
-    run(ws, DepthConfig(num_views=3, max_image_size=256), predictor=again)
+    run(ws, DepthConfig(num_views=3, max_image_size=256), method=again)
     assert again.calls == 0
     ws.depth_path(scene.names[2]).unlink()
     ws.clear_done("depth")
-    run(ws, DepthConfig(num_views=3, max_image_size=256, device="cpu"), predictor=again)
+    run(ws, DepthConfig(num_views=3, max_image_size=256, device="cpu"), method=again)
     assert again.calls == 1
     # a changed config is refused without --overwrite
     with pytest.raises(ConfigError, match="different config"):
-        run(ws, DepthConfig(num_views=4, max_image_size=256), predictor=again)
+        run(ws, DepthConfig(num_views=4, max_image_size=256), method=again)
 
 
 def test_memory_refusal_suggests_a_size(scene, predictor, tmp_path):
@@ -109,13 +114,13 @@ def test_memory_refusal_suggests_a_size(scene, predictor, tmp_path):
     assert DepthPredictor(big.model, max_image_size=size + 64).estimate_memory(1200, 1600, 5) > limit
     ws = write_workspace(scene, tmp_path / "ws", with_depth=False)
     with pytest.raises(InputError, match="needs about"):
-        run(ws, DepthConfig(memory_limit_gb=0.01), predictor=predictor)
+        run(ws, DepthConfig(memory_limit_gb=0.01), method=predictor)
     assert not ws.depth_path(scene.names[0]).exists()
 
 
 def test_gt_predictor_depth_then_fuse(scene, tmp_path):
     ws = write_workspace(scene, tmp_path / "ws", with_depth=False)
-    run(ws, DepthConfig(num_views=5, max_image_size=256), predictor=GroundTruthPredictor(scene))
+    run(ws, DepthConfig(num_views=5, max_image_size=256), method=GroundTruthPredictor(scene))
     summary = fuse(ws, FuseConfig(min_views=2))
     assert summary["points"] > 10000
     ply = read_point_ply(ws.fused_ply_path)
@@ -128,7 +133,7 @@ def test_depth_stage_without_views_is_a_clear_error(scene, predictor, tmp_path):
     ws = write_workspace(scene, tmp_path / "ws", with_depth=False)
     ws.pairs_json_path.unlink()
     with pytest.raises(InputError, match="views"):
-        run(ws, DepthConfig(), predictor=predictor)
+        run(ws, DepthConfig(), method=predictor)
 
 
 def test_depth_cli_with_weights_file(scene, predictor, tmp_path, capsys):
@@ -168,3 +173,23 @@ def test_planesweep_method_needs_no_weights_and_finds_the_surface(scene, tmp_pat
         close.append(float((np.abs(d[valid] - gt[valid]) < 0.05 * gt[valid]).mean()))
     # textured rendered scene at 192 px: confident plane-sweep depths are mostly within 5% of the truth
     assert np.median(close) > 0.6, close
+
+
+def test_auto_method_and_recorded_keys(scene, tmp_path, predictor):
+    assert DepthConfig().chosen_method == "planesweep"  # while the shipped weights are undertrained
+    assert DepthConfig(weights="mine.pt").chosen_method == "mvster"
+    assert DepthConfig(method="mvster").chosen_method == "mvster"
+    from mvs_pipeline.stages.depth import record
+
+    ws = write_workspace(scene, tmp_path / "ws", with_depth=False)
+    recorded = record(ws, DepthConfig(method="mvster"))
+    assert recorded["method"] == "mvster" and "weights" in recorded and "planes" not in recorded
+    assert "weights" not in record(ws, DepthConfig()) and record(ws, DepthConfig())["method"] == "planesweep"
+    cfg = DepthConfig(method="mvster", num_views=3, max_image_size=256, device="cpu")
+    run(ws, cfg, method=predictor)
+    # another plane count belongs to the other method: the finished MVSTER maps are reused, not refused
+    again = run(ws, DepthConfig(method="mvster", num_views=3, max_image_size=256, device="cpu", planes=16),
+                method=predictor)
+    assert again["computed"] == len(scene.names) and again["method"] == "mvster"
+    with pytest.raises(ConfigError, match="changed: method"):
+        run(ws, DepthConfig(method="planesweep", num_views=3, max_image_size=256))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import partial
+
 import cv2
 import numpy as np
 import open3d as o3d
@@ -11,11 +13,14 @@ from scenes import render_scene, write_workspace
 
 from mvs_pipeline.errors import InputError, StageError
 from mvs_pipeline.evaluation.pointcloud import precision_recall
-from mvs_pipeline.fusion import FuseConfig, run
 from mvs_pipeline.geometry.consistency import dynamic_keep, forward_backward, sample_bilinear
 from mvs_pipeline.geometry.normals import normals_from_depth
 from mvs_pipeline.io.depthmap import save_map
 from mvs_pipeline.io.ply import read_point_ply
+from mvs_pipeline.pipeline import run_stage
+from mvs_pipeline.stages.fuse import FuseConfig
+
+run = partial(run_stage, "fuse")
 
 
 @pytest.fixture(scope="module")

@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 from frame_fixtures import blob_points, ring_cameras, write_images, write_model, write_mvsnet_folder
 
-from mvs_pipeline import sfm, views
 from mvs_pipeline.errors import InputError
 from mvs_pipeline.inputs import find_photos, stage_photos
 from mvs_pipeline.io.colmap import load_reconstruction, read_sparse_model
 from mvs_pipeline.io.views import read_views
+from mvs_pipeline.pipeline import run_stage
+from mvs_pipeline.stages import sfm, views
 from mvs_pipeline.workspace import Workspace
 
 
@@ -83,7 +84,7 @@ def test_mvsnet_folder_import(tmp_path):
     src = tmp_path / "scan"
     write_mvsnet_folder(src, cams, depth_range=(2.5, 5.5))
     ws = Workspace(tmp_path / "out")
-    summary = sfm.run(ws, sfm.SfmConfig(), photos=src)
+    summary = run_stage("sfm", ws, sfm.SfmConfig(), photos=src)
     assert summary["method"] == "mvsnet" and summary["num_registered"] == 5
     model = read_sparse_model(ws.sparse_dir)
     for i, cam in enumerate(cams):
@@ -91,7 +92,7 @@ def test_mvsnet_folder_import(tmp_path):
         np.testing.assert_allclose(got.K, cam.K, atol=1e-9)
         np.testing.assert_allclose(got.cam_from_world, cam.cam_from_world, atol=1e-9)
         assert (ws.images_dir / f"{i:08d}.png").is_file()
-    v = views.run(ws, views.ViewsConfig(num_views=3))
+    v = run_stage("views", ws, views.ViewsConfig())
     assert v["range_sources"]["cams"] == 5
     pairs = read_views(ws.pairs_json_path)
     assert pairs["00000002.png"].sources == ["00000001.png", "00000003.png", "00000000.png", "00000004.png"]
@@ -103,12 +104,12 @@ def test_mvsnet_import_downscales_and_without_pair(tmp_path):
     src = tmp_path / "scan"
     write_mvsnet_folder(src, cams, with_pair=False)
     ws = Workspace(tmp_path / "out")
-    sfm.run(ws, sfm.SfmConfig(max_image_size=80), photos=src)
+    run_stage("sfm", ws, sfm.SfmConfig(max_image_size=80), photos=src)
     model = read_sparse_model(ws.sparse_dir)
     cam = model.cameras["00000000.png"]
     assert (cam.width, cam.height) == (80, 60)
     np.testing.assert_allclose(cam.K[0, 0], cams[0].K[0, 0] / 2)
-    selected = views.select_views(model, views.ViewsConfig(num_views=3),
+    selected = views.select_views(model, views.ViewsConfig(),
                                   read_views(ws.known_views_path))
     # no pair.txt, no points: sources ranked by viewing-direction angle, nearest ring neighbour first
     assert selected["00000000.png"].sources[0] == "00000001.png"
@@ -121,7 +122,7 @@ def test_colmap_model_input(tmp_path):
     photos = tmp_path / "photos"
     write_images(photos, [c.name for c in cams if c.name != "img005.png"])  # one photo missing
     ws = Workspace(tmp_path / "out")
-    summary = sfm.run(ws, sfm.SfmConfig(), photos=photos, sfm_model=model_dir)
+    summary = run_stage("sfm", ws, sfm.SfmConfig(), photos=photos, sfm_model=model_dir)
     assert summary["method"] == "colmap_model"
     assert summary["num_registered"] == 5 and summary["left_out"] == ["img005.png"]
     model = read_sparse_model(ws.sparse_dir)
@@ -130,7 +131,7 @@ def test_colmap_model_input(tmp_path):
         np.testing.assert_allclose(model.cameras[cam.name].cam_from_world, cam.cam_from_world, atol=1e-6)
         assert (ws.images_dir / cam.name).is_file()
     assert len(model.points) > 100
-    assert views.run(ws, views.ViewsConfig())["range_sources"]["sparse"] == 5
+    assert run_stage("views", ws, views.ViewsConfig())["range_sources"]["sparse"] == 5
 
 
 def test_colmap_model_with_distortion_is_undistorted(tmp_path):
@@ -149,7 +150,7 @@ def test_colmap_model_with_distortion_is_undistorted(tmp_path):
     photos = tmp_path / "photos"
     write_images(photos, [c.name for c in cams])
     ws = Workspace(tmp_path / "out")
-    sfm.run(ws, sfm.SfmConfig(), photos=photos, sfm_model=model_dir)
+    run_stage("sfm", ws, sfm.SfmConfig(), photos=photos, sfm_model=model_dir)
     out = load_reconstruction(ws.sparse_dir)
     assert {c.model_name for c in out.cameras.values()} == {"PINHOLE"}
     assert out.num_reg_images() == 4
@@ -160,7 +161,7 @@ def test_colmap_model_names_must_match(tmp_path):
     write_model(tmp_path / "model", cams, blob_points(100))
     write_images(tmp_path / "photos", ["other1.png", "other2.png", "other3.png"])
     with pytest.raises(InputError, match="only 0 registered image"):
-        sfm.run(Workspace(tmp_path / "out"), sfm.SfmConfig(), photos=tmp_path / "photos",
+        run_stage("sfm", Workspace(tmp_path / "out"), sfm.SfmConfig(), photos=tmp_path / "photos",
                 sfm_model=tmp_path / "model")
 
 
@@ -170,11 +171,11 @@ def test_out_must_not_overwrite_photos(tmp_path):
     write_mvsnet_folder(scan, cams)
     before = sorted(p.name for p in (scan / "images").iterdir())
     with pytest.raises(InputError, match="overwrite the photos"):
-        sfm.run(Workspace(scan), sfm.SfmConfig(), photos=scan / "images")
+        run_stage("sfm", Workspace(scan), sfm.SfmConfig(), photos=scan / "images")
     with pytest.raises(InputError, match="overwrite the photos"):
-        sfm.run(Workspace(scan), sfm.SfmConfig(), photos=scan)
+        run_stage("sfm", Workspace(scan), sfm.SfmConfig(), photos=scan)
     write_images(tmp_path / "out" / "images", ["mine.png"])
     with pytest.raises(InputError, match="not written by mvs-recon"):
-        sfm.run(Workspace(tmp_path / "out"), sfm.SfmConfig(), photos=scan)
+        run_stage("sfm", Workspace(tmp_path / "out"), sfm.SfmConfig(), photos=scan)
     assert sorted(p.name for p in (scan / "images").iterdir()) == before
     assert (tmp_path / "out" / "images" / "mine.png").is_file()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 import open3d as o3d
 import pytest
@@ -9,9 +11,13 @@ import trimesh
 from scenes import render_scene, write_workspace
 
 from mvs_pipeline.errors import InputError
-from mvs_pipeline.fusion import FuseConfig
-from mvs_pipeline.fusion import run as fuse
-from mvs_pipeline.mesh import MeshConfig, run
+from mvs_pipeline.pipeline import run_stage
+from mvs_pipeline.stages.fuse import FuseConfig
+from mvs_pipeline.stages.mesh import MeshConfig
+
+run = partial(run_stage, "mesh")
+fuse = partial(run_stage, "fuse")
+
 
 
 @pytest.fixture(scope="module")

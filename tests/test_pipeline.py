@@ -1,22 +1,16 @@
-"""Pipeline composition: config presets + overrides, stage ranges, lazy stage modules, invalidation."""
+"""Pipeline composition: config presets + overrides, stage ranges, the stage registry and lifecycle,
+invalidation."""
 
 from __future__ import annotations
 
 import pytest
 from frame_fixtures import ring_cameras, write_mvsnet_folder
 
-from mvs_pipeline import pipeline
 from mvs_pipeline.errors import ConfigError, InputError
-from mvs_pipeline.pipeline import (
-    StageUnavailable,
-    cli_overrides,
-    load_pipeline_config,
-    run_pipeline,
-    run_stage,
-    stage_range,
-)
-from mvs_pipeline.sfm import SfmConfig
-from mvs_pipeline.views import ViewsConfig
+from mvs_pipeline.pipeline import load_pipeline_config, option_overrides, run_pipeline, run_stage, stage_range
+from mvs_pipeline.stages import STAGES
+from mvs_pipeline.stages.sfm import SfmConfig
+from mvs_pipeline.stages.views import ViewsConfig
 from mvs_pipeline.workspace import Workspace
 
 
@@ -31,13 +25,23 @@ def test_fast_is_smaller_than_high():
     assert load_pipeline_config("fast")["sfm"].max_image_size < load_pipeline_config("high")["sfm"].max_image_size
 
 
-def test_overrides_and_cli_mapping():
-    over = cli_overrides(max_image_size=640, num_views=3)
-    assert over == {"sfm.max_image_size": 640, "depth.max_image_size": 640, "views.num_views": 3,
-                    "depth.num_views": 3}
-    assert cli_overrides(device="cpu", weights="w.pt") == {"depth.device": "cpu", "depth.weights": "w.pt"}
-    cfgs = load_pipeline_config("default", {"sfm.max_image_size": 640, "views": {"num_views": 3}})
-    assert cfgs["sfm"].max_image_size == 640 and cfgs["views"].num_views == 3
+def test_overrides_and_cli_mapping(tmp_path):
+    over = option_overrides(max_image_size=640, num_views=3)
+    assert over == {"sfm.max_image_size": 640, "depth.max_image_size": 640, "depth.num_views": 3}
+    assert option_overrides(device="cpu", weights=tmp_path / "w.pt", mesh_formats=[]) == {
+        "depth.device": "cpu", "depth.weights": str(tmp_path / "w.pt")}
+    with pytest.raises(ConfigError, match="unknown option 'colour'"):
+        option_overrides(colour=1)
+    cfgs = load_pipeline_config("default", {"sfm.max_image_size": 640, "views": {"max_sources": 6}})
+    assert cfgs["sfm"].max_image_size == 640 and cfgs["views"].max_sources == 6
+
+
+def test_registry_follows_the_workspace_order():
+    from mvs_pipeline.workspace import STAGES as NAMES
+
+    assert tuple(STAGES) == NAMES
+    for name, stage in STAGES.items():
+        assert stage.name == name and callable(stage.run) and stage.summary
 
 
 def test_unknown_section_and_key(tmp_path):
@@ -48,23 +52,23 @@ def test_unknown_section_and_key(tmp_path):
     bad.write_text("sfmm:\n  max_image_size: 100\n")
     with pytest.raises(ConfigError, match="unknown section.*sfmm.*valid sections: sfm, views"):
         load_pipeline_config(bad)
-    bad.write_text("views:\n  num_views: five\n")
-    with pytest.raises(ConfigError, match="views.num_views.*integer"):
+    bad.write_text("views:\n  max_sources: five\n")
+    with pytest.raises(ConfigError, match="views.max_sources.*integer"):
         load_pipeline_config(bad)
     bad.write_text("views: 3\n")
     with pytest.raises(ConfigError, match="mapping"):
         load_pipeline_config(bad)
     with pytest.raises(ConfigError, match="unknown section"):
-        load_pipeline_config("default", {"viewz.num_views": 3})
+        load_pipeline_config("default", {"viewz.max_sources": 3})
     with pytest.raises(ConfigError, match="unknown config preset"):
         load_pipeline_config("superfast")
 
 
 def test_base_inheritance(tmp_path):
     f = tmp_path / "mine.yaml"
-    f.write_text("base: fast\nviews:\n  num_views: 4\n")
+    f.write_text("base: fast\nviews:\n  max_sources: 4\n")
     cfgs = load_pipeline_config(f)
-    assert cfgs["views"].num_views == 4 and cfgs["sfm"].max_image_size == 800
+    assert cfgs["views"].max_sources == 4 and cfgs["sfm"].max_image_size == 800 and cfgs["depth"].num_views == 4
 
 
 def test_stage_range():
@@ -77,12 +81,11 @@ def test_stage_range():
         stage_range("fuse", "views")
 
 
-def test_missing_stage_module_is_reported(tmp_path, monkeypatch):
-    monkeypatch.setitem(pipeline.STAGE_MODULES, "depth", ("mvs_pipeline.not_built_depth", "DepthConfig"))
-    cfgs = load_pipeline_config("default", {"depth.device": "cpu"})
-    assert isinstance(cfgs["depth"], dict) and cfgs["depth"]["device"] == "cpu"  # raw until the module exists
-    with pytest.raises(StageUnavailable, match="not available in this build"):
-        run_stage("depth", Workspace(tmp_path), cfgs["depth"])
+def test_run_stage_takes_dicts_and_refuses_unknown_stages(tmp_path):
+    with pytest.raises(ConfigError, match="unknown stage 'dense'"):
+        run_stage("dense", Workspace(tmp_path))
+    with pytest.raises(ConfigError, match="unknown key.*colour"):
+        run_stage("views", Workspace(tmp_path), {"colour": 1})
 
 
 @pytest.fixture
@@ -103,11 +106,13 @@ def test_run_until_views_from_mvsnet_folder(tmp_path, scan):
     assert run_pipeline(scan, out, until_stage="views") == summaries
 
 
-def test_run_stops_after_views_when_depth_missing(tmp_path, scan, monkeypatch):
-    monkeypatch.setitem(pipeline.STAGE_MODULES, "depth", ("mvs_pipeline.not_built_depth", "DepthConfig"))
-    with pytest.raises(StageUnavailable, match=r"stopped after views \(sfm, views done\).*depth"):
-        run_pipeline(scan, tmp_path / "out")
-    assert Workspace(tmp_path / "out").is_done("views")
+def test_a_done_stage_whose_output_is_gone_runs_again(tmp_path, scan):
+    out = tmp_path / "out"
+    run_pipeline(scan, out, until_stage="views")
+    ws = Workspace(out)
+    ws.pairs_json_path.unlink()
+    run_pipeline(scan, out, until_stage="views")
+    assert ws.pairs_json_path.is_file() and ws.is_done("views")
 
 
 def test_from_requires_earlier_stages(tmp_path, scan):
@@ -121,13 +126,13 @@ def test_rerun_of_a_stage_invalidates_later_ones(tmp_path, scan):
     ws = Workspace(out)
     # a changed views config is refused without --overwrite, and nothing is touched
     with pytest.raises(ConfigError, match="different config"):
-        run_pipeline(scan, out, until_stage="views", overrides={"views.num_views": 3})
-    assert ws.read_summary("views")["num_views"] == 5
+        run_pipeline(scan, out, until_stage="views", overrides={"views.max_sources": 3})
+    assert ws.read_summary("views")["max_sources"] == 10
     # pretend depth ran after views; redoing views marks depth stale
     ws.stage_dir("depth").mkdir()
     ws.write_summary("depth", {"images": 5})
     ws.stage_config_path("depth").write_text("{}\n")
-    run_pipeline(scan, out, from_stage="views", until_stage="views", overrides={"views.num_views": 3},
+    run_pipeline(scan, out, from_stage="views", until_stage="views", overrides={"views.max_sources": 3},
                  overwrite=True)
-    assert ws.read_summary("views")["num_views"] == 3
+    assert ws.read_summary("views")["max_sources"] == 3
     assert not ws.is_done("depth") and not ws.stage_config_path("depth").exists()

@@ -14,6 +14,7 @@ import pytest
 import trimesh
 import yaml
 
+from mvs_pipeline.geometry.intrinsics import PinholeCamera
 from mvs_pipeline.geometry.lookat import look_at
 from mvs_pipeline.io.ply import write_point_ply
 from mvs_pipeline.io.views import ViewInfo, write_views
@@ -320,7 +321,7 @@ def test_cli_report(tmp_path):
 
 
 def test_splat_depth_order():
-    cam = render.ViewCamera("t", np.array([[50.0, 0, 31.5], [0, 50, 23.5], [0, 0, 1]]), np.eye(4), 64, 48)
+    cam = PinholeCamera("t", np.array([[50.0, 0, 31.5], [0, 50, 23.5], [0, 0, 1]]), np.eye(4), 64, 48)
     near = np.array([[0.0, 0.0, 2.0]])
     far = np.array([[0.0, 0.0, 5.0]])
     img = render.splat_points(cam, np.concatenate([far, near]), np.array([[255, 0, 0], [0, 0, 255]], np.uint8),

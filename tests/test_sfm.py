@@ -9,11 +9,13 @@ import numpy as np
 import pytest
 from frame_fixtures import write_images
 
-from mvs_pipeline import inputs, sfm
+from mvs_pipeline import inputs
 from mvs_pipeline.config import from_dict
 from mvs_pipeline.errors import ConfigError, StageError
 from mvs_pipeline.geometry.similarity import apply_similarity, umeyama
 from mvs_pipeline.io.colmap import load_reconstruction, read_sparse_model
+from mvs_pipeline.pipeline import run_stage
+from mvs_pipeline.stages import sfm
 from mvs_pipeline.workspace import Workspace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
@@ -33,7 +35,7 @@ def temple_small(tmp_path_factory):
     if not data.is_dir():
         pytest.skip(f"shared dataset {TEMPLE} not found")
     ws = Workspace(tmp_path_factory.mktemp("temple") / "out")
-    summary = sfm.run(ws, from_dict(sfm.SfmConfig, SMALL), photos=data)
+    summary = run_stage("sfm", ws, from_dict(sfm.SfmConfig, SMALL), photos=data)
     return data, ws, summary
 
 
@@ -56,11 +58,11 @@ def test_temple_small_registers_and_aligns(temple_small):
 def test_rerun_is_skipped(temple_small):
     data, ws, summary = temple_small
     stamp = (ws.sparse_dir / "images.bin").stat().st_mtime_ns
-    again = sfm.run(ws, from_dict(sfm.SfmConfig, SMALL), photos=data)
+    again = run_stage("sfm", ws, from_dict(sfm.SfmConfig, SMALL), photos=data)
     assert again == summary
     assert (ws.sparse_dir / "images.bin").stat().st_mtime_ns == stamp
     with pytest.raises(ConfigError, match="different config"):
-        sfm.run(ws, from_dict(sfm.SfmConfig, {**SMALL, "max_num_features": 3000}), photos=data)
+        run_stage("sfm", ws, from_dict(sfm.SfmConfig, {**SMALL, "max_num_features": 3000}), photos=data)
     assert (ws.sparse_dir / "images.bin").stat().st_mtime_ns == stamp
 
 
@@ -86,7 +88,7 @@ def test_resume_after_interruptions(temple_small, tmp_path, monkeypatch):
 
     monkeypatch.setattr(inputs, "_after_stage_hook", stop_after_five)
     with pytest.raises(Interrupt):
-        sfm.run(ws, cfg, photos=data)
+        run_stage("sfm", ws, cfg, photos=data)
     assert not ws.is_done("sfm")
     first = {n: (ws.sfm_input_dir / n).stat().st_mtime_ns for n in staged}
     assert len(first) == 5 and not list(ws.sfm_input_dir.glob(".*"))  # no half-written temp files
@@ -103,7 +105,7 @@ def test_resume_after_interruptions(temple_small, tmp_path, monkeypatch):
     monkeypatch.setattr(inputs, "_after_stage_hook", lambda name: None)
     monkeypatch.setattr(pycolmap, "extract_features", extract_then_die)
     with pytest.raises(Interrupt):
-        sfm.run(ws, cfg, photos=data)
+        run_stage("sfm", ws, cfg, photos=data)
     extracted_before = set(calls[0])
     assert {n: (ws.sfm_input_dir / n).stat().st_mtime_ns for n in staged} == first
 
@@ -122,13 +124,13 @@ def test_resume_after_interruptions(temple_small, tmp_path, monkeypatch):
 
     monkeypatch.setattr(pycolmap, "match_image_pairs", match_then_die)
     with pytest.raises(Interrupt):
-        sfm.run(ws, cfg, photos=data)
+        run_stage("sfm", ws, cfg, photos=data)
     matched_before = set(matched[0])
     matched.clear()
     monkeypatch.setattr(pycolmap, "match_image_pairs", lambda *a, pairing_options, **k: (
         matched.append(Path(pairing_options.match_list_path).read_text().splitlines()),
         real_match(*a, pairing_options=pairing_options, **k))[1])
-    summary = sfm.run(ws, cfg, photos=data)
+    summary = run_stage("sfm", ws, cfg, photos=data)
     matched_now = {p for c in matched for p in c}
     assert matched_before and matched_now.isdisjoint(matched_before)  # matched pairs not redone
     assert len(matched_now | matched_before) == 16 * 15 // 2
@@ -156,7 +158,7 @@ def test_too_few_registered_is_a_stage_error(tmp_path):
     write_images(photos, [f"n{i}.png" for i in range(4)], width=200, height=200)
     ws = Workspace(tmp_path / "out")
     with pytest.raises(StageError, match=r"registered (only )?\d+ of 4 images|0 registered"):
-        sfm.run(ws, sfm.SfmConfig(max_num_features=500), photos=photos)
+        run_stage("sfm", ws, sfm.SfmConfig(max_num_features=500), photos=photos)
     assert not ws.is_done("sfm")
     assert ws.database_path.is_file()  # features kept for a retry
 
@@ -185,7 +187,7 @@ def test_temple_full_resolution_accuracy(dataset, tmp_path):
     """Issue 2 acceptance: >= 15/16 registered, centres within 1% of the ring radius after alignment."""
     data = dataset(TEMPLE)
     ws = Workspace(tmp_path / "out")
-    summary = sfm.run(ws, sfm.SfmConfig(), photos=data)
+    summary = run_stage("sfm", ws, sfm.SfmConfig(), photos=data)
     assert summary["num_registered"] >= 15, summary["left_out"]
     errors = center_errors(ws.sparse_dir, middlebury_centers(data / "templeSR_par.txt"))
     assert errors["rms_pct"] < 1.0, errors
@@ -193,11 +195,11 @@ def test_temple_full_resolution_accuracy(dataset, tmp_path):
 
 def test_views_on_temple(temple_small):
     """View selection on real SfM output: ring neighbours first, tight valid depth ranges."""
-    from mvs_pipeline import views
+    from mvs_pipeline.stages import views
 
     data, ws, summary = temple_small
     centers = middlebury_centers(data / "templeSR_par.txt")
-    views.run(ws, views.ViewsConfig(), overwrite=True)
+    run_stage("views", ws, views.ViewsConfig(), overwrite=True)
     from mvs_pipeline.io.views import read_views
 
     selected = read_views(ws.pairs_json_path)
@@ -248,19 +250,19 @@ def test_rendered_orbit_sfm_and_depth_ranges(tmp_path):
     depth range (scaled to the true units) covers the rendered depths of that image."""
     from frame_fixtures import render_orbit
 
-    from mvs_pipeline import views
     from mvs_pipeline.io.views import read_views
+    from mvs_pipeline.stages import views
 
     cams, depths = render_orbit(tmp_path / "photos")
     ws = Workspace(tmp_path / "out")
-    summary = sfm.run(ws, from_dict(sfm.SfmConfig, {"max_num_features": 2000}), photos=tmp_path / "photos")
+    summary = run_stage("sfm", ws, from_dict(sfm.SfmConfig, {"max_num_features": 2000}), photos=tmp_path / "photos")
     assert summary["num_registered"] == len(cams), summary["left_out"]
     truth = {c.name: -c.cam_from_world[:3, :3].T @ c.cam_from_world[:3, 3] for c in cams}
     errors = center_errors(ws.sparse_dir, truth)
     assert errors["rms_pct"] < 1.0, errors
     model = read_sparse_model(ws.sparse_dir, with_points=False).cameras
     s, _, _ = umeyama(np.stack([model[n].center for n in truth]), np.stack(list(truth.values())))
-    views.run(ws, views.ViewsConfig())
+    run_stage("views", ws, views.ViewsConfig())
     for name, v in read_views(ws.pairs_json_path).items():
         z = depths[name][np.isfinite(depths[name])]
         inside = ((z >= v.depth_min * s) & (z <= v.depth_max * s)).mean()
@@ -276,6 +278,6 @@ def test_names_with_spaces_are_matched(tmp_path):
         (photos / f"my photo {src.name}").write_bytes(src.read_bytes())
     ws = Workspace(tmp_path / "out")
     cfg = from_dict(sfm.SfmConfig, {"max_image_size": 480, "feature_max_image_size": 480, "max_num_features": 2048})
-    summary = sfm.run(ws, cfg, photos=photos)
+    summary = run_stage("sfm", ws, cfg, photos=photos)
     assert summary["num_registered"] >= 6
     assert all(name.startswith("my photo ") for name in read_sparse_model(ws.sparse_dir).cameras)

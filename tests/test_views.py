@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from frame_fixtures import blob_points, ring_cameras, write_model
 
-from mvs_pipeline import views as views_mod
 from mvs_pipeline.errors import ConfigError, StageError
-from mvs_pipeline.inputs import KnownCamera
+from mvs_pipeline.geometry.intrinsics import PinholeCamera
 from mvs_pipeline.io.colmap import read_sparse_model
 from mvs_pipeline.io.mvsnet import read_pair_txt
 from mvs_pipeline.io.views import read_views
-from mvs_pipeline.views import ViewsConfig, depth_range, score_matrix, select_views, visible_depths
+from mvs_pipeline.pipeline import run_stage
+from mvs_pipeline.stages.views import ViewsConfig, depth_range, score_matrix, select_views, visible_depths
 from mvs_pipeline.workspace import Workspace
 
 
@@ -27,7 +27,7 @@ def _two_view_model(tmp_path, angle_deg: float, n_points: int = 5):
     for i, sign in enumerate((-1, 1)):
         a = np.radians(sign * angle_deg / 2)
         C = np.array([4 * np.sin(a), 0.0, -4 * np.cos(a)])
-        cams.append(KnownCamera(f"v{i}.png", K, look_at(C, np.zeros(3)), 160, 120))
+        cams.append(PinholeCamera(f"v{i}.png", K, look_at(C, np.zeros(3)), 160, 120))
     points = np.zeros((n_points, 3))
     write_model(tmp_path / "m", cams, points)
     return read_sparse_model(tmp_path / "m")
@@ -59,7 +59,7 @@ def ring_model(tmp_path):
 
 def test_ring_sources_are_neighbours(ring_model):
     model, cams = ring_model
-    views = select_views(model, ViewsConfig(num_views=3, max_sources=4))
+    views = select_views(model, ViewsConfig(max_sources=4))
     names = [c.name for c in cams]
     for i, name in enumerate(names):
         v = views[name]
@@ -109,7 +109,7 @@ def test_fallback_to_neighbours(tmp_path):
     mask[:5] = True
     write_model(tmp_path / "m", cams, points, observed_by={cams[2].name: mask})
     model = read_sparse_model(tmp_path / "m")
-    views = select_views(model, ViewsConfig(num_views=3))
+    views = select_views(model, ViewsConfig(fallback_neighbours=2))
     bad = views[cams[2].name]
     assert bad.range_source == "fallback" and "rejected" in bad.notes[0]
     neighbours = [s for s in bad.sources if views[s].range_source == "sparse"][:2]
@@ -126,9 +126,9 @@ def test_no_valid_range_is_a_stage_error(ring_model):
 
 def test_views_config_validation():
     with pytest.raises(ValueError):
-        ViewsConfig(num_views=1)
+        ViewsConfig(max_sources=0)
     with pytest.raises(ValueError):
-        ViewsConfig(num_views=12, max_sources=10)
+        ViewsConfig(fallback_neighbours=0)
     from mvs_pipeline.config import from_dict
 
     with pytest.raises(ConfigError, match="valid keys"):
@@ -139,8 +139,8 @@ def test_views_stage_writes_and_resumes(tmp_path, ring_model):
     _, cams = ring_model
     ws = Workspace(tmp_path / "out")
     write_model(ws.sparse_dir, cams, blob_points(400))
-    summary = views_mod.run(ws, ViewsConfig())
-    assert summary["num_images"] == 9 and summary["num_views"] == 5 and summary["max_sources"] == 10
+    summary = run_stage("views", ws, ViewsConfig())
+    assert summary["num_images"] == 9 and summary["max_sources"] == 10
     assert "timing" in summary
     views = read_views(ws.pairs_json_path)
     assert set(views) == {c.name for c in cams}
@@ -149,11 +149,11 @@ def test_views_stage_writes_and_resumes(tmp_path, ring_model):
     for ref, srcs in pairs.items():
         assert [names[s] for s, _ in srcs] == views[names[ref]].sources
     stamp = ws.pairs_json_path.stat().st_mtime_ns
-    assert views_mod.run(ws, ViewsConfig()) == summary  # done: skipped
+    assert run_stage("views", ws, ViewsConfig()) == summary  # done: skipped
     assert ws.pairs_json_path.stat().st_mtime_ns == stamp
-    with pytest.raises(ConfigError, match="num_views"):
-        views_mod.run(ws, ViewsConfig(num_views=3))
+    with pytest.raises(ConfigError, match="max_sources"):
+        run_stage("views", ws, ViewsConfig(max_sources=3))
     assert ws.pairs_json_path.stat().st_mtime_ns == stamp  # refused: nothing touched
-    again = views_mod.run(ws, ViewsConfig(num_views=3), overwrite=True)
-    assert again["num_views"] == 3
-    assert json.loads(ws.stage_summary_path("views").read_text())["num_views"] == 3
+    again = run_stage("views", ws, ViewsConfig(max_sources=3), overwrite=True)
+    assert again["max_sources"] == 3
+    assert json.loads(ws.stage_summary_path("views").read_text())["max_sources"] == 3

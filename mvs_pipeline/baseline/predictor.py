@@ -1,6 +1,6 @@
-"""The NCC plane sweep behind the depth stage's predictor interface (``depth.method: planesweep``).
+"""The NCC plane sweep as a depth method (``depth.method: planesweep``).
 
-A classical fallback for the depth stage: same inputs, working size and outputs as
+A classical estimator for the depth stage: same inputs, working size and outputs as MVSTER's
 :class:`~mvs_pipeline.models.predictor.DepthPredictor`, no learned weights. Confidence is the best
 NCC score clamped to [0, 1], so the fuse stage's photometric threshold reads "NCC above c".
 """
@@ -10,22 +10,22 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..errors import InputError
-from ..models.predictor import DepthPrediction, DepthPredictor, resolve_device
+from ..depth_method import DepthPrediction, check_views, prepare_views, resolve_device, working_size
 from .plane_sweep import PlaneSweepConfig, plane_sweep
 
 
-class PlaneSweepPredictor(DepthPredictor):
+class PlaneSweepPredictor:
     """Winner-take-all NCC plane sweep over ``num_planes`` inverse-depth planes."""
 
     def __init__(self, cfg: PlaneSweepConfig | None = None, device: str | torch.device = "auto",
                  max_image_size: int = 1152):
         self.cfg = cfg or PlaneSweepConfig()
         self.device = resolve_device(device)
-        self.model = None
         self.max_image_size = int(max_image_size)
-        self.autocast = False
         self.info = {"method": "planesweep", "num_planes": self.cfg.num_planes, "window": self.cfg.window}
+
+    def working_size(self, height: int, width: int) -> tuple[int, int]:
+        return working_size(height, width, self.max_image_size)
 
     def estimate_memory(self, height: int, width: int, num_views: int) -> int:
         """Peak bytes: warped chunk of sources plus their windowed statistics (float32), and the score volume."""
@@ -34,17 +34,12 @@ class PlaneSweepPredictor(DepthPredictor):
         return int(300e6 + h * w * per_pixel)
 
     def predict(self, images, K, cam_from_world, depth_min: float, depth_max: float) -> DepthPrediction:
-        """Depth and NCC confidence of view 0 (same arguments as DepthPredictor.predict)."""
-        K = np.asarray(K, dtype=np.float64)
-        cam_from_world = np.asarray(cam_from_world, dtype=np.float64)
-        if len(images) < 2:
-            raise InputError("depth prediction needs a reference view and at least one source view")
-        if not (0 < depth_min < depth_max):
-            raise InputError(f"invalid depth range [{depth_min}, {depth_max}]; need 0 < min < max")
+        """Depth and NCC confidence of view 0 (arguments as DepthMethod.predict)."""
+        K, cam_from_world = check_views(images, K, cam_from_world, depth_min, depth_max)
         H, W = np.asarray(images[0]).shape[:2]
         size = self.working_size(H, W)
         with torch.inference_mode():
-            imgs, Ks = self._prepare(images, K, size)
+            imgs, Ks = prepare_views(images, K, size, self.device)
             out = plane_sweep(imgs[0], torch.from_numpy(Ks).float().to(self.device),
                               torch.from_numpy(cam_from_world).float().to(self.device),
                               float(depth_min), float(depth_max), self.cfg)

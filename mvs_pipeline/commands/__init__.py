@@ -3,25 +3,19 @@
 
 from __future__ import annotations
 
-import importlib
-
 import typer
 
 CONFIG_HELP = "Preset (fast, default, high) or a YAML file with sections sfm, views, depth, fuse, mesh."
+METHOD_HELP = "Depth method: mvster (the network) or planesweep (classical NCC plane sweep)."
+WEIGHTS_HELP = "MVSTER checkpoint (default: the weights shipped in the package)."
 
 eval_app = typer.Typer(help="Evaluate depth maps or point clouds against ground truth.", no_args_is_help=True)
 
-# recon: run, sfm, views, info | dense: depth, fuse, mesh, export, eval cloud |
-# training: synth, train, eval depth | report: report
-MODULES = ("recon", "dense", "training", "report")
-
 
 def register_all(app: typer.Typer) -> None:
-    for name in MODULES:
-        try:
-            module = importlib.import_module(f"{__name__}.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"{__name__}.{name}":
-                continue
-            raise
+    # recon: run, sfm, views, info | dense: depth, fuse, mesh, export, eval cloud |
+    # training: synth, train, eval depth | report: report
+    from . import dense, recon, report, training
+
+    for module in (recon, dense, training, report):
         module.register(app)

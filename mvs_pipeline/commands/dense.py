@@ -6,12 +6,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-# cv2 before anything imports pycolmap: with pycolmap 4.2.1 loaded first, every later zlib deflate
-# (cv2/PIL PNG writing, even Python's zlib) aborts the process with 'free(): invalid pointer'.
-import cv2  # noqa: F401
 import typer
 
-from . import CONFIG_HELP, eval_app
+from . import CONFIG_HELP, METHOD_HELP, WEIGHTS_HELP, eval_app
 
 OUT_HELP = "Output folder (workspace) of an earlier run."
 
@@ -24,13 +21,13 @@ def register(app: typer.Typer) -> None:
     eval_app.command("cloud")(eval_cloud)
 
 
-def _run_stage(out: Path, config: str | None, stage: str, overrides: dict[str, Any], overwrite: bool):
+def _run_stage(out: Path, config: str | None, stage: str, overwrite: bool, **options: Any):
     """Run one dense stage through the pipeline helpers (same config checks, log file and
-    invalidation of later stages as ``mvs-recon run``); options left at None are not overrides."""
-    from ..pipeline import load_pipeline_config, open_workspace, run_stage
+    invalidation of later stages as ``mvs-recon run``); ``options`` as pipeline.OPTION_KEYS names them."""
+    from ..pipeline import load_pipeline_config, open_workspace, option_overrides, run_stage
 
     _check_workspace(out)
-    cfgs = load_pipeline_config(config, {f"{stage}.{k}": v for k, v in overrides.items() if v is not None})
+    cfgs = load_pipeline_config(config, option_overrides(**options))
     with open_workspace(out) as ws:
         return ws, run_stage(stage, ws, cfgs[stage], overwrite)
 
@@ -58,12 +55,12 @@ def depth(
     max_image_size: int | None = typer.Option(None, "--max-image-size", help="Longest side for inference."),
     device: str | None = typer.Option(None, "--device", help="auto, cpu or cuda."),
     num_views: int | None = typer.Option(None, "--num-views", help="Views per depth map incl. reference."),
-    weights: Path | None = typer.Option(None, "--weights", help="MVSTER checkpoint (default: shipped)."),
-    method: str | None = typer.Option(None, "--method", help="mvster (default) or planesweep (classical NCC)."),
+    weights: Path | None = typer.Option(None, "--weights", help=WEIGHTS_HELP),
+    depth_method: str | None = typer.Option(None, "--depth-method", help=METHOD_HELP),
 ) -> None:
-    """Stage depth: an MVSTER depth + confidence map per image (OUT/depth/)."""
-    _run_stage(out, config, "depth", {"max_image_size": max_image_size, "device": device, "num_views": num_views,
-                                      "weights": str(weights) if weights else None, "method": method}, overwrite)
+    """Stage depth: a depth + confidence map per image (OUT/depth/)."""
+    _run_stage(out, config, "depth", overwrite, max_image_size=max_image_size, device=device, num_views=num_views,
+               weights=weights, depth_method=depth_method)
 
 
 def fuse(
@@ -85,9 +82,8 @@ def fuse(
             box = [float(v) for v in bbox.split(",")]
         except ValueError:
             raise ConfigError(f"--bbox must be six comma-separated numbers, got '{bbox}'") from None
-    ws, summary = _run_stage(out, config, "fuse",
-                             {"min_confidence": min_confidence, "min_views": min_views, "geometric": geometric,
-                              "mask_dir": str(masks) if masks else None, "bbox": box}, overwrite)
+    ws, summary = _run_stage(out, config, "fuse", overwrite, min_confidence=min_confidence, min_views=min_views,
+                             geometric=geometric, masks=masks, bbox=box)
     typer.echo(f"{summary.get('points', 0)} points -> {ws.fused_ply_path}")
 
 
@@ -99,7 +95,7 @@ def mesh(
     formats: list[str] | None = typer.Option(None, "--format", help="Extra format: obj or glb (repeatable)."),
 ) -> None:
     """Stage mesh: screened Poisson mesh of the fused cloud (OUT/mesh/mesh.ply)."""
-    ws, summary = _run_stage(out, config, "mesh", {"depth": depth, "exports": formats or None}, overwrite)
+    ws, summary = _run_stage(out, config, "mesh", overwrite, mesh_depth=depth, mesh_formats=formats)
     typer.echo(f"{summary.get('vertices', 0)} vertices, {summary.get('triangles', 0)} triangles -> "
                f"{ws.mesh_ply_path}")
 

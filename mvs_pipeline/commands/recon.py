@@ -9,7 +9,7 @@ import typer
 
 from ..log import setup_console
 from ..workspace import STAGES, Workspace
-from . import CONFIG_HELP
+from . import CONFIG_HELP, METHOD_HELP, WEIGHTS_HELP
 
 PHOTOS_HELP = "Folder of photos (or an MVSNet folder with images/, cams/, pair.txt)."
 OUT_HELP = "Output folder (workspace); rerunning the same command resumes it."
@@ -35,17 +35,16 @@ def run(
     num_views: int | None = typer.Option(None, "--num-views", help="Views per depth map incl. reference."),
     mesh: bool = typer.Option(True, "--mesh/--no-mesh", help="Run the Poisson mesh stage."),
     sfm_model: Path | None = typer.Option(None, "--sfm-model", help="Existing COLMAP model: skip SfM."),
-    weights: Path | None = typer.Option(None, "--weights", help="MVSTER checkpoint (default: shipped)."),
-    depth_method: str | None = typer.Option(None, "--depth-method",
-                                            help="mvster (default) or planesweep (classical NCC fallback)."),
+    weights: Path | None = typer.Option(None, "--weights", help=WEIGHTS_HELP),
+    depth_method: str | None = typer.Option(None, "--depth-method", help=METHOD_HELP),
 ) -> None:
     """Photos to point cloud (and mesh): sfm, views, depth, fuse, mesh."""
-    from ..pipeline import cli_overrides, run_pipeline
+    from ..pipeline import option_overrides, run_pipeline
 
     setup_console()
     run_pipeline(photos, out, config=config,
-                 overrides=cli_overrides(max_image_size=max_image_size, device=device, num_views=num_views,
-                                         weights=weights, depth_method=depth_method),
+                 overrides=option_overrides(max_image_size=max_image_size, device=device, num_views=num_views,
+                                            weights=weights, depth_method=depth_method),
                  from_stage=from_stage, until_stage=until_stage, overwrite=overwrite, mesh=mesh,
                  sfm_model=sfm_model)
 
@@ -60,11 +59,10 @@ def sfm(
 ) -> None:
     """Stage sfm: features, matching, mapping, undistortion (or import known cameras)."""
     from ..errors import InputError
-    from ..pipeline import load_pipeline_config, open_workspace, run_stage
+    from ..pipeline import load_pipeline_config, open_workspace, option_overrides, run_stage
 
     setup_console()
-    overrides = {"sfm.max_image_size": max_image_size} if max_image_size is not None else {}
-    cfgs = load_pipeline_config(config, overrides)
+    cfgs = load_pipeline_config(config, option_overrides(max_image_size=max_image_size))
     if not photos.exists():
         raise InputError(f"photo folder {photos} does not exist")
     with open_workspace(out) as ws:
@@ -75,15 +73,13 @@ def views(
     out: Path = typer.Argument(..., help=OUT_HELP),
     config: str | None = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stage if its config changed."),
-    num_views: int | None = typer.Option(None, "--num-views", help="Views per depth map incl. reference."),
 ) -> None:
     """Stage views: source views and depth range per image (OUT/views/pairs.json, pair.txt)."""
     from ..errors import InputError
     from ..pipeline import load_pipeline_config, open_workspace, run_stage
 
     setup_console()
-    overrides = {"views.num_views": num_views} if num_views is not None else {}
-    cfgs = load_pipeline_config(config, overrides)
+    cfgs = load_pipeline_config(config)
     if not Workspace(out).is_done("sfm"):
         raise InputError(f"no finished sfm stage in {out}; run `mvs-recon sfm PHOTOS {out}` first")
     with open_workspace(out) as ws:
@@ -117,7 +113,8 @@ def format_info(ws: Workspace, images: bool = True) -> str:
                      f"peak {timing.get('peak_rss_mb', float('nan')):.0f} MiB")
         lines += ["    " + s for s in _describe(stage, summary)]
         if stage == "views" and images and ws.pairs_json_path.is_file():
-            lines += ["    " + s for s in _views_table(ws, summary.get("num_views", 5))]
+            depth_cfg = ws.read_stage_config("depth") or {}
+            lines += ["    " + s for s in _views_table(ws, depth_cfg.get("num_views"))]
     return "\n".join(lines)
 
 
@@ -135,8 +132,8 @@ def _describe(stage: str, summary: dict) -> list[str]:
             out.append(f"unreadable: {', '.join(summary['unreadable'])}")
         return out
     if stage == "views":
-        out = [f"{summary.get('num_images')} images, {summary.get('num_views')} views per depth map, "
-               f"{summary.get('mean_sources')} ranked sources on average; score {summary.get('score')}",
+        out = [f"{summary.get('num_images')} images, {summary.get('mean_sources')} ranked sources on average; "
+               f"score {summary.get('score')}",
                f"depth ranges {summary.get('range_sources')}, overall [{summary.get('depth_min')}, "
                f"{summary.get('depth_max')}]"]
         if summary.get("fallback_ranges"):
@@ -147,11 +144,13 @@ def _describe(stage: str, summary: dict) -> list[str]:
             if k not in skip and not (isinstance(v, (list, dict)) and len(json.dumps(v)) > 200)]
 
 
-def _views_table(ws: Workspace, num_views: int) -> list[str]:
+def _views_table(ws: Workspace, num_views: int | None) -> list[str]:
+    """Each image's range and sources: those the depth stage uses when it has run, else all listed."""
     from ..io.views import read_views
 
     out = []
     for name, v in read_views(ws.pairs_json_path).items():
+        used = v.sources[:num_views - 1] if num_views else v.sources
         out.append(f"{name}: depth [{v.depth_min:.4g}, {v.depth_max:.4g}] ({v.range_source}, {v.num_points} pts), "
-                   f"sources {', '.join(v.sources[:num_views - 1]) or 'none'}")
+                   f"sources {', '.join(used) or 'none'}")
     return out

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..geometry.intrinsics import scale_intrinsics
 from ..io.mvsnet import MVSNetCam, read_cam_txt, read_pair_txt, read_pfm
 from .augment import AugmentConfig, augment_image
 
@@ -280,9 +281,7 @@ class MVSDataset:
             images = [cv2.resize(im, (nw, nh), interpolation=cv2.INTER_AREA) for im in images]
             depth = cv2.resize(depth, (nw, nh), interpolation=cv2.INTER_NEAREST)
             mask = cv2.resize(mask.astype(np.uint8), (nw, nh), interpolation=cv2.INTER_NEAREST) > 0
-            for K in Ks:
-                K[0] *= nw / W
-                K[1] *= nh / H
+            Ks = [scale_intrinsics(K, nw / W, nh / H) for K in Ks]
             H, W = nh, nw
         if self.train:
             top, left = int(rng.integers(0, H - ch + 1)), int(rng.integers(0, W - cw + 1))

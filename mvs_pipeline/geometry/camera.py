@@ -49,6 +49,17 @@ def backproject_depth(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     return (rays * depth.reshape(B, 1, -1)).transpose(1, 2).reshape(B, H, W, 3)
 
 
+def backproject_pixels(uv: torch.Tensor, depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Camera-frame points [N,3] of pixels uv [N,2] with z-depths [N] and intrinsics K [3,3].
+
+    >>> K = torch.tensor([[2.0, 0, 1], [0, 2.0, 1], [0, 0, 1]])
+    >>> backproject_pixels(torch.tensor([[3.0, 1.0]]), torch.tensor([4.0]), K)[0].tolist()
+    [4.0, 0.0, 4.0]
+    """
+    rays = torch.linalg.inv(K.double()).to(uv.dtype) @ torch.cat([uv, torch.ones_like(uv[:, :1])], 1).T
+    return (rays * depth[None]).T
+
+
 def depth_to_world_points(depth: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor) -> torch.Tensor:
     """World points [B,H,W,3] of depth maps [B,H,W], intrinsics [B,3,3], poses [B,4,4]."""
     B, H, W = depth.shape

@@ -8,31 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-
-
-@dataclass
-class PinholeCamera:
-    """A registered image with a pinhole camera.
-
-    K [3,3] at the image's stored resolution; cam_from_world [4,4] maps world points to camera
-    coordinates (x right, y down, z forward).
-    """
-
-    name: str
-    K: np.ndarray
-    cam_from_world: np.ndarray
-    width: int
-    height: int
-
-    @property
-    def world_from_cam(self) -> np.ndarray:
-        return np.linalg.inv(self.cam_from_world)
-
-    @property
-    def center(self) -> np.ndarray:
-        """Camera centre in world coordinates [3]."""
-        R, t = self.cam_from_world[:3, :3], self.cam_from_world[:3, 3]
-        return -R.T @ t
+from ..geometry.intrinsics import PinholeCamera
 
 
 @dataclass

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry.intrinsics import PinholeCamera
+from ..geometry.lookat import look_at
 from ..log import logger
 
 BACKGROUND = np.array([246, 247, 249], dtype=np.uint8)
@@ -34,17 +36,6 @@ class SceneFrame:
     @property
     def right(self) -> np.ndarray:
         return np.cross(self.front, self.up)
-
-
-@dataclass
-class ViewCamera:
-    """A virtual pinhole camera: K [3,3], cam_from_world [4,4] (x right, y down, z forward)."""
-
-    name: str
-    K: np.ndarray
-    cam_from_world: np.ndarray
-    width: int
-    height: int
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -132,22 +123,8 @@ def _camera_up(rotations: np.ndarray, centers: np.ndarray, target: np.ndarray) -
     return _unit(mean_up) if np.linalg.norm(mean_up) > 0.3 else None
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """cam_from_world [4,4] of a camera at eye [3] looking at target [3] with image-up ~ up [3]."""
-    z = _unit(np.asarray(target, np.float64) - eye)
-    x = np.cross(-np.asarray(up, np.float64), z)
-    if np.linalg.norm(x) < 1e-9:  # looking along up: any right vector will do
-        x = np.cross(z, np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0]))
-    x = _unit(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z])
-    T[:3, 3] = -T[:3, :3] @ eye
-    return T
-
-
 def preview_cameras(frame: SceneFrame, points: np.ndarray | None = None, width: int = 480,
-                    height: int = 360, fov_deg: float = 40.0) -> list[ViewCamera]:
+                    height: int = 360, fov_deg: float = 40.0) -> list[PinholeCamera]:
     """Three viewpoints: front (where the photos were taken), side (90 deg about up), top.
 
     With points [N,3], each camera is re-aimed and moved so that 98% of them fill the frame;
@@ -169,7 +146,7 @@ def preview_cameras(frame: SceneFrame, points: np.ndarray | None = None, width: 
         T = look_at(frame.center + d * frame.radius / np.sin(np.deg2rad(fov_deg) / 2), frame.center, u)
         if pts is not None and len(pts) >= 10:
             T = _fit_view(T, pts, frame.center, 0.9 * (width / 2) / f, 0.9 * (height / 2) / f)
-        cams.append(ViewCamera(name, K, T, width, height))
+        cams.append(PinholeCamera(name, K, T, width, height))
     return cams
 
 
@@ -190,7 +167,7 @@ def _fit_view(T: np.ndarray, pts: np.ndarray, center: np.ndarray, tan_x: float, 
     return out
 
 
-def splat_points(cam: ViewCamera, xyz: np.ndarray, colors: np.ndarray | None = None,
+def splat_points(cam: PinholeCamera, xyz: np.ndarray, colors: np.ndarray | None = None,
                  normals: np.ndarray | None = None, radius_px: int | None = None,
                  max_points: int = 1_000_000) -> np.ndarray:
     """Z-buffered splat render of points xyz [N,3] (colors [N,3] uint8, normals [N,3]) -> [H,W,3] uint8.
@@ -243,7 +220,7 @@ def splat_points(cam: ViewCamera, xyz: np.ndarray, colors: np.ndarray | None = N
     return img
 
 
-def camera_rays(cam: ViewCamera) -> np.ndarray:
+def camera_rays(cam: PinholeCamera) -> np.ndarray:
     """World-space rays [H,W,6] (origin, unit direction) through every pixel centre of cam."""
     v, u = np.meshgrid(np.arange(cam.height, dtype=np.float64), np.arange(cam.width, dtype=np.float64),
                        indexing="ij")
@@ -273,7 +250,7 @@ class MeshRenderer:
             self.scene.add_triangles(o3d.core.Tensor(self.vertices.astype(np.float32)),
                                      o3d.core.Tensor(self.faces.astype(np.uint32)))
 
-    def render(self, cam: ViewCamera) -> np.ndarray:
+    def render(self, cam: PinholeCamera) -> np.ndarray:
         """[H,W,3] uint8 with smooth headlight shading."""
         img = np.empty((cam.height, cam.width, 3), np.uint8)
         img[:] = BACKGROUND

@@ -10,12 +10,13 @@ sigma1 = 1, sigma2 = 10. Pairs seeing the same points from almost the same place
 score low; wide-angle pairs decay slowly.
 
 ``OUT/views/pairs.json`` keeps per image up to ``max_sources`` (10) ranked sources; fusion checks all
-of them, depth inference uses the first ``num_views - 1`` (``num_views`` is in the stage summary and
-config). ``pair.txt`` (MVSNet format, ids = index in sorted name order) holds the same lists.
+of them, depth inference uses the first ``depth.num_views - 1``. ``pair.txt`` (MVSNet format, ids =
+index in sorted name order) holds the same lists.
 
 Depth range: percentiles (``percentile_low``..``percentile_high``) of the depths of the image's
 visible sparse points, widened by ``margin`` of the span on each side. It is rejected (too few points,
-min <= 0, max/min above ``max_depth_ratio``) and replaced by the union of its best neighbours' ranges
+min <= 0, max/min above ``max_depth_ratio``) and replaced by the union of the ranges of its best
+``fallback_neighbours`` sources
 (``range_source="fallback"``, with a warning). Ranges given with known cameras (MVSNet cams) are
 kept (``range_source="cams"``).
 """
@@ -28,18 +29,16 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import to_dict
-from .errors import StageError
-from .io.colmap import SparseModel, read_sparse_model
-from .io.views import ViewInfo, read_views, write_views, write_views_pair_txt
-from .log import StageTimer, logger, progress
-from .workspace import Workspace
+from ..errors import StageError
+from ..io.colmap import SparseModel, read_sparse_model
+from ..io.views import ViewInfo, read_views, write_views, write_views_pair_txt
+from ..log import logger, progress
+from ..workspace import Workspace
+from .base import Stage
 
 
 @dataclass
 class ViewsConfig:
-    num_views: int = 5
-    """Views per depth map, reference included (5 = reference + 4 sources, as MVSTER on DTU)."""
     max_sources: int = 10
     """Ranked sources stored per image (fusion checks consistency against all of them)."""
     theta0: float = 5.0
@@ -60,12 +59,14 @@ class ViewsConfig:
     """An image needs this many visible sparse points for its own depth range (else fallback)."""
     max_depth_ratio: float = 100.0
     """A range with depth_max / depth_min above this is rejected (fallback)."""
+    fallback_neighbours: int = 4
+    """A rejected range is replaced by the union of the ranges of this many best sources."""
 
     def __post_init__(self) -> None:
-        if self.num_views < 2:
-            raise ValueError(f"num_views must be >= 2 (reference + at least one source), got {self.num_views}")
-        if self.max_sources < self.num_views - 1:
-            raise ValueError(f"max_sources ({self.max_sources}) must be >= num_views - 1 ({self.num_views - 1})")
+        if self.max_sources < 1:
+            raise ValueError(f"max_sources must be >= 1, got {self.max_sources}")
+        if self.fallback_neighbours < 1:
+            raise ValueError(f"fallback_neighbours must be >= 1, got {self.fallback_neighbours}")
         if not 0 <= self.percentile_low < self.percentile_high <= 100:
             raise ValueError("need 0 <= percentile_low < percentile_high <= 100")
         if self.theta0 <= 0 or self.sigma1 <= 0 or self.sigma2 <= 0:
@@ -199,7 +200,7 @@ def _fallback_ranges(views: dict[str, ViewInfo], problems: dict[str, str], cfg: 
         )
     for name, problem in problems.items():
         info = views[name]
-        neighbours = [s for s in info.sources if s in valid][:max(1, cfg.num_views - 1)]
+        neighbours = [s for s in info.sources if s in valid][:cfg.fallback_neighbours]
         if neighbours:
             info.depth_min = min(views[s].depth_min for s in neighbours)
             info.depth_max = max(views[s].depth_max for s in neighbours)
@@ -216,34 +217,26 @@ def _fallback_ranges(views: dict[str, ViewInfo], problems: dict[str, str], cfg: 
 
 # --- the stage --------------------------------------------------------------------------------------
 
-def run(ws: Workspace, cfg: ViewsConfig, overwrite: bool = False) -> dict:
+def run(ws: Workspace, cfg: ViewsConfig) -> dict:
     """Select views and depth ranges from OUT/sfm/sparse; write OUT/views/pairs.json and pair.txt."""
-    resolved = to_dict(cfg)
-    with StageTimer() as timer:
-        fresh = ws.claim_stage("views", resolved, overwrite)
-        if ws.is_done("views") and not fresh:
-            logger.info("views: already done, skipping (%s)", ws.stage_summary_path("views"))
-            return ws.read_summary("views")
-        logger.info("views: config %s", resolved)
-        model = read_sparse_model(ws.sparse_dir)
-        if len(model.cameras) < 2:
-            raise StageError(f"the model in {ws.sparse_dir} has {len(model.cameras)} camera(s); need at least 2")
-        known_path = ws.known_views_path
-        known = read_views(known_path) if known_path.is_file() else None
-        views = select_views(model, cfg, known)
-        for name, v in views.items():
-            logger.info("views: %s range [%.4g, %.4g] (%s, %d pts), sources %s", name, v.depth_min, v.depth_max,
-                        v.range_source, v.num_points, ", ".join(v.sources[:cfg.num_views - 1]) or "none")
-        write_views(ws.pairs_json_path, views)
-        write_views_pair_txt(ws.pair_txt_path, views, sorted(views))
+    model = read_sparse_model(ws.sparse_dir)
+    if len(model.cameras) < 2:
+        raise StageError(f"the model in {ws.sparse_dir} has {len(model.cameras)} camera(s); need at least 2")
+    known_path = ws.known_views_path
+    known = read_views(known_path) if known_path.is_file() else None
+    views = select_views(model, cfg, known)
+    for name, v in views.items():
+        logger.info("views: %s range [%.4g, %.4g] (%s, %d pts), sources %s", name, v.depth_min, v.depth_max,
+                    v.range_source, v.num_points, ", ".join(v.sources) or "none")
+    write_views(ws.pairs_json_path, views)
+    write_views_pair_txt(ws.pair_txt_path, views, sorted(views))
     no_sources = sorted(n for n, v in views.items() if not v.sources)
     if no_sources:
         logger.warning("views: %d image(s) have no source view (no shared points): %s", len(no_sources),
                        ", ".join(no_sources[:10]))
     fallback = sorted(n for n, v in views.items() if v.range_source == "fallback")
-    summary = {
+    return {
         "num_images": len(views),
-        "num_views": cfg.num_views,
         "max_sources": cfg.max_sources,
         "score": f"MVSNet (theta0={cfg.theta0:g} deg, sigma1={cfg.sigma1:g}, sigma2={cfg.sigma2:g})",
         "mean_sources": round(float(np.mean([len(v.sources) for v in views.values()])), 2),
@@ -255,6 +248,7 @@ def run(ws: Workspace, cfg: ViewsConfig, overwrite: bool = False) -> dict:
         "depth_max": round(max(v.depth_max for v in views.values()), 6),
         "pairs_json": str(Path(ws.pairs_json_path).relative_to(ws.root)),
     }
-    summary["timing"] = timer.as_dict()
-    ws.write_summary("views", summary)
-    return summary
+
+
+STAGE = Stage("views", ViewsConfig, run, summary="ranked sources and depth range per image",
+              outputs=lambda ws: [ws.pairs_json_path, ws.pair_txt_path])

@@ -19,26 +19,30 @@ number of views that saw it (1 + agreeing sources). All work is vectorised over 
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import cv2
 import numpy as np
-import torch
 
-from .config import to_dict
-from .errors import ConfigError, InputError, StageError
-from .geometry.consistency import dynamic_keep, dynamic_levels, forward_backward, prepare_depth, static_agreement
-from .geometry.normals import normals_from_depth
-from .io.atomic import write_bytes_atomic
-from .io.colmap import PinholeCamera, read_sparse_model
-from .io.depthmap import load_map
-from .io.ply import PointPlyWriter
-from .io.views import read_views
-from .log import StageTimer, logger, progress
-from .workspace import Workspace
+from ..errors import ConfigError, InputError, StageError
+from ..geometry.intrinsics import PinholeCamera
+from ..io.atomic import write_bytes_atomic
+from ..io.colmap import read_sparse_model
+from ..io.depthmap import load_map
+from ..io.ply import PointPlyWriter
+from ..io.views import read_views
+from ..log import logger, progress
+from ..lru import LRUCache
+from ..workspace import Workspace
+from .base import Stage
+
+if TYPE_CHECKING:
+    import torch
+
+# torch is imported where the maps are filtered, so that reading the stage registry (every command
+# does) stays quick
 
 STEPS = ("pixels", "after_photometric", "after_geometric", "after_mask_bbox")
 
@@ -99,53 +103,24 @@ class _View:
 
     def __post_init__(self) -> None:
         if self.prepared is None:
+            from ..geometry.consistency import prepare_depth
+
             self.prepared = prepare_depth(self.depth)
 
 
-def scaled_K(camera: PinholeCamera, height: int, width: int) -> np.ndarray:
-    """The camera's K [3,3] rescaled per axis to a map of size (height, width)."""
-    sx, sy = width / camera.width, height / camera.height
-    K = camera.K.copy()
-    K[0] *= sx
-    K[1] *= sy
-    return K
+def load_view(ws: Workspace, cameras: dict[str, PinholeCamera], name: str) -> _View | None:
+    """The depth map of ``name`` with its camera at the map's size; None without map or camera."""
+    import torch
 
-
-def check_map_size(name: str, camera: PinholeCamera, shape: tuple[int, int], what: str = "depth map") -> None:
-    """Refuse a map whose aspect ratio cannot belong to the image (e.g. transposed, wrong image)."""
-    h, w = shape
-    sx, sy = w / camera.width, h / camera.height
-    if h < 2 or w < 2 or max(sx, sy) / min(sx, sy) > 1.25:
-        raise InputError(
-            f"{what} of {name} is {w}x{h} but the image is {camera.width}x{camera.height} (aspect ratios "
-            "differ); the depth maps do not belong to these cameras: rerun the depth stage with --overwrite"
-        )
-
-
-class _MapCache:
-    """LRU of loaded depth maps, so each source map is read from disk about once."""
-
-    def __init__(self, ws: Workspace, cameras: dict[str, PinholeCamera], size: int) -> None:
-        self.ws, self.cameras, self.size = ws, cameras, max(1, size)
-        self._maps: OrderedDict[str, _View | None] = OrderedDict()
-
-    def get(self, name: str) -> _View | None:
-        if name in self._maps:
-            self._maps.move_to_end(name)
-            return self._maps[name]
-        path = self.ws.depth_path(name)
-        view = None
-        if path.is_file() and name in self.cameras:
-            depth = load_map(path)
-            cam = self.cameras[name]
-            check_map_size(name, cam, depth.shape)
-            depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
-            view = _View(torch.from_numpy(depth), torch.from_numpy(scaled_K(cam, *depth.shape)),
-                         torch.from_numpy(cam.cam_from_world))
-        self._maps[name] = view
-        if len(self._maps) > self.size:
-            self._maps.popitem(last=False)
-        return view
+    path = ws.depth_path(name)
+    if not path.is_file() or name not in cameras:
+        return None
+    depth = load_map(path)
+    cam = cameras[name]
+    cam.check_map_size(depth.shape)
+    depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+    return _View(torch.from_numpy(depth), torch.from_numpy(cam.K_at(*depth.shape)),
+                 torch.from_numpy(cam.cam_from_world))
 
 
 def load_mask(mask_dir: Path, name: str, shape: tuple[int, int]) -> np.ndarray:
@@ -192,6 +167,12 @@ class FusedView:
 def filter_reference(ref: _View, conf: np.ndarray, sources: list[_View], cfg: FuseConfig,
                      colors: np.ndarray | None = None, mask: np.ndarray | None = None) -> FusedView:
     """Filter and fuse one reference depth map against its source maps (see module docstring)."""
+    import torch
+
+    from ..geometry.camera import backproject_pixels, transform_points
+    from ..geometry.consistency import dynamic_keep, dynamic_levels, forward_backward, static_agreement
+    from ..geometry.normals import normals_from_depth
+
     depth = ref.depth
     h, w = depth.shape
     if conf.shape != (h, w):
@@ -238,11 +219,9 @@ def filter_reference(ref: _View, conf: np.ndarray, sources: list[_View], cfg: Fu
     fused = depth_sum / (agree.to(depth_sum.dtype) + 1)
     idx, fused, agree, uv = idx[keep], fused[keep], agree[keep], uv[keep]
 
-    rays = torch.linalg.inv(ref.K.double()).float() @ torch.cat([uv, torch.ones_like(uv[:, :1])], 1).T
-    p_cam = (rays * fused[None]).T  # [N,3]
-    R = world_from_ref[:3, :3].float()
-    t = world_from_ref[:3, 3].float()
-    xyz = p_cam @ R.T + t
+    world_from_ref = world_from_ref.float()
+    xyz = transform_points(world_from_ref[None], backproject_pixels(uv, fused, ref.K)[None])[0]
+    R = world_from_ref[:3, :3]
     final = torch.ones(len(idx), dtype=torch.bool)
     if mask is not None:
         if mask.shape != (h, w):
@@ -288,76 +267,78 @@ def _encode_png(mask: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def run(ws: Workspace, cfg: FuseConfig | None = None, overwrite: bool = False) -> dict[str, Any]:
+def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
     """Filter and fuse every depth map of ``ws`` into ``ws.fused_ply_path``; returns the summary."""
-    cfg = cfg or FuseConfig()
-    resolved = to_dict(cfg)
-    restart = ws.claim_stage("fuse", resolved, overwrite, ignore_keys=("num_threads", "cache_maps"))
-    if not restart and not overwrite and ws.is_done("fuse") and ws.fused_ply_path.is_file():
-        logger.info("fuse: already done (%s); use --overwrite to redo it", ws.fused_ply_path)
-        return ws.read_summary("fuse") or {}
     if cfg.num_threads > 0:
+        import torch
+
         torch.set_num_threads(cfg.num_threads)
-    logger.info("fuse: config %s", resolved)
     mask_dir = Path(cfg.mask_dir).expanduser() if cfg.mask_dir else None
     if mask_dir is not None and not mask_dir.is_dir():
         raise ConfigError(f"fuse.mask_dir {mask_dir} is not a folder")
-    with StageTimer() as timer:
-        model = read_sparse_model(ws.sparse_dir, with_points=False)
-        views = read_views(ws.pairs_json_path)
-        names = [n for n in views if ws.depth_path(n).is_file()]
-        if not names:
-            raise InputError(f"no depth maps in {ws.depth_dir}; run the depth stage first (mvs-recon depth OUT)")
-        missing = [n for n in names if n not in model.cameras]
-        if missing:
-            raise InputError(f"depth map(s) for {missing[0]} (and {len(missing) - 1} more) have no camera in "
-                             f"{ws.sparse_dir}; the sparse model and depth maps do not match")
-        cache = _MapCache(ws, model.cameras, cfg.cache_maps)
-        totals = dict.fromkeys(STEPS, 0)
-        per_image: dict[str, dict[str, Any]] = {}
-        notes: list[str] = []
-        without = len(views) - len(names)
-        if without:
-            notes.append(f"{without} image(s) of the view selection have no depth map; they are skipped")
-        with PointPlyWriter(ws.fused_ply_path, scalars={"confidence": "float32", "views": "uint8"}) as writer:
-            for name in progress(names, desc="fuse"):
-                ref = cache.get(name)
-                conf_path = ws.conf_path(name)
-                if not conf_path.is_file():
-                    raise InputError(f"confidence map {conf_path} is missing; rerun the depth stage")
-                conf = load_map(conf_path)
-                if conf.shape != tuple(ref.depth.shape):
-                    raise InputError(f"confidence map of {name} is {conf.shape[1]}x{conf.shape[0]} but its depth "
-                                     f"map is {ref.depth.shape[1]}x{ref.depth.shape[0]}; rerun the depth stage")
-                listed = views[name].sources[: cfg.max_sources or None]
-                sources = [(s, cache.get(s)) for s in listed]
-                absent = [s for s, v in sources if v is None]
-                sources = [v for _, v in sources if v is not None]
-                if absent:
-                    notes.append(f"{name}: {len(absent)} source(s) without depth map skipped")
-                if cfg.geometric == "static" and 0 < len(sources) < cfg.min_views:
-                    notes.append(f"{name}: only {len(sources)} source(s); min_views lowered to {len(sources)}")
-                if not sources:
-                    notes.append(f"{name}: no source view with a depth map; image contributes no points")
-                shape = tuple(ref.depth.shape)
-                colors = load_colors(ws.images_dir / name, shape)
-                mask = load_mask(mask_dir, name, shape) if mask_dir is not None else None
-                res = filter_reference(ref, conf, sources, cfg, colors, mask)
-                writer.append(res.xyz, res.colors, res.normals, confidence=res.confidence, views=res.views)
-                if cfg.write_masks:
-                    write_bytes_atomic(ws.filter_mask_path(name), _encode_png(res.mask))
-                for k in STEPS:
-                    totals[k] += res.counts[k]
-                per_image[name] = {**res.counts, "sources": len(sources), "min_views": res.min_views}
-                logger.info("fuse: %s: %d px -> photometric %d -> geometric %d -> mask/bbox %d (%d sources)",
-                            name, *(res.counts[k] for k in STEPS), len(sources))
-            if totals["after_mask_bbox"] == 0:
-                raise StageError(f"fusion kept no point: {_describe_empty(totals, cfg)}")
-        for note in notes:
-            logger.info("fuse: note: %s", note)
-        logger.info("fuse: total %d px -> photometric %d -> geometric %d -> mask/bbox %d points in %s",
-                    *(totals[k] for k in STEPS), ws.fused_ply_path)
-    summary = {"points": totals["after_mask_bbox"], "totals": totals, "images": per_image, "notes": notes,
-               "ply": str(ws.fused_ply_path), "geometric": cfg.geometric, "timing": timer.as_dict()}
-    ws.write_summary("fuse", summary)
-    return summary
+    model = read_sparse_model(ws.sparse_dir, with_points=False)
+    views = read_views(ws.pairs_json_path)
+    names = [n for n in views if ws.depth_path(n).is_file()]
+    if not names:
+        raise InputError(f"no depth maps in {ws.depth_dir}; run the depth stage first (mvs-recon depth OUT)")
+    missing = [n for n in names if n not in model.cameras]
+    if missing:
+        raise InputError(f"depth map(s) for {missing[0]} (and {len(missing) - 1} more) have no camera in "
+                         f"{ws.sparse_dir}; the sparse model and depth maps do not match")
+    # each source map is read from disk about once
+    cache = LRUCache(lambda n: load_view(ws, model.cameras, n), cfg.cache_maps)
+    totals = dict.fromkeys(STEPS, 0)
+    per_image: dict[str, dict[str, Any]] = {}
+    notes: list[str] = []
+    without = len(views) - len(names)
+    if without:
+        notes.append(f"{without} image(s) of the view selection have no depth map; they are skipped")
+    with PointPlyWriter(ws.fused_ply_path, scalars={"confidence": "float32", "views": "uint8"}) as writer:
+        for name in progress(names, desc="fuse"):
+            ref = cache.get(name)
+            conf = _load_confidence(ws, name, tuple(ref.depth.shape))
+            listed = views[name].sources[: cfg.max_sources or None]
+            sources = [(s, cache.get(s)) for s in listed]
+            absent = [s for s, v in sources if v is None]
+            sources = [v for _, v in sources if v is not None]
+            if absent:
+                notes.append(f"{name}: {len(absent)} source(s) without depth map skipped")
+            if cfg.geometric == "static" and 0 < len(sources) < cfg.min_views:
+                notes.append(f"{name}: only {len(sources)} source(s); min_views lowered to {len(sources)}")
+            if not sources:
+                notes.append(f"{name}: no source view with a depth map; image contributes no points")
+            shape = tuple(ref.depth.shape)
+            colors = load_colors(ws.images_dir / name, shape)
+            mask = load_mask(mask_dir, name, shape) if mask_dir is not None else None
+            res = filter_reference(ref, conf, sources, cfg, colors, mask)
+            writer.append(res.xyz, res.colors, res.normals, confidence=res.confidence, views=res.views)
+            if cfg.write_masks:
+                write_bytes_atomic(ws.filter_mask_path(name), _encode_png(res.mask))
+            for k in STEPS:
+                totals[k] += res.counts[k]
+            per_image[name] = {**res.counts, "sources": len(sources), "min_views": res.min_views}
+            logger.info("fuse: %s: %d px -> photometric %d -> geometric %d -> mask/bbox %d (%d sources)",
+                        name, *(res.counts[k] for k in STEPS), len(sources))
+        if totals["after_mask_bbox"] == 0:
+            raise StageError(f"fusion kept no point: {_describe_empty(totals, cfg)}")
+    for note in notes:
+        logger.info("fuse: note: %s", note)
+    logger.info("fuse: total %d px -> photometric %d -> geometric %d -> mask/bbox %d points in %s",
+                *(totals[k] for k in STEPS), ws.fused_ply_path)
+    return {"points": totals["after_mask_bbox"], "totals": totals, "images": per_image, "notes": notes,
+            "ply": str(ws.fused_ply_path), "geometric": cfg.geometric}
+
+
+def _load_confidence(ws: Workspace, name: str, shape: tuple[int, int]) -> np.ndarray:
+    path = ws.conf_path(name)
+    if not path.is_file():
+        raise InputError(f"confidence map {path} is missing; rerun the depth stage")
+    conf = load_map(path)
+    if conf.shape != shape:
+        raise InputError(f"confidence map of {name} is {conf.shape[1]}x{conf.shape[0]} but its depth "
+                         f"map is {shape[1]}x{shape[0]}; rerun the depth stage")
+    return conf
+
+
+STAGE = Stage("fuse", FuseConfig, run, summary="points kept per filter step, per image and in total",
+              outputs=lambda ws: [ws.fused_ply_path], volatile=("num_threads", "cache_maps"))

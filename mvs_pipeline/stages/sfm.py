@@ -21,12 +21,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from . import inputs
-from .config import to_dict
-from .errors import ConfigError, InputError, StageError
-from .io.views import write_views
-from .log import StageTimer, logger, progress
-from .workspace import Workspace
+from .. import inputs
+from ..config import to_dict
+from ..errors import ConfigError, InputError, StageError
+from ..io.colmap import load_reconstruction
+from ..io.views import write_views
+from ..log import logger, progress
+from ..workspace import Workspace
+from .base import Stage
 
 MIN_REGISTERED = 3
 
@@ -78,38 +80,30 @@ class SfmConfig:
             raise ValueError(f"max_num_features must be >= 100, got {self.max_num_features}")
 
 
-def model_dir(ws: Workspace) -> Path:
-    """The largest SfM model before undistortion."""
-    return ws.sfm_dir / "model"
-
-
-def run(ws: Workspace, cfg: SfmConfig, overwrite: bool = False, photos: Path | str | None = None,
-        sfm_model: Path | str | None = None) -> dict:
-    """Run the stage (or skip it when done with the same config). ``photos`` is the photo folder
-    (or an MVSNet folder); it may be omitted on a rerun. ``sfm_model``: a known COLMAP model."""
+def record(ws: Workspace, cfg: SfmConfig, photos: Path | str | None = None,
+           sfm_model: Path | str | None = None) -> dict:
+    """The config as recorded: the options plus where the photos (and a known model) come from.
+    ``photos`` may be omitted on a rerun; the recorded input is then reused."""
     previous = ws.read_stage_config("sfm") or {}
-    source = _resolve_source(photos, sfm_model, previous.get("input"))
-    resolved = {**to_dict(cfg), "input": source}
-    _check_separate(ws, Path(source["photos"]), has_previous=bool(previous))
-    with StageTimer() as timer:
-        fresh = ws.claim_stage("sfm", resolved, overwrite)
-        if ws.is_done("sfm") and not fresh:
-            logger.info("sfm: already done, skipping (%s)", ws.stage_summary_path("sfm"))
-            return ws.read_summary("sfm")
-        if fresh:
-            _clear_outputs(ws)
-        logger.info("sfm: config %s", resolved)
-        with colmap_log(ws.colmap_log_path):
-            pass  # create the log file early so users find it
-        if source["kind"] == "mvsnet":
-            summary = _run_mvsnet(ws, cfg, Path(source["photos"]))
-        elif source["kind"] == "colmap":
-            summary = _run_known_model(ws, cfg, Path(source["photos"]), Path(source["sfm_model"]))
-        else:
-            summary = _run_sfm(ws, cfg, Path(source["photos"]))
-    summary["timing"] = timer.as_dict()
-    ws.write_summary("sfm", summary)
-    return summary
+    return {**to_dict(cfg), "input": _resolve_source(photos, sfm_model, previous.get("input"))}
+
+
+def prepare(ws: Workspace, cfg: SfmConfig, **inputs_: Any) -> dict:
+    """Before anything is written: the output folder must not hold or replace the photos."""
+    source = record(ws, cfg, **inputs_)["input"]
+    _check_separate(ws, Path(source["photos"]), has_previous=ws.read_stage_config("sfm") is not None)
+    return {"source": source}
+
+
+def run(ws: Workspace, cfg: SfmConfig, source: dict) -> dict:
+    """SfM from photos, or the import of known cameras (``source`` as :func:`record` resolves it)."""
+    with colmap_log(ws.colmap_log_path):
+        pass  # create the log file early so users find it
+    if source["kind"] == "mvsnet":
+        return _run_mvsnet(ws, cfg, Path(source["photos"]))
+    if source["kind"] == "colmap":
+        return _run_known_model(ws, cfg, Path(source["photos"]), Path(source["sfm_model"]))
+    return _run_sfm(ws, cfg, Path(source["photos"]))
 
 
 def _resolve_source(photos, sfm_model, previous: dict | None) -> dict:
@@ -148,7 +142,7 @@ def _check_separate(ws: Workspace, photos: Path, has_previous: bool) -> None:
 def _clear_outputs(ws: Workspace) -> None:
     """A fresh start: drop earlier SfM products of this workspace (only reached with --overwrite or
     on the very first run, where nothing exists)."""
-    for path in (ws.sfm_input_dir, model_dir(ws), ws.sparse_dir, ws.images_dir, ws.sfm_dir / "models",
+    for path in (ws.sfm_input_dir, ws.sfm_model_dir, ws.sparse_dir, ws.images_dir, ws.sfm_dir / "models",
                  ws.sfm_dir / "undistorted.tmp"):
         if path.exists():
             shutil.rmtree(path)
@@ -188,7 +182,7 @@ def _run_sfm(ws: Workspace, cfg: SfmConfig, photo_folder: Path) -> dict:
             "take more overlapping photos (60-80% overlap, textured surfaces), try --config high, "
             "or sfm.intrinsics: shared if all photos come from one camera"
         )
-    _undistort(ws, cfg, model_dir(ws), staged)
+    _undistort(ws, cfg, ws.sfm_model_dir, staged)
     return {
         "method": "sfm",
         "photos": str(photo_folder),
@@ -343,7 +337,7 @@ def _map(ws: Workspace, cfg: SfmConfig, staged: Path):
     """Incremental mapping; keeps the model with most registered images in OUT/sfm/model."""
     import pycolmap
 
-    target = model_dir(ws)
+    target = ws.sfm_model_dir
     if (target / "images.bin").is_file():
         logger.info("sfm: reusing the mapped model in %s", target)
         return pycolmap.Reconstruction(str(target))
@@ -410,11 +404,8 @@ def _run_mvsnet(ws: Workspace, cfg: SfmConfig, folder: Path) -> dict:
 
 def _run_known_model(ws: Workspace, cfg: SfmConfig, photo_folder: Path, model: Path) -> dict:
     logger.info("sfm: using the COLMAP model in %s with photos from %s (no SfM)", model, photo_folder)
-    filtered = ws.sfm_dir / "model"
-    kept, left_out = inputs.filter_model_to_photos(model, photo_folder, filtered)
-    _undistort(ws, cfg, filtered, photo_folder)
-    from .io.colmap import load_reconstruction
-
+    kept, left_out = inputs.filter_model_to_photos(model, photo_folder, ws.sfm_model_dir)
+    _undistort(ws, cfg, ws.sfm_model_dir, photo_folder)
     rec = load_reconstruction(ws.sparse_dir)
     registered = sorted(rec.image(i).name for i in rec.reg_image_ids())
     return {"method": "colmap_model", "photos": str(photo_folder), "sfm_model": str(model),
@@ -459,3 +450,9 @@ def colmap_log(path: Path) -> Iterator[None]:
             sys.stderr.flush()
             os.dup2(saved, 2)
             os.close(saved)
+
+
+STAGE = Stage("sfm", SfmConfig, run, summary="registered images, left-out and unreadable photos, matcher, "
+              "reprojection error", record=record, prepare=prepare,
+              outputs=lambda ws: [ws.sparse_dir, ws.images_dir], clear=_clear_outputs,
+              volatile=("num_threads",))

@@ -14,11 +14,11 @@ from typing import Any
 
 import numpy as np
 
-from .config import to_dict
-from .errors import ConfigError, InputError, StageError
-from .io.atomic import atomic_path
-from .log import StageTimer, logger
-from .workspace import Workspace
+from ..errors import ConfigError, InputError, StageError
+from ..io.atomic import atomic_path
+from ..log import logger
+from ..workspace import Workspace
+from .base import Stage
 
 EXPORT_FORMATS = ("obj", "glb")
 
@@ -120,34 +120,28 @@ def export_trimesh(ply_path, fmt: str):
     return out
 
 
-def run(ws: Workspace, cfg: MeshConfig | None = None, overwrite: bool = False) -> dict[str, Any]:
+def run(ws: Workspace, cfg: MeshConfig) -> dict[str, Any]:
     """Mesh ``ws.fused_ply_path`` into ``ws.mesh_ply_path`` (+ requested exports); returns the summary."""
     import open3d as o3d
 
-    cfg = cfg or MeshConfig()
-    resolved = to_dict(cfg)
-    restart = ws.claim_stage("mesh", resolved, overwrite, ignore_keys=("num_threads",))
-    if not restart and not overwrite and ws.is_done("mesh") and ws.mesh_ply_path.is_file():
-        logger.info("mesh: already done (%s)", ws.mesh_ply_path)
-        return ws.read_summary("mesh") or {}
     if not ws.fused_ply_path.is_file():
         raise InputError(f"no fused cloud at {ws.fused_ply_path}; run the fuse stage first (mvs-recon fuse OUT)")
-    logger.info("mesh: config %s", resolved)
-    with StageTimer() as timer:
-        pcd = o3d.io.read_point_cloud(str(ws.fused_ply_path))
-        if len(pcd.points) < 100:
-            raise StageError(f"the fused cloud has only {len(pcd.points)} points; too few for a Poisson mesh")
-        mesh, info = poisson_mesh(pcd, cfg)
-        if len(mesh.triangles) == 0:
-            raise StageError("the Poisson mesh is empty after trimming; lower mesh.trim_quantile")
-        write_mesh(ws.mesh_ply_path, mesh)
-        exports = {}
-        for fmt in cfg.exports:
-            try:
-                exports[fmt] = str(export_trimesh(ws.mesh_ply_path, fmt))
-            except (ValueError, ImportError) as exc:
-                raise ConfigError(f"could not export the mesh as {fmt}: {exc}") from None
-        logger.info("mesh: %d vertices, %d triangles -> %s", info["vertices"], info["triangles"], ws.mesh_ply_path)
-    summary = {**info, "ply": str(ws.mesh_ply_path), "exports": exports, "timing": timer.as_dict()}
-    ws.write_summary("mesh", summary)
-    return summary
+    pcd = o3d.io.read_point_cloud(str(ws.fused_ply_path))
+    if len(pcd.points) < 100:
+        raise StageError(f"the fused cloud has only {len(pcd.points)} points; too few for a Poisson mesh")
+    mesh, info = poisson_mesh(pcd, cfg)
+    if len(mesh.triangles) == 0:
+        raise StageError("the Poisson mesh is empty after trimming; lower mesh.trim_quantile")
+    write_mesh(ws.mesh_ply_path, mesh)
+    exports = {}
+    for fmt in cfg.exports:
+        try:
+            exports[fmt] = str(export_trimesh(ws.mesh_ply_path, fmt))
+        except (ValueError, ImportError) as exc:
+            raise ConfigError(f"could not export the mesh as {fmt}: {exc}") from None
+    logger.info("mesh: %d vertices, %d triangles -> %s", info["vertices"], info["triangles"], ws.mesh_ply_path)
+    return {**info, "ply": str(ws.mesh_ply_path), "exports": exports}
+
+
+STAGE = Stage("mesh", MeshConfig, run, summary="vertices, triangles, trimming and exports",
+              outputs=lambda ws: [ws.mesh_ply_path], volatile=("num_threads",))

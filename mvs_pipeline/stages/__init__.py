@@ -1,0 +1,24 @@
+"""The stages of the pipeline, in order, as one static registry.
+
+Each stage module is its config dataclass plus ``run(ws, cfg, **inputs) -> summary`` doing only its
+own work, and a :class:`~mvs_pipeline.stages.base.Stage` record ``STAGE`` naming them; the lifecycle
+around ``run`` (config recording and checks, skip when done, timing, summary) is
+:func:`~mvs_pipeline.stages.base.execute`, the same for every stage.
+
+    sfm    photos -> OUT/images, OUT/sfm/sparse          (stages/sfm.py)
+    views  sparse model -> OUT/views/pairs.json          (stages/views.py)
+    depth  images + views -> OUT/depth/*.npy             (stages/depth.py)
+    fuse   depth maps -> OUT/fused/fused.ply             (stages/fuse.py)
+    mesh   fused cloud -> OUT/mesh/mesh.ply              (stages/mesh.py)
+"""
+
+from __future__ import annotations
+
+from ..workspace import STAGES as STAGE_NAMES
+from . import depth, fuse, mesh, sfm, views
+from .base import Stage, execute
+
+STAGES: dict[str, Stage] = {s.name: s for s in (sfm.STAGE, views.STAGE, depth.STAGE, fuse.STAGE, mesh.STAGE)}
+assert tuple(STAGES) == STAGE_NAMES, "the registry and the workspace layout list the stages in one order"
+
+__all__ = ["STAGES", "Stage", "execute"]

@@ -1,0 +1,75 @@
+"""The one lifecycle every stage goes through, and the :class:`Stage` record that describes a stage.
+
+A stage module is its config dataclass plus ``run(ws, cfg, **inputs) -> summary`` doing only its own
+work. :func:`execute` wraps it the same way for every stage:
+
+1. ``record`` turns the config (and inputs such as the photo folder) into the dict stored in
+   ``OUT/<stage>/config.yaml``; ``prepare`` does what must succeed before that config is recorded
+   (loading weights, checking the input folder), so a failed start never locks a stage;
+2. the config is claimed: a changed one is refused unless ``overwrite`` (keys in ``volatile`` never
+   count as a change), and a changed or first config clears earlier outputs (``clear``);
+3. a stage that is done with the same config and still has its ``outputs`` is skipped;
+4. otherwise ``run`` works (resuming per item where the stage can), timed; its summary gets the timing
+   and is written last, which marks the stage done.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..config import to_dict
+from ..log import StageTimer, logger
+from ..workspace import Workspace
+
+
+def _no_outputs(ws: Workspace) -> list[Path]:
+    return []
+
+
+@dataclass(frozen=True)
+class Stage:
+    """What the lifecycle needs to know about one stage.
+
+    run(ws, cfg, **inputs) -> summary dict: the stage's own work (required).
+    record(ws, cfg, **inputs) -> dict: the config as stored and compared (default: all fields).
+    prepare(ws, cfg, **inputs) -> inputs: checks and loading before the config is recorded.
+    outputs(ws) -> paths a finished stage must still have to be skipped.
+    clear(ws): removes earlier outputs before a fresh start (first run or changed config).
+    volatile: config keys that do not change the output (threads, caches, previews).
+    """
+
+    name: str
+    config: type
+    run: Callable[..., dict[str, Any]]
+    summary: str
+    record: Callable[..., dict[str, Any]] | None = None
+    prepare: Callable[..., dict[str, Any]] | None = None
+    outputs: Callable[[Workspace], list[Path]] = _no_outputs
+    clear: Callable[[Workspace], None] | None = None
+    volatile: tuple[str, ...] = ()
+
+
+def execute(stage: Stage, ws: Workspace, cfg: Any, overwrite: bool = False, **inputs: Any
+            ) -> tuple[dict[str, Any], bool]:
+    """Run ``stage`` through the lifecycle; returns (summary, whether it computed anything)."""
+    resolved = stage.record(ws, cfg, **inputs) if stage.record else to_dict(cfg)
+    fresh = ws.check_stage_config(stage.name, resolved, overwrite, ignore_keys=stage.volatile)
+    if not fresh and ws.is_done(stage.name) and all(p.exists() for p in stage.outputs(ws)):
+        logger.info("%s: already done with this config, skipping (%s)", stage.name,
+                    ws.stage_summary_path(stage.name))
+        return ws.read_summary(stage.name) or {}, False
+    if stage.prepare is not None:
+        inputs = stage.prepare(ws, cfg, **inputs)
+    ws.clear_done(stage.name)  # until the new summary is written: an interrupted run is 'partial'
+    ws.record_stage_config(stage.name, resolved)
+    if fresh and stage.clear is not None:
+        stage.clear(ws)
+    logger.info("%s: config %s", stage.name, resolved)
+    with StageTimer() as timer:
+        summary = stage.run(ws, cfg, **inputs)
+    summary["timing"] = timer.as_dict()
+    ws.write_summary(stage.name, summary)
+    return summary, True

@@ -1,0 +1,307 @@
+"""Stage ``depth``: one depth + confidence map per image, ``OUT/depth/<stem>.depth.npy`` /
+``<stem>.conf.npy`` (float32 at the method's working resolution, 0 = invalid), plus small
+colour-mapped previews ``<stem>.depth.png`` / ``<stem>.conf.png``.
+
+The estimator is a depth method (:class:`~mvs_pipeline.depth_method.DepthMethod`) chosen by
+``depth.method`` from :data:`METHODS`: MVSTER with its weights, or the classical NCC plane sweep.
+Per reference image: its ranked source views and depth range from ``OUT/views/pairs.json``; the
+first ``num_views - 1`` sources are used (the first repeated when fewer exist, as the official
+code does). Images are read once, downscaled to the working size, and kept in a small LRU cache;
+finished images are skipped on a rerun (resume). A working size whose estimated peak memory does not
+fit is refused up front with a suggested ``--max-image-size``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+
+from ..config import to_dict
+from ..depth_method import DepthMethod
+from ..errors import InputError, StageError
+from ..geometry.intrinsics import PinholeCamera
+from ..io.atomic import write_bytes_atomic
+from ..io.colmap import read_sparse_model
+from ..io.depthmap import save_map
+from ..io.views import read_views
+from ..log import logger, progress
+from ..lru import LRUCache
+from ..workspace import Workspace
+from .base import Stage
+
+AUTO_METHOD = "planesweep"
+"""What ``method: auto`` runs without explicit weights: the plane sweep until the shipped MVSTER weights
+give the better cloud (measured in docs/training.md)."""
+
+
+@dataclass
+class DepthConfig:
+    num_views: int = 5
+    """Views per depth map including the reference (paper: 5); the best num_views - 1 sources are used."""
+    max_image_size: int = 1152
+    """Longest side of the working resolution (each side then floored to a multiple of 64)."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Inference device: 'auto' uses a CUDA GPU when present."""
+    memory_limit_gb: float = 0.0
+    """Refuse sizes whose estimated peak memory exceeds this (0 = 85% of the memory available now)."""
+    previews: bool = True
+    """Write colour-mapped PNG previews of depth and confidence."""
+    preview_size: int = 320
+    """Longest side of the previews in pixels."""
+    image_cache: int = 12
+    """Images kept in memory (LRU) at the working size; bounds memory on large sets."""
+    num_threads: int = 0
+    """torch threads on CPU (0 = leave torch's setting)."""
+    method: Literal["auto", "mvster", "planesweep"] = "auto"
+    """'mvster' (the network), 'planesweep' (the classical NCC plane sweep of mvs_pipeline.baseline: no
+    weights, slower, no learned prior) or 'auto': the one that gives the better cloud, which is the plane
+    sweep while the shipped MVSTER weights are undertrained (README "Weights"), and MVSTER when
+    ``weights`` names a checkpoint."""
+    weights: str | None = None
+    """method mvster: checkpoint (official or mvs_pipeline format); None = the weights shipped in the package."""
+    planes: int = 96
+    """method planesweep: inverse-depth planes."""
+
+    def __post_init__(self) -> None:
+        if self.num_views < 2:
+            raise ValueError(f"num_views must be >= 2 (a reference and a source), got {self.num_views}")
+        if self.planes < 2:
+            raise ValueError(f"planes must be >= 2, got {self.planes}")
+
+    @property
+    def chosen_method(self) -> str:
+        """The method that runs: ``method`` with 'auto' decided (see ``method``)."""
+        if self.method != "auto":
+            return self.method
+        return "mvster" if self.weights else AUTO_METHOD
+        if self.max_image_size < 64:
+            raise ValueError(f"max_image_size must be >= 64, got {self.max_image_size}")
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """A depth method as the stage knows it: how to build it from the config, and which config keys
+    are its own (the other methods' keys are not recorded, so changing them never refuses a rerun)."""
+
+    build: Callable[[DepthConfig], DepthMethod]
+    keys: tuple[str, ...] = ()
+
+
+def _build_mvster(cfg: DepthConfig) -> DepthMethod:
+    from ..models.predictor import DepthPredictor
+
+    return DepthPredictor.from_weights(cfg.weights, device=cfg.device, max_image_size=cfg.max_image_size)
+
+
+def _build_planesweep(cfg: DepthConfig) -> DepthMethod:
+    from ..baseline.plane_sweep import PlaneSweepConfig
+    from ..baseline.predictor import PlaneSweepPredictor
+
+    return PlaneSweepPredictor(PlaneSweepConfig(num_planes=cfg.planes), device=cfg.device,
+                               max_image_size=cfg.max_image_size)
+
+
+METHODS: dict[str, MethodSpec] = {
+    "mvster": MethodSpec(_build_mvster, keys=("weights",)),
+    "planesweep": MethodSpec(_build_planesweep, keys=("planes",)),
+}
+_METHOD_KEYS = {k for spec in METHODS.values() for k in spec.keys}
+
+# Keys that do not change the depth maps: a rerun with another value resumes instead of refusing.
+VOLATILE = ("device", "memory_limit_gb", "image_cache", "num_threads", "previews", "preview_size")
+
+
+def available_memory_bytes(device: str) -> int:
+    """Memory available now for inference: free GPU memory on CUDA, else MemAvailable from /proc/meminfo."""
+    if device.startswith("cuda"):
+        import torch
+
+        free, _ = torch.cuda.mem_get_info()
+        return int(free)
+    try:
+        for line in open("/proc/meminfo", encoding="ascii"):
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    import os
+
+    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES"))
+
+
+def check_memory(predictor: DepthMethod, height: int, width: int, num_views: int, limit_bytes: int) -> int:
+    """Estimated peak bytes for the largest image; a clear error with a size that fits when over the limit."""
+    need = int(predictor.estimate_memory(height, width, num_views))
+    if need <= limit_bytes:
+        return need
+    size = predictor.max_image_size
+    fits = None
+    while size > 64:
+        size -= 64
+        saved = predictor.max_image_size
+        predictor.max_image_size = size
+        try:
+            if predictor.estimate_memory(height, width, num_views) <= limit_bytes:
+                fits = size
+                break
+        except Exception:  # noqa: BLE001 - a size too small for the photo: stop searching
+            break
+        finally:
+            predictor.max_image_size = saved
+    hint = f"rerun with --max-image-size {fits}" if fits else "free memory or use a machine with more memory"
+    raise InputError(f"depth inference at max image size {predictor.max_image_size} needs about "
+                     f"{need / 1e9:.1f} GB but only {limit_bytes / 1e9:.1f} GB are available; {hint}")
+
+
+def load_image(ws: Workspace, cam: PinholeCamera, method: DepthMethod) -> tuple[np.ndarray, np.ndarray]:
+    """An undistorted image [h,w,3] RGB uint8 at the method's working size, with its K [3,3] there."""
+    path = ws.images_dir / cam.name
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(f"cannot read image {path}; the depth stage reads the undistorted images in "
+                         f"{ws.images_dir}")
+    if img.shape[:2] != (cam.height, cam.width):
+        raise InputError(f"image {path} is {img.shape[1]}x{img.shape[0]} but its camera is "
+                         f"{cam.width}x{cam.height}; images and sparse model do not match")
+    h, w = method.working_size(cam.height, cam.width)
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if (h, w) != img.shape[:2]:
+        img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+    return img, cam.K_at(h, w)
+
+
+def colorize(values: np.ndarray, lo: float, hi: float, max_side: int, colormap: int) -> bytes:
+    """PNG bytes of a [h,w] map mapped to a colour map over [lo, hi]; invalid (<= 0) pixels black."""
+    valid = np.isfinite(values) & (values > 0)
+    t = np.clip((values - lo) / max(hi - lo, 1e-12), 0, 1)
+    img = cv2.applyColorMap((t * 255).astype(np.uint8), colormap)
+    img[~valid] = 0
+    scale = max_side / max(img.shape[:2])
+    if scale < 1:
+        img = cv2.resize(img, (max(1, round(img.shape[1] * scale)), max(1, round(img.shape[0] * scale))),
+                         interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise StageError("could not encode a depth preview")
+    return buf.tobytes()
+
+
+def _clear_outputs(ws: Workspace) -> None:
+    if ws.depth_dir.is_dir():
+        for pattern in ("*.depth.npy", "*.conf.npy", "*.depth.png", "*.conf.png"):
+            for path in ws.depth_dir.glob(pattern):
+                path.unlink()
+
+
+def record(ws: Workspace, cfg: DepthConfig, **inputs: Any) -> dict[str, Any]:
+    """The config as recorded: 'auto' decided, without the options of the methods not chosen."""
+    own = set(METHODS[cfg.chosen_method].keys)
+    resolved = {k: v for k, v in to_dict(cfg).items() if k not in _METHOD_KEYS or k in own}
+    return {**resolved, "method": cfg.chosen_method}
+
+
+def prepare(ws: Workspace, cfg: DepthConfig, method: DepthMethod | None = None) -> dict[str, Any]:
+    """Build the depth method before the config is recorded: a missing or bad --weights must not lock
+    the stage to a config that never produced anything. ``method`` replaces the one built from
+    ``cfg`` (tests inject a randomly initialised network this way)."""
+    if cfg.method == "auto":
+        why = "weights were given" if cfg.weights else \
+            "the shipped MVSTER weights are still undertrained; --depth-method mvster runs the network"
+        logger.info("depth: method auto -> %s (%s)", cfg.chosen_method, why)
+    return {"method": method if method is not None else METHODS[cfg.chosen_method].build(cfg)}
+
+
+def _sources(name: str, listed: list[str], cameras: dict, num_views: int, notes: list[str]) -> list[str]:
+    """The first num_views - 1 listed sources with a camera, the first repeated when fewer exist."""
+    sources = [s for s in listed if s in cameras][: num_views - 1]
+    if sources and len(sources) < num_views - 1:
+        notes.append(f"{name}: {len(sources)} source(s) for {num_views - 1}; the first is repeated")
+        sources = sources + [sources[0]] * (num_views - 1 - len(sources))
+    return sources
+
+
+def _write_maps(ws: Workspace, cfg: DepthConfig, name: str, depth: np.ndarray, conf: np.ndarray,
+                depth_range: tuple[float, float]) -> None:
+    # confidence first: a depth map without its confidence is not 'done' on resume
+    save_map(ws.conf_path(name), conf)
+    save_map(ws.depth_path(name), depth)
+    if cfg.previews:
+        write_bytes_atomic(ws.depth_preview_path(name),
+                           colorize(depth, *depth_range, cfg.preview_size, cv2.COLORMAP_TURBO))
+        write_bytes_atomic(ws.conf_preview_path(name),
+                           colorize(np.where(depth > 0, conf, 0), 0.0, 1.0, cfg.preview_size, cv2.COLORMAP_VIRIDIS))
+
+
+def run(ws: Workspace, cfg: DepthConfig, method: DepthMethod) -> dict[str, Any]:
+    """Depth and confidence maps for every image with views in ``ws`` that has none yet."""
+    model = read_sparse_model(ws.sparse_dir, with_points=False)
+    views = read_views(ws.pairs_json_path)
+    names = [n for n in views if n in model.cameras]
+    if not names:
+        raise InputError(f"no image of {ws.pairs_json_path} has a camera in {ws.sparse_dir}; rerun sfm and views")
+    todo = [n for n in names if not (ws.depth_path(n).is_file() and ws.conf_path(n).is_file())]
+    need, (h, w), device = 0, (0, 0), str(method.device)
+    if todo:
+        if cfg.num_threads > 0:
+            import torch
+
+            torch.set_num_threads(cfg.num_threads)
+        limit = int(cfg.memory_limit_gb * 1e9) if cfg.memory_limit_gb > 0 else \
+            int(0.85 * available_memory_bytes(device))
+        biggest = max((model.cameras[n] for n in todo), key=lambda c: c.width * c.height)
+        need = check_memory(method, biggest.height, biggest.width, cfg.num_views, limit)
+        h, w = method.working_size(biggest.height, biggest.width)
+        logger.info("depth: %s, %d images (%d to do), working size up to %dx%d, %d views, est. peak %.1f GB on %s",
+                    cfg.chosen_method, len(names), len(todo), w, h, cfg.num_views, need / 1e9, device)
+    else:
+        logger.info("depth: all %d depth maps exist", len(names))
+    cache = LRUCache(lambda n: load_image(ws, model.cameras[n], method), max(2, cfg.image_cache))
+    notes: list[str] = []
+    prev = ws.read_summary("depth") or {}
+    per_image = {k: v for k, v in prev.get("images", {}).items() if k in names and k not in todo}
+    for name in progress(todo, desc="depth"):
+        info = views[name]
+        sources = _sources(name, info.sources, model.cameras, cfg.num_views, notes)
+        if not sources:
+            notes.append(f"{name}: no source view with a camera; no depth map")
+            continue
+        t0 = time.perf_counter()
+        items = [cache.get(n) for n in [name, *sources]]
+        poses = np.stack([model.cameras[n].cam_from_world for n in [name, *sources]])
+        res = method.predict([img for img, _ in items], np.stack([K for _, K in items]), poses,
+                             info.depth_min, info.depth_max)
+        depth = np.where(np.isfinite(res.depth) & (res.depth > 0), res.depth, 0).astype(np.float32)
+        conf = np.where(depth > 0, np.nan_to_num(res.confidence, nan=0.0), 0).astype(np.float32)
+        _write_maps(ws, cfg, name, depth, conf, (info.depth_min, info.depth_max))
+        dt = time.perf_counter() - t0
+        per_image[name] = {"size": [int(depth.shape[0]), int(depth.shape[1])], "sources": sources,
+                           "depth_min": info.depth_min, "depth_max": info.depth_max,
+                           "mean_confidence": float(conf[depth > 0].mean()) if (depth > 0).any() else 0.0,
+                           "valid_fraction": float((depth > 0).mean()), "seconds": round(dt, 3)}
+        logger.info("depth: %s %dx%d range [%.4g, %.4g] with %s: mean conf %.2f, %.1f s", name,
+                    depth.shape[1], depth.shape[0], info.depth_min, info.depth_max, ", ".join(sources),
+                    per_image[name]["mean_confidence"], dt)
+    for note in notes:
+        logger.info("depth: note: %s", note)
+    done = [n for n in names if ws.depth_path(n).is_file()]
+    if not done:
+        raise StageError("the depth stage produced no depth map (no image has a usable source view)")
+    return {"images": per_image, "num_images": len(done), "computed": len(todo), "resumed": len(names) - len(todo),
+            "num_views": cfg.num_views, "working_size_max": [h, w], "estimated_peak_gb": round(need / 1e9, 2),
+            "device": device, "method": cfg.chosen_method,
+            "weights": (cfg.weights or "default") if cfg.chosen_method == "mvster" else None, "notes": notes}
+
+
+def _outputs(ws: Workspace) -> list:
+    return [p for n in (ws.read_summary("depth") or {}).get("images", {})
+            for p in (ws.depth_path(n), ws.conf_path(n))]
+
+
+STAGE = Stage("depth", DepthConfig, run, summary="depth method, maps computed and resumed, working size, "
+              "memory estimate", record=record, prepare=prepare, outputs=_outputs, clear=_clear_outputs,
+              volatile=VOLATILE)
