@@ -14,8 +14,8 @@ eval_app = typer.Typer(help="Evaluate depth maps or point clouds against ground 
 
 def register_all(app: typer.Typer) -> None:
     # recon: run, sfm, views, info | dense: depth, fuse, mesh, export, eval cloud |
-    # training: synth, train, eval depth | report: report
-    from . import dense, recon, report, training
+    # training: synth, train, eval depth | labels: pseudo-labels | report: report
+    from . import dense, labels, recon, report, training
 
-    for module in (recon, dense, training, report):
+    for module in (recon, dense, training, labels, report):
         module.register(app)
