@@ -33,6 +33,7 @@ OPTION_KEYS: dict[str, tuple[str, ...]] = {
     "num_views": ("depth.num_views",),
     "weights": ("depth.weights",),
     "depth_method": ("depth.method",),
+    "adapt": ("depth.adapt",),
     "min_confidence": ("fuse.min_confidence",),
     "min_views": ("fuse.min_views",),
     "geometric": ("fuse.geometric",),
@@ -59,6 +60,8 @@ def option_overrides(**options: Any) -> dict[str, Any]:
             continue
         if isinstance(value, Path):
             value = str(value)
+        if isinstance(value, bool) and name == "adapt":
+            value = "on" if value else "off"
         for key in OPTION_KEYS[name]:
             out[key] = list(value) if isinstance(value, tuple) else value
     return out
@@ -190,17 +193,23 @@ def run_pipeline(photos: Path | str | None, out: Path | str, config: str | Path 
     """
     names = stage_range(from_stage, until_stage, mesh)
     cfgs = load_pipeline_config(config, overrides)
+    adapting = cfgs["depth"].adapt == "on"
+    if not adapting:
+        if names == ["adapt"]:
+            raise ConfigError("the adapt stage runs only with --adapt (depth.adapt: on)")
+        names = [n for n in names if n != "adapt"]
     if "sfm" in names and photos is not None and not Path(photos).exists():
         raise InputError(f"photo folder {photos} does not exist")
     with open_workspace(out) as ws:
         logger.info("mvs-recon: %s -> %s, stages %s", photos, ws.root, ", ".join(names))
         for earlier in list(STAGES)[:list(STAGES).index(names[0])]:
-            if not ws.is_done(earlier):
+            if not ws.is_done(earlier) and (earlier != "adapt" or adapting):
                 raise InputError(f"--from {names[0]}: stage '{earlier}' is not done in {ws.root}; "
                                  f"run it first (or start earlier)")
         summaries: dict[str, dict] = {}
         for name in names:
-            inputs = {"photos": photos, "sfm_model": sfm_model} if name == "sfm" else {}
+            inputs = {"photos": photos, "sfm_model": sfm_model} if name == "sfm" else \
+                {"depth_cfg": cfgs["depth"]} if name == "adapt" else {}
             summaries[name] = run_stage(name, ws, cfgs[name], overwrite, **inputs)
         if names[-1] in ("fuse", "mesh"):
             _write_report(ws)

@@ -21,7 +21,7 @@ Scene layout written (``scene.json`` last marks it complete)::
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -107,10 +107,11 @@ def label_maps(names: list[str], views: dict[str, ViewInfo], cameras: dict[str, 
 
 def write_label_scene(dest: Path, images_dir: Path, names: list[str], views: dict[str, ViewInfo],
                       cameras: dict[str, PinholeCamera], load: MapLoader, cfg: LabelConfig,
-                      info: dict[str, Any] | None = None) -> dict[str, Any]:
+                      info: dict[str, Any] | None = None, withhold: Collection[str] = ()) -> dict[str, Any]:
     """Label every image of ``names`` (each must have a map and a camera) and write one training scene
-    at ``dest`` (see module docstring). Returns the scene summary (also in ``dest/scene.json``): per
-    image its coverage (share of labelled pixels).
+    at ``dest`` (see module docstring). Images in ``withhold`` are written without labels: they serve
+    as sources only, so a check on them later is not a check on training data. Returns the scene
+    summary (also in ``dest/scene.json``): per image its coverage (share of labelled pixels).
     """
     dest = Path(dest)
     kept = [n for n in names if n in cameras]
@@ -123,6 +124,8 @@ def write_label_scene(dest: Path, images_dir: Path, names: list[str], views: dic
     for name, label, mask in progress(label_maps(kept, views, cameras, load, cfg), total=len(kept),
                                       desc="pseudo-labels"):
         i, (h, w), cam = index[name], label.shape, cameras[name]
+        if name in withhold:
+            label, mask = np.zeros_like(label), np.zeros_like(mask)
         img = cv2.imread(str(images_dir / name), cv2.IMREAD_COLOR)
         if img is None:
             raise InputError(f"cannot read image {images_dir / name}")
@@ -138,13 +141,14 @@ def write_label_scene(dest: Path, images_dir: Path, names: list[str], views: dic
                       MVSNetCam(cam.K_at(h, w), cam.cam_from_world, v.depth_min,
                                 (v.depth_max - v.depth_min) / (DEPTH_NUM - 1), DEPTH_NUM, v.depth_max))
         coverage[name] = float(mask.mean())
-        logger.info("pseudo-labels: %s: %.1f%% of pixels labelled", name, 100 * coverage[name])
+        logger.info("pseudo-labels: %s: %.1f%% of pixels labelled%s", name, 100 * coverage[name],
+                    " (withheld for the self-check)" if name in withhold else "")
     pairs = {index[n]: [(index[s], float(sc)) for s, sc in zip(views[n].sources, views[n].scores, strict=False)
                         if s in index] for n in kept}
     write_pair_txt(dest / "pair.txt", pairs)
-    summary = {**(info or {}), "labels": asdict(cfg), "image_names": kept,
+    summary = {**(info or {}), "labels": asdict(cfg), "image_names": kept, "withheld": sorted(set(withhold)),
                "valid_fraction": [coverage[n] for n in kept],
-               "mean_coverage": float(np.mean(list(coverage.values())))}
+               "mean_coverage": float(np.mean([c for n, c in coverage.items() if n not in withhold] or [0.0]))}
     write_text_atomic(dest / "scene.json", json.dumps(summary, indent=1))
     logger.info("pseudo-labels: %d images, mean coverage %.1f%% -> %s", len(kept), 100 * summary["mean_coverage"],
                 dest)

@@ -10,6 +10,7 @@ Layout (documented in README.md)::
     OUT/sfm/known_views.json                  (known cameras only) depth ranges / pairs given with them
     OUT/images/                               undistorted images used downstream
     OUT/views/pairs.json, pair.txt            source views, scores, depth range per image
+    OUT/adapt/                                (--adapt) teacher maps, labels, fine-tuning, weights.pt
     OUT/depth/<stem>.depth.npy, <stem>.conf.npy   float32 HxW, 0 = invalid
     OUT/fused/fused.ply                       fused coloured point cloud
     OUT/mesh/mesh.ply                         Poisson mesh
@@ -29,7 +30,7 @@ import yaml
 from .errors import ConfigError, InputError
 from .io.atomic import write_text_atomic
 
-STAGES = ("sfm", "views", "depth", "fuse", "mesh")
+STAGES = ("sfm", "views", "adapt", "depth", "fuse", "mesh")
 
 
 @dataclass(frozen=True)
@@ -117,6 +118,36 @@ class Workspace:
     @property
     def pair_txt_path(self) -> Path:
         return self.views_dir / "pair.txt"
+
+    # --- adapt ------------------------------------------------------------------------------
+    @property
+    def adapt_dir(self) -> Path:
+        return self.root / "adapt"
+
+    @property
+    def adapt_teacher_dir(self) -> Path:
+        """Teacher (plane-sweep) depth and confidence maps at the adaptation resolution."""
+        return self.adapt_dir / "teacher"
+
+    @property
+    def adapt_labels_dir(self) -> Path:
+        """Pseudo-label training scene(s) in the MVSNet layout (``scene/``)."""
+        return self.adapt_dir / "labels"
+
+    @property
+    def adapt_train_dir(self) -> Path:
+        """Fine-tuning run: resumable state, weights, log.csv."""
+        return self.adapt_dir / "train"
+
+    @property
+    def adapt_check_dir(self) -> Path:
+        """Self-check depth maps, one folder per candidate (teacher, unadapted, adapted)."""
+        return self.adapt_dir / "check"
+
+    @property
+    def adapt_weights_path(self) -> Path:
+        """The adapted MVSTER weights (with their .json and training log beside them)."""
+        return self.adapt_dir / "weights.pt"
 
     # --- depth ------------------------------------------------------------------------------
     @property

@@ -40,3 +40,25 @@ def test_inverse_depth_planes_far_to_near():
     p = inverse_depth_planes(100.0, 400.0, 4)
     inv = 1 / 400 + (1 / 100 - 1 / 400) * np.arange(4) / 3
     assert np.allclose(p.numpy(), 1 / inv, rtol=1e-5) and p[0] == 400.0
+
+
+def test_subplane_refinement_beats_the_plane_spacing():
+    # 20 planes over [300, 900] (spacing ~4% of the depth here); the plane lies halfway between two
+    inv = 1.0 / inverse_depth_planes(300.0, 900.0, 20).double()
+    true = float(2.0 / (inv[8] + inv[9]))
+    images, K, poses = _fronto_parallel_views(true)
+    errs = {}
+    for sub in (False, True):
+        res = plane_sweep(images, K, poses, 300.0, 900.0, PlaneSweepConfig(num_planes=20, window=5, subplane=sub))
+        d = res["depth"][4:-4, 23:-23]
+        errs[sub] = float(torch.median(torch.abs(d - true) / true))
+    assert errs[False] > 0.01 and errs[True] < 0.5 * errs[False], errs
+
+
+def test_subplane_offset_is_zero_at_the_ends_and_without_a_peak():
+    from mvs_pipeline.baseline.plane_sweep import subplane_offset
+
+    s = torch.tensor([[1.0, 0.0, 0.2], [0.5, 0.5, 0.5], [0.0, 0.4, 1.0]]).T[:, None, :]  # [D=3,1,3]
+    idx = s.argmax(0)
+    off = subplane_offset(s, idx)
+    assert off.tolist() == [[0.0, 0.0, 0.0]]  # winners at an end, and a flat profile

@@ -17,7 +17,7 @@ from mvs_pipeline.workspace import Workspace
 @pytest.mark.parametrize("preset", ["default", "fast", "high"])
 def test_presets_load(preset):
     cfgs = load_pipeline_config(preset)
-    assert set(cfgs) == {"sfm", "views", "depth", "fuse", "mesh"}
+    assert set(cfgs) == {"sfm", "views", "adapt", "depth", "fuse", "mesh"}
     assert isinstance(cfgs["sfm"], SfmConfig) and isinstance(cfgs["views"], ViewsConfig)
 
 
@@ -72,9 +72,9 @@ def test_base_inheritance(tmp_path):
 
 
 def test_stage_range():
-    assert stage_range(None, None) == ["sfm", "views", "depth", "fuse", "mesh"]
-    assert stage_range("views", "depth") == ["views", "depth"]
-    assert stage_range(None, None, mesh=False) == ["sfm", "views", "depth", "fuse"]
+    assert stage_range(None, None) == ["sfm", "views", "adapt", "depth", "fuse", "mesh"]
+    assert stage_range("views", "depth") == ["views", "adapt", "depth"]
+    assert stage_range(None, None, mesh=False) == ["sfm", "views", "adapt", "depth", "fuse"]
     with pytest.raises(ConfigError, match="unknown stage"):
         stage_range("dense", None)
     with pytest.raises(ConfigError, match="comes after"):
@@ -113,6 +113,16 @@ def test_a_done_stage_whose_output_is_gone_runs_again(tmp_path, scan):
     ws.pairs_json_path.unlink()
     run_pipeline(scan, out, until_stage="views")
     assert ws.pairs_json_path.is_file() and ws.is_done("views")
+
+
+def test_adapt_runs_only_when_asked(tmp_path, scan):
+    with pytest.raises(ConfigError, match="only with --adapt"):
+        run_pipeline(scan, tmp_path / "out", from_stage="adapt", until_stage="adapt")
+    out = tmp_path / "out"
+    run_pipeline(scan, out, until_stage="views")
+    # --from depth does not need the (optional, off) adapt stage; with adapt on it does
+    with pytest.raises(InputError, match="stage 'adapt' is not done"):
+        run_pipeline(scan, out, from_stage="depth", until_stage="depth", overrides={"depth.adapt": "on"})
 
 
 def test_from_requires_earlier_stages(tmp_path, scan):

@@ -36,6 +36,10 @@ class PlaneSweepConfig:
     """Average the best k source views per pixel and hypothesis (occlusion robustness)."""
     chunk: int = 16
     """Hypotheses warped at once (memory vs speed)."""
+    subplane: bool = True
+    """Flat schedule: refine the winning plane by a parabola through its NCC and its two neighbours'
+    (in inverse depth), so depth is not quantised to the plane spacing (which is several percent of the
+    depth at the far end of a wide range)."""
 
 
 def _gray(images: torch.Tensor) -> torch.Tensor:
@@ -100,6 +104,27 @@ def ncc_scores(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tens
     return out
 
 
+def subplane_offset(scores: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Offset [H,W] in (-0.5, 0.5) plane steps of the peak of the parabola through the scores [D,H,W]
+    at idx - 1, idx, idx + 1 (idx [H,W] the winners); 0 at the first and last plane, and where the
+    three scores do not form a peak.
+
+    >>> s = torch.tensor([0.0, 1.0, 0.5])[:, None, None]
+    >>> round(float(subplane_offset(s, torch.ones(1, 1, dtype=torch.long))), 4)
+    0.1667
+    """
+    D = scores.shape[0]
+    lo = (idx - 1).clamp(min=0)
+    hi = (idx + 1).clamp(max=D - 1)
+    s0 = scores.gather(0, idx[None])[0]
+    sm = scores.gather(0, lo[None])[0]
+    sp = scores.gather(0, hi[None])[0]
+    curv = sm - 2 * s0 + sp
+    offset = torch.where(curv < -1e-6, 0.5 * (sm - sp) / curv.clamp(max=-1e-6), torch.zeros_like(s0))
+    offset = torch.where((idx > 0) & (idx < D - 1), offset, torch.zeros_like(offset))
+    return offset.clamp(-0.5, 0.5)
+
+
 @torch.no_grad()
 def plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth_min: float,
                 depth_max: float, cfg: PlaneSweepConfig | None = None) -> dict[str, torch.Tensor]:
@@ -116,7 +141,10 @@ def plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Ten
         hyp = planes[:, None, None].expand(-1, H, W)
         scores = ncc_scores(images, K, cam_from_world, hyp, cfg)
         best, idx = scores.max(0)
-        depth = planes[idx]
+        if not cfg.subplane or cfg.num_planes < 3:
+            return {"depth": planes[idx], "confidence": best, "hypotheses_total": cfg.num_planes}
+        inv = torch.linspace(1.0 / depth_max, 1.0 / depth_min, cfg.num_planes, dtype=torch.float64)
+        depth = (1.0 / (inv[idx] + subplane_offset(scores, idx).double() * (inv[1] - inv[0]))).float()
         return {"depth": depth, "confidence": best, "hypotheses_total": cfg.num_planes}
     if cfg.schedule != "cascade":
         raise ValueError(f"unknown plane-sweep schedule {cfg.schedule!r}; use flat or cascade")

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import typer
 
-CONFIG_HELP = "Preset (fast, default, high) or a YAML file with sections sfm, views, depth, fuse, mesh."
+CONFIG_HELP = "Preset (fast, default, high) or a YAML file with sections sfm, views, adapt, depth, fuse, mesh."
 METHOD_HELP = "Depth method: mvster (the network) or planesweep (classical NCC plane sweep)."
 WEIGHTS_HELP = "MVSTER checkpoint (default: the weights shipped in the package)."
+ADAPT_HELP = ("Fine-tune MVSTER on these photos first (stage adapt); a self-check then picks plane sweep, "
+              "MVSTER or the adapted MVSTER for the depth stage.")
 
 eval_app = typer.Typer(help="Evaluate depth maps or point clouds against ground truth.", no_args_is_help=True)
 

@@ -14,6 +14,7 @@ OUT_HELP = "Output folder (workspace) of an earlier run."
 
 
 def register(app: typer.Typer) -> None:
+    app.command("adapt")(adapt)
     app.command("depth")(depth)
     app.command("fuse")(fuse)
     app.command("mesh")(mesh)
@@ -48,6 +49,25 @@ def _open(out: Path):
     return open_workspace(out)
 
 
+def adapt(
+    out: Path = typer.Argument(..., help=OUT_HELP),
+    config: str | None = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Redo the adaptation if the config changed."),
+    device: str | None = typer.Option(None, "--device", help="auto, cpu or cuda."),
+    weights: Path | None = typer.Option(None, "--weights", help="Weights the student starts from (default: shipped)."),
+) -> None:
+    """Stage adapt: fine-tune MVSTER on this workspace's photos and pick the depth method (OUT/adapt/)."""
+    from ..pipeline import load_pipeline_config, open_workspace, option_overrides, run_stage
+
+    _check_workspace(out)
+    cfgs = load_pipeline_config(config, {**option_overrides(device=device, weights=weights), "depth.adapt": "on"})
+    with open_workspace(out) as ws:
+        summary = run_stage("adapt", ws, cfgs["adapt"], overwrite, depth_cfg=cfgs["depth"])
+    typer.echo(f"self-check winner: {summary['winner']} "
+               f"({', '.join(f'{k} {100 * v:.1f}%' for k, v in summary['consistency'].items())} consistent); "
+               f"run `mvs-recon depth {out} --adapt` to use it")
+
+
 def depth(
     out: Path = typer.Argument(..., help=OUT_HELP),
     config: str | None = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
@@ -57,10 +77,11 @@ def depth(
     num_views: int | None = typer.Option(None, "--num-views", help="Views per depth map incl. reference."),
     weights: Path | None = typer.Option(None, "--weights", help=WEIGHTS_HELP),
     depth_method: str | None = typer.Option(None, "--depth-method", help=METHOD_HELP),
+    adapt: bool | None = typer.Option(None, "--adapt/--no-adapt", help="Use the adapt stage's choice of method."),
 ) -> None:
     """Stage depth: a depth + confidence map per image (OUT/depth/)."""
     _run_stage(out, config, "depth", overwrite, max_image_size=max_image_size, device=device, num_views=num_views,
-               weights=weights, depth_method=depth_method)
+               weights=weights, depth_method=depth_method, adapt=adapt)
 
 
 def fuse(

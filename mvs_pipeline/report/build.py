@@ -13,6 +13,7 @@ from ..io.atomic import write_text_atomic
 from ..log import logger
 from ..workspace import STAGES, Workspace
 from . import data, render, sections
+from .adapt import adapt_section
 from .html import Assets, esc, note, page, section
 
 # (anchor, nav title, section title, builder)
@@ -20,6 +21,7 @@ SECTIONS = (
     ("overview", "Timings", "Run overview: stages, timings and peak memory", sections.overview),
     ("sfm", "SfM", "Structure from motion", sections.sfm),
     ("views", "Views", "View selection and depth ranges", sections.views),
+    ("adapt", "Adapt", "Per-scene adaptation and the depth method's self-check", adapt_section),
     ("depth", "Depth", "Depth maps, confidence and filter masks", sections.depth),
     ("fusion", "Fusion", "Fused point cloud", sections.fusion),
     ("mesh", "Mesh", "Mesh", sections.mesh),

@@ -170,6 +170,9 @@ def stage_outputs(ws: Workspace, stage: str) -> str | None:
         return "sparse model" if ok else None
     if stage == "views":
         return "pairs.json" if ws.pairs_json_path.is_file() else None
+    if stage == "adapt":
+        return "adapted weights" if ws.adapt_weights_path.is_file() else (
+            "teacher maps" if ws.adapt_teacher_dir.is_dir() else None)
     if stage == "depth":
         n = len(list(ws.depth_dir.glob("*.depth.npy"))) if ws.depth_dir.is_dir() else 0
         return f"{n} depth maps" if n else None

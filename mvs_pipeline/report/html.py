@@ -154,6 +154,7 @@ table.kv td:first-child { color: var(--muted); }
 .badge.warn { background: var(--warnbg); color: var(--warn); }
 .badge.bad { background: var(--badbg); color: var(--bad); }
 .badge.ok { background: var(--okbg); color: var(--ok); }
+.badge.info { background: var(--panel); color: var(--muted); }
 .row { display: flex; flex-wrap: wrap; gap: 10px; align-items: flex-start; }
 figure { margin: 0; }
 figure img { display: block; max-width: 100%; border: 1px solid var(--line); background: #fafafa; }

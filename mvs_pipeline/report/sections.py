@@ -18,7 +18,8 @@ from .data import Cloud, Mesh, SparseInfo, flat_items, stage_outputs, timing
 from .html import Assets, Html, badge, details, esc, figure, fmt, kv_table, note, pre, table, tag
 
 THUMB_W = 240
-STAGE_TITLES = {"sfm": "SfM", "views": "view selection", "depth": "depth", "fuse": "fusion", "mesh": "mesh"}
+STAGE_TITLES = {"sfm": "SfM", "views": "view selection", "adapt": "adaptation", "depth": "depth", "fuse": "fusion",
+                "mesh": "mesh"}
 
 
 @dataclass
@@ -64,6 +65,8 @@ def overview(d: RunData) -> Html:
             status = badge("done", "ok")
         elif outputs:
             status = badge("partial", "warn")
+        elif stage == "adapt":
+            status = badge("off", "info")  # optional: runs only with --adapt
         else:
             status = badge("not run", "bad")
             missing.append(STAGE_TITLES[stage])

@@ -7,6 +7,7 @@ around ``run`` (config recording and checks, skip when done, timing, summary) is
 
     sfm    photos -> OUT/images, OUT/sfm/sparse          (stages/sfm.py)
     views  sparse model -> OUT/views/pairs.json          (stages/views.py)
+    adapt  images + views -> OUT/adapt/weights.pt        (stages/adapt.py, with depth.adapt: on)
     depth  images + views -> OUT/depth/*.npy             (stages/depth.py)
     fuse   depth maps -> OUT/fused/fused.ply             (stages/fuse.py)
     mesh   fused cloud -> OUT/mesh/mesh.ply              (stages/mesh.py)
@@ -15,10 +16,11 @@ around ``run`` (config recording and checks, skip when done, timing, summary) is
 from __future__ import annotations
 
 from ..workspace import STAGES as STAGE_NAMES
-from . import depth, fuse, mesh, sfm, views
+from . import adapt, depth, fuse, mesh, sfm, views
 from .base import Stage, execute
 
-STAGES: dict[str, Stage] = {s.name: s for s in (sfm.STAGE, views.STAGE, depth.STAGE, fuse.STAGE, mesh.STAGE)}
+STAGES: dict[str, Stage] = {s.name: s for s in (sfm.STAGE, views.STAGE, adapt.STAGE, depth.STAGE, fuse.STAGE,
+                                                mesh.STAGE)}
 assert tuple(STAGES) == STAGE_NAMES, "the registry and the workspace layout list the stages in one order"
 
 __all__ = ["STAGES", "Stage", "execute"]

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import cv2
@@ -66,6 +66,9 @@ class DepthConfig:
     """method mvster: checkpoint (official or mvs_pipeline format); None = the weights shipped in the package."""
     planes: int = 96
     """method planesweep: inverse-depth planes."""
+    adapt: Literal["off", "on"] = "off"
+    """'on': the adapt stage first fine-tunes MVSTER on these photos, and its self-check picks the method
+    (plane sweep, MVSTER or the adapted MVSTER) that this stage runs; ``method`` is then not used."""
 
     def __post_init__(self) -> None:
         if self.num_views < 2:
@@ -198,8 +201,21 @@ def _clear_outputs(ws: Workspace) -> None:
                 path.unlink()
 
 
+def effective(ws: Workspace, cfg: DepthConfig) -> DepthConfig:
+    """``cfg`` with the method (and weights) the adapt stage's self-check chose when ``adapt`` is on."""
+    if cfg.adapt == "off":
+        return cfg
+    decided = ws.read_summary("adapt")
+    if decided is None:
+        raise InputError(f"depth.adapt is on but the adapt stage has not run in {ws.root}; "
+                         f"run `mvs-recon adapt {ws.root}` (or the whole pipeline with --adapt)")
+    return replace(cfg, method=decided["method"], weights=decided.get("weights"))
+
+
 def record(ws: Workspace, cfg: DepthConfig, **inputs: Any) -> dict[str, Any]:
-    """The config as recorded: 'auto' decided, without the options of the methods not chosen."""
+    """The config as recorded: 'auto' (or the adapt stage's choice) decided, without the options of the
+    methods not chosen."""
+    cfg = effective(ws, cfg)
     own = set(METHODS[cfg.chosen_method].keys)
     resolved = {k: v for k, v in to_dict(cfg).items() if k not in _METHOD_KEYS or k in own}
     return {**resolved, "method": cfg.chosen_method}
@@ -209,7 +225,11 @@ def prepare(ws: Workspace, cfg: DepthConfig, method: DepthMethod | None = None) 
     """Build the depth method before the config is recorded: a missing or bad --weights must not lock
     the stage to a config that never produced anything. ``method`` replaces the one built from
     ``cfg`` (tests inject a randomly initialised network this way)."""
-    if cfg.method == "auto":
+    if cfg.adapt == "on":
+        cfg = effective(ws, cfg)
+        logger.info("depth: the adapt stage's self-check chose %s%s", cfg.chosen_method,
+                    f" with {cfg.weights}" if cfg.weights else "")
+    elif cfg.method == "auto":
         why = "weights were given" if cfg.weights else \
             "the shipped MVSTER weights are still undertrained; --depth-method mvster runs the network"
         logger.info("depth: method auto -> %s (%s)", cfg.chosen_method, why)
@@ -239,6 +259,7 @@ def _write_maps(ws: Workspace, cfg: DepthConfig, name: str, depth: np.ndarray, c
 
 def run(ws: Workspace, cfg: DepthConfig, method: DepthMethod) -> dict[str, Any]:
     """Depth and confidence maps for every image with views in ``ws`` that has none yet."""
+    cfg = effective(ws, cfg)
     model = read_sparse_model(ws.sparse_dir, with_points=False)
     views = read_views(ws.pairs_json_path)
     names = [n for n in views if n in model.cameras]

@@ -1,0 +1,310 @@
+"""Stage ``adapt`` (with ``depth.adapt: on``): MVSTER fine-tunes itself on the user's own photos, and
+a self-check decides which depth method the depth stage then uses.
+
+1. **Teacher**: the NCC plane sweep (no training needed) on every image at ``resolution``
+   (``OUT/adapt/teacher/``).
+2. **Labels**: teacher depth kept where >= ``min_views`` other views agree (1 px / 1 %), written as a
+   training scene (``OUT/adapt/labels/scene``, :mod:`mvs_pipeline.pseudo_labels`). ``holdout`` images
+   are withheld (sources only, no labels) for step 4.
+3. **Student**: MVSTER from the depth stage's weights, BatchNorm statistics re-estimated on the scene
+   (AdaBN), then fine-tuned on the labels (masked loss) for ``steps`` steps or until the time
+   ``budget_s`` is spent (``OUT/adapt/train/``: resumable state, log.csv); the result is
+   ``OUT/adapt/weights.pt``.
+4. **Self-check**: teacher, unadapted and adapted MVSTER each compute depth for the withheld images
+   and their best sources at ``resolution``; each is scored by multi-view consistency (share of pixels
+   that >= 2 sources agree with at 1 px / 1 %). The winner is what the depth stage runs, so adapting
+   never makes the result worse than the best of the three; the summary and the report say which won
+   and by how much.
+
+Every part resumes: finished teacher and check maps are kept, the label scene is reused once complete,
+training continues from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError, StageError
+from ..io.colmap import read_sparse_model
+from ..io.depthmap import load_map, save_map
+from ..io.views import ViewInfo, read_views
+from ..log import logger, progress
+from ..lru import LRUCache
+from ..workspace import Workspace, stem
+from .base import Stage
+
+CANDIDATES = ("teacher", "unadapted", "adapted")
+
+
+@dataclass
+class AdaptConfig:
+    budget_s: float = 600.0
+    """Wall-time budget of the whole stage in seconds (10 minutes suits ~30 photos on 2 CPU cores);
+    fine-tuning stops early to keep it."""
+    steps: int = 400
+    """Most fine-tuning steps (the budget usually ends it first on a CPU)."""
+    resolution: int = 448
+    """Longest image side for the teacher, the training crops and the self-check."""
+    lr: float = 1e-4
+    """Peak learning rate of the fine-tuning (warm-up then halvings, as in training)."""
+    seed: int = 0
+    """Seed of the data order and augmentation: same photos + seed -> same adapted weights."""
+    teacher_planes: int = 64
+    """Inverse-depth planes of the teacher plane sweep."""
+    min_views: int = 3
+    """Sources that must agree with a teacher pixel for it to become a label."""
+    holdout: int = 3
+    """Images withheld from the labels for the self-check (at least 1)."""
+    train_views: int = 3
+    """Views per fine-tuning sample, reference included."""
+    adabn_samples: int = 16
+    """Samples used to re-estimate BatchNorm statistics before fine-tuning (0 = skip AdaBN)."""
+    num_threads: int = 0
+    """torch CPU threads (0 = leave torch's setting)."""
+
+    def __post_init__(self) -> None:
+        if self.budget_s <= 0 or self.steps < 0:
+            raise ValueError("budget_s must be positive and steps >= 0")
+        if self.resolution < 128:
+            raise ValueError(f"resolution must be >= 128, got {self.resolution}")
+        if self.holdout < 1 or self.min_views < 1 or self.train_views < 2:
+            raise ValueError("need holdout >= 1, min_views >= 1 and train_views >= 2")
+        if self.teacher_planes < 8:
+            raise ValueError(f"teacher_planes must be >= 8, got {self.teacher_planes}")
+
+
+VOLATILE = ("num_threads",)
+
+
+# --- depth for a set of images into a folder ----------------------------------------------------------
+
+def _maps_path(folder: Path, name: str, kind: str) -> Path:
+    return folder / f"{stem(name)}.{kind}.npy"
+
+
+def compute_maps(ws: Workspace, method, names: list[str], views: dict[str, ViewInfo], cameras: dict,
+                 folder: Path, num_views: int, desc: str) -> None:
+    """Depth + confidence of ``names`` with ``method`` into ``folder`` (finished maps are kept)."""
+    from .depth import _sources, load_image
+
+    folder.mkdir(parents=True, exist_ok=True)
+    todo = [n for n in names if not _maps_path(folder, n, "depth").is_file()]
+    cache = LRUCache(lambda n: load_image(ws, cameras[n], method), 12)
+    notes: list[str] = []
+    for name in progress(todo, desc=desc):
+        sources = _sources(name, views[name].sources, cameras, num_views, notes)
+        if not sources:
+            continue
+        items = [cache.get(n) for n in [name, *sources]]
+        res = method.predict([img for img, _ in items], np.stack([K for _, K in items]),
+                             np.stack([cameras[n].cam_from_world for n in [name, *sources]]),
+                             views[name].depth_min, views[name].depth_max)
+        depth = np.where(np.isfinite(res.depth) & (res.depth > 0), res.depth, 0).astype(np.float32)
+        save_map(_maps_path(folder, name, "conf"), np.where(depth > 0, np.nan_to_num(res.confidence), 0)
+                 .astype(np.float32))
+        save_map(_maps_path(folder, name, "depth"), depth)
+
+
+def _loader(folder: Path):
+    def load(name: str):
+        d, c = _maps_path(folder, name, "depth"), _maps_path(folder, name, "conf")
+        return (load_map(d), load_map(c)) if d.is_file() and c.is_file() else None
+    return load
+
+
+def consistency(names: list[str], views: dict[str, ViewInfo], cameras: dict, folder: Path,
+                min_sources: int = 2) -> dict[str, float]:
+    """Per reference: the share of its pixels that >= ``min_sources`` sources agree with (1 px / 1 %)."""
+    from ..pseudo_labels import LabelConfig, label_maps
+
+    load = _loader(folder)
+    return {name: float(mask.mean())
+            for name, _, mask in label_maps(names, views, cameras, load, LabelConfig(min_views=min_sources))}
+
+
+# --- the stage --------------------------------------------------------------------------------------
+
+def _holdout(names: list[str], views: dict[str, ViewInfo], count: int) -> list[str]:
+    """Withheld images spread evenly over the name order, each with >= 2 sources."""
+    usable = [n for n in names if len(views[n].sources) >= 2]
+    if len(usable) <= count:
+        raise InputError(f"adaptation needs more than {count} images with two or more source views "
+                         f"(found {len(usable)}); lower adapt.holdout or run without --adapt")
+    idx = np.unique(np.linspace(0, len(usable) - 1, count + 2).round().astype(int)[1:-1])
+    return [usable[i] for i in idx]
+
+
+def _train_config(ws: Workspace, cfg: AdaptConfig, init: str, steps: int, crop: list[int], time_limit: float):
+    import torch
+
+    from ..data.augment import AugmentConfig
+    from ..data.datasets import DataConfig
+    from ..training.config import ModelConfig, OptimConfig, TrainConfig, TrainLoopConfig
+
+    data = DataConfig(root=str(ws.adapt_labels_dir), num_views=cfg.train_views, crop=crop,
+                      max_source_rank=4, min_valid=0.005, scale_range=[1.0, 1.0], range_margin=0.0,
+                      augment=AugmentConfig())
+    return TrainConfig(
+        data=data, val=None, model=ModelConfig(init=init),
+        optim=OptimConfig(lr=cfg.lr, warmup_steps=min(20, max(1, steps // 10))),
+        train=TrainLoopConfig(steps=steps, batch_size=1, seed=cfg.seed, out_dir=str(ws.adapt_train_dir),
+                              time_limit_s=time_limit, checkpoint_every=20, log_every=5, val_every=0,
+                              threads=cfg.num_threads or torch.get_num_threads(), device="auto"))
+
+
+def _adabn(trainer, samples: int) -> None:
+    """Re-estimate BatchNorm running statistics on the scene (cumulative average, no gradients)."""
+    import torch
+
+    from ..data.datasets import collate
+
+    bns = [m for m in trainer.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    if not bns or samples <= 0:
+        return
+    saved = [(m.momentum, m.running_mean.clone(), m.running_var.clone()) for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None
+    trainer.model.train()
+    n = min(samples, len(trainer.train_set))
+    with torch.no_grad():
+        for i in range(n):
+            b = trainer._to_device(collate([trainer.train_set.get(i, 0)]))
+            trainer.model(b["images"], b["K"], b["cam_from_world"], b["depth_min"], b["depth_max"])
+    for m, (momentum, _, _) in zip(bns, saved, strict=True):
+        m.momentum = momentum
+    logger.info("adapt: BatchNorm statistics re-estimated on %d scene samples (AdaBN)", n)
+
+
+def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
+    """Teacher, labels, fine-tuning and self-check (see the module docstring); returns the summary."""
+    import torch
+
+    from ..baseline.plane_sweep import PlaneSweepConfig
+    from ..baseline.predictor import PlaneSweepPredictor
+    from ..depth_method import resolve_device
+    from ..models.checkpoint import DEFAULT_WEIGHTS
+    from ..models.predictor import DepthPredictor
+    from ..pseudo_labels import LabelConfig, write_label_scene
+    from .depth import DepthConfig
+
+    depth_cfg = depth_cfg or DepthConfig()
+    t_start = time.perf_counter()
+    if cfg.num_threads > 0:
+        torch.set_num_threads(cfg.num_threads)
+    model = read_sparse_model(ws.sparse_dir, with_points=False)
+    views = read_views(ws.pairs_json_path)
+    names = [n for n in views if n in model.cameras]
+    cameras = model.cameras
+    held = _holdout(names, views, cfg.holdout)
+    logger.info("adapt: %d images, withheld for the self-check: %s; budget %.0f s", len(names), ", ".join(held),
+                cfg.budget_s)
+    times: dict[str, float] = {}
+
+    # 1. teacher
+    t0 = time.perf_counter()
+    teacher = PlaneSweepPredictor(PlaneSweepConfig(num_planes=cfg.teacher_planes), device=depth_cfg.device,
+                                  max_image_size=cfg.resolution)
+    compute_maps(ws, teacher, names, views, cameras, ws.adapt_teacher_dir, depth_cfg.num_views, "adapt teacher")
+    times["teacher_s"] = round(time.perf_counter() - t0, 1)
+
+    # 2. labels (the scene is complete once its scene.json exists)
+    t0 = time.perf_counter()
+    scene_dir = ws.adapt_labels_dir / "scene"
+    labelled = [n for n in names if _maps_path(ws.adapt_teacher_dir, n, "depth").is_file()]
+    if (scene_dir / "scene.json").is_file():
+        labels = json.loads((scene_dir / "scene.json").read_text(encoding="utf-8"))
+    else:
+        labels = write_label_scene(scene_dir, ws.images_dir, labelled, views, cameras,
+                                   _loader(ws.adapt_teacher_dir), LabelConfig(min_views=cfg.min_views),
+                                   info={"source": str(ws.root), "method": "planesweep"}, withhold=held)
+    coverage = dict(zip(labels["image_names"], labels["valid_fraction"], strict=True))
+    if labels["mean_coverage"] < 0.005:
+        raise StageError(f"the teacher's depth agrees across views on only {100 * labels['mean_coverage']:.2f}% "
+                         "of the pixels: too little to adapt on; run without --adapt")
+    times["labels_s"] = round(time.perf_counter() - t0, 1)
+
+    # 3. student: AdaBN + fine-tuning within what is left of the budget
+    from ..training import Trainer, export_weights
+
+    init = depth_cfg.weights or str(DEFAULT_WEIGHTS)
+    shape = load_map(_maps_path(ws.adapt_teacher_dir, labelled[0], "depth")).shape
+    crop = [max(64, shape[0] // 64 * 64), max(64, shape[1] // 64 * 64)]
+    check_reserve = 0.15 * cfg.budget_s
+    left = cfg.budget_s - (time.perf_counter() - t_start) - check_reserve
+    t0 = time.perf_counter()
+    trainer = Trainer(_train_config(ws, cfg, init, cfg.steps, crop, max(0.0, left)), resolve_device(depth_cfg.device))
+    resume = trainer.paths.state.is_file()
+    if not resume:
+        _adabn(trainer, cfg.adabn_samples)
+    train_summary = trainer.run(resume=resume) if left > 0 or resume else trainer.meta()
+    if not trainer.paths.weights.is_file():
+        trainer.save_state()
+    export_weights(ws.adapt_train_dir, ws.adapt_weights_path)
+    times["finetune_s"] = round(time.perf_counter() - t0, 1)
+
+    # 4. self-check on the withheld images and their best sources
+    t0 = time.perf_counter()
+    check_names = sorted({*held, *(s for h in held for s in views[h].sources[:2] if s in cameras)})
+    methods = {"teacher": teacher,
+               "unadapted": DepthPredictor.from_weights(init, device=depth_cfg.device, max_image_size=cfg.resolution),
+               "adapted": DepthPredictor.from_weights(ws.adapt_weights_path, device=depth_cfg.device,
+                                                      max_image_size=cfg.resolution)}
+    scores: dict[str, dict[str, float]] = {}
+    for key, method in methods.items():
+        folder = ws.adapt_check_dir / key
+        compute_maps(ws, method, check_names, views, cameras, folder, depth_cfg.num_views, f"adapt check {key}")
+        scores[key] = consistency(held, views, cameras, folder)
+    means = {k: float(np.mean(list(v.values()))) for k, v in scores.items()}
+    winner = max(CANDIDATES, key=lambda k: (means[k], -CANDIDATES.index(k)))
+    times["check_s"] = round(time.perf_counter() - t0, 1)
+    times["total_s"] = round(time.perf_counter() - t_start, 1)
+    logger.info("adapt: self-check consistency (share of withheld pixels agreeing with >= 2 sources): %s -> %s",
+                ", ".join(f"{k} {100 * v:.1f}%" for k, v in means.items()), winner)
+    return {
+        "winner": winner,
+        "method": "planesweep" if winner == "teacher" else "mvster",
+        "weights": str(ws.adapt_weights_path) if winner == "adapted" else (init if winner == "unadapted" else None),
+        "consistency": means, "consistency_per_image": scores, "withheld": held,
+        "label_coverage": coverage, "mean_label_coverage": labels["mean_coverage"],
+        "train": {"steps": train_summary.get("steps"), "samples": train_summary.get("samples_seen"),
+                  "wall_s": train_summary.get("wall_s"), "init": init, "crop": crop,
+                  "log_csv": str(trainer.paths.log_csv)},
+        "times": times, "budget_s": cfg.budget_s,
+    }
+
+
+def prepare(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
+    """The weights the student starts from must load before anything is recorded."""
+    from ..models.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
+
+    init = (depth_cfg.weights if depth_cfg is not None else None) or DEFAULT_WEIGHTS
+    load_checkpoint(init)
+    return {"depth_cfg": depth_cfg}
+
+
+def record(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
+    from ..config import to_dict
+
+    return {**to_dict(cfg), "init": (depth_cfg.weights if depth_cfg is not None else None) or "default",
+            "num_views": depth_cfg.num_views if depth_cfg is not None else 5}
+
+
+def _clear(ws: Workspace) -> None:
+    import shutil
+
+    for path in (ws.adapt_teacher_dir, ws.adapt_labels_dir, ws.adapt_train_dir, ws.adapt_check_dir):
+        if path.exists():
+            shutil.rmtree(path)
+    ws.adapt_weights_path.unlink(missing_ok=True)
+
+
+STAGE = Stage("adapt", AdaptConfig, run, summary="self-check winner and consistency, label coverage, "
+              "fine-tuning steps and time per part", record=record, prepare=prepare,
+              outputs=lambda ws: [ws.adapt_weights_path], clear=_clear, volatile=VOLATILE)
