@@ -33,6 +33,8 @@ OPTION_KEYS: dict[str, tuple[str, ...]] = {
     "num_views": ("depth.num_views",),
     "weights": ("depth.weights",),
     "depth_method": ("depth.method",),
+    "executor": ("depth.executor",),
+    "ray_address": ("depth.ray_address",),
     "min_confidence": ("fuse.min_confidence",),
     "min_views": ("fuse.min_views",),
     "geometric": ("fuse.geometric",),

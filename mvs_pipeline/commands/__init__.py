@@ -8,6 +8,8 @@ import typer
 CONFIG_HELP = "Preset (fast, default, high) or a YAML file with sections sfm, views, depth, fuse, mesh."
 METHOD_HELP = "Depth method: mvster (the network) or planesweep (classical NCC plane sweep)."
 WEIGHTS_HELP = "MVSTER checkpoint (default: the weights shipped in the package)."
+EXECUTOR_HELP = "Where depth runs: local (this process) or ray (a Ray cluster; pip install 'mvs_pipeline[ray]')."
+RAY_ADDRESS_HELP = "With --executor ray: the cluster's head HOST:PORT, or auto (an existing cluster only)."
 
 eval_app = typer.Typer(help="Evaluate depth maps or point clouds against ground truth.", no_args_is_help=True)
 

@@ -8,7 +8,7 @@ from typing import Any
 
 import typer
 
-from . import CONFIG_HELP, METHOD_HELP, WEIGHTS_HELP, eval_app
+from . import CONFIG_HELP, EXECUTOR_HELP, METHOD_HELP, RAY_ADDRESS_HELP, WEIGHTS_HELP, eval_app
 
 OUT_HELP = "Output folder (workspace) of an earlier run."
 
@@ -57,10 +57,12 @@ def depth(
     num_views: int | None = typer.Option(None, "--num-views", help="Views per depth map incl. reference."),
     weights: Path | None = typer.Option(None, "--weights", help=WEIGHTS_HELP),
     depth_method: str | None = typer.Option(None, "--depth-method", help=METHOD_HELP),
+    executor: str | None = typer.Option(None, "--executor", help=EXECUTOR_HELP),
+    ray_address: str | None = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
 ) -> None:
     """Stage depth: a depth + confidence map per image (OUT/depth/)."""
     _run_stage(out, config, "depth", overwrite, max_image_size=max_image_size, device=device, num_views=num_views,
-               weights=weights, depth_method=depth_method)
+               weights=weights, depth_method=depth_method, executor=executor, ray_address=ray_address)
 
 
 def fuse(

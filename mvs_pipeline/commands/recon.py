@@ -9,7 +9,7 @@ import typer
 
 from ..log import setup_console
 from ..workspace import STAGES, Workspace
-from . import CONFIG_HELP, METHOD_HELP, WEIGHTS_HELP
+from . import CONFIG_HELP, EXECUTOR_HELP, METHOD_HELP, RAY_ADDRESS_HELP, WEIGHTS_HELP
 
 PHOTOS_HELP = "Folder of photos (or an MVSNet folder with images/, cams/, pair.txt)."
 OUT_HELP = "Output folder (workspace); rerunning the same command resumes it."
@@ -37,6 +37,8 @@ def run(
     sfm_model: Path | None = typer.Option(None, "--sfm-model", help="Existing COLMAP model: skip SfM."),
     weights: Path | None = typer.Option(None, "--weights", help=WEIGHTS_HELP),
     depth_method: str | None = typer.Option(None, "--depth-method", help=METHOD_HELP),
+    executor: str | None = typer.Option(None, "--executor", help=EXECUTOR_HELP),
+    ray_address: str | None = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
 ) -> None:
     """Photos to point cloud (and mesh): sfm, views, depth, fuse, mesh."""
     from ..pipeline import option_overrides, run_pipeline
@@ -44,7 +46,8 @@ def run(
     setup_console()
     run_pipeline(photos, out, config=config,
                  overrides=option_overrides(max_image_size=max_image_size, device=device, num_views=num_views,
-                                            weights=weights, depth_method=depth_method),
+                                            weights=weights, depth_method=depth_method, executor=executor,
+                                            ray_address=ray_address),
                  from_stage=from_stage, until_stage=until_stage, overwrite=overwrite, mesh=mesh,
                  sfm_model=sfm_model)
 

@@ -9,6 +9,10 @@ first ``num_views - 1`` sources are used (the first repeated when fewer exist, a
 code does). Images are read once, downscaled to the working size, and kept in a small LRU cache;
 finished images are skipped on a rerun (resume). A working size whose estimated peak memory does not
 fit is refused up front with a suggested ``--max-image-size``.
+
+The per-image work is :func:`compute_image`; ``depth.executor`` decides where it runs: in this process
+(``local``, in order) or on the actors of a Ray cluster (``ray``, :mod:`mvs_pipeline.executors.ray_depth`),
+which call the same function on a workspace they see through a shared filesystem.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import numpy as np
 
 from ..config import to_dict
 from ..depth_method import DepthMethod
-from ..errors import InputError, StageError
+from ..errors import InputError, MVSError, StageError
 from ..geometry.intrinsics import PinholeCamera
 from ..io.atomic import write_bytes_atomic
 from ..io.colmap import read_sparse_model
@@ -66,12 +70,34 @@ class DepthConfig:
     """method mvster: checkpoint (official or mvs_pipeline format); None = the weights shipped in the package."""
     planes: int = 96
     """method planesweep: inverse-depth planes."""
+    executor: Literal["local", "ray"] = "local"
+    """Where the per-image work runs: 'local' (this process, one image after the other) or 'ray' (actors
+    of a Ray cluster, README "Depth on a cluster"; needs ``pip install mvs_pipeline[ray]`` and the
+    workspace on a filesystem that every node sees at the same path). The maps are the same."""
+    ray_address: str | None = None
+    """executor ray: the cluster. None = the one in RAY_ADDRESS or started by ``ray start`` on this
+    machine, else a new one on this machine only; 'auto' = an existing cluster only; 'HOST:PORT' = the
+    head node of that cluster."""
+    ray_workers: int = 0
+    """executor ray: depth workers (Ray actors, each builds the depth method once); 0 = as many as the
+    cluster's CPUs (GPUs when used) and memory hold."""
+    ray_threads: int = 1
+    """executor ray: CPU threads per task: the CPUs each worker reserves and the torch threads it uses."""
+    ray_gpus: float = 1.0
+    """executor ray: GPUs per task when the cluster has GPUs and ``device`` is not 'cpu' (0.5 = two
+    workers share one GPU)."""
+    ray_retries: int = 2
+    """executor ray: times an image whose task failed (an error, or its worker lost) is tried again, on a
+    new worker, before it is reported by name."""
 
     def __post_init__(self) -> None:
         if self.num_views < 2:
             raise ValueError(f"num_views must be >= 2 (a reference and a source), got {self.num_views}")
         if self.planes < 2:
             raise ValueError(f"planes must be >= 2, got {self.planes}")
+        if self.ray_workers < 0 or self.ray_threads < 1 or self.ray_gpus < 0 or self.ray_retries < 0:
+            raise ValueError(f"need ray_workers >= 0, ray_threads >= 1, ray_gpus >= 0 and ray_retries >= 0, got "
+                             f"{self.ray_workers}, {self.ray_threads}, {self.ray_gpus}, {self.ray_retries}")
 
     @property
     def chosen_method(self) -> str:
@@ -113,7 +139,8 @@ METHODS: dict[str, MethodSpec] = {
 _METHOD_KEYS = {k for spec in METHODS.values() for k in spec.keys}
 
 # Keys that do not change the depth maps: a rerun with another value resumes instead of refusing.
-VOLATILE = ("device", "memory_limit_gb", "image_cache", "num_threads", "previews", "preview_size")
+VOLATILE = ("device", "memory_limit_gb", "image_cache", "num_threads", "previews", "preview_size",
+            "executor", "ray_address", "ray_workers", "ray_threads", "ray_gpus", "ray_retries")
 
 
 def available_memory_bytes(device: str) -> int:
@@ -237,6 +264,47 @@ def _write_maps(ws: Workspace, cfg: DepthConfig, name: str, depth: np.ndarray, c
                            colorize(np.where(depth > 0, conf, 0), 0.0, 1.0, cfg.preview_size, cv2.COLORMAP_VIRIDIS))
 
 
+def compute_image(ws: Workspace, cfg: DepthConfig, method: DepthMethod, name: str, views: dict,
+                  cameras: dict[str, PinholeCamera], images: LRUCache) -> tuple[dict[str, Any] | None, list[str]]:
+    """Depth and confidence maps of image ``name``, written atomically to ``ws``: the work of one image,
+    the same for every executor.
+
+    views: {name: ViewInfo} of ``OUT/views/pairs.json``; cameras: {name: PinholeCamera}; images: a cache
+    whose ``get(name)`` gives (image [h,w,3] uint8 RGB, K [3,3]) at the working size (:func:`load_image`).
+    Returns (the image's entry of the summary, or None when it has no usable source view; notes).
+    """
+    notes: list[str] = []
+    info = views[name]
+    sources = _sources(name, info.sources, cameras, cfg.num_views, notes)
+    if not sources:
+        notes.append(f"{name}: no source view with a camera; no depth map")
+        return None, notes
+    t0 = time.perf_counter()
+    items = [images.get(n) for n in [name, *sources]]
+    poses = np.stack([cameras[n].cam_from_world for n in [name, *sources]])
+    res = method.predict([img for img, _ in items], np.stack([K for _, K in items]), poses,
+                         info.depth_min, info.depth_max)
+    depth = np.where(np.isfinite(res.depth) & (res.depth > 0), res.depth, 0).astype(np.float32)
+    conf = np.where(depth > 0, np.nan_to_num(res.confidence, nan=0.0), 0).astype(np.float32)
+    _write_maps(ws, cfg, name, depth, conf, (info.depth_min, info.depth_max))
+    dt = time.perf_counter() - t0
+    return {"size": [int(depth.shape[0]), int(depth.shape[1])], "sources": sources,
+            "depth_min": info.depth_min, "depth_max": info.depth_max,
+            "mean_confidence": float(conf[depth > 0].mean()) if (depth > 0).any() else 0.0,
+            "valid_fraction": float((depth > 0).mean()), "seconds": round(dt, 3)}, notes
+
+
+def remove_partial_files(ws: Workspace) -> int:
+    """Remove the temporary files of map writes that were killed before their rename (atomic writes:
+    the maps themselves are never partial); returns how many. Only while no depth run writes here."""
+    gone = 0
+    if ws.depth_dir.is_dir():
+        for path in ws.depth_dir.glob(".*.tmp"):
+            path.unlink(missing_ok=True)
+            gone += 1
+    return gone
+
+
 def run(ws: Workspace, cfg: DepthConfig, method: DepthMethod) -> dict[str, Any]:
     """Depth and confidence maps for every image with views in ``ws`` that has none yet."""
     model = read_sparse_model(ws.sparse_dir, with_points=False)
@@ -245,56 +313,66 @@ def run(ws: Workspace, cfg: DepthConfig, method: DepthMethod) -> dict[str, Any]:
     if not names:
         raise InputError(f"no image of {ws.pairs_json_path} has a camera in {ws.sparse_dir}; rerun sfm and views")
     todo = [n for n in names if not (ws.depth_path(n).is_file() and ws.conf_path(n).is_file())]
+    if remove_partial_files(ws):
+        logger.info("depth: removed the temporary files of an interrupted run")
     need, (h, w), device = 0, (0, 0), str(method.device)
+    cluster = None
     if todo:
-        if cfg.num_threads > 0:
+        if cfg.executor == "ray":
+            from ..executors.ray_depth import RayDepthExecutor
+
+            cluster = RayDepthExecutor.connect(ws, cfg)
+            device = cluster.device
+        elif cfg.num_threads > 0:
             import torch
 
             torch.set_num_threads(cfg.num_threads)
         limit = int(cfg.memory_limit_gb * 1e9) if cfg.memory_limit_gb > 0 else \
-            int(0.85 * available_memory_bytes(device))
+            cluster.memory_limit() if cluster is not None else int(0.85 * available_memory_bytes(device))
         biggest = max((model.cameras[n] for n in todo), key=lambda c: c.width * c.height)
-        need = check_memory(method, biggest.height, biggest.width, cfg.num_views, limit)
+        try:
+            need = check_memory(method, biggest.height, biggest.width, cfg.num_views, limit)
+        except MVSError:
+            if cluster is not None:
+                cluster.close()
+            raise
         h, w = method.working_size(biggest.height, biggest.width)
         logger.info("depth: %s, %d images (%d to do), working size up to %dx%d, %d views, est. peak %.1f GB on %s",
                     cfg.chosen_method, len(names), len(todo), w, h, cfg.num_views, need / 1e9, device)
     else:
         logger.info("depth: all %d depth maps exist", len(names))
-    cache = LRUCache(lambda n: load_image(ws, model.cameras[n], method), max(2, cfg.image_cache))
     notes: list[str] = []
     prev = ws.read_summary("depth") or {}
     per_image = {k: v for k, v in prev.get("images", {}).items() if k in names and k not in todo}
-    for name in progress(todo, desc="depth"):
-        info = views[name]
-        sources = _sources(name, info.sources, model.cameras, cfg.num_views, notes)
-        if not sources:
-            notes.append(f"{name}: no source view with a camera; no depth map")
-            continue
-        t0 = time.perf_counter()
-        items = [cache.get(n) for n in [name, *sources]]
-        poses = np.stack([model.cameras[n].cam_from_world for n in [name, *sources]])
-        res = method.predict([img for img, _ in items], np.stack([K for _, K in items]), poses,
-                             info.depth_min, info.depth_max)
-        depth = np.where(np.isfinite(res.depth) & (res.depth > 0), res.depth, 0).astype(np.float32)
-        conf = np.where(depth > 0, np.nan_to_num(res.confidence, nan=0.0), 0).astype(np.float32)
-        _write_maps(ws, cfg, name, depth, conf, (info.depth_min, info.depth_max))
-        dt = time.perf_counter() - t0
-        per_image[name] = {"size": [int(depth.shape[0]), int(depth.shape[1])], "sources": sources,
-                           "depth_min": info.depth_min, "depth_max": info.depth_max,
-                           "mean_confidence": float(conf[depth > 0].mean()) if (depth > 0).any() else 0.0,
-                           "valid_fraction": float((depth > 0).mean()), "seconds": round(dt, 3)}
-        logger.info("depth: %s %dx%d range [%.4g, %.4g] with %s: mean conf %.2f, %.1f s", name,
-                    depth.shape[1], depth.shape[0], info.depth_min, info.depth_max, ", ".join(sources),
-                    per_image[name]["mean_confidence"], dt)
+    if cluster is not None:
+        results = cluster.compute(todo, need, (biggest.height, biggest.width))
+    else:
+        cache = LRUCache(lambda n: load_image(ws, model.cameras[n], method), max(2, cfg.image_cache))
+        results = ((name, *compute_image(ws, cfg, method, name, views, model.cameras, cache)) for name in todo)
+    try:
+        for name, entry, image_notes in progress(results, desc="depth", total=len(todo)):
+            notes += image_notes
+            if entry is None:
+                continue
+            per_image[name] = entry
+            logger.info("depth: %s %dx%d range [%.4g, %.4g] with %s: mean conf %.2f, %.1f s", name,
+                        entry["size"][1], entry["size"][0], entry["depth_min"], entry["depth_max"],
+                        ", ".join(entry["sources"]), entry["mean_confidence"], entry["seconds"])
+    finally:
+        results.close()  # the Ray executor stops its workers (and its cluster connection) here
     for note in notes:
         logger.info("depth: note: %s", note)
     done = [n for n in names if ws.depth_path(n).is_file()]
     if not done:
         raise StageError("the depth stage produced no depth map (no image has a usable source view)")
-    return {"images": per_image, "num_images": len(done), "computed": len(todo), "resumed": len(names) - len(todo),
-            "num_views": cfg.num_views, "working_size_max": [h, w], "estimated_peak_gb": round(need / 1e9, 2),
-            "device": device, "method": cfg.chosen_method,
-            "weights": (cfg.weights or "default") if cfg.chosen_method == "mvster" else None, "notes": notes}
+    summary = {"images": per_image, "num_images": len(done), "computed": len(todo),
+               "resumed": len(names) - len(todo), "num_views": cfg.num_views, "working_size_max": [h, w],
+               "estimated_peak_gb": round(need / 1e9, 2), "device": device, "method": cfg.chosen_method,
+               "weights": (cfg.weights or "default") if cfg.chosen_method == "mvster" else None, "notes": notes,
+               "executor": cfg.executor}
+    if cluster is not None:
+        summary["ray"] = cluster.summary()
+    return summary
 
 
 def _outputs(ws: Workspace) -> list:
