@@ -19,9 +19,12 @@ $(BIN)/mvs-recon: pyproject.toml
 
 venv: deps $(BIN)/mvs-recon
 
-# headless Chromium for the report screenshot test (skipped with a reason when it cannot be installed)
+# headless Chromium for the report screenshot test, Ray for the Ray executor tests (each skipped with a
+# reason when it cannot be installed; neither is part of the default install)
 test-deps:
 	@bash scripts/install_test_deps.sh
+	@$(BIN)/python -c "import ray" 2>/dev/null || $(BIN)/pip install -q -e '.[ray]' \
+		|| echo "mvs_pipeline: could not install ray; the Ray executor tests will be skipped" >&2
 
 # The shipped MVSTER weights are undertrained (README "Weights"), so the demo's depth maps come from
 # the classical plane sweep; `make demo DEPTH_METHOD=mvster` runs the network instead.

@@ -30,7 +30,15 @@ from .. import __version__
 from ..config import from_dict, to_dict
 from ..errors import ConfigError, InputError, MVSError, StageError
 from ..log import logger
-from ..stages.depth import METHODS, DepthConfig, available_memory_bytes, check_memory, compute_image, load_image
+from ..stages.depth import (
+    METHODS,
+    DepthConfig,
+    available_memory_bytes,
+    check_memory,
+    compute_image,
+    load_image,
+    remove_partial_files,
+)
 from ..workspace import Workspace
 
 INSTALL_HINT = "pip install 'mvs_pipeline[ray]'"
@@ -130,7 +138,7 @@ class RayDepthExecutor:
         self.counts: Counter[str] = Counter()
         self.devices: set[str] = set()
         self.retried: dict[str, str] = {}
-        self.lost = 0
+        self.lost = self.started = 0
         self.address = ray.get_runtime_context().gcs_address
 
     @property
@@ -208,6 +216,7 @@ class RayDepthExecutor:
         def start() -> None:
             actor = actor_class.remote()
             self.actors.append(actor)
+            self.started += 1
             starting[actor.setup.remote(*setup_args)] = actor
 
         def retry(name: str, reason: str, tries: Counter[str]) -> None:
@@ -250,7 +259,7 @@ class RayDepthExecutor:
                         last_reason = failure_reason(exc)
                         self.lost += 1
                         logger.warning("depth: a depth worker was lost while starting (%s)", last_reason)
-                        if len(self.actors) < budget:
+                        if self.started < budget:
                             start()
                         continue
                     except MVSError as exc:  # Ray's error is also an instance of the cause's class
@@ -273,7 +282,7 @@ class RayDepthExecutor:
                     self.lost += 1
                     logger.warning("depth: the worker computing %s was lost (%s)", name, last_reason)
                     retry(name, f"worker lost: {last_reason}", tries)
-                    if len(self.actors) < budget and (queue or running):
+                    if self.started < budget and (queue or running):
                         start()
                     continue
                 except Exception as exc:  # noqa: BLE001 - the task raised: tried again, then reported
@@ -285,6 +294,7 @@ class RayDepthExecutor:
                 yield name, entry, notes
         finally:
             self.close()
+        remove_partial_files(self.ws)  # of tasks whose worker was lost; no worker writes any more
         logger.info("depth: ray: %d image(s) on %d worker(s): %s", sum(self.counts.values()), len(self.counts),
                     ", ".join(f"{w} {n}" for w, n in sorted(self.counts.items())))
         if failed:
@@ -309,4 +319,5 @@ class RayDepthExecutor:
         """What the cluster did, for the depth summary: images per worker, retries, lost workers."""
         return {"address": self.address, "workers": dict(sorted(self.counts.items())),
                 "threads_per_task": self.cfg.ray_threads, "gpus_per_task": self.cfg.ray_gpus if self.use_gpu else 0,
-                "devices": sorted(self.devices), "retried": self.retried, "workers_lost": self.lost}
+                "devices": sorted(self.devices), "retried": self.retried, "workers_started": self.started,
+                "workers_lost": self.lost}

@@ -236,6 +236,10 @@ def prepare(ws: Workspace, cfg: DepthConfig, method: DepthMethod | None = None) 
     """Build the depth method before the config is recorded: a missing or bad --weights must not lock
     the stage to a config that never produced anything. ``method`` replaces the one built from
     ``cfg`` (tests inject a randomly initialised network this way)."""
+    if cfg.executor == "ray":
+        from ..executors.ray_depth import import_ray
+
+        import_ray()  # without Ray: one clear error, before the config is recorded
     if cfg.method == "auto":
         why = "weights were given" if cfg.weights else \
             "the shipped MVSTER weights are still undertrained; --depth-method mvster runs the network"
