@@ -60,6 +60,21 @@ def import_ray() -> Any:
     return ray
 
 
+def check_reachable(address: str | None, timeout: float = 5.0) -> None:
+    """A clear ConfigError at once when nothing answers at a HOST:PORT address (Ray itself keeps trying
+    for minutes); None, 'auto', 'local' and ray:// addresses are left to Ray."""
+    if address is None or address in ("auto", "local") or "://" in address:
+        return
+    host, sep, port = address.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise ConfigError(f"depth.ray_address must be HOST:PORT (the head node) or auto, got {address!r}")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise ConfigError(f"nothing answers at the Ray address {address} ({exc.strerror or exc}); start the head "
+                          f"node with `ray start --head --port {port}` or check the address") from None
+
+
 def plan_workers(nodes: list[dict[str, float]], threads: int, gpus: float, memory: int) -> int:
     """How many depth workers fit on ``nodes`` (each a node's Ray resources: CPU, GPU, memory in
     bytes), a worker reserving ``threads`` CPUs, ``gpus`` GPUs (0 = none) and ``memory`` bytes (0 = none).
@@ -151,6 +166,7 @@ class RayDepthExecutor:
         ray = import_ray()
         owns = not ray.is_initialized()
         if owns:
+            check_reachable(cfg.ray_address)
             try:
                 ray.init(address=cfg.ray_address, logging_level="warning")
             except Exception as exc:  # noqa: BLE001 - Ray raises ConnectionError, RuntimeError, ValueError
@@ -158,6 +174,9 @@ class RayDepthExecutor:
                 raise ConfigError(f"cannot connect to the Ray cluster at {where}: {failure_reason(exc)}; start "
                                   f"one with `ray start --head` (README 'Depth on a cluster') or leave "
                                   f"--ray-address unset to run on this machine") from None
+        elif cfg.ray_address:
+            logger.info("depth: ray: this process is connected to a Ray cluster already; ray_address %s is not used",
+                        cfg.ray_address)
         nodes = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
         gpus = sum(r.get("GPU", 0) for r in nodes)
         if cfg.device == "cuda" and not gpus:
