@@ -34,6 +34,8 @@ OPTION_KEYS: dict[str, tuple[str, ...]] = {
     "weights": ("depth.weights",),
     "depth_method": ("depth.method",),
     "adapt": ("depth.adapt",),
+    "executor": ("depth.executor",),
+    "ray_address": ("depth.ray_address",),
     "min_confidence": ("fuse.min_confidence",),
     "min_views": ("fuse.min_views",),
     "geometric": ("fuse.geometric",),

@@ -10,6 +10,8 @@ METHOD_HELP = "Depth method: mvster (the network) or planesweep (classical NCC p
 WEIGHTS_HELP = "MVSTER checkpoint (default: the weights shipped in the package)."
 ADAPT_HELP = ("Fine-tune MVSTER on these photos first (stage adapt); a self-check then picks plane sweep, "
               "MVSTER or the adapted MVSTER for the depth stage.")
+EXECUTOR_HELP = "Where depth runs: local (this process) or ray (a Ray cluster; pip install 'mvs_pipeline[ray]')."
+RAY_ADDRESS_HELP = "With --executor ray: the cluster's head HOST:PORT, or auto (an existing cluster only)."
 
 eval_app = typer.Typer(help="Evaluate depth maps or point clouds against ground truth.", no_args_is_help=True)
 
