@@ -9,6 +9,7 @@ data:
   num_views: 5
   crop: [512, 640]
   random_sources: true
+  max_source_rank: 10     # the official recipe draws the sources from the best 10
   scale_range: [0.8, 1.25]
   range_margin: 0.0
   interval_scale: 1.06

@@ -45,3 +45,39 @@ def reuse_freed_memory() -> bool:
     _state = bool(mallopt(_M_MMAP_MAX, 0)) and bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
     logger.debug("runtime: glibc malloc keeps freed memory for reuse: %s", _state)
     return _state
+
+
+_BLAS_SETTERS = ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                 "openblas_set_num_threads64_", "openblas_set_num_threads")
+
+
+def single_thread_blas() -> bool:
+    """Run numpy's OpenBLAS on one thread in this process (Linux; best effort).
+
+    The synthetic-data renderer does millions of tiny [N,3] x [3,3] products; with OpenBLAS's
+    default thread pool on a shared or oversubscribed CPU each one waits on busy threads (measured
+    on the 2-core machine: 0.37 s against 0.017 s for one view's camera rays). Generation runs one
+    process per core instead, so one BLAS thread each is right. Results do not depend on it (the
+    products' inner dimension is 3, which is never split). Returns whether a setter was found.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as maps:
+            libs = sorted({line.split()[-1] for line in maps if "openblas" in line.lower() and ".so" in line})
+    except OSError:
+        return False
+    done = False
+    for path in libs:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in _BLAS_SETTERS:
+            setter = getattr(lib, name, None)
+            if setter is not None:
+                setter(1)
+                done = True
+                break
+    logger.debug("runtime: single-threaded OpenBLAS: %s", done)
+    return done

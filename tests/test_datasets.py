@@ -124,3 +124,48 @@ def test_loader_errors_are_clear(tmp_path):
         find_scenes(DataConfig(root=str(tmp_path)))
     with pytest.raises(InputError, match="multiples of 64"):
         MVSDataset([], DataConfig(crop=[100, 128]))
+
+
+def _ranked_scene(root, views: int = 8):
+    """A fake MVSNet scene whose pair.txt ranks every other view, nearest id first."""
+    scene = root / "ranked"
+    for sub in ("images", "cams", "depths"):
+        (scene / sub).mkdir(parents=True)
+    for v in range(views):
+        cv2.imwrite(str(scene / "images" / f"{v:08d}.png"), np.full((64, 64, 3), 20 * v, np.uint8))
+        write_cam_txt(scene / "cams" / f"{v:08d}_cam.txt", _fake_cam(v))
+        np.save(scene / "depths" / f"{v:08d}.npy", np.full((64, 64), 500.0, np.float32))
+    ranked = {v: sorted((u for u in range(views) if u != v), key=lambda u: (abs(u - v), u)) for v in range(views)}
+    write_pair_txt(scene / "pair.txt", {v: [(u, 10.0 - abs(u - v)) for u in us] for v, us in ranked.items()})
+    return scene
+
+
+def test_sources_come_from_the_best_few(tmp_path):
+    _ranked_scene(tmp_path)
+    cfg = DataConfig(root=str(tmp_path), num_views=3, crop=[64, 64], augment=AugmentConfig(enabled=False))
+    assert cfg.max_source_rank == 5
+    ds = MVSDataset(find_scenes(cfg), cfg, train=True, seed=0)
+    ref = 4
+    index = next(i for i, (_, r, _) in enumerate(ds.samples) if r == ref)
+    best = [s for s, _ in ds.scenes[0].pairs[ref][:5]]
+    drawn = {s for epoch in range(30) for s in ds.get(index, epoch)["sources"]}
+    assert drawn <= set(best) and len(drawn) >= 4  # random among the best 5, never rank 6+
+    cfg2 = DataConfig(root=str(tmp_path), num_views=3, crop=[64, 64], max_source_rank=2)
+    ds2 = MVSDataset(find_scenes(cfg2), cfg2, train=True, seed=0)
+    assert {s for epoch in range(10) for s in ds2.get(index, epoch)["sources"]} == set(best[:2])
+    with pytest.raises(InputError, match="max_source_rank"):
+        MVSDataset(find_scenes(cfg), DataConfig(root=str(tmp_path), max_source_rank=0))
+
+
+def test_enlarging_lets_a_full_size_crop_move(tmp_path):
+    scene = _ranked_scene(tmp_path, views=3)
+    img = (np.random.default_rng(0).random((64, 64, 3)) * 255).astype(np.uint8)
+    cv2.imwrite(str(scene / "images" / "00000000.png"), img)
+    cfg = DataConfig(root=str(tmp_path), num_views=2, crop=[64, 64], resize_range=[1.0, 1.5],
+                     augment=AugmentConfig(enabled=False), scale_range=[1.0, 1.0])
+    ds = MVSDataset(find_scenes(cfg), cfg, train=True, seed=0)
+    samples = [ds.get(0, epoch) for epoch in range(6)]
+    assert all(s["images"].shape == (2, 3, 64, 64) for s in samples)
+    focal = {round(float(s["K"][0, 0, 0]), 3) for s in samples}
+    assert len(focal) > 1 and min(focal) >= 100.0  # enlarged by a random factor >= 1
+    assert len({s["images"][0].tobytes() for s in samples}) > 1

@@ -27,7 +27,7 @@ def register(app: typer.Typer) -> None:
     def synth(
         outdir: Path = typer.Argument(..., help="Folder for the scenes (scene_00000, ...)."),
         scenes: int = typer.Option(100, "--scenes", help="Number of scenes."),
-        views: int = typer.Option(16, "--views", help="Views per scene."),
+        views: int = typer.Option(24, "--views", help="Views per scene."),
         seed: int = typer.Option(0, "--seed", help="Set seed; each scene is seeded by (seed, index)."),
         size: str = typer.Option("256x320", "--size", help="Image size HEIGHTxWIDTH."),
         start: int = typer.Option(0, "--start", help="Index of the first scene (split a set across runs)."),
@@ -37,7 +37,9 @@ def register(app: typer.Typer) -> None:
         orbit_elevation: float = typer.Option(0.0, "--orbit-elevation", help="Orbit elevation, degrees (0 = random)."),
         supersample: int = typer.Option(2, "--supersample", help="Anti-aliasing rays per pixel side."),
         image_format: str = typer.Option("jpg", "--format", help="jpg or png."),
-        jpeg_quality: int = typer.Option(95, "--jpeg-quality", help="JPEG quality."),
+        jpeg_quality: int = typer.Option(95, "--jpeg-quality", help="Highest JPEG quality."),
+        photometric: float = typer.Option(1.0, "--photometric",
+                                          help="Camera effects (exposure, white balance, vignetting, noise); 0 = off."),
     ) -> None:
         """Render procedural multi-view scenes with exact depth in the MVSNet layout."""
         from ..data.synthetic import LAYOUTS, SynthConfig, generate
@@ -50,9 +52,11 @@ def register(app: typer.Typer) -> None:
             raise ConfigError(f"--format must be jpg or png, got {image_format!r}")
         if scenes < 1 or views < 2:
             raise ConfigError("need --scenes >= 1 and --views >= 2")
+        if photometric < 0:
+            raise ConfigError(f"--photometric must be >= 0, got {photometric}")
         cfg = SynthConfig(height=h, width=w, views=views, supersample=supersample, image_format=image_format,
                           jpeg_quality=jpeg_quality, layout=layout, richness=richness, orbit_span=orbit_span,
-                          orbit_elevation=orbit_elevation)
+                          orbit_elevation=orbit_elevation, photometric=photometric)
         generate(outdir, scenes, seed, cfg, start=start)
 
     @app.command("train")

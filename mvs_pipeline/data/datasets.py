@@ -45,11 +45,13 @@ class DataConfig:
     crop: list[int] = field(default_factory=lambda: [256, 320])
     """Crop height and width (multiples of 64)."""
     resize_range: list[float] = field(default_factory=lambda: [1.0, 1.0])
-    """Random image rescale before cropping (training only), e.g. [0.6, 1.0]."""
+    """Random image rescale before cropping (training only), e.g. [0.6, 1.0]; factors above 1 enlarge
+    (bilinear), which lets a crop as large as the image still move and change scale."""
     random_sources: bool = True
     """Draw the sources at random from the listed ones (official --rt); else the best first."""
-    max_source_rank: int = 10
-    """Consider only the best N sources of pair.txt."""
+    max_source_rank: int = 5
+    """Consider only the best N sources of pair.txt (inference uses the best 4; the official DTU
+    recipe draws from 10, see configs/train_dtu.yaml)."""
     scale_range: list[float] = field(default_factory=lambda: [0.8, 1.25])
     """Random scene scale (translation, depth, range; official --rt). [1, 1] disables."""
     range_margin: float = 0.15
@@ -230,6 +232,8 @@ class MVSDataset:
     def __init__(self, scenes: list, cfg: DataConfig, train: bool = True, seed: int = 0):
         if any(c % 64 for c in cfg.crop):
             raise InputError(f"crop {cfg.crop} must be multiples of 64 (MVSTER's 4-stage U-Net needs it)")
+        if cfg.max_source_rank < 1:
+            raise InputError(f"max_source_rank must be >= 1, got {cfg.max_source_rank}")
         self.scenes = scenes
         self.cfg = cfg
         self.train = train
@@ -277,7 +281,8 @@ class MVSDataset:
         Ks = [c.K.astype(np.float64).copy() for c in cams]
         if abs(scale - 1.0) > 1e-6:
             nh, nw = int(round(H * scale)), int(round(W * scale))
-            images = [cv2.resize(im, (nw, nh), interpolation=cv2.INTER_AREA) for im in images]
+            interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+            images = [cv2.resize(im, (nw, nh), interpolation=interp) for im in images]
             depth = cv2.resize(depth, (nw, nh), interpolation=cv2.INTER_NEAREST)
             mask = cv2.resize(mask.astype(np.uint8), (nw, nh), interpolation=cv2.INTER_NEAREST) > 0
             for K in Ks:

@@ -1,5 +1,6 @@
 """CPU ray-cast rendering of textured triangle scenes with Open3D (headless): exact z-depth,
-validity masks, Lambert + mild Blinn-Phong shading with shadows, supersampled colour.
+validity masks, Lambert + Blinn-Phong (view-dependent highlights) shading with shadows,
+supersampled colour with texture detail faded below the pixel footprint.
 
 Shape key: N rays/points, H height, W width. Cameras are OpenCV pinholes (x right, y down,
 z forward); pixel (u, v) is centred at integer coordinates, u = fx x / z + cx.
@@ -83,8 +84,9 @@ class Renderer:
             normals[m] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         return normals
 
-    def shade(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
-        """Linear RGB [N,3] seen along rays [N,3]."""
+    def shade(self, origins: np.ndarray, directions: np.ndarray, pixel_angle: float | None = None) -> np.ndarray:
+        """Linear RGB [N,3] seen along rays [N,3]. ``pixel_angle`` (radians per pixel, 1 / f) lets the
+        textures fade detail finer than a pixel (the footprint grows with distance and obliquity)."""
         sc = self.scene
         hit = self.cast(origins, directions)
         t = hit["t_hit"].astype(np.float64)
@@ -100,13 +102,18 @@ class Renderer:
         flip = np.sum(normals * view, axis=1) < 0
         normals[flip] *= -1
         gid = hit["geometry_ids"][idx]
+        footprint = None
+        if pixel_angle is not None:
+            cos = np.abs(np.sum(normals * view, axis=1))
+            footprint = t[idx] * np.linalg.norm(directions[idx], axis=1) * pixel_angle / np.maximum(cos, 0.25)
         albedo = np.empty((len(idx), 3))
         spec_k = np.zeros(len(idx))
         shin = np.ones(len(idx))
         for g, mat in enumerate(sc.materials):
             m = gid == g
             if m.any():
-                albedo[m] = shade_albedo(mat, points[m], sc.noise_table)
+                albedo[m] = shade_albedo(mat, points[m], sc.noise_table,
+                                         None if footprint is None else footprint[m])
                 spec_k[m] = mat.specular
                 shin[m] = mat.shininess
         light = np.full((len(idx), 3), sc.ambient)
@@ -131,10 +138,12 @@ class Renderer:
 
 @dataclass
 class Rendering:
-    """One rendered view: ``image`` uint8 [H,W,3] RGB, ``depth`` float32 [H,W] z-depth (0 = no surface)."""
+    """One rendered view: ``image`` uint8 [H,W,3] sRGB, ``depth`` float32 [H,W] z-depth (0 = no
+    surface) and ``linear`` float32 [H,W,3] scene-referred RGB (before any camera response)."""
 
     image: np.ndarray
     depth: np.ndarray
+    linear: np.ndarray | None = None
 
 
 def pixel_rays(K: np.ndarray, cam_from_world: np.ndarray, height: int, width: int,
@@ -163,6 +172,7 @@ def render_view(renderer: Renderer, K: np.ndarray, cam_from_world: np.ndarray, h
     grid = (np.arange(s) + 0.5) / s - 0.5
     offsets = np.stack(np.meshgrid(grid, grid, indexing="xy"), axis=-1).reshape(-1, 2)
     origins, dirs = pixel_rays(K, cam_from_world, height, width, offsets)
-    linear = renderer.shade(origins, dirs).reshape(height, width, s * s, 3).mean(axis=2)
+    pixel_angle = 2.0 / (abs(K[0, 0]) + abs(K[1, 1]))
+    linear = renderer.shade(origins, dirs, pixel_angle).reshape(height, width, s * s, 3).mean(axis=2)
     srgb = np.clip(linear, 0, 1) ** (1 / 2.2)
-    return Rendering(image=(srgb * 255 + 0.5).astype(np.uint8), depth=depth)
+    return Rendering(image=(srgb * 255 + 0.5).astype(np.uint8), depth=depth, linear=linear.astype(np.float32))

@@ -2,18 +2,28 @@
 
 Each scene (deterministic from ``(seed, index)``) is a random arrangement of boxes, spheres,
 deformed blobs, height fields, thin poles/planks and rings on a ground plane, with occluders and an
-open, walled or enclosed background; every surface has a solid procedural material. Cameras follow
-an object orbit, a hemisphere or a forward-facing walk. Per scene folder::
+open, walled or enclosed background; every surface has a solid procedural material with photo-like
+statistics (textures.py). Cameras are rigs like real captures: an object orbit (neighbours 5-9
+degrees apart), a DTU-like hemisphere of rows (6-13 degrees), or a forward-facing walk with 2.5-6
+degrees per frame, so that the best sources are 5-15 degrees from the reference. Photos go through
+a simple camera model (photometric.py: auto-exposure, white balance, vignetting, blur, sensor
+noise, per-view JPEG quality). Per scene folder::
 
     images/00000000.jpg   cams/00000000_cam.txt   depths/00000000.npy (float32 z, 0 = invalid)
     masks/00000000.png    pair.txt (10 sources scored by overlap and angle)   scene.json (written last)
 
-Units are millimetre-like (objects 50-400 across, cameras 250-1200 away), as in DTU, so the
-"1 and 3 depth units" thresholds of e1/e3 mean what they mean there.
+The depth range in each cam file is what the views stage would compute from sparse points: the
+1st-99th percentile of the depths of sampled reference pixels seen by at least one other view,
+widened by 10 % of the span (views.depth_range), not the GT min/max.
+
+Units are millimetre-like (objects 35-280 across, cameras 350-800 from the object, walks 700-1300
+from the scene), as in DTU, so the "1 and 3 depth units" thresholds of e1/e3 mean what they mean
+there.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -26,8 +36,11 @@ from ..geometry.lookat import look_at
 from ..io.atomic import atomic_path, save_npy_atomic, write_text_atomic
 from ..io.mvsnet import MVSNetCam, write_cam_txt, write_pair_txt
 from ..log import logger, progress
+from ..runtime import single_thread_blas
+from ..views import ViewsConfig, depth_range
+from .photometric import develop, sample_capture, sample_view
 from .render import Light, Renderer, Scene, render_view
-from .textures import Material, random_material
+from .textures import Material, make_noise_table, random_material
 
 LAYOUTS = ("orbit", "hemisphere", "walk")
 DEPTH_NUM = 192
@@ -41,14 +54,15 @@ class SynthConfig:
     """Image height in pixels."""
     width: int = 320
     """Image width in pixels."""
-    views: int = 16
+    views: int = 24
     """Views per scene."""
     supersample: int = 2
     """Anti-aliasing: supersample x supersample colour rays per pixel."""
     image_format: str = "jpg"
     """'jpg' or 'png'."""
     jpeg_quality: int = 95
-    """JPEG quality when image_format is jpg."""
+    """Highest JPEG quality when image_format is jpg (each capture and view draws a lower one when
+    ``photometric`` > 0)."""
     num_sources: int = 10
     """Source views listed per reference in pair.txt."""
     layout: str = "any"
@@ -56,9 +70,12 @@ class SynthConfig:
     richness: float = 1.0
     """Scales the share of strongly textured materials (1 = training mix; >1 = fewer flat surfaces)."""
     orbit_span: float = 0.0
-    """Orbit arc in degrees (0 = random 120-360)."""
+    """Orbit arc in degrees (0 = neighbours a random 5-9 degrees apart, capped at a full circle)."""
     orbit_elevation: float = 0.0
-    """Orbit elevation in degrees (0 = random 12-45)."""
+    """Orbit elevation in degrees (0 = random 25-55)."""
+    photometric: float = 1.0
+    """Strength of the camera effects (exposure and white-balance changes, vignetting, blur, noise,
+    lower JPEG quality); 0 = an ideal camera with auto-exposure only."""
 
 
 # --------------------------------------------------------------------------- geometry
@@ -162,58 +179,98 @@ def _lowest_z(mesh) -> float:
 
 def _material(rng: np.random.Generator, richness: float) -> Material:
     vivid = richness > 1 and rng.random() < 1 - 1 / richness
-    return random_material(rng, low_texture=rng.random() < 0.12 / max(richness, 1e-3), vivid=vivid)
+    return random_material(rng, vivid=vivid, flat_share=0.05 / max(richness, 1e-3))
 
 
-def build_scene(rng: np.random.Generator, layout: str, richness: float = 1.0) -> tuple[Scene, dict]:
-    """A random scene for ``layout`` and a description of what is in it."""
+def build_scene(rng: np.random.Generator, layout: str, richness: float = 1.0,
+                centres: np.ndarray | None = None) -> tuple[Scene, dict]:
+    """A random scene for ``layout`` and a description of what is in it. ``centres`` [V,3] are the
+    camera centres of the rig (:func:`sample_cameras`): walks put their objects along the path,
+    orbits size their ground and walls to the orbit radius."""
     import open3d as o3d
 
     G = o3d.geometry.TriangleMesh
-    scene = Scene(noise_table=rng.random(1 << 16))
+    scene = Scene(noise_table=make_noise_table(rng))
     info: dict = {"layout": layout, "objects": []}
     walk = layout == "walk"
-    # ground
-    half = rng.uniform(700, 1600)
+    if centres is None:
+        centres = np.array([[600.0, 0, 300], [-600.0, 0, 300]]) if not walk else np.array([[0.0, -1000, 150]])
+    if walk:
+        dist = float(-centres[:, 1].mean())  # the path runs along x at y = -dist, looking along +y
+        x_lo, x_hi = float(centres[:, 0].min()) - 250, float(centres[:, 0].max()) + 250
+        ground_centre = np.array([(x_lo + x_hi) / 2, 0.0, 0.0])
+        half = max((x_hi - x_lo) / 2 + 600, 1.8 * dist)
+        bg = "walls"
+        clearance = 150.0
+    else:
+        radius = float(np.median(np.linalg.norm(centres, axis=1)))
+        reach = float(np.linalg.norm(centres[:, :2], axis=1).max())
+        ground_centre = np.zeros(3)
+        bg = str(rng.choice(["open", "walls", "room"], p=[0.45, 0.4, 0.15]))
+        wall_dist = reach * rng.uniform(1.05, 1.3) + 30  # behind the cameras, never between them and the objects
+        # open: a table-like ground that ends under the cameras (DTU-like near background)
+        half = wall_dist + 50 if bg != "open" else radius * rng.uniform(0.5, 1.0)
+        clearance = 0.08 * radius
+    info["background"] = bg
     if rng.random() < 0.35:
         ground = _grid_mesh(_smooth_field(rng, 40) * rng.uniform(5, 40), 2 * half, 2 * half)
     else:
         ground = _grid_mesh(np.zeros((2, 2)), 2 * half, 2 * half)
-    scene.add(ground, _material(rng, richness), smooth=True)
-    # objects in the working volume (around the origin; in front of the walk cameras for 'walk')
-    n_obj = int(rng.integers(3, 9))
-    spread = rng.uniform(120, 260) if not walk else rng.uniform(300, 700)
+    scene.add(ground.translate(ground_centre), _material(rng, richness), smooth=True)
+
+    def place(mesh, lo: float, hi: float, lift: float = 0.0) -> bool:
+        """Put ``mesh`` on the ground at a random spot clear of every camera; False if none found."""
+        for _ in range(6):
+            if walk:
+                x, y = rng.uniform(x_lo, x_hi), rng.uniform(lo, hi) * dist
+            else:
+                x, y = rng.uniform(-spread, spread, 2)
+            moved = copy.deepcopy(mesh).translate([x, y, -_lowest_z(mesh) + lift])
+            box = moved.get_axis_aligned_bounding_box()
+            inside = np.all((centres > np.asarray(box.min_bound) - clearance)
+                            & (centres < np.asarray(box.max_bound) + clearance), axis=1)
+            if not inside.any():
+                mesh.translate([x, y, -_lowest_z(mesh) + lift])
+                return True
+        return False
+
+    # objects in the working volume (around the origin; in front of the path for 'walk'), sized to the rig
+    n_obj = int(rng.integers(3, 9)) if not walk else int(rng.integers(5, 13))
+    spread = rng.uniform(0.08, 0.22) * radius if not walk else 0.0
     for _ in range(n_obj):
-        size = rng.uniform(50, 220) if not walk else rng.uniform(80, 350)
+        size = rng.uniform(0.1, 0.3) * radius if not walk else rng.uniform(80, 350)
         mesh, smooth, kind = _random_object(rng, size)
-        x, y = rng.uniform(-spread, spread, 2)
-        if walk:
-            y = rng.uniform(150, 1200)
-        lift = 0.0 if rng.random() < 0.8 else rng.uniform(20, 150)
-        mesh.translate([x, y, -_lowest_z(mesh) + lift - rng.uniform(0, 0.1) * size])
-        scene.add(mesh, _material(rng, richness), smooth=smooth)
-        info["objects"].append(kind)
+        lift = 0.0 if rng.random() < 0.8 else rng.uniform(0.1, 0.6) * size
+        if place(mesh, -0.45, 0.05, lift - rng.uniform(0, 0.1) * size):
+            scene.add(mesh, _material(rng, richness), smooth=smooth)
+            info["objects"].append(kind)
     for _ in range(int(rng.integers(0, 4))):
-        mesh = _thin_object(rng, rng.uniform(80, 250))
-        x, y = rng.uniform(-spread, spread, 2) if not walk else (rng.uniform(-600, 600), rng.uniform(150, 900))
-        mesh.translate([x, y, -_lowest_z(mesh)])
-        scene.add(mesh, _material(rng, richness))
-        info["objects"].append("thin")
-    # background: open sky, a few backdrop walls, or a closed room
-    bg = str(rng.choice(["open", "walls", "room"], p=[0.35, 0.45, 0.2]))
-    info["background"] = bg
-    if bg == "walls" or walk:
+        mesh = _thin_object(rng, rng.uniform(0.15, 0.45) * radius if not walk else rng.uniform(80, 250))
+        if place(mesh, -0.4, 0.05):
+            scene.add(mesh, _material(rng, richness))
+            info["objects"].append("thin")
+    # background: open sky, a few backdrop walls, or a closed room (walks: a row of facades)
+    if walk:
+        x = x_lo - 400
+        while x < x_hi + 400:
+            e = np.array([rng.uniform(500, 1500), 20.0, rng.uniform(400, 1000)])
+            wall = G.create_box(*e).translate([0.0, -e[1] / 2, 0])
+            wall.rotate(_rot_z(rng.normal(0, 0.15)), center=np.zeros(3))
+            wall.translate([x, rng.uniform(0.05, 0.35) * dist, 0])
+            scene.add(wall, _material(rng, richness))
+            x += e[0] * rng.uniform(0.8, 1.0)
+    elif bg == "walls":
         for _ in range(int(rng.integers(1, 4))):
-            ang = rng.uniform(0, 2 * np.pi) if not walk else np.pi / 2 + rng.uniform(-0.4, 0.4)
-            dist = rng.uniform(0.6, 0.95) * half if not walk else rng.uniform(1300, 1600)
-            e = np.array([rng.uniform(600, 2000), 20.0, rng.uniform(300, 900)])
+            ang = rng.uniform(0, 2 * np.pi)
+            e = np.array([rng.uniform(1.0, 3.0) * radius, 20.0, rng.uniform(0.5, 1.5) * radius])
             wall = G.create_box(*e).translate([-e[0] / 2, -e[1] / 2, 0])
             wall.rotate(_rot_z(ang - np.pi / 2), center=np.zeros(3))
-            wall.translate([dist * np.cos(ang), dist * np.sin(ang), 0])
+            wall.translate([wall_dist * np.cos(ang), wall_dist * np.sin(ang), 0])
             scene.add(wall, _material(rng, richness))
     elif bg == "room":
-        e = np.array([2 * half, 2 * half, rng.uniform(600, 1200)])
-        room = G.create_box(*e).translate([-half, -half, -1.0])
+        top = max(float(centres[:, 2].max()) + rng.uniform(150, 400), 600.0)
+        e = np.array([2 * wall_dist, 2 * wall_dist, top])
+        room = G.create_box(*e).translate([-wall_dist, -wall_dist, -1.0])
         scene.add(room, _material(rng, richness))
     # lights: a key light with shadows plus fill lights
     for k in range(int(rng.integers(1, 4))):
@@ -231,41 +288,70 @@ def build_scene(rng: np.random.Generator, layout: str, richness: float = 1.0) ->
 # --------------------------------------------------------------------------- cameras
 
 
+def _orbit_angles(rng: np.random.Generator, views: int, span_deg: float, elevation_deg: float):
+    """Azimuths and elevations [V] (radians) of one ring: neighbours 5-9 degrees apart as seen from
+    the centre (the azimuth step is that over cos(elevation)), or ``span_deg`` of azimuth spread
+    evenly; capped at a full circle."""
+    elev0 = np.deg2rad(elevation_deg if elevation_deg > 0 else rng.uniform(25, 55))
+    step = np.deg2rad(rng.uniform(5, 9)) / np.cos(elev0)
+    if span_deg > 0:
+        span = np.deg2rad(span_deg)
+        step = span / views if span_deg >= 359 else span / max(views - 1, 1)
+    step = min(step, 2 * np.pi / views)
+    az = rng.uniform(0, 2 * np.pi) + step * np.arange(views) + rng.normal(0, 0.1 * step, views)
+    return az, elev0 + rng.normal(0, 0.02, views)
+
+
+def _hemisphere_angles(rng: np.random.Generator, views: int):
+    """Azimuths and elevations [V] (radians) of a DTU-like rig: 2-4 rows of cameras, rows 7-13
+    degrees apart, neighbours in a row 6-12 degrees apart on the sphere, in snake order."""
+    rows = int(rng.integers(2, 5)) if views >= 8 else 1
+    per_row = int(np.ceil(views / rows))
+    row_step = np.deg2rad(rng.uniform(7, 13))
+    elev0 = np.deg2rad(rng.uniform(20, 40))
+    along = np.deg2rad(rng.uniform(6, 12))
+    az_c = rng.uniform(0, 2 * np.pi)
+    az, elev = [], []
+    for r in range(rows):
+        e = min(elev0 + r * row_step, np.deg2rad(80))
+        step = min(along / np.cos(e), 2 * np.pi / per_row)
+        k = np.arange(per_row) - (per_row - 1) / 2
+        row = az_c + (k if r % 2 == 0 else k[::-1]) * step
+        az.extend(row + rng.normal(0, 0.1 * step, per_row))
+        elev.extend(e + rng.normal(0, 0.1 * row_step, per_row))
+    return np.array(az[:views]), np.array(elev[:views])
+
+
 def sample_cameras(rng: np.random.Generator, layout: str, views: int, height: int, width: int,
                    orbit_span: float = 0.0, orbit_elevation: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Intrinsics [V,3,3] and cam_from_world [V,4,4] for a capture ``layout``."""
-    fov_x = np.deg2rad(rng.uniform(40, 65))
+    """Intrinsics [V,3,3] and cam_from_world [V,4,4] for a capture ``layout``: 'orbit' (one ring),
+    'hemisphere' (rows of rings) or 'walk' (a sideways/forward path looking along +y at the
+    scene 700-1300 units ahead, 2.5-6 degrees per frame, so that the best sources are a few frames
+    apart)."""
+    fov_x = np.deg2rad(rng.uniform(30, 60))
     f = 0.5 * width / np.tan(fov_x / 2)
     Ks, poses = [], []
     if layout == "walk":
-        start = np.array([rng.uniform(-200, 200), rng.uniform(-700, -300), rng.uniform(60, 250)])
-        step = rng.uniform(15, 50)
-        heading = np.array([1.0, rng.uniform(-0.3, 0.3), 0.0])
-        heading /= np.linalg.norm(heading)
-        forward = rng.uniform(0, 0.6)  # part of the motion along the view direction
+        dist = rng.uniform(700, 1300)
+        step = dist * np.tan(np.deg2rad(rng.uniform(2.5, 6)))
+        forward = rng.uniform(0, 0.25)  # share of the motion along the view direction
+        heading = np.array([np.sqrt(1 - forward ** 2), forward, 0.0])
+        eye0 = np.array([-(views - 1) / 2 * step * heading[0], -dist - (views - 1) / 2 * step * forward,
+                         rng.uniform(80, 250)])
+        pitch = rng.uniform(-80, 60)
         for i in range(views):
-            eye = start + i * step * (heading * (1 - forward) + np.array([0, forward, 0])) + rng.normal(0, 3, 3)
-            target = eye + np.array([rng.normal(0, 60), 1000.0, rng.uniform(-250, 0)])
+            eye = eye0 + i * step * heading + rng.normal(0, 0.05 * step, 3)
+            target = eye + np.array([rng.normal(0, 40), 1000.0, pitch + rng.normal(0, 20)])
             poses.append(look_at(eye, target, roll=rng.normal(0, 0.02)))
     else:
-        radius = rng.uniform(450, 900)
-        centre = np.array([rng.normal(0, 20), rng.normal(0, 20), rng.uniform(30, 90)])
         if layout == "orbit":
-            elev0 = np.deg2rad(rng.uniform(12, 45))
-            if orbit_elevation > 0:
-                elev0 = np.deg2rad(orbit_elevation)
-            span = np.deg2rad(rng.uniform(120, 360))
-            if orbit_span > 0:
-                span = np.deg2rad(orbit_span)
-            az0 = rng.uniform(0, 2 * np.pi)
-            n = views if span < np.deg2rad(359) else views + 1
-            az = az0 + np.linspace(0, span, n)[:views] + rng.normal(0, 0.02, views)
-            elev = elev0 + rng.normal(0, 0.04, views)
-        else:  # hemisphere: scattered over a spherical cap, ordered by azimuth
-            az = np.sort(rng.uniform(0, 2 * np.pi, views))
-            elev = np.deg2rad(rng.uniform(12, 70, views))
+            az, elev = _orbit_angles(rng, views, orbit_span, orbit_elevation)
+        else:
+            az, elev = _hemisphere_angles(rng, views)
+        radius = rng.uniform(350, 800)
+        centre = np.array([rng.normal(0, 20), rng.normal(0, 20), rng.uniform(30, 90)])
         for a, e in zip(az, elev, strict=True):
-            r = radius * rng.uniform(0.9, 1.1)
+            r = radius * rng.uniform(0.95, 1.05)
             eye = centre + r * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
             poses.append(look_at(eye, centre + rng.normal(0, 25, 3), roll=rng.normal(0, 0.03)))
     for _ in range(views):
@@ -276,22 +362,23 @@ def sample_cameras(rng: np.random.Generator, layout: str, views: int, height: in
     return np.stack(Ks), np.stack(poses)
 
 
-# --------------------------------------------------------------------------- view pairs
+# --------------------------------------------------------------------------- view pairs and ranges
 
 
-def score_pairs(Ks: np.ndarray, poses: np.ndarray, depths: np.ndarray, num_sources: int = 10,
-                samples: int = 1500, seed: int = 0) -> dict[int, list[tuple[int, float]]]:
-    """MVSNet-style view scores from GT: sum over sampled reference pixels that are visible in the
-    source (reprojected depth agrees within 1 %) of the angle prior exp(-(a - 5deg)^2 / 2 s^2)
-    (s = 1deg below 5deg, 10deg above)."""
+def covisibility(Ks: np.ndarray, poses: np.ndarray, depths: np.ndarray, samples: int = 1500,
+                 seed: int = 0) -> list[dict[str, np.ndarray]]:
+    """Per reference, ``samples`` random pixels with GT depth and where the other views see them:
+    ``z`` [S] reference depth, ``visible`` [V,S] (the reprojected depth agrees within 1 % with that
+    view's GT; False for the reference itself), ``angle`` [V,S] triangulation angle in degrees
+    between the reference and each view. K [V,3,3], poses cam_from_world [V,4,4], depths [V,H,W]."""
     rng = np.random.default_rng(seed)
     V, H, W = depths.shape
     centres = np.stack([-p[:3, :3].T @ p[:3, 3] for p in poses])
-    pairs: dict[int, list[tuple[int, float]]] = {}
+    out = []
     for i in range(V):
         vv, uu = np.nonzero(depths[i] > 0)
         if len(vv) == 0:
-            pairs[i] = []
+            out.append({"z": np.zeros(0), "visible": np.zeros((V, 0), bool), "angle": np.zeros((V, 0))})
             continue
         pick = rng.choice(len(vv), size=min(samples, len(vv)), replace=False)
         u, v = uu[pick].astype(np.float64), vv[pick].astype(np.float64)
@@ -299,7 +386,10 @@ def score_pairs(Ks: np.ndarray, poses: np.ndarray, depths: np.ndarray, num_sourc
         cam = (np.stack([u, v, np.ones_like(u)], 1) @ np.linalg.inv(Ks[i]).T) * z[:, None]
         R, t = poses[i][:3, :3], poses[i][:3, 3]
         world = (cam - t) @ R  # R^T (x - t)
-        scores = []
+        visible = np.zeros((V, len(z)), dtype=bool)
+        angle = np.zeros((V, len(z)))
+        a = centres[i] - world
+        a /= np.linalg.norm(a, axis=1, keepdims=True)
         for j in range(V):
             if j == i:
                 continue
@@ -310,50 +400,88 @@ def score_pairs(Ks: np.ndarray, poses: np.ndarray, depths: np.ndarray, num_sourc
                 uj = np.rint(uvj[:, 0] / zj).astype(np.int64, copy=False)
                 vj = np.rint(uvj[:, 1] / zj).astype(np.int64, copy=False)
             inside = (zj > 0) & (uj >= 0) & (uj < W) & (vj >= 0) & (vj < H)
-            vis = np.zeros(len(z), dtype=bool)
             dj = depths[j][vj[inside], uj[inside]]
-            vis[inside] = (dj > 0) & (np.abs(dj - zj[inside]) < 0.01 * zj[inside])
-            if not vis.any():
-                continue
-            a = centres[i] - world[vis]
-            b = centres[j] - world[vis]
-            cosang = np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
-            ang = np.rad2deg(np.arccos(np.clip(cosang, -1, 1)))
-            sigma = np.where(ang <= 5.0, 1.0, 10.0)
-            score = float(np.exp(-((ang - 5.0) ** 2) / (2 * sigma ** 2)).sum())
-            if score > 0:
-                scores.append((j, score))
+            visible[j, inside] = (dj > 0) & (np.abs(dj - zj[inside]) < 0.01 * zj[inside])
+            b = centres[j] - world
+            b /= np.linalg.norm(b, axis=1, keepdims=True)
+            angle[j] = np.rad2deg(np.arccos(np.clip(np.sum(a * b, 1), -1, 1)))
+        out.append({"z": z, "visible": visible, "angle": angle})
+    return out
+
+
+def pairs_from_covisibility(covis: list[dict[str, np.ndarray]], num_sources: int = 10,
+                            theta0: float = 5.0, sigma1: float = 1.0, sigma2: float = 10.0
+                            ) -> dict[int, list[tuple[int, float]]]:
+    """MVSNet-style view scores: per reference, the sum over its covisible samples of the angle prior
+    exp(-(a - theta0)^2 / 2 s^2) (s = sigma1 below theta0, sigma2 above), best ``num_sources`` first."""
+    pairs: dict[int, list[tuple[int, float]]] = {}
+    for i, c in enumerate(covis):
+        sigma = np.where(c["angle"] <= theta0, sigma1, sigma2)
+        g = np.exp(-((c["angle"] - theta0) ** 2) / (2 * sigma ** 2)) * c["visible"]
+        scores = [(j, float(s)) for j, s in enumerate(g.sum(axis=1)) if j != i and s > 0]
         scores.sort(key=lambda s: -s[1])
         pairs[i] = scores[:num_sources]
     return pairs
 
 
+def score_pairs(Ks: np.ndarray, poses: np.ndarray, depths: np.ndarray, num_sources: int = 10,
+                samples: int = 1500, seed: int = 0) -> dict[int, list[tuple[int, float]]]:
+    """MVSNet-style view scores from GT (:func:`covisibility`, then :func:`pairs_from_covisibility`)."""
+    return pairs_from_covisibility(covisibility(Ks, poses, depths, samples, seed), num_sources)
+
+
+def sparse_depth_range(cov: dict[str, np.ndarray], depth: np.ndarray, cfg: ViewsConfig | None = None
+                       ) -> tuple[float, float, str]:
+    """(depth_min, depth_max, source) of one view as the views stage would compute it from sparse
+    points: :func:`mvs_pipeline.views.depth_range` of the depths of the samples that at least one
+    other view sees (``source`` 'sparse'); too few of them: the GT min/max +-1 % ('gt')."""
+    cfg = cfg or ViewsConfig()
+    points = cov["z"][cov["visible"].any(axis=0)] if cov["visible"].size else np.zeros(0)
+    dmin, dmax, problem = depth_range(points, cfg)
+    if problem is None:
+        return dmin, dmax, "sparse"
+    valid = depth[depth > 0]
+    if len(valid):
+        return float(valid.min()) * 0.99, float(valid.max()) * 1.01, "gt"
+    return 100.0, 1000.0, "gt"
+
+
 # --------------------------------------------------------------------------- writing
 
 
-def scene_seed(seed: int, index: int) -> np.random.SeedSequence:
-    return np.random.SeedSequence([int(seed), int(index)])
+def scene_seed(seed: int, index: int, stream: int = 0) -> np.random.SeedSequence:
+    """Seed of scene ``index`` of set ``seed``; ``stream`` 1 is the camera-response stream, so that
+    photometric settings never shift the geometry."""
+    return np.random.SeedSequence([int(seed), int(index)] + ([int(stream)] if stream else []))
 
 
 def render_scene(index: int, seed: int, cfg: SynthConfig) -> dict:
-    """Render scene ``index`` of the set ``seed`` in memory: images, depths, K, poses, pairs, info."""
+    """Render scene ``index`` of the set ``seed`` in memory: images, depths, K, poses, pairs, ranges, info."""
     rng = np.random.default_rng(scene_seed(seed, index))
     layout = cfg.layout if cfg.layout != "any" else str(rng.choice(LAYOUTS, p=[0.45, 0.35, 0.2]))
-    scene, info = build_scene(rng, layout, cfg.richness)
     Ks, poses = sample_cameras(rng, layout, cfg.views, cfg.height, cfg.width, cfg.orbit_span,
-                                 cfg.orbit_elevation)
+                               cfg.orbit_elevation)
+    centres = np.stack([-p[:3, :3].T @ p[:3, 3] for p in poses])
+    scene, info = build_scene(rng, layout, cfg.richness, centres)
     renderer = Renderer(scene)
-    images, depths = [], []
+    photo_rng = np.random.default_rng(scene_seed(seed, index, 1))
+    look = sample_capture(photo_rng, cfg.photometric, cfg.jpeg_quality)
+    images, depths, qualities = [], [], []
     for K, pose in zip(Ks, poses, strict=True):
         r = render_view(renderer, K, pose, cfg.height, cfg.width, cfg.supersample)
-        images.append(r.image)
+        view = sample_view(photo_rng, look)
+        images.append(develop(r.linear, K, look, view, photo_rng))
+        qualities.append(view.jpeg_quality)
         depths.append(r.depth)
     depths_arr = np.stack(depths)
-    pairs = score_pairs(Ks, poses, depths_arr, cfg.num_sources, seed=int(rng.integers(1 << 31)))
+    covis = covisibility(Ks, poses, depths_arr, seed=int(rng.integers(1 << 31)))
+    pairs = pairs_from_covisibility(covis, cfg.num_sources)
+    ranges = [sparse_depth_range(c, d) for c, d in zip(covis, depths_arr, strict=True)]
     info.update(seed=int(seed), index=int(index), views=cfg.views, height=cfg.height, width=cfg.width,
-                valid_fraction=[float((d > 0).mean()) for d in depths])
+                valid_fraction=[float((d > 0).mean()) for d in depths],
+                range_source=[src for _, _, src in ranges], jpeg_quality=qualities)
     return {"images": images, "depths": depths_arr, "K": Ks, "cam_from_world": poses, "pairs": pairs,
-            "info": info}
+            "ranges": [(lo, hi) for lo, hi, _ in ranges], "jpeg_quality": qualities, "info": info}
 
 
 def write_scene(scene_dir: Path, data: dict, cfg: SynthConfig) -> None:
@@ -361,19 +489,16 @@ def write_scene(scene_dir: Path, data: dict, cfg: SynthConfig) -> None:
     for sub in ("images", "cams", "depths", "masks"):
         (scene_dir / sub).mkdir(parents=True, exist_ok=True)
     ext = ".jpg" if cfg.image_format == "jpg" else ".png"
-    params = [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality] if ext == ".jpg" else []
     for i, (image, depth) in enumerate(zip(data["images"], data["depths"], strict=True)):
         name = f"{i:08d}"
+        quality = data.get("jpeg_quality", [cfg.jpeg_quality] * len(data["images"]))[i]
+        params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if ext == ".jpg" else []
         with atomic_path(scene_dir / "images" / f"{name}{ext}", suffix=ext) as tmp:
             cv2.imwrite(str(tmp), cv2.cvtColor(image, cv2.COLOR_RGB2BGR), params)
         with atomic_path(scene_dir / "masks" / f"{name}.png", suffix=".png") as tmp:
             cv2.imwrite(str(tmp), ((depth > 0) * 255).astype(np.uint8))
         save_npy_atomic(scene_dir / "depths" / f"{name}.npy", depth.astype(np.float32))
-        valid = depth[depth > 0]
-        if len(valid):
-            dmin, dmax = float(valid.min()) * 0.99, float(valid.max()) * 1.01
-        else:
-            dmin, dmax = 100.0, 1000.0
+        dmin, dmax = data["ranges"][i]
         write_cam_txt(scene_dir / "cams" / f"{name}_cam.txt",
                       MVSNetCam(data["K"][i], data["cam_from_world"][i], dmin, (dmax - dmin) / (DEPTH_NUM - 1),
                                 DEPTH_NUM, dmax))
@@ -389,6 +514,7 @@ def generate(outdir: Path, scenes: int, seed: int, cfg: SynthConfig, start: int 
     """Render scenes ``start .. start+scenes-1`` of set ``seed`` into ``outdir`` (skips finished ones)."""
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
+    single_thread_blas()  # one process per core; BLAS threads only fight over the cores here
     t0 = time.perf_counter()
     done = rendered = 0
     for index in progress(range(start, start + scenes), desc="synth", total=scenes, unit="scene"):
