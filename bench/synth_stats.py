@@ -104,7 +104,7 @@ def synth_stats(root: Path, ranks: int = 4) -> dict:
             "texture_p10_p90": np.nanpercentile(textures, [10, 90]).tolist(),
             "flat_views": float(np.mean(flat)), "angles": np.nanmedian(a, axis=0).tolist(),
             "range_ratio": float(np.median(ratios)), "range_ratio_p10_p90": np.percentile(ratios, [10, 90]).tolist(),
-            "gt_in_range": float(np.nanmedian(inside))}
+            "gt_in_range": float(np.nanmean(inside))}
 
 
 def main() -> None:
@@ -137,12 +137,14 @@ def main() -> None:
         if out is None:
             tmp = tempfile.TemporaryDirectory()
             out = Path(tmp.name)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         cfg = SynthConfig(height=h, width=w, views=args.views, layout=args.layout)
         gen = generate(out, args.render, args.seed, cfg)
-        wall = time.perf_counter() - t0
-        print(f"rendered {gen['rendered']} scenes x {args.views} views at {args.size} in {wall:.1f} s "
-              f"({gen['views_per_min']:.1f} views/min, 1 process)")
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        n = gen["rendered"] * args.views
+        print(f"rendered {gen['rendered']} scenes x {args.views} views at {args.size} in {wall:.1f} s wall, "
+              f"{cpu:.1f} s CPU: {60 * n / wall:.1f} views/min (1 process), {cpu / max(n, 1):.2f} CPU-s/view "
+              f"({60 * n / max(cpu, 1e-9):.0f} views/min per free core)")
         sets.append(out)
     for root in sets:
         s = synth_stats(root)
@@ -151,7 +153,7 @@ def main() -> None:
               f"{100 * s['flat_views']:.0f} %)")
         print("       source angle rank 1-4 (median, deg): " + " ".join(f"{x:.1f}" for x in s["angles"]))
         print(f"       depth max/min median {s['range_ratio']:.2f} (p10-p90 {s['range_ratio_p10_p90'][0]:.2f}-"
-              f"{s['range_ratio_p10_p90'][1]:.2f}); GT pixels inside the range {100 * s['gt_in_range']:.1f} %")
+              f"{s['range_ratio_p10_p90'][1]:.2f}); GT pixels inside the range {100 * s['gt_in_range']:.1f} % (mean)")
     if tmp is not None:
         tmp.cleanup()
 

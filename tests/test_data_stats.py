@@ -1,7 +1,15 @@
 import numpy as np
 import pytest
 
-from mvs_pipeline.data.photometric import CaptureLook, ViewLook, develop, sample_capture, sample_view, vignette
+from mvs_pipeline.data.photometric import (
+    CaptureLook,
+    ViewLook,
+    auto_exposures,
+    develop,
+    sample_capture,
+    sample_view,
+    vignette,
+)
 from mvs_pipeline.data.stats import (
     axis_neighbour_angles,
     local_std,
@@ -102,3 +110,11 @@ def test_single_thread_blas_is_harmless(repeat):
     assert single_thread_blas() in (True, False)
     a = np.arange(12.0).reshape(4, 3)
     assert np.allclose(a @ np.eye(3), a)
+
+
+def test_auto_exposure_follows_views_only_partly():
+    look = CaptureLook(adaptation=0.5)
+    e = auto_exposures([0.09, 0.36], look)  # one view 4x brighter than the other
+    assert np.isclose(e[0] / e[1], 2.0)  # half the 4x difference is compensated
+    assert np.isclose(np.sqrt(e[0] * e[1]), 0.18 / 0.18)  # the capture's median maps to the target
+    assert np.allclose(auto_exposures([0.09, 0.36], CaptureLook(adaptation=0.0)), 1.0)

@@ -1,5 +1,6 @@
-"""A simple digital camera for rendered views: auto-exposure, white balance, vignetting, lens blur,
-sensor noise and the sRGB tone curve; JPEG quality is chosen per view and applied when writing.
+"""A simple digital camera for rendered views: auto-exposure (partly per view), white balance,
+vignetting, lens blur, sensor noise and the sRGB tone curve; JPEG quality is chosen per view and
+applied when writing.
 
 The same capture (scene) keeps one camera character (lens vignetting, ISO noise level, blur, white
 balance) and each view varies it a little, as consecutive photos of a real capture do, so
@@ -22,7 +23,10 @@ class CaptureLook:
     """One capture's camera character (drawn once per scene by :func:`sample_capture`)."""
 
     grey_target: float = 0.18
-    """Auto-exposure target: the view's median linear luminance is mapped here."""
+    """Auto-exposure target: the capture's median linear luminance is mapped here."""
+    adaptation: float = 0.5
+    """How far auto-exposure follows each view's own median (0 = one exposure for the capture, 1 =
+    every view exposed for itself)."""
     exposure_jitter: float = 0.0
     """Per-view log-exposure standard deviation around the auto-exposure value."""
     white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -63,6 +67,7 @@ def sample_capture(rng: np.random.Generator, strength: float = 1.0, jpeg_quality
     wb /= np.exp(np.log(wb).mean())
     return CaptureLook(
         grey_target=float(0.18 * np.exp(rng.normal(0.0, 0.25 * s))),
+        adaptation=float(rng.uniform(0.3, 0.7)) if s > 0 else 0.5,
         exposure_jitter=0.12 * s * float(rng.uniform(0.3, 1.0)),
         white_balance=tuple(float(x) for x in wb),
         wb_jitter=0.02 * s * float(rng.uniform(0.2, 1.0)),
@@ -95,13 +100,27 @@ def vignette(height: int, width: int, K: np.ndarray, strength: float) -> np.ndar
     return 1.0 - strength * r2 / max(float(corner), 1e-9)
 
 
-def develop(linear: np.ndarray, K: np.ndarray, look: CaptureLook, view: ViewLook,
-            rng: np.random.Generator) -> np.ndarray:
-    """Scene-referred linear RGB [H,W,3] -> the camera's uint8 sRGB photo [H,W,3] (before JPEG)."""
+def median_luminance(linear: np.ndarray) -> float:
+    """Median Rec. 709 luminance of a linear RGB image [H,W,3]."""
+    return float(np.median(np.asarray(linear, np.float32) @ np.array([0.2126, 0.7152, 0.0722], np.float32)))
+
+
+def auto_exposures(medians: list[float], look: CaptureLook) -> np.ndarray:
+    """Exposure multipliers [V] of a capture's views from their median luminances [V]: the target
+    over a blend (in log space, ``look.adaptation``) of each view's median and the capture's."""
+    m = np.log(np.maximum(np.asarray(medians, np.float64), 1e-4))
+    blend = look.adaptation * m + (1 - look.adaptation) * m.mean()
+    return np.clip(look.grey_target / np.exp(blend), 0.25, 4.0)
+
+
+def develop(linear: np.ndarray, K: np.ndarray, look: CaptureLook, view: ViewLook, rng: np.random.Generator,
+            exposure: float | None = None) -> np.ndarray:
+    """Scene-referred linear RGB [H,W,3] -> the camera's uint8 sRGB photo [H,W,3] (before JPEG).
+    ``exposure``: from :func:`auto_exposures` for a whole capture; None = this view's own auto-exposure."""
     x = np.asarray(linear, dtype=np.float32)
-    lum = x @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
-    median = float(np.median(lum))
-    exposure = float(np.clip(look.grey_target / max(median, 1e-4), 0.25, 4.0)) * view.exposure_scale
+    if exposure is None:
+        exposure = float(auto_exposures([median_luminance(x)], look)[0])
+    exposure = exposure * view.exposure_scale
     x = x * (exposure * view.white_balance.astype(np.float32))[None, None]
     if look.vignetting > 0:
         x = x * vignette(x.shape[0], x.shape[1], K, look.vignetting)[..., None]

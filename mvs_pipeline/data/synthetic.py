@@ -38,7 +38,7 @@ from ..io.mvsnet import MVSNetCam, write_cam_txt, write_pair_txt
 from ..log import logger, progress
 from ..runtime import single_thread_blas
 from ..views import ViewsConfig, depth_range
-from .photometric import develop, sample_capture, sample_view
+from .photometric import auto_exposures, develop, median_luminance, sample_capture, sample_view
 from .render import Light, Renderer, Scene, render_view
 from .textures import Material, make_noise_table, random_material
 
@@ -466,13 +466,17 @@ def render_scene(index: int, seed: int, cfg: SynthConfig) -> dict:
     renderer = Renderer(scene)
     photo_rng = np.random.default_rng(scene_seed(seed, index, 1))
     look = sample_capture(photo_rng, cfg.photometric, cfg.jpeg_quality)
-    images, depths, qualities = [], [], []
+    linears, depths = [], []
     for K, pose in zip(Ks, poses, strict=True):
         r = render_view(renderer, K, pose, cfg.height, cfg.width, cfg.supersample)
-        view = sample_view(photo_rng, look)
-        images.append(develop(r.linear, K, look, view, photo_rng))
-        qualities.append(view.jpeg_quality)
+        linears.append(r.linear)
         depths.append(r.depth)
+    exposures = auto_exposures([median_luminance(x) for x in linears], look)
+    images, qualities = [], []
+    for K, linear, exposure in zip(Ks, linears, exposures, strict=True):
+        view = sample_view(photo_rng, look)
+        images.append(develop(linear, K, look, view, photo_rng, exposure=float(exposure)))
+        qualities.append(view.jpeg_quality)
     depths_arr = np.stack(depths)
     covis = covisibility(Ks, poses, depths_arr, seed=int(rng.integers(1 << 31)))
     pairs = pairs_from_covisibility(covis, cfg.num_sources)
