@@ -16,7 +16,7 @@ The depth range in each cam file is what the views stage would compute from spar
 1st-99th percentile of the depths of sampled reference pixels seen by at least one other view,
 widened by 10 % of the span (views.depth_range), not the GT min/max.
 
-Units are millimetre-like (objects 35-280 across, cameras 350-800 from the object, walks 700-1300
+Units are millimetre-like (objects 35-240 across, cameras 350-800 from the object, walks 700-1300
 from the scene), as in DTU, so the "1 and 3 depth units" thresholds of e1/e3 mean what they mean
 there.
 """
