@@ -39,6 +39,8 @@ def _images(folder: Path) -> list[Path]:
 
 
 def photo_stats(root: Path, min_grey: float) -> dict:
+    if not root.is_dir():
+        raise SystemExit(f"photo folder {root} not found")
     image_dir = root / "images" if (root / "images").is_dir() else root
     mask_dir = root / "mask" if (root / "mask").is_dir() else None
     images = _images(image_dir)
@@ -76,6 +78,8 @@ def _dtu_poses(path: Path) -> np.ndarray:
 
 
 def synth_stats(root: Path, ranks: int = 4) -> dict:
+    if not root.is_dir():
+        raise SystemExit(f"synthetic set {root} not found")
     scenes = sorted(p for p in root.iterdir() if (p / "pair.txt").exists() and (p / "depths").is_dir())
     if not scenes:
         raise SystemExit(f"no MVSNet scenes with depths/ under {root}")
