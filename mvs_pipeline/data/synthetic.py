@@ -37,7 +37,7 @@ from ..io.atomic import atomic_path, save_npy_atomic, write_text_atomic
 from ..io.mvsnet import MVSNetCam, write_cam_txt, write_pair_txt
 from ..log import logger, progress
 from ..runtime import single_thread_blas
-from ..views import ViewsConfig, depth_range
+from ..stages.views import ViewsConfig, depth_range
 from .photometric import auto_exposures, develop, median_luminance, sample_capture, sample_view
 from .render import Light, Renderer, Scene, render_view
 from .textures import Material, make_noise_table, random_material
@@ -433,7 +433,7 @@ def score_pairs(Ks: np.ndarray, poses: np.ndarray, depths: np.ndarray, num_sourc
 def sparse_depth_range(cov: dict[str, np.ndarray], depth: np.ndarray, cfg: ViewsConfig | None = None
                        ) -> tuple[float, float, str]:
     """(depth_min, depth_max, source) of one view as the views stage would compute it from sparse
-    points: :func:`mvs_pipeline.views.depth_range` of the depths of the samples that at least one
+    points: :func:`mvs_pipeline.stages.views.depth_range` of the depths of the samples that at least one
     other view sees (``source`` 'sparse'); too few of them: the GT min/max +-1 % ('gt')."""
     cfg = cfg or ViewsConfig()
     points = cov["z"][cov["visible"].any(axis=0)] if cov["visible"].size else np.zeros(0)
