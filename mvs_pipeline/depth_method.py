@@ -22,7 +22,9 @@ if TYPE_CHECKING:
     import torch
 
 SIZE_MULTIPLE = 64
-"""Both sides of the working size are multiples of this (MVSTER's four-level feature pyramid)."""
+"""MVSTER's four-level feature pyramid needs both input sides to be multiples of this; it pads to them."""
+MIN_SIDE = 32
+"""Shortest working-size side accepted (smaller depth maps are useless)."""
 
 
 @dataclass
@@ -75,24 +77,51 @@ def resolve_device(device: Any) -> torch.device:
     return torch.device(device)
 
 
-def working_size(height: int, width: int, max_image_size: int, multiple: int = SIZE_MULTIPLE) -> tuple[int, int]:
-    """Largest (h, w) multiples of ``multiple`` with the photo's aspect, longest side <= max_image_size.
+def working_size(height: int, width: int, max_image_size: int) -> tuple[int, int]:
+    """(h, w) of a photo of (height, width) scaled uniformly (never up) so that its longest side is at
+    most ``max_image_size``, each side rounded to the nearest pixel.
 
-    Each axis is floored to a multiple after uniform scaling (so the aspect can change slightly; K is
-    rescaled per axis), like the official test loader.
+    No size multiple is imposed here: a method that needs one (MVSTER: 64) pads its input up to it and
+    crops the maps back (:func:`padded_size`, :func:`pad_views`), so no resolution is thrown away and
+    K is only ever scaled by the exact factors (w / width, h / height).
 
     >>> working_size(1200, 1600, 1600)
-    (1152, 1600)
+    (1200, 1600)
+    >>> working_size(473, 630, 1152)
+    (473, 630)
+    >>> working_size(1200, 1600, 1152)
+    (864, 1152)
     """
-    if max_image_size < multiple:
-        raise MVSError(f"max_image_size must be at least {multiple}, got {max_image_size}")
+    if max_image_size < SIZE_MULTIPLE:
+        raise MVSError(f"max_image_size must be at least {SIZE_MULTIPLE}, got {max_image_size}")
     scale = min(1.0, max_image_size / max(height, width))
-    h = int(math.floor(height * scale / multiple)) * multiple
-    w = int(math.floor(width * scale / multiple)) * multiple
-    if h < multiple or w < multiple:
+    h, w = max(1, round(height * scale)), max(1, round(width * scale))
+    if h < MIN_SIDE or w < MIN_SIDE:
         raise InputError(f"photo {width}x{height} is too small at max size {max_image_size} "
-                         f"(each side must reach {multiple} px); use larger photos or a larger max size")
+                         f"(each side must reach {MIN_SIDE} px); use larger photos or a larger max size")
     return h, w
+
+
+def padded_size(height: int, width: int, multiple: int = SIZE_MULTIPLE) -> tuple[int, int]:
+    """(h, w) rounded up to multiples of ``multiple``: the size a method needing one works at.
+
+    >>> padded_size(473, 630)
+    (512, 640)
+    """
+    return -(-height // multiple) * multiple, -(-width // multiple) * multiple
+
+
+def pad_views(images: torch.Tensor, multiple: int = SIZE_MULTIPLE) -> torch.Tensor:
+    """Images [B,V,3,h,w] zero-padded at the bottom and right to multiples of ``multiple``
+    -> [B,V,3,h',w']. The origin stays at the top-left pixel, so K is unchanged; crop the maps computed
+    from them with ``[..., :h, :w]``."""
+    import torch.nn.functional as F
+
+    h, w = images.shape[-2:]
+    ph, pw = padded_size(h, w, multiple)
+    if (ph, pw) == (h, w):
+        return images
+    return F.pad(images, (0, pw - w, 0, ph - h))
 
 
 def check_views(images: Any, K: Any, cam_from_world: Any, depth_min: float, depth_max: float

@@ -1,5 +1,6 @@
 """DepthPredictor: MVSTER as a depth method (mvs_pipeline.depth_method.DepthMethod) on photos of any
-size (resized to multiples of 64, K rescaled).
+size: downscaled to the working size (longest side <= max_image_size, K rescaled), zero-padded at the
+bottom and right to multiples of 64 for the network (K unchanged) and the maps cropped back.
 
 Shape key: V views (reference first), H, W photo size, h, w working size.
 """
@@ -11,7 +12,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..depth_method import DepthPrediction, check_views, prepare_views, resolve_device, working_size
+from ..depth_method import (
+    DepthPrediction,
+    check_views,
+    pad_views,
+    padded_size,
+    prepare_views,
+    resolve_device,
+    working_size,
+)
 from ..errors import MVSError
 from ..runtime import reuse_freed_memory
 from .mvster import MVSTER, SIZE_MULTIPLE
@@ -57,11 +66,11 @@ class DepthPredictor:
         return pred
 
     def working_size(self, height: int, width: int) -> tuple[int, int]:
-        return working_size(height, width, self.max_image_size, SIZE_MULTIPLE)
+        return working_size(height, width, self.max_image_size)
 
     def estimate_memory(self, height: int, width: int, num_views: int) -> int:
         """Estimated peak resident bytes of :meth:`predict` for a photo size and view count (CPU model)."""
-        h, w = self.working_size(height, width)
+        h, w = padded_size(*self.working_size(height, width), SIZE_MULTIPLE)
         return int(_MEM_BASE + h * w * (_MEM_PER_PIXEL + _MEM_PER_VIEW_PIXEL * num_views))
 
     def predict(self, images, K, cam_from_world, depth_min: float, depth_max: float) -> DepthPrediction:
@@ -72,11 +81,11 @@ class DepthPredictor:
         """
         K, cam_from_world = check_views(images, K, cam_from_world, depth_min, depth_max)
         H, W = np.asarray(images[0]).shape[:2]
-        size = self.working_size(H, W)
+        size = h, w = self.working_size(H, W)
         with torch.inference_mode():
             imgs, Ks = prepare_views(images, K, size, self.device)
             dev = self.device
-            args = (imgs, torch.from_numpy(Ks).float().to(dev)[None],
+            args = (pad_views(imgs, SIZE_MULTIPLE), torch.from_numpy(Ks).float().to(dev)[None],
                     torch.from_numpy(cam_from_world).float().to(dev)[None],
                     torch.tensor([depth_min], dtype=torch.float32, device=dev),
                     torch.tensor([depth_max], dtype=torch.float32, device=dev))
@@ -85,7 +94,7 @@ class DepthPredictor:
                     out = self.model(*args)
             else:
                 out = self.model(*args)
-            depth = out["depth"][0].float().cpu().numpy()
-            conf = out["confidence"][0].float().cpu().numpy()
+            depth = out["depth"][0, :h, :w].float().cpu().numpy()
+            conf = out["confidence"][0, :h, :w].float().cpu().numpy()
         return DepthPrediction(depth=depth.astype(np.float32), confidence=conf.astype(np.float32), K=Ks[0],
                                size=size, photo_size=(H, W))

@@ -16,23 +16,56 @@ def _photos(H, W, V=3):
 
 
 def test_working_size():
-    assert working_size(1200, 1600, 1600) == (1152, 1600)
-    assert working_size(1200, 1600, 1152) == (832, 1152)
-    assert working_size(100, 150, 640) == (64, 128)
+    # the resolution is kept (no flooring to multiples of 64): only the max-size downscale applies
+    assert working_size(1200, 1600, 1600) == (1200, 1600)
+    assert working_size(1200, 1600, 1152) == (864, 1152)
+    assert working_size(473, 630, 1152) == (473, 630)  # was 448x576: 10% of each side lost
+    assert working_size(100, 150, 640) == (100, 150)
+    assert working_size(1080, 1920, 1000) == (562, 1000)  # rounded, not floored
     with pytest.raises(InputError):
-        working_size(50, 300, 640)
+        working_size(20, 300, 640)
 
 
-def test_predictor_handles_odd_sizes_and_rescales_K():
+def test_padded_size_and_pad_views():
+    from mvs_pipeline.depth_method import pad_views, padded_size
+
+    assert padded_size(473, 630) == (512, 640) and padded_size(512, 640) == (512, 640)
+    x = torch.rand(1, 2, 3, 100, 150)
+    p = pad_views(x)
+    assert p.shape == (1, 2, 3, 128, 192)
+    assert torch.equal(p[..., :100, :150], x) and p[..., 100:, :].abs().sum() == 0 and p[..., 150:].abs().sum() == 0
+
+
+def test_predictor_keeps_odd_sizes_and_K():
     imgs, K, T, s = _photos(100, 150)
     pred = DepthPredictor(MVSTER(), device="cpu", max_image_size=640)
     res = pred.predict(imgs, K, T, s.depth_min, s.depth_max)
-    assert res.size == (64, 128) and res.photo_size == (100, 150)
-    assert res.depth.shape == (64, 128) and res.depth.dtype == np.float32
-    assert res.confidence.shape == (64, 128)
-    assert res.K[0, 0] == pytest.approx(K[0, 0, 0] * 128 / 150)
-    assert res.K[1, 2] == pytest.approx(K[0, 1, 2] * 64 / 100)
+    assert res.size == (100, 150) and res.photo_size == (100, 150)
+    assert res.depth.shape == (100, 150) and res.depth.dtype == np.float32
+    assert res.confidence.shape == (100, 150)
+    assert np.array_equal(res.K, K[0])  # padding leaves K as it is
     assert np.isfinite(res.depth).all() and (res.depth > 0).all()
+    small = DepthPredictor(MVSTER(), device="cpu", max_image_size=120).predict(imgs, K, T, s.depth_min,
+                                                                                s.depth_max)
+    assert small.size == (80, 120)
+    assert small.K[0, 0] == pytest.approx(K[0, 0, 0] * 120 / 150)
+    assert small.K[1, 2] == pytest.approx(K[0, 1, 2] * 80 / 100)
+
+
+def test_predictor_pads_at_the_bottom_right_and_crops_back():
+    """100x150 photos: the network sees them zero-padded to 128x192 at the bottom and right (K as
+    given) and the maps are its output's top-left 100x150."""
+    imgs, K, T, s = _photos(100, 150)
+    model = MVSTER()
+    randomise_batchnorm(model)
+    res = DepthPredictor(model, device="cpu", max_image_size=640).predict(imgs, K, T, s.depth_min, s.depth_max)
+    x = torch.zeros(1, len(imgs), 3, 128, 192)
+    x[..., :100, :150] = torch.from_numpy(imgs).permute(0, 3, 1, 2).float()[None] / 255
+    with torch.inference_mode():
+        out = model.eval()(x, torch.from_numpy(K).float()[None], torch.from_numpy(T).float()[None],
+                           torch.tensor([s.depth_min]), torch.tensor([s.depth_max]))
+    assert np.allclose(res.depth, out["depth"][0, :100, :150].numpy())
+    assert np.allclose(res.confidence, out["confidence"][0, :100, :150].numpy())
 
 
 def test_predictor_matches_model_at_native_size():
