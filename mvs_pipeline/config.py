@@ -3,7 +3,9 @@
 Each stage module defines a dataclass (fields documented with a docstring-style comment) with its
 defaults. A preset is a YAML file in ``configs/`` whose top-level keys are stage names
 (``sfm``, ``views``, ``depth``, ``fuse``, ``mesh``, ...) and whose values override that stage's defaults.
-Unknown keys are an error that lists the valid ones.
+Unknown keys are an error that lists the valid ones. Every numeric option has its range in the
+config class's ``BOUNDS`` table (:class:`Bounds`), checked by :func:`check_bounds` in ``__post_init__``,
+so an out-of-range value is refused when the config is loaded, before any stage starts.
 """
 
 from __future__ import annotations
@@ -21,6 +23,54 @@ from .errors import ConfigError
 T = TypeVar("T")
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+@dataclasses.dataclass(frozen=True)
+class Bounds:
+    """The valid range of a numeric option: ``lo <= v <= hi`` (strict with ``lo_open`` / ``hi_open``;
+    None = unbounded), plus single special values in ``also`` (e.g. -1 = all cores).
+
+    >>> Bounds(0, 1, hi_open=True).describe()
+    'in [0, 1)'
+    >>> Bounds(64, also=(-1,)).describe()
+    '-1 or >= 64'
+    """
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    also: tuple[float, ...] = ()
+
+    def ok(self, value: float) -> bool:
+        if value in self.also:
+            return True
+        if self.lo is not None and (value <= self.lo if self.lo_open else value < self.lo):
+            return False
+        return not (self.hi is not None and (value >= self.hi if self.hi_open else value > self.hi))
+
+    def describe(self) -> str:
+        if self.lo is not None and self.hi is not None:
+            text = f"in {'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}"
+        elif self.lo is not None:
+            text = f"{'>' if self.lo_open else '>='} {self.lo:g}"
+        elif self.hi is not None:
+            text = f"{'<' if self.hi_open else '<='} {self.hi:g}"
+        else:
+            text = "any number"
+        return " or ".join([*(f"{v:g}" for v in self.also), text])
+
+
+def check_bounds(cfg: Any) -> None:
+    """Raise ValueError naming the first field of ``cfg`` outside its ``BOUNDS`` entry."""
+    for name, bounds in getattr(type(cfg), "BOUNDS", {}).items():
+        value = getattr(cfg, name)
+        if value is None:
+            continue
+        values = value if isinstance(value, (list, tuple)) else [value]
+        for v in values:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not bounds.ok(v):
+                raise ValueError(f"{name} must be {bounds.describe()}, got {value!r}")
 
 
 def preset_names() -> list[str]:

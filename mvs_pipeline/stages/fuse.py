@@ -21,11 +21,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import cv2
 import numpy as np
 
+from ..config import Bounds, check_bounds
 from ..errors import ConfigError, InputError, StageError
 from ..geometry.intrinsics import PinholeCamera
 from ..io.atomic import write_bytes_atomic
@@ -82,11 +83,16 @@ class FuseConfig:
     num_threads: int = 0
     """torch threads (0 = leave torch's setting)."""
 
+    BOUNDS: ClassVar[dict[str, Bounds]] = {
+        "min_confidence": Bounds(0, 1, hi_open=True), "max_reproj_px": Bounds(0, lo_open=True),
+        "max_rel_depth": Bounds(0, 1, lo_open=True), "min_views": Bounds(1),
+        "dynamic_px_per_level": Bounds(0, lo_open=True), "dynamic_rel_per_level": Bounds(0, 1, lo_open=True),
+        "dynamic_max_level": Bounds(2), "max_sources": Bounds(0),
+        "cache_maps": Bounds(2), "num_threads": Bounds(0, 1024),
+    }
+
     def __post_init__(self) -> None:
-        if not 0.0 <= self.min_confidence < 1.0:
-            raise ValueError(f"min_confidence must be in [0, 1), got {self.min_confidence}")
-        if self.min_views < 1:
-            raise ValueError(f"min_views must be >= 1, got {self.min_views}")
+        check_bounds(self)
         if self.bbox is not None and (len(self.bbox) != 6 or any(
                 self.bbox[i] >= self.bbox[i + 3] for i in range(3))):
             raise ValueError(f"bbox must be [xmin, ymin, zmin, xmax, ymax, zmax] with min < max, got {self.bbox}")

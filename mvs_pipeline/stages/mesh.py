@@ -10,10 +10,11 @@ OBJ and GLB copies are written through trimesh on request.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
+from ..config import Bounds, check_bounds
 from ..errors import ConfigError, InputError, StageError
 from ..io.atomic import atomic_path
 from ..log import logger
@@ -44,11 +45,14 @@ class MeshConfig:
     num_threads: int = 0
     """Threads for Poisson (0 = Open3D's choice)."""
 
+    BOUNDS: ClassVar[dict[str, Bounds]] = {
+        "depth": Bounds(4, 14), "trim_quantile": Bounds(0, 1, hi_open=True), "min_component_fraction": Bounds(0, 1),
+        "target_triangles": Bounds(0), "voxel_size": Bounds(0), "max_points": Bounds(1000), "point_weight": Bounds(0),
+        "num_threads": Bounds(0, 1024),
+    }
+
     def __post_init__(self) -> None:
-        if not 4 <= self.depth <= 14:
-            raise ValueError(f"depth must be in 4..14, got {self.depth}")
-        if not 0 <= self.trim_quantile < 1:
-            raise ValueError(f"trim_quantile must be in [0, 1), got {self.trim_quantile}")
+        check_bounds(self)
         bad = sorted(set(self.exports) - set(EXPORT_FORMATS))
         if bad:
             raise ValueError(f"unknown mesh export format(s) {bad}; choose from {list(EXPORT_FORMATS)}")

@@ -26,9 +26,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
+from ..config import Bounds, check_bounds
 from ..errors import StageError
 from ..io.colmap import SparseModel, read_sparse_model
 from ..io.views import ViewInfo, read_views, write_views, write_views_pair_txt
@@ -62,17 +64,17 @@ class ViewsConfig:
     fallback_neighbours: int = 4
     """A rejected range is replaced by the union of the ranges of this many best sources."""
 
+    BOUNDS: ClassVar[dict[str, Bounds]] = {
+        "max_sources": Bounds(1), "theta0": Bounds(0, 90, lo_open=True), "sigma1": Bounds(0, lo_open=True),
+        "sigma2": Bounds(0, lo_open=True), "min_score": Bounds(0), "percentile_low": Bounds(0, 100, hi_open=True),
+        "percentile_high": Bounds(0, 100, lo_open=True), "margin": Bounds(0, 10), "min_points": Bounds(1),
+        "max_depth_ratio": Bounds(1, lo_open=True), "fallback_neighbours": Bounds(1),
+    }
+
     def __post_init__(self) -> None:
-        if self.max_sources < 1:
-            raise ValueError(f"max_sources must be >= 1, got {self.max_sources}")
-        if self.fallback_neighbours < 1:
-            raise ValueError(f"fallback_neighbours must be >= 1, got {self.fallback_neighbours}")
-        if not 0 <= self.percentile_low < self.percentile_high <= 100:
+        check_bounds(self)
+        if not self.percentile_low < self.percentile_high:
             raise ValueError("need 0 <= percentile_low < percentile_high <= 100")
-        if self.theta0 <= 0 or self.sigma1 <= 0 or self.sigma2 <= 0:
-            raise ValueError("theta0, sigma1 and sigma2 must be positive")
-        if self.margin < 0:
-            raise ValueError(f"margin must be >= 0, got {self.margin}")
 
 
 # --- pure computations ------------------------------------------------------------------------------
