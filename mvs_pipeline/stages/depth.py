@@ -16,12 +16,12 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import cv2
 import numpy as np
 
-from ..config import to_dict
+from ..config import Bounds, check_bounds, to_dict
 from ..depth_method import DepthMethod
 from ..errors import InputError, StageError
 from ..geometry.intrinsics import PinholeCamera
@@ -44,7 +44,8 @@ class DepthConfig:
     num_views: int = 5
     """Views per depth map including the reference (paper: 5); the best num_views - 1 sources are used."""
     max_image_size: int = 1152
-    """Longest side of the working resolution (each side then floored to a multiple of 64)."""
+    """Longest side of the working resolution (images are downscaled to it, never cropped or floored to a
+    size multiple: MVSTER pads to multiples of 64 and crops its maps back)."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Inference device: 'auto' uses a CUDA GPU when present."""
     memory_limit_gb: float = 0.0
@@ -67,11 +68,14 @@ class DepthConfig:
     planes: int = 96
     """method planesweep: inverse-depth planes."""
 
+    BOUNDS: ClassVar[dict[str, Bounds]] = {
+        "num_views": Bounds(2, 64), "max_image_size": Bounds(64, 16384), "memory_limit_gb": Bounds(0),
+        "preview_size": Bounds(16, 4096), "image_cache": Bounds(2), "num_threads": Bounds(0, 1024),
+        "planes": Bounds(2, 1024),
+    }
+
     def __post_init__(self) -> None:
-        if self.num_views < 2:
-            raise ValueError(f"num_views must be >= 2 (a reference and a source), got {self.num_views}")
-        if self.planes < 2:
-            raise ValueError(f"planes must be >= 2, got {self.planes}")
+        check_bounds(self)
 
     @property
     def chosen_method(self) -> str:
@@ -79,8 +83,6 @@ class DepthConfig:
         if self.method != "auto":
             return self.method
         return "mvster" if self.weights else AUTO_METHOD
-        if self.max_image_size < 64:
-            raise ValueError(f"max_image_size must be >= 64, got {self.max_image_size}")
 
 
 @dataclass(frozen=True)
