@@ -12,6 +12,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,9 +26,13 @@ from .io.atomic import atomic_path
 from .io.mvsnet import read_cam_txt, read_pair_txt
 from .io.views import ViewInfo
 from .log import logger, progress
+from .workspace import stem
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
 MIN_IMAGES = 3
+"""Photos SfM needs (a pair has no redundancy to register a third view against)."""
+MIN_KNOWN_VIEWS = 2
+"""Images needed with known cameras: a reference and one source (a stereo pair) give depth maps."""
 _EXIF_ORIENTATION = 0x0112
 
 
@@ -39,40 +45,54 @@ class PhotoSet:
     skipped: dict[str, str] = field(default_factory=dict)
 
 
-def find_photos(folder: Path | str, min_images: int = MIN_IMAGES, check_decode: bool = True) -> PhotoSet:
-    """List the images directly inside ``folder`` (not recursive), checking each one decodes.
+def find_photos(folder: Path | str, min_images: int = MIN_IMAGES, check_decode: bool = True,
+                recursive: bool = False, exclude: tuple[Path, ...] = ()) -> PhotoSet:
+    """List the images of ``folder`` (directly inside it, or in all its subfolders with ``recursive``),
+    checking each one decodes. Names are relative to ``folder`` with '/' (``a/b.jpg``), as COLMAP's.
 
-    Raises InputError when the folder is missing or empty, holds no readable image, or fewer than
-    ``min_images``.
+    Hidden files and folders and the folders in ``exclude`` (the output folder, when it lies inside)
+    are never searched. Raises InputError when the folder is missing or empty, holds no readable image,
+    or fewer than ``min_images``.
     """
     folder = Path(folder)
     if not folder.exists():
         raise InputError(f"photo folder {folder} does not exist")
     if not folder.is_dir():
         raise InputError(f"{folder} is not a folder; give the folder that holds the photos")
-    entries = sorted(p for p in folder.iterdir() if not p.name.startswith("."))
-    if not entries:
+    excluded = {Path(p).resolve() for p in exclude}
+    entries = _list_files(folder, recursive, excluded)
+    if not entries and not any(p for p in folder.iterdir() if not p.name.startswith(".")):
         raise InputError(f"photo folder {folder} is empty; put at least {min_images} photos of the object in it")
-    files = [p for p in entries if p.is_file()]
-    images = [p for p in files if p.suffix.lower() in IMAGE_EXTENSIONS]
-    others = [p.name for p in files if p.suffix.lower() not in IMAGE_EXTENSIONS]
+    rel = {p: p.relative_to(folder).as_posix() for p in entries}
+    images = [p for p in entries if p.suffix.lower() in IMAGE_EXTENSIONS]
+    others = [rel[p] for p in entries if p.suffix.lower() not in IMAGE_EXTENSIONS]
     if others:
         shown = ", ".join(others[:5]) + (f" (+{len(others) - 5} more)" if len(others) > 5 else "")
         logger.warning("skipping %d non-image file(s) in %s: %s", len(others), folder, shown)
+    nested = [] if recursive else _subfolders_with_images(folder, excluded)
+    if nested:
+        logger.warning("%d subfolder(s) of %s hold images that are not used (%s); add --recursive to use them",
+                       len(nested), folder, ", ".join(nested[:5]))
     if not images:
-        raise InputError(
-            f"no image files in {folder} (looked for {', '.join(IMAGE_EXTENSIONS)}); "
-            "give the folder that directly contains the photos"
-        )
+        hint = ("; add --recursive to use the images in its subfolders" if nested else
+                "; give the folder that directly contains the photos" if not recursive else "")
+        raise InputError(f"no image files in {folder}{' or its subfolders' if recursive else ''} "
+                         f"(looked for {', '.join(IMAGE_EXTENSIONS)}){hint}")
     skipped: dict[str, str] = {}
     names: list[str] = []
+    stems: dict[str, str] = {}
     for path in images:
-        reason = _unreadable_reason(path) if check_decode else None
+        name = rel[path]
+        reason, what = (_unreadable_reason(path) if check_decode else None), "unreadable"
+        if reason is None and stem(name) in stems:
+            reason = f"same output name as {stems[stem(name)]} (per-image outputs are named {stem(name)}.*)"
+            what = "duplicate-named"
         if reason:
-            skipped[path.name] = reason
-            logger.warning("skipping unreadable image %s: %s", path.name, reason)
+            skipped[name] = reason
+            logger.warning("skipping %s image %s: %s", what, name, reason)
         else:
-            names.append(path.name)
+            names.append(name)
+            stems[stem(name)] = name
     if not names:
         raise InputError(f"no readable images in {folder}: all {len(images)} image files failed to decode "
                          f"({', '.join(sorted(skipped)[:5])})")
@@ -81,6 +101,32 @@ def find_photos(folder: Path | str, min_images: int = MIN_IMAGES, check_decode: 
         raise InputError(f"only {len(names)} readable image(s) in {folder}{extra}; need at least {min_images} "
                          "overlapping photos of the object")
     return PhotoSet(folder, names, skipped)
+
+
+def _visible(path: Path) -> bool:
+    return not path.name.startswith(".")
+
+
+def _list_files(folder: Path, recursive: bool, excluded: set[Path]) -> list[Path]:
+    """Files of ``folder`` (and its subfolders when ``recursive``), sorted by relative path."""
+    if not recursive:
+        return sorted(p for p in folder.iterdir() if _visible(p) and p.is_file())
+    out = []
+    for root, dirs, files in os.walk(folder):
+        here = Path(root)
+        dirs[:] = sorted(d for d in dirs if not d.startswith(".") and (here / d).resolve() not in excluded)
+        out += [here / f for f in files if not f.startswith(".")]
+    return sorted(out, key=lambda p: p.relative_to(folder).as_posix())
+
+
+def _subfolders_with_images(folder: Path, excluded: set[Path]) -> list[str]:
+    """Names of the direct subfolders holding image files directly (for the --recursive hint)."""
+    found = []
+    for sub in sorted(p for p in folder.iterdir() if _visible(p) and p.is_dir() and p.resolve() not in excluded):
+        with contextlib.suppress(OSError):
+            if any(f.suffix.lower() in IMAGE_EXTENSIONS for f in sub.iterdir() if f.is_file()):
+                found.append(sub.name)
+    return found
 
 
 def _unreadable_reason(path: Path) -> str | None:
@@ -159,17 +205,19 @@ def _stage_one(src: Path, target: Path, max_image_size: int) -> tuple[int, int]:
     return image.shape[1], image.shape[0]
 
 
-def _image_size(path: Path) -> tuple[int, int]:
+def _image_size(path: Path, oriented: bool = False) -> tuple[int, int]:
+    """(width, height) of the stored pixels (``oriented``: after the EXIF orientation), from the header."""
     try:
         from PIL import Image
 
         with Image.open(path) as im:
-            return im.size
+            w, h = im.size
     except Exception:  # noqa: BLE001 - fall back to a full decode
         import cv2
 
-        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        return image.shape[1], image.shape[0]
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)  # stored pixels, EXIF ignored
+        h, w = image.shape[:2]
+    return (h, w) if oriented and exif_orientation(path) in (5, 6, 7, 8) else (w, h)
 
 
 # --- known cameras: MVSNet folder ---------------------------------------------------------------
@@ -193,7 +241,7 @@ def import_mvsnet(folder: Path | str, images_dir: Path, sparse_dir: Path,
     import cv2
 
     folder = Path(folder)
-    photos = find_photos(folder / "images")
+    photos = find_photos(folder / "images", min_images=MIN_KNOWN_VIEWS)
     cams_dir = folder / "cams"
     cams: list[PinholeCamera] = []
     ranges: dict[str, tuple[float, float]] = {}
@@ -227,9 +275,9 @@ def import_mvsnet(folder: Path | str, images_dir: Path, sparse_dir: Path,
     if missing:
         logger.warning("skipping %d image(s) without a cam file in %s: %s", len(missing), cams_dir,
                        ", ".join(missing[:10]))
-    if len(cams) < MIN_IMAGES:
+    if len(cams) < MIN_KNOWN_VIEWS:
         raise InputError(f"only {len(cams)} image(s) in {folder / 'images'} have a cam file in {cams_dir}; "
-                         f"need at least {MIN_IMAGES}")
+                         f"need at least {MIN_KNOWN_VIEWS}")
     write_pinhole_model(sparse_dir, cams)
     views = {c.name: ViewInfo(sources=[], scores=[], depth_min=float(ranges[c.name][0]),
                               depth_max=float(ranges[c.name][1]), range_source="cams") for c in cams}
@@ -327,24 +375,111 @@ def replace_dir(src: Path, dst: Path) -> None:
 
 # --- known cameras: existing COLMAP model ------------------------------------------------------
 
-def filter_model_to_photos(model_dir: Path | str, photo_folder: Path, out_dir: Path) -> tuple[int, list[str]]:
+def filter_model_to_photos(model_dir: Path | str, photo_folder: Path, out_dir: Path
+                           ) -> tuple[int, list[str], dict[str, str]]:
     """Copy the COLMAP model in ``model_dir`` to ``out_dir`` keeping only registered images whose
-    file is in ``photo_folder`` (keyed by name). Returns (kept count, names left out)."""
+    file is in ``photo_folder`` (keyed by name) and can be brought to the model's image size
+    (:func:`photo_for_camera`). Returns (kept count, names left out, {kept name: how its photo is read}).
+    """
     from .io.colmap import load_reconstruction
 
     rec = load_reconstruction(model_dir)
-    left_out = []
+    missing, mismatched = [], []
+    how: dict[str, str] = {}
     for image_id in list(rec.reg_image_ids()):
         image = rec.image(image_id)
-        if not (photo_folder / image.name).is_file():
-            left_out.append(image.name)
+        path = photo_folder / image.name
+        cam = rec.camera(image.camera_id)
+        plan = photo_for_camera(path, (int(cam.width), int(cam.height))) if path.is_file() else None
+        if plan is None or plan.startswith("mismatch"):
+            (missing if plan is None else mismatched).append((image.name, plan))
             rec.deregister_frame(image.frame_id)
+        else:
+            how[image.name] = plan
     kept = rec.num_reg_images()
-    if left_out:
-        logger.warning("%d image(s) of the COLMAP model are not in %s and are left out: %s", len(left_out),
-                       photo_folder, ", ".join(sorted(left_out)[:10]))
-    if kept < MIN_IMAGES:
+    if missing:
+        logger.warning("%d image(s) of the COLMAP model are not in %s and are left out: %s", len(missing),
+                       photo_folder, ", ".join(sorted(n for n, _ in missing)[:10]))
+    for name, plan in mismatched:
+        logger.warning("image %s of the COLMAP model is left out: %s", name, plan)
+    upright = sorted(n for n, h in how.items() if h.startswith("upright"))
+    if upright:
+        logger.info("%d photo(s) are rotated by their EXIF orientation to match the model's image sizes: %s",
+                    len(upright), ", ".join(upright[:10]))
+    ambiguous = sorted(n for n, h in how.items() if h == "as stored (EXIF orientation ignored)")
+    if ambiguous:
+        logger.warning("%d photo(s) have an EXIF rotation or flip that keeps their size (e.g. %s); the model's "
+                       "image sizes cannot tell, so they are used as stored, as COLMAP reads them", len(ambiguous),
+                       ambiguous[0])
+    if kept < MIN_KNOWN_VIEWS:
         raise InputError(f"only {kept} registered image(s) of the COLMAP model {model_dir} are present in "
-                         f"{photo_folder}; need at least {MIN_IMAGES} (image names must match the model)")
+                         f"{photo_folder}; need at least {MIN_KNOWN_VIEWS} (image names must match the model)")
     write_model_atomic(rec, out_dir)
-    return kept, sorted(left_out)
+    return kept, sorted(n for n, _ in missing + mismatched), how
+
+
+def photo_for_camera(path: Path, camera_size: tuple[int, int]) -> str:
+    """How to read the photo at ``path`` so it has the model camera's ``(width, height)``:
+
+    - ``"as stored"``: its stored pixels have that size (how COLMAP, which ignores EXIF, read it);
+    - ``"upright"``: only with its EXIF orientation applied (a 90-degree tag; the model was made from
+      upright photos, e.g. by mvs-recon's own staging);
+    - ``"upright, resized"`` / ``"as stored, resized"``: the same aspect at another scale (a model made
+      from downscaled copies);
+    - ``"as stored (EXIF orientation ignored)"``: a size-keeping tag (180 degrees, flips) the sizes
+      cannot decide;
+    - ``"mismatch: ..."``: neither fits.
+    """
+    w0, h0 = _image_size(path, oriented=False)
+    orientation = exif_orientation(path)
+    turned = orientation in (5, 6, 7, 8)
+    stored, upright = (w0, h0), ((h0, w0) if turned else (w0, h0))
+    if stored == camera_size and not turned:
+        return "as stored" if orientation == 1 else "as stored (EXIF orientation ignored)"
+    if upright == camera_size:
+        return "upright"
+    if stored == camera_size:
+        return "as stored"
+    for label, size in (("upright", upright), ("as stored", stored)):
+        s = camera_size[0] / size[0]
+        if abs(round(size[1] * s) - camera_size[1]) <= 1:
+            return f"{label}, resized"
+    return (f"mismatch: the photo is {w0}x{h0}{f' ({upright[0]}x{upright[1]} upright)' if turned else ''} "
+            f"but the model's camera is {camera_size[0]}x{camera_size[1]}")
+
+
+def stage_for_model(how: dict[str, str], photo_folder: Path, dest: Path, sizes: dict[str, tuple[int, int]]) -> Path:
+    """The folder to undistort the model's images from: ``photo_folder`` itself when every photo is
+    used as stored, else ``dest`` holding every image at its camera's size (``sizes`` {name: (w, h)}):
+    rotated upright and/or resized where :func:`photo_for_camera` says so, linked or copied otherwise.
+    Images already in ``dest`` are kept (resume)."""
+    import cv2
+
+    if all(h.startswith("as stored") and "resized" not in h for h in how.values()):
+        return photo_folder
+    for name in progress(sorted(how), desc="sfm: match photos to the model", total=len(how)):
+        src, target = photo_folder / name, dest / name
+        if target.is_file():
+            continue
+        target.parent.mkdir(parents=True, exist_ok=True)
+        plan = how[name]
+        if plan.startswith("as stored") and "resized" not in plan:
+            with atomic_path(target) as tmp:
+                tmp.unlink()
+                try:
+                    os.link(src, tmp)
+                except OSError:
+                    shutil.copyfile(src, tmp)
+            continue
+        flags = cv2.IMREAD_COLOR if plan.startswith("upright") else cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+        image = cv2.imread(str(src), flags)
+        if image is None:
+            raise InputError(f"cannot decode {src}; remove it from the photo folder")
+        w, h = sizes[name]
+        if image.shape[:2] != (h, w):
+            image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+        with atomic_path(target, suffix=target.suffix) as tmp:
+            params = [cv2.IMWRITE_JPEG_QUALITY, 95] if target.suffix.lower() in (".jpg", ".jpeg") else []
+            if not cv2.imwrite(str(tmp), image, params):
+                raise InputError(f"cannot write {target}")
+    return dest

@@ -9,6 +9,7 @@ Helpers for command modules:
 - :func:`option_overrides` (the command-line options, by name, as config overrides; one table for
   every command),
 - :func:`run_stage` (run one stage, invalidating later stages when it produced new output),
+- :func:`~mvs_pipeline.preflight.check_run` (the whole run checked before the first stage; re-exported),
 - :func:`open_workspace` (context manager: checked, writable workspace logging to OUT/mvs_pipeline.log).
 """
 
@@ -23,12 +24,15 @@ from typing import Any
 from .config import check_sections, from_dict, load_config_file, merge_sections
 from .errors import ConfigError, InputError
 from .log import add_file_log, logger
+from .preflight import check_run
 from .stages import STAGES, execute
 from .workspace import Workspace
 
 # command-line option -> the config keys it sets
 OPTION_KEYS: dict[str, tuple[str, ...]] = {
     "max_image_size": ("sfm.max_image_size", "depth.max_image_size"),
+    "recursive": ("sfm.recursive",),
+    "max_frames": ("sfm.max_frames",),
     "device": ("depth.device",),
     "num_views": ("depth.num_views",),
     "weights": ("depth.weights",),
@@ -192,8 +196,11 @@ def run_pipeline(photos: Path | str | None, out: Path | str, config: str | Path 
     cfgs = load_pipeline_config(config, overrides)
     if "sfm" in names and photos is not None and not Path(photos).exists():
         raise InputError(f"photo folder {photos} does not exist")
+    estimate = check_run(out, cfgs, names, photos=photos, sfm_model=sfm_model, overwrite=overwrite)
     with open_workspace(out) as ws:
         logger.info("mvs-recon: %s -> %s, stages %s", photos, ws.root, ", ".join(names))
+        logger.info("preflight: options, inputs and weights checked; this run writes about %s, %.1f GB free",
+                    estimate.describe(), estimate.free / 1e9)
         for earlier in list(STAGES)[:list(STAGES).index(names[0])]:
             if not ws.is_done(earlier):
                 raise InputError(f"--from {names[0]}: stage '{earlier}' is not done in {ws.root}; "

@@ -3,7 +3,8 @@
 Layout (documented in README.md)::
 
     OUT/mvs_pipeline.log                      log of every run
-    OUT/sfm/input/                            photos staged for SfM: upright, at the working resolution
+    OUT/sfm/input/                            photos or video frames staged for SfM: upright, working resolution
+    OUT/sfm/frames.json                       (video only) frames kept for SfM and frames rejected, with reasons
     OUT/sfm/database.db, colmap.log           COLMAP database and pycolmap's log
     OUT/sfm/model/                            largest SfM model before undistortion
     OUT/sfm/sparse/{cameras,images,points3D}.bin   COLMAP model of the undistorted PINHOLE images
@@ -99,6 +100,11 @@ class Workspace:
     def sfm_input_dir(self) -> Path:
         """Photos staged for SfM: upright (EXIF orientation applied), at the working resolution."""
         return self.sfm_dir / "input"
+
+    @property
+    def frames_json_path(self) -> Path:
+        """(video input only) the frames chosen for SfM, and every rejected frame with its reason."""
+        return self.sfm_dir / "frames.json"
 
     @property
     def known_views_path(self) -> Path:

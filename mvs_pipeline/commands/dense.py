@@ -24,10 +24,11 @@ def register(app: typer.Typer) -> None:
 def _run_stage(out: Path, config: str | None, stage: str, overwrite: bool, **options: Any):
     """Run one dense stage through the pipeline helpers (same config checks, log file and
     invalidation of later stages as ``mvs-recon run``); ``options`` as pipeline.OPTION_KEYS names them."""
-    from ..pipeline import load_pipeline_config, open_workspace, option_overrides, run_stage
+    from ..pipeline import check_run, load_pipeline_config, open_workspace, option_overrides, run_stage
 
     _check_workspace(out)
     cfgs = load_pipeline_config(config, option_overrides(**options))
+    check_run(out, cfgs, [stage], overwrite=overwrite, earlier_done=False)
     with open_workspace(out) as ws:
         return ws, run_stage(stage, ws, cfgs[stage], overwrite)
 

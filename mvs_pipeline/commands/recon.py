@@ -11,7 +11,9 @@ from ..log import setup_console
 from ..workspace import STAGES, Workspace
 from . import CONFIG_HELP, METHOD_HELP, WEIGHTS_HELP
 
-PHOTOS_HELP = "Folder of photos (or an MVSNet folder with images/, cams/, pair.txt)."
+PHOTOS_HELP = "Folder of photos, a video (mp4, mov, ...), or an MVSNet folder with images/, cams/, pair.txt."
+RECURSIVE_HELP = "Also use the photos in subfolders (names keep the subfolder, as COLMAP's)."
+MAX_FRAMES_HELP = "Video input: most frames kept for SfM (sfm.max_frames)."
 OUT_HELP = "Output folder (workspace); rerunning the same command resumes it."
 
 
@@ -37,14 +39,17 @@ def run(
     sfm_model: Path | None = typer.Option(None, "--sfm-model", help="Existing COLMAP model: skip SfM."),
     weights: Path | None = typer.Option(None, "--weights", help=WEIGHTS_HELP),
     depth_method: str | None = typer.Option(None, "--depth-method", help=METHOD_HELP),
+    recursive: bool | None = typer.Option(None, "--recursive/--no-recursive", help=RECURSIVE_HELP),
+    max_frames: int | None = typer.Option(None, "--max-frames", help=MAX_FRAMES_HELP),
 ) -> None:
-    """Photos to point cloud (and mesh): sfm, views, depth, fuse, mesh."""
+    """Photos (or a video) to point cloud (and mesh): sfm, views, depth, fuse, mesh."""
     from ..pipeline import option_overrides, run_pipeline
 
     setup_console()
     run_pipeline(photos, out, config=config,
                  overrides=option_overrides(max_image_size=max_image_size, device=device, num_views=num_views,
-                                            weights=weights, depth_method=depth_method),
+                                            weights=weights, depth_method=depth_method, recursive=recursive,
+                                            max_frames=max_frames),
                  from_stage=from_stage, until_stage=until_stage, overwrite=overwrite, mesh=mesh,
                  sfm_model=sfm_model)
 
@@ -56,15 +61,19 @@ def sfm(
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stage if its config changed."),
     max_image_size: int | None = typer.Option(None, "--max-image-size", help="Working resolution (longest side)."),
     sfm_model: Path | None = typer.Option(None, "--sfm-model", help="Existing COLMAP model: skip SfM."),
+    recursive: bool | None = typer.Option(None, "--recursive/--no-recursive", help=RECURSIVE_HELP),
+    max_frames: int | None = typer.Option(None, "--max-frames", help=MAX_FRAMES_HELP),
 ) -> None:
     """Stage sfm: features, matching, mapping, undistortion (or import known cameras)."""
     from ..errors import InputError
-    from ..pipeline import load_pipeline_config, open_workspace, option_overrides, run_stage
+    from ..pipeline import check_run, load_pipeline_config, open_workspace, option_overrides, run_stage
 
     setup_console()
-    cfgs = load_pipeline_config(config, option_overrides(max_image_size=max_image_size))
+    cfgs = load_pipeline_config(config, option_overrides(max_image_size=max_image_size, recursive=recursive,
+                                                         max_frames=max_frames))
     if not photos.exists():
         raise InputError(f"photo folder {photos} does not exist")
+    check_run(out, cfgs, ["sfm"], photos=photos, sfm_model=sfm_model, overwrite=overwrite)
     with open_workspace(out) as ws:
         run_stage("sfm", ws, cfgs["sfm"], overwrite, photos=photos, sfm_model=sfm_model)
 
@@ -76,12 +85,13 @@ def views(
 ) -> None:
     """Stage views: source views and depth range per image (OUT/views/pairs.json, pair.txt)."""
     from ..errors import InputError
-    from ..pipeline import load_pipeline_config, open_workspace, run_stage
+    from ..pipeline import check_run, load_pipeline_config, open_workspace, run_stage
 
     setup_console()
     cfgs = load_pipeline_config(config)
     if not Workspace(out).is_done("sfm"):
         raise InputError(f"no finished sfm stage in {out}; run `mvs-recon sfm PHOTOS {out}` first")
+    check_run(out, cfgs, ["views"], overwrite=overwrite, earlier_done=False)
     with open_workspace(out) as ws:
         run_stage("views", ws, cfgs["views"], overwrite)
 

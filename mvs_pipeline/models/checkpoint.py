@@ -15,9 +15,10 @@ import torch
 
 from ..errors import InputError
 from ..io.atomic import write_bytes_atomic
+from ..io.checkpoint import DEFAULT_WEIGHTS
 from .mvster import MVSTER
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "mvster_synth_v2.pt"
+__all__ = ["DEFAULT_WEIGHTS", "load_checkpoint", "save_checkpoint"]
 
 _CONFIG_KEYS = ("ndepths", "depth_interval_ratios", "group_channels", "attn_temp", "mono")
 

@@ -296,6 +296,7 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
     totals = dict.fromkeys(STEPS, 0)
     per_image: dict[str, dict[str, Any]] = {}
     notes: list[str] = []
+    lowered: dict[str, int] = {}
     without = len(views) - len(names)
     if without:
         notes.append(f"{without} image(s) of the view selection have no depth map; they are skipped")
@@ -311,6 +312,7 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
                 notes.append(f"{name}: {len(absent)} source(s) without depth map skipped")
             if cfg.geometric == "static" and 0 < len(sources) < cfg.min_views:
                 notes.append(f"{name}: only {len(sources)} source(s); min_views lowered to {len(sources)}")
+                lowered[name] = len(sources)
             if not sources:
                 notes.append(f"{name}: no source view with a depth map; image contributes no points")
             shape = tuple(ref.depth.shape)
@@ -329,9 +331,15 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
             raise StageError(f"fusion kept no point: {_describe_empty(totals, cfg)}")
     for note in notes:
         logger.info("fuse: note: %s", note)
+    if lowered:
+        logger.warning("fuse: %d of %d image(s) have fewer source depth maps than min_views = %d (as few as %d); "
+                       "their min_views is lowered to the sources they have, so their points are checked against "
+                       "fewer views (expect more noise)", len(lowered), len(names), cfg.min_views,
+                       min(lowered.values()))
     logger.info("fuse: total %d px -> photometric %d -> geometric %d -> mask/bbox %d points in %s",
                 *(totals[k] for k in STEPS), ws.fused_ply_path)
     return {"points": totals["after_mask_bbox"], "totals": totals, "images": per_image, "notes": notes,
+            "min_views_lowered": lowered,
             "ply": str(ws.fused_ply_path), "geometric": cfg.geometric}
 
 

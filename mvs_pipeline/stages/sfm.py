@@ -6,24 +6,31 @@ image), SIFT extraction (per image; pycolmap skips images already in the databas
 (pycolmap skips pairs already matched), incremental mapping keeping the largest model
 (``OUT/sfm/model``), undistortion. pycolmap's own log goes to ``OUT/sfm/colmap.log``.
 
+A video as PHOTOS: its sharp frames, spaced by image motion (:mod:`mvs_pipeline.video`), are extracted
+into ``OUT/sfm/input`` (the choice in ``OUT/sfm/frames.json``) and matched sequentially in time order.
+
 Known cameras skip SfM: an MVSNet folder as PHOTOS, or ``sfm_model=`` an existing COLMAP model
-(undistorted here when it is not PINHOLE already).
+(undistorted here when it is not PINHOLE already; photos rotated by their EXIF orientation or resized
+where that is what matches the model's image sizes).
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import sys
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
-from .. import inputs
-from ..config import to_dict
+from .. import inputs, video
+from ..config import Bounds, check_bounds, to_dict
 from ..errors import ConfigError, InputError, StageError
+from ..io.atomic import write_text_atomic
 from ..io.colmap import load_reconstruction
 from ..io.views import write_views
 from ..log import logger, progress
@@ -31,6 +38,8 @@ from ..workspace import Workspace
 from .base import Stage
 
 MIN_REGISTERED = 3
+VIDEO_KEYS = ("max_frames", "frame_motion", "blur_ratio", "blur_window")
+"""Options that only apply to video input (recorded for it only)."""
 
 
 @dataclass
@@ -70,14 +79,30 @@ class SfmConfig:
     """Extra pycolmap FeatureMatchingOptions, e.g. {"sift.max_ratio": 0.85}."""
     mapping: dict[str, Any] = field(default_factory=dict)
     """Extra pycolmap IncrementalPipelineOptions, e.g. {"mapper.init_min_tri_angle": 8}."""
+    recursive: bool = False
+    """Also search the subfolders of PHOTOS; image names keep the subfolder (``a/b.jpg``), as COLMAP's."""
+    max_frames: int = 120
+    """Video input: most frames kept for SfM (the spacing between kept frames grows to fit)."""
+    frame_motion: float = 0.05
+    """Video input: image motion between kept frames, as a fraction of the frame diagonal (median
+    optical-flow displacement of tracked corners): frames are spaced by how far the view moved, not by
+    time, so a pause adds no frames and a fast pan is not undersampled."""
+    blur_ratio: float = 0.6
+    """Video input: a frame is rejected as blurred when its sharpness (variance of the Laplacian) is
+    below this fraction of the median sharpness of the frames around it (``blur_window``)."""
+    blur_window: int = 15
+    """Video input: frames on each side of a frame that its sharpness is compared with."""
+
+    BOUNDS: ClassVar[dict[str, Bounds]] = {
+        "max_image_size": Bounds(64, 16384, also=(-1,)), "feature_max_image_size": Bounds(64, 16384),
+        "max_num_features": Bounds(100, 10_000_000), "exhaustive_max_images": Bounds(2),
+        "guided_max_features": Bounds(0), "sequential_overlap": Bounds(1), "num_threads": Bounds(1, 1024, also=(-1,)),
+        "seed": Bounds(0), "max_frames": Bounds(3, 100_000), "frame_motion": Bounds(0, 1, lo_open=True),
+        "blur_ratio": Bounds(0, 1, hi_open=True), "blur_window": Bounds(1, 1000),
+    }
 
     def __post_init__(self) -> None:
-        if self.max_image_size != -1 and self.max_image_size < 64:
-            raise ValueError(f"max_image_size must be -1 or >= 64, got {self.max_image_size}")
-        if self.feature_max_image_size < 64:
-            raise ValueError(f"feature_max_image_size must be >= 64, got {self.feature_max_image_size}")
-        if self.max_num_features < 100:
-            raise ValueError(f"max_num_features must be >= 100, got {self.max_num_features}")
+        check_bounds(self)
 
 
 def record(ws: Workspace, cfg: SfmConfig, photos: Path | str | None = None,
@@ -85,7 +110,14 @@ def record(ws: Workspace, cfg: SfmConfig, photos: Path | str | None = None,
     """The config as recorded: the options plus where the photos (and a known model) come from.
     ``photos`` may be omitted on a rerun; the recorded input is then reused."""
     previous = ws.read_stage_config("sfm") or {}
-    return {**to_dict(cfg), "input": _resolve_source(photos, sfm_model, previous.get("input"))}
+    source = _resolve_source(photos, sfm_model, previous.get("input"))
+    options = to_dict(cfg)
+    # options of another kind of input never refuse a rerun; recursive only when set, so workspaces
+    # made before the option existed resume
+    drop = set(VIDEO_KEYS) if source["kind"] != "video" else set()
+    if source["kind"] != "photos" or not cfg.recursive:
+        drop.add("recursive")
+    return {**{k: v for k, v in options.items() if k not in drop}, "input": source}
 
 
 def prepare(ws: Workspace, cfg: SfmConfig, **inputs_: Any) -> dict:
@@ -103,6 +135,8 @@ def run(ws: Workspace, cfg: SfmConfig, source: dict) -> dict:
         return _run_mvsnet(ws, cfg, Path(source["photos"]))
     if source["kind"] == "colmap":
         return _run_known_model(ws, cfg, Path(source["photos"]), Path(source["sfm_model"]))
+    if source["kind"] == "video":
+        return _run_video(ws, cfg, Path(source["photos"]))
     return _run_sfm(ws, cfg, Path(source["photos"]))
 
 
@@ -115,6 +149,8 @@ def _resolve_source(photos, sfm_model, previous: dict | None) -> dict:
     photos = Path(photos).expanduser().resolve()
     if not photos.exists():
         raise InputError(f"photo folder {photos} does not exist")
+    if photos.is_file():
+        return _video_source(photos, sfm_model)
     if sfm_model is not None:
         sfm_model = Path(sfm_model).expanduser().resolve()
         if not sfm_model.is_dir():
@@ -122,6 +158,19 @@ def _resolve_source(photos, sfm_model, previous: dict | None) -> dict:
         return {"kind": "colmap", "photos": str(photos), "sfm_model": str(sfm_model)}
     kind = "mvsnet" if inputs.is_mvsnet_folder(photos) else "photos"
     return {"kind": kind, "photos": str(photos), "sfm_model": None}
+
+
+def _video_source(path: Path, sfm_model) -> dict:
+    """A file as PHOTOS must be a video OpenCV reads; its size is recorded so another clip under the
+    same name counts as a changed input."""
+    if path.suffix.lower() in inputs.IMAGE_EXTENSIONS:
+        raise InputError(f"{path} is a single image; give the folder that holds the photos (or a video)")
+    if sfm_model is not None:
+        raise InputError("--sfm-model needs the folder of the model's photos, not a video")
+    if video.probe(path) is None:
+        raise InputError(f"{path} is neither a folder of photos nor a video that OpenCV's FFmpeg backend can "
+                         "read (mp4, mov, mkv, avi, webm, ...)")
+    return {"kind": "video", "photos": str(path), "sfm_model": None, "bytes": path.stat().st_size}
 
 
 def _check_separate(ws: Workspace, photos: Path, has_previous: bool) -> None:
@@ -146,26 +195,81 @@ def _clear_outputs(ws: Workspace) -> None:
                  ws.sfm_dir / "undistorted.tmp"):
         if path.exists():
             shutil.rmtree(path)
-    for path in (ws.database_path, ws.known_views_path):
+    for path in (ws.database_path, ws.known_views_path, ws.frames_json_path):
         path.unlink(missing_ok=True)
 
 
 # --- SfM from photos ----------------------------------------------------------------------------
 
 def _run_sfm(ws: Workspace, cfg: SfmConfig, photo_folder: Path) -> dict:
+    photos = inputs.find_photos(photo_folder, recursive=cfg.recursive, exclude=(ws.root,))
+    sizes = inputs.stage_photos(photos, ws.sfm_input_dir, cfg.max_image_size)
+    shared = cfg.intrinsics == "shared" or (cfg.intrinsics == "auto" and len(set(sizes.values())) == 1)
+    logger.info("sfm: %d photos (%d skipped as unreadable), %s intrinsics, camera model %s", len(photos.names),
+                len(photos.skipped), "shared" if shared else "per-image", cfg.camera_model)
+    auto = "exhaustive" if len(photos.names) <= cfg.exhaustive_max_images else "sequential"
+    summary = _reconstruct(ws, cfg, photos.names, shared, auto)
+    return {"method": "sfm", "photos": str(photo_folder), **summary, "unreadable": sorted(photos.skipped),
+            "unreadable_reasons": photos.skipped}
+
+
+def _run_video(ws: Workspace, cfg: SfmConfig, clip: Path) -> dict:
+    """SfM on the frames chosen from a video (sequential matching unless sfm.matcher says otherwise)."""
+    record = _choose_frames(ws, cfg, clip)
+    names = [f["name"] for f in record["frames"]]
+    video.extract_frames(clip, {f["index"]: f["name"] for f in record["frames"]}, ws.sfm_input_dir,
+                         cfg.max_image_size)
+    shared = cfg.intrinsics != "per_image"  # one camera filmed every frame
+    logger.info("sfm: %d frames of %s, %s intrinsics, camera model %s", len(names), clip.name,
+                "shared" if shared else "per-image", cfg.camera_model)
+    summary = _reconstruct(ws, cfg, names, shared, "sequential")
+    return {"method": "video", "photos": str(clip), **summary, "frames_kept": len(names),
+            "frames_analysed": record["analysed"], "frames_rejected": {str(r["index"]): r["reason"]
+                                                                       for r in record["rejected"]},
+            "rotation": record["video"]["rotation"], "frames_json": str(ws.frames_json_path.relative_to(ws.root))}
+
+
+def _choose_frames(ws: Workspace, cfg: SfmConfig, clip: Path) -> dict:
+    """The frame choice of OUT/sfm/frames.json, made now (and logged) unless an earlier run made it."""
+    if ws.frames_json_path.is_file():
+        record = json.loads(ws.frames_json_path.read_text(encoding="utf-8"))
+        logger.info("sfm: reusing the frame choice in %s (%d kept, %d rejected)", ws.frames_json_path,
+                    len(record["frames"]), len(record["rejected"]))
+        return record
+    info = video.probe(clip)
+    if info is None:
+        raise InputError(f"cannot read video {clip}")
+    logger.info("sfm: video %s: %dx%d, %.3g fps, %d frames (container), rotation metadata %d deg%s", clip.name,
+                info.width, info.height, info.fps, info.frame_count, info.rotation,
+                " (applied)" if info.rotation else "")
+    stats = video.analyse_video(clip, info)
+    sel = video.select_frames(stats, cfg.max_frames, cfg.frame_motion, cfg.blur_ratio, cfg.blur_window)
+    for index, reason in sorted(sel.rejected.items()):
+        logger.info("sfm: video: rejected frame %d (t=%.3f s): %s", index, sel.stats[index].time_s, reason)
+    names: dict[int, str] = {}
+    for index in sel.kept:
+        name = video.frame_name(clip.stem, sel.stats[index].time_s)
+        names[index] = name if name not in names.values() else name.replace("s.jpg", f"s_f{index}.jpg")
+    logger.info("sfm: video: kept %d of %d analysed frames (%d rejected as blurred, %d skipped as too close to "
+                "the last kept one); spacing %.1f%% of the diagonal, total motion %.2f diagonals", len(sel.kept),
+                len(stats), len(sel.rejected), sel.not_moved, 100 * sel.spacing, sel.total_motion)
+    if len(sel.kept) < MIN_REGISTERED:
+        raise InputError(
+            f"only {len(sel.kept)} usable frame(s) in {clip} ({len(stats)} analysed, {len(sel.rejected)} blurred, "
+            f"total image motion {100 * sel.total_motion:.0f}% of the frame diagonal); film the object while "
+            f"moving around it, or lower sfm.frame_motion ({cfg.frame_motion:g})")
+    record = video.selection_record(info, sel, names)
+    write_text_atomic(ws.frames_json_path, json.dumps(record, indent=1))
+    return record
+
+
+def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], shared: bool, auto_matcher: str) -> dict:
+    """Features, matching, mapping and undistortion of the images ``names`` staged in OUT/sfm/input."""
     import pycolmap
 
-    photos = inputs.find_photos(photo_folder)
     staged = ws.sfm_input_dir
-    sizes = inputs.stage_photos(photos, staged, cfg.max_image_size)
-    names = photos.names
-    shared = cfg.intrinsics == "shared" or (cfg.intrinsics == "auto" and len(set(sizes.values())) == 1)
-    logger.info("sfm: %d photos (%d skipped as unreadable), %s intrinsics, camera model %s", len(names),
-                len(photos.skipped), "shared" if shared else "per-image", cfg.camera_model)
-
     _extract(ws, cfg, staged, names, shared)
-    matcher = cfg.matcher if cfg.matcher != "auto" else (
-        "exhaustive" if len(names) <= cfg.exhaustive_max_images else "sequential")
+    matcher = cfg.matcher if cfg.matcher != "auto" else auto_matcher
     logger.info("sfm: %s matching of %d images", matcher, len(names))
     _match(ws, cfg, names, matcher)
 
@@ -184,14 +288,10 @@ def _run_sfm(ws: Workspace, cfg: SfmConfig, photo_folder: Path) -> dict:
         )
     _undistort(ws, cfg, ws.sfm_model_dir, staged)
     return {
-        "method": "sfm",
-        "photos": str(photo_folder),
         "num_images": len(names),
         "num_registered": len(registered),
         "registered": registered,
         "left_out": left_out,
-        "unreadable": sorted(photos.skipped),
-        "unreadable_reasons": photos.skipped,
         "matcher": matcher,
         "intrinsics": "shared" if shared else "per_image",
         "num_points": int(rec.num_points3D()),
@@ -379,8 +479,9 @@ def _undistort(ws: Workspace, cfg: SfmConfig, model: Path, image_path: Path) -> 
         shutil.rmtree(tmp)
     options = pycolmap.UndistortCameraOptions()
     options.max_image_size = cfg.max_image_size
-    logger.info("sfm: undistorting to PINHOLE (max image size %d)", cfg.max_image_size)
-    with colmap_log(ws.colmap_log_path):
+    total = pycolmap.Reconstruction(str(model)).num_reg_images()
+    logger.info("sfm: undistorting %d images to PINHOLE (max image size %d)", total, cfg.max_image_size)
+    with colmap_log(ws.colmap_log_path), count_files(tmp / "images", total, "sfm: undistort"):
         pycolmap.undistort_images(tmp, model, image_path, undistort_options=options,
                                   num_threads=cfg.num_threads)
     inputs.replace_dir(tmp / "images", ws.images_dir)
@@ -404,13 +505,21 @@ def _run_mvsnet(ws: Workspace, cfg: SfmConfig, folder: Path) -> dict:
 
 def _run_known_model(ws: Workspace, cfg: SfmConfig, photo_folder: Path, model: Path) -> dict:
     logger.info("sfm: using the COLMAP model in %s with photos from %s (no SfM)", model, photo_folder)
-    kept, left_out = inputs.filter_model_to_photos(model, photo_folder, ws.sfm_model_dir)
-    _undistort(ws, cfg, ws.sfm_model_dir, photo_folder)
+    kept, left_out, how = inputs.filter_model_to_photos(model, photo_folder, ws.sfm_model_dir)
+    filtered = load_reconstruction(ws.sfm_model_dir)
+    sizes = {}
+    for image_id in filtered.reg_image_ids():
+        image = filtered.image(image_id)
+        cam = filtered.camera(image.camera_id)
+        sizes[image.name] = (int(cam.width), int(cam.height))
+    image_path = inputs.stage_for_model(how, photo_folder, ws.sfm_input_dir, sizes)
+    _undistort(ws, cfg, ws.sfm_model_dir, image_path)
     rec = load_reconstruction(ws.sparse_dir)
     registered = sorted(rec.image(i).name for i in rec.reg_image_ids())
     return {"method": "colmap_model", "photos": str(photo_folder), "sfm_model": str(model),
             "num_images": kept + len(left_out), "num_registered": len(registered), "registered": registered,
-            "left_out": left_out, "num_points": int(rec.num_points3D())}
+            "left_out": left_out, "num_points": int(rec.num_points3D()),
+            "photos_read": {h: sum(1 for v in how.values() if v == h) for h in sorted(set(how.values()))}}
 
 
 # --- helpers ----------------------------------------------------------------------------------------
@@ -434,6 +543,37 @@ def set_options(target: Any, overrides: dict[str, Any], where: str) -> None:
 
 def _option_names(obj: Any) -> str:
     return ", ".join(n for n in dir(obj) if not n.startswith("_") and not callable(getattr(obj, n)))
+
+
+@contextlib.contextmanager
+def count_files(folder: Path, total: int, desc: str, interval: float = 0.25) -> Iterator[None]:
+    """A progress bar for a call that writes ``total`` files into ``folder`` (or its subfolders) without
+    reporting progress itself (pycolmap's undistortion): the files are counted while it runs (it
+    releases the GIL)."""
+    stop = threading.Event()
+
+    def watch() -> None:
+        bar = progress(range(total), desc=desc, total=total)
+        seen = 0
+        while True:
+            done = stop.wait(interval)
+            count = total if done else min(total, sum(1 for p in folder.rglob("*") if p.is_file())
+                                           if folder.is_dir() else 0)
+            for _ in range(count - seen):
+                next(bar, None)
+            seen = max(seen, count)
+            if done:
+                for _ in bar:
+                    pass
+                return
+
+    thread = threading.Thread(target=watch, name="progress", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
 
 
 @contextlib.contextmanager
