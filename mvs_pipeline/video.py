@@ -272,37 +272,37 @@ def blurred_frames(stats: list[FrameStats], blur_ratio: float, window: int) -> d
 
 def select_frames(stats: list[FrameStats], max_frames: int, frame_motion: float, blur_ratio: float,
                   blur_window: int) -> Selection:
-    """Frames for SfM: not blurred, spaced by at least ``frame_motion`` of accumulated image motion
-    (fraction of the diagonal), widened to ``total / (max_frames - 1)`` so at most ``max_frames`` are kept.
+    """Frames for SfM: not blurred, about ``frame_motion`` of accumulated image motion (fraction of the
+    diagonal) apart, the spacing widened to ``total / (max_frames - 1)`` so at most ``max_frames`` are kept.
 
-    The first sharp frame is kept; then, walking in time, the first sharp frame whose accumulated motion
-    since the last kept one reaches the spacing. Blurred frames are never kept; the motion across
-    them still counts.
+    The targets are the multiples of the spacing along the accumulated motion, from the first frame to
+    the last; each gets the sharp frame whose accumulated motion is nearest (the earlier one on a tie:
+    a pause maps to its first frame). Blurred frames are never kept; the motion across them counts.
 
-    >>> s = [FrameStats(i, i / 10, 100.0, 0.0 if i == 0 else 0.02) for i in range(11)]
+    >>> s = [FrameStats(i, i / 10, 100.0, 0.0 if i == 0 else 0.025) for i in range(11)]
     >>> select_frames(s, max_frames=10, frame_motion=0.05, blur_ratio=0.5, blur_window=3).kept
-    [0, 3, 6, 9]
+    [0, 2, 4, 6, 8, 10]
     >>> select_frames(s, max_frames=3, frame_motion=0.05, blur_ratio=0.5, blur_window=3).kept
     [0, 5, 10]
     """
     rejected = blurred_frames(stats, blur_ratio, blur_window)
     cumulative = np.cumsum([s.motion for s in stats]) if stats else np.zeros(0)
     total = float(cumulative[-1]) if len(cumulative) else 0.0
-    spacing = max(frame_motion, total / (max_frames - 1)) if max_frames > 1 else math.inf
+    spacing = max(frame_motion, total / (max_frames - 1))
+    sharp = np.array([k for k, s in enumerate(stats) if s.index not in rejected], np.int64)
     kept: list[int] = []
-    last = None
-    not_moved = 0
-    # a hair of slack so float sums of equal steps reach the spacing they were meant to
-    slack = 1e-9 * max(1.0, total)
-    for s, c in zip(stats, cumulative, strict=True):
-        if s.index in rejected:
-            continue
-        if last is None or c - last >= spacing - slack:
-            kept.append(s.index)
-            last = c
-        else:
-            not_moved += 1
-    return Selection(kept[:max_frames], rejected, spacing, total, not_moved, {s.index: s for s in stats})
+    if len(sharp):
+        along = cumulative[sharp]
+        # a hair of slack so that float sums of equal steps reach the target they were meant to
+        for target in np.arange(int(total / spacing + 1e-9) + 1) * spacing:
+            j = int(np.searchsorted(along, target))
+            if j == len(along) or (j > 0 and target - along[j - 1] <= along[j] - target + 1e-12):
+                j -= 1
+            index = stats[int(sharp[j])].index
+            if not kept or kept[-1] != index:
+                kept.append(index)
+    not_moved = len(stats) - len(rejected) - len(kept)
+    return Selection(kept, rejected, spacing, total, not_moved, {s.index: s for s in stats})
 
 
 # --- writing ---------------------------------------------------------------------------------------

@@ -126,3 +126,41 @@ def render_orbit(folder: Path, n: int = 12, step_deg: float = 15.0, width: int =
         depths[name] = np.where(hit, z, np.inf)
         cams.append(PinholeCamera(name, K.copy(), T, width, height))
     return cams, depths
+
+
+def write_video(path: Path, images: list[np.ndarray], fps: float = 10.0, fourcc: str = "mp4v") -> Path:
+    """Write BGR frames [H,W,3] uint8 as a video through OpenCV's FFmpeg writer."""
+    import cv2
+
+    h, w = images[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*fourcc), fps, (w, h))
+    assert writer.isOpened(), f"OpenCV cannot write {fourcc} video {path}"
+    for image in images:
+        writer.write(image)
+    writer.release()
+    return path
+
+
+def motion_blur(image: np.ndarray, length: int = 15) -> np.ndarray:
+    """A horizontal motion blur over ``length`` px (what a shaken hand-held frame looks like)."""
+    import cv2
+
+    kernel = np.zeros((length, length), np.float32)
+    kernel[length // 2, :] = 1.0 / length
+    return cv2.filter2D(image, -1, kernel)
+
+
+def set_mp4_rotation(path: Path, degrees: int) -> None:
+    """Give an MP4 the rotation metadata a phone writes: the display matrix of its video track header
+    ('tkhd'), 90 = shown rotated a quarter turn clockwise."""
+    import struct
+
+    data = bytearray(path.read_bytes())
+    at = data.find(b"tkhd")
+    assert at > 0, "no track header in the MP4"
+    version = data[at + 4]
+    matrix = at + 4 + 4 + (20 if version == 0 else 32) + 16
+    one = 1 << 16
+    a, b = {0: (one, 0), 90: (0, one), 180: (-one, 0), 270: (0, -one)}[degrees]
+    data[matrix:matrix + 36] = struct.pack(">9i", a, b, 0, -b, a, 0, 0, 0, 1 << 30)
+    path.write_bytes(bytes(data))

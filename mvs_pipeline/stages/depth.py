@@ -5,8 +5,9 @@ colour-mapped previews ``<stem>.depth.png`` / ``<stem>.conf.png``.
 The estimator is a depth method (:class:`~mvs_pipeline.depth_method.DepthMethod`) chosen by
 ``depth.method`` from :data:`METHODS`: MVSTER with its weights, or the classical NCC plane sweep.
 Per reference image: its ranked source views and depth range from ``OUT/views/pairs.json``; the
-first ``num_views - 1`` sources are used (the first repeated when fewer exist, as the official
-code does). Images are read once, downscaled to the working size, and kept in a small LRU cache;
+first ``num_views - 1`` sources are used, or as many as exist (a stereo pair has one): both methods
+average over their sources, so repeating one, as the official code does to fill its batch, would only
+cost time. Images are read once, downscaled to the working size, and kept in a small LRU cache;
 finished images are skipped on a rerun (resume). A working size whose estimated peak memory does not
 fit is refused up front with a suggested ``--max-image-size``.
 """
@@ -219,11 +220,10 @@ def prepare(ws: Workspace, cfg: DepthConfig, method: DepthMethod | None = None) 
 
 
 def _sources(name: str, listed: list[str], cameras: dict, num_views: int, notes: list[str]) -> list[str]:
-    """The first num_views - 1 listed sources with a camera, the first repeated when fewer exist."""
+    """The first num_views - 1 listed sources with a camera (fewer when fewer exist)."""
     sources = [s for s in listed if s in cameras][: num_views - 1]
     if sources and len(sources) < num_views - 1:
-        notes.append(f"{name}: {len(sources)} source(s) for {num_views - 1}; the first is repeated")
-        sources = sources + [sources[0]] * (num_views - 1 - len(sources))
+        notes.append(f"{name}: {len(sources)} source(s) for {num_views - 1}")
     return sources
 
 
