@@ -440,7 +440,7 @@ def photo_for_camera(path: Path, camera_size: tuple[int, int]) -> str:
         return "upright"
     if stored == camera_size:
         return "as stored"
-    for label, size in (("upright", upright), ("as stored", stored)):
+    for label, size in ([("upright", upright)] if turned else []) + [("as stored", stored)]:
         s = camera_size[0] / size[0]
         if abs(round(size[1] * s) - camera_size[1]) <= 1:
             return f"{label}, resized"

@@ -179,3 +179,162 @@ def test_out_must_not_overwrite_photos(tmp_path):
         run_stage("sfm", Workspace(tmp_path / "out"), sfm.SfmConfig(), photos=scan)
     assert sorted(p.name for p in (scan / "images").iterdir()) == before
     assert (tmp_path / "out" / "images" / "mine.png").is_file()
+
+
+# --- folders as people keep them ------------------------------------------------------------------
+
+def test_recursive_finds_nested_photos_with_their_subfolder_in_the_name(tmp_path):
+    folder = tmp_path / "p"
+    write_images(folder / "day1", ["a.png", "b.png"])
+    write_images(folder / "day2" / "close", ["c.png"])
+    write_images(folder / ".thumbs", ["x.png"])  # hidden: never searched
+    write_images(folder, ["top.png"])
+    assert find_photos(folder, min_images=1).names == ["top.png"]  # not recursive: the old behaviour
+    photos = find_photos(folder, recursive=True)
+    assert photos.names == ["day1/a.png", "day1/b.png", "day2/close/c.png", "top.png"]
+    sizes = stage_photos(photos, tmp_path / "staged", max_image_size=1600)
+    assert set(sizes) == set(photos.names) and (tmp_path / "staged" / "day2" / "close" / "c.png").is_file()
+
+
+def test_without_recursive_nested_photos_are_pointed_out(tmp_path, caplog):
+    folder = tmp_path / "p"
+    write_images(folder / "sub", ["a.png", "b.png", "c.png"])
+    with pytest.raises(InputError, match="no image files.*add --recursive"):
+        find_photos(folder)
+    write_images(folder, ["a.png", "b.png", "c.png"])
+    with caplog.at_level("WARNING", logger="mvs_pipeline"):
+        find_photos(folder)
+    assert "1 subfolder(s)" in caplog.text and "add --recursive" in caplog.text
+
+
+def test_recursive_skips_the_output_folder_and_names_that_would_collide(tmp_path):
+    folder = tmp_path / "p"
+    write_images(folder, ["a__b.png", "c.png", "d.png"])
+    write_images(folder / "a", ["b.png"])
+    write_images(folder / "out" / "images", ["old.png"])
+    photos = find_photos(folder, recursive=True, exclude=(folder / "out",))
+    assert "out/images/old.png" not in photos.names
+    # a/b.png and a__b.png would both write depth/a__b.*: the second one is skipped and named
+    assert photos.names == ["a/b.png", "c.png", "d.png"] and "a__b" in photos.skipped["a__b.png"]
+
+
+def test_nested_photos_end_to_end_until_depth(tmp_path):
+    """An orbit kept in two subfolders, through `mvs-recon PHOTOS OUT --recursive --until depth`."""
+    import subprocess
+    import sys
+
+    from frame_fixtures import render_orbit
+
+    cams, _ = render_orbit(tmp_path / "render", n=6)
+    photos = tmp_path / "photos"
+    for i, cam in enumerate(cams):
+        target = photos / ("left" if i < 3 else "right/far") / cam.name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / "render" / cam.name).rename(target)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("base: fast\ndepth:\n  max_image_size: 96\n  num_views: 2\n  planes: 16\n")
+    out = photos / "out"  # inside the photo folder: must not be searched on the rerun
+    cmd = [sys.executable, "-m", "mvs_pipeline", str(photos), str(out), "--recursive", "--config", str(cfg),
+           "--until", "depth", "--depth-method", "planesweep"]
+    repo = __import__("pathlib").Path(__file__).resolve().parent.parent
+    proc = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ws = Workspace(out)
+    names = ["left/r00.png", "left/r01.png", "left/r02.png", "right/far/r03.png", "right/far/r04.png",
+             "right/far/r05.png"]
+    assert ws.read_summary("sfm")["registered"] == names
+    assert ws.read_stage_config("sfm")["recursive"] is True
+    assert (ws.images_dir / "right" / "far" / "r05.png").is_file()
+    assert ws.depth_path("right/far/r05.png").name == "right__far__r05.depth.npy"
+    assert all(ws.depth_path(n).is_file() for n in names)
+    again = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and "sfm: already done" in again.stderr, again.stderr[-2000:]
+
+
+# --- EXIF orientation with --sfm-model ---------------------------------------------------------------
+
+def _save(path, pixels, orientation=1):
+    from PIL import Image
+
+    exif = Image.Exif()
+    if orientation != 1:
+        exif[0x0112] = orientation
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(pixels).save(path, exif=exif, quality=100)
+
+
+def test_photo_for_camera_decides_from_the_sizes(tmp_path):
+    from mvs_pipeline.inputs import photo_for_camera
+
+    px = np.zeros((120, 160, 3), np.uint8)
+    _save(tmp_path / "plain.jpg", px)
+    _save(tmp_path / "turned.jpg", np.rot90(px).copy(), orientation=6)  # stored 120 wide, shown 160 wide
+    _save(tmp_path / "upside.jpg", px, orientation=3)
+    assert photo_for_camera(tmp_path / "plain.jpg", (160, 120)) == "as stored"
+    assert photo_for_camera(tmp_path / "turned.jpg", (160, 120)) == "upright"
+    assert photo_for_camera(tmp_path / "turned.jpg", (120, 160)) == "as stored"  # a model made as COLMAP reads it
+    assert photo_for_camera(tmp_path / "turned.jpg", (80, 60)) == "upright, resized"
+    assert photo_for_camera(tmp_path / "plain.jpg", (80, 60)) == "as stored, resized"
+    assert photo_for_camera(tmp_path / "upside.jpg", (160, 120)) == "as stored (EXIF orientation ignored)"
+    assert photo_for_camera(tmp_path / "plain.jpg", (100, 100)).startswith("mismatch: the photo is 160x120")
+
+
+def test_sfm_model_with_exif_rotated_photos(tmp_path):
+    """Photos stored sideways with EXIF orientation 6, whose upright size is the model's: they are
+    rotated upright before undistortion; a photo fitting no orientation is left out, named."""
+    cams = ring_cameras(n=4, step_deg=15)
+    write_model(tmp_path / "model", cams, blob_points(200))
+    rng = np.random.default_rng(0)
+    upright = {c.name: np.repeat(np.kron(rng.integers(0, 255, (12, 16, 1)), np.ones((10, 10, 1))), 3, axis=2)
+               .astype(np.uint8) for c in cams}  # grey blocks: JPEG keeps them
+    photos = tmp_path / "photos"
+    for cam in cams[:3]:
+        _save(photos / cam.name.replace(".png", ".jpg"), np.rot90(upright[cam.name]).copy(), orientation=6)
+    _save(photos / cams[3].name.replace(".png", ".jpg"), np.zeros((50, 50, 3), np.uint8))
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(tmp_path / "model"))
+    for image in rec.images.values():
+        image.name = image.name.replace(".png", ".jpg")
+    rec.write(str(tmp_path / "model"))
+    ws = Workspace(tmp_path / "out")
+    summary = run_stage("sfm", ws, sfm.SfmConfig(), photos=photos, sfm_model=tmp_path / "model")
+    assert summary["num_registered"] == 3 and summary["left_out"] == ["img003.jpg"]
+    assert summary["photos_read"] == {"upright": 3}
+    import cv2
+
+    for cam in cams[:3]:
+        got = cv2.cvtColor(cv2.imread(str(ws.images_dir / cam.name.replace(".png", ".jpg"))), cv2.COLOR_BGR2RGB)
+        assert got.shape == (120, 160, 3)
+        assert np.abs(got.astype(int) - upright[cam.name]).mean() < 3  # upright, not sideways
+        assert np.abs(got.astype(int) - upright[cam.name][::-1, ::-1]).mean() > 30
+
+
+def test_undistortion_has_a_progress_bar(tmp_path, monkeypatch):
+    """pycolmap's undistortion reports nothing while it runs: its output files are counted instead."""
+    import threading
+    import time
+
+    steps = []
+
+    def fake_progress(items, desc, total=None, unit="img"):
+        for item in items:
+            steps.append((desc, time.perf_counter()))
+            yield item
+
+    monkeypatch.setattr(sfm, "progress", fake_progress)
+    folder = tmp_path / "images"
+
+    def write_slowly():
+        folder.mkdir()
+        for i in range(4):
+            (folder / f"{i}.jpg").write_bytes(b"x")
+            time.sleep(0.15)
+
+    t0 = time.perf_counter()
+    with sfm.count_files(folder, 4, "sfm: undistort", interval=0.05):
+        worker = threading.Thread(target=write_slowly)
+        worker.start()
+        worker.join()
+    assert [d for d, _ in steps] == ["sfm: undistort"] * 4
+    assert steps[0][1] - t0 < 0.4  # the first step shows while the work goes on, not at the end
