@@ -232,7 +232,7 @@ def test_nested_photos_end_to_end_until_depth(tmp_path):
         target.parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / "render" / cam.name).rename(target)
     cfg = tmp_path / "c.yaml"
-    cfg.write_text("base: fast\ndepth:\n  max_image_size: 96\n  num_views: 2\n  planes: 16\n")
+    cfg.write_text("base: fast\ndepth:\n  max_image_size: 96\n  num_views: 2\n  planes: 16\n  num_threads: 1\n")
     out = photos / "out"  # inside the photo folder: must not be searched on the rerun
     cmd = [sys.executable, "-m", "mvs_pipeline", str(photos), str(out), "--recursive", "--config", str(cfg),
            "--until", "depth", "--depth-method", "planesweep"]

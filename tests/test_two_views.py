@@ -58,7 +58,9 @@ def _agreement(depth: np.ndarray, conf: np.ndarray, gt: np.ndarray) -> float:
 def test_stereo_pair_until_depth_then_fusion(pair, tmp_path):
     scan, truth = pair
     out = tmp_path / "out"
-    proc = mvs_recon(scan, out, "--until", "depth", "--depth-method", "planesweep")
+    threads = tmp_path / "threads.yaml"  # default settings, one torch thread (a loaded 2-core machine)
+    threads.write_text("depth:\n  num_threads: 1\nfuse:\n  num_threads: 1\n")
+    proc = mvs_recon(scan, out, "--until", "depth", "--depth-method", "planesweep", "--config", threads)
     assert proc.returncode == 0, proc.stderr[-3000:]
     ws = Workspace(out)
     assert ws.read_summary("sfm")["num_registered"] == 2
@@ -72,7 +74,7 @@ def test_stereo_pair_until_depth_then_fusion(pair, tmp_path):
     assert images["00000001.png"]["sources"] == ["00000000.png"]
     assert not ws.fused_ply_path.exists()
 
-    proc = mvs_recon(scan, out, "--no-mesh", "--depth-method", "planesweep")
+    proc = mvs_recon(scan, out, "--no-mesh", "--depth-method", "planesweep", "--config", threads)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "depth: already done" in proc.stderr
     # fusion's min_views (4) adapts to the one source, with a warning

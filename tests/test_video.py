@@ -118,9 +118,10 @@ def orbit_clip(tmp_path_factory):
 
 def test_video_reconstructed_end_to_end_with_blurred_frames_rejected(orbit_clip, tmp_path):
     cfg = tmp_path / "video.yaml"
+    # one torch thread: on a loaded 2-core machine two threads make the plane sweep ~20x slower
     cfg.write_text("base: fast\nsfm:\n  max_image_size: 320\n  frame_motion: 0.03\n"
                    "depth:\n  max_image_size: 128\n  num_views: 3\n  method: planesweep\n  planes: 24\n"
-                   "fuse:\n  min_views: 2\nmesh:\n  depth: 6\n")
+                   "  num_threads: 1\nfuse:\n  min_views: 2\n  num_threads: 1\nmesh:\n  depth: 6\n")
     out = tmp_path / "out"
     proc = mvs_recon(orbit_clip, out, "--config", cfg)
     assert proc.returncode == 0, proc.stderr[-3000:]
