@@ -146,6 +146,8 @@ def test_video_reconstructed_end_to_end_with_blurred_frames_rejected(orbit_clip,
     assert all(ws.depth_path(n).is_file() for n in kept)
     assert len(read_point_ply(ws.fused_ply_path)["x"]) > 1000
     assert ws.mesh_ply_path.is_file() and ws.report_path.is_file()
+    info = mvs_recon("info", out, "--no-images").stdout
+    assert f"{len(kept)} frames kept of 40 analysed, 3 rejected as blurred (7, 8, 20)" in info
     # rerun: nothing redone, the staged frames untouched
     stamps = {p.name: p.stat().st_mtime_ns for p in ws.sfm_input_dir.iterdir()}
     again = mvs_recon(orbit_clip, out, "--config", cfg)

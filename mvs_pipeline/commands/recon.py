@@ -132,7 +132,13 @@ def _describe(stage: str, summary: dict) -> list[str]:
     if stage == "sfm":
         out = [f"method {summary.get('method')}: registered {summary.get('num_registered')}/"
                f"{summary.get('num_images')} images, {summary.get('num_points', 0)} sparse points"]
-        if summary.get("method") == "sfm":
+        if summary.get("method") == "video":
+            rejected = summary.get("frames_rejected") or {}
+            out.append(f"video {summary.get('photos')}: {summary.get('frames_kept')} frames kept of "
+                       f"{summary.get('frames_analysed')} analysed, {len(rejected)} rejected as blurred"
+                       f"{' (' + ', '.join(sorted(rejected, key=int)[:10]) + ')' if rejected else ''}; "
+                       f"see {summary.get('frames_json')}")
+        if summary.get("method") in ("sfm", "video"):
             out.append(f"matcher {summary.get('matcher')}, {summary.get('intrinsics')} intrinsics, mean reprojection "
                        f"error {summary.get('mean_reprojection_error')} px, track length "
                        f"{summary.get('mean_track_length')}")
