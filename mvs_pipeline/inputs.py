@@ -261,8 +261,10 @@ def import_mvsnet(folder: Path | str, images_dir: Path, sparse_dir: Path,
             image = cv2.imread(str(src), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
             h0, w0 = image.shape[:2]
             scale = min(1.0, max_image_size / max(h0, w0)) if max_image_size > 0 else 1.0
-            if scale < 1.0:
-                image = cv2.resize(image, (round(w0 * scale), round(h0 * scale)), interpolation=cv2.INTER_AREA)
+            # cams belong to the stored pixels: a file with an EXIF tag is re-encoded without it
+            if scale < 1.0 or exif_orientation(src) != 1:
+                if scale < 1.0:
+                    image = cv2.resize(image, (round(w0 * scale), round(h0 * scale)), interpolation=cv2.INTER_AREA)
                 with atomic_path(target, suffix=target.suffix) as tmp:
                     cv2.imwrite(str(tmp), image)
             else:
@@ -406,7 +408,7 @@ def filter_model_to_photos(model_dir: Path | str, photo_folder: Path, out_dir: P
     if upright:
         logger.info("%d photo(s) are rotated by their EXIF orientation to match the model's image sizes: %s",
                     len(upright), ", ".join(upright[:10]))
-    ambiguous = sorted(n for n, h in how.items() if h == "as stored (EXIF orientation ignored)")
+    ambiguous = sorted(n for n, h in how.items() if h == "as stored, EXIF ambiguous")
     if ambiguous:
         logger.warning("%d photo(s) have an EXIF rotation or flip that keeps their size (e.g. %s); the model's "
                        "image sizes cannot tell, so they are used as stored, as COLMAP reads them", len(ambiguous),
@@ -421,25 +423,29 @@ def filter_model_to_photos(model_dir: Path | str, photo_folder: Path, out_dir: P
 def photo_for_camera(path: Path, camera_size: tuple[int, int]) -> str:
     """How to read the photo at ``path`` so it has the model camera's ``(width, height)``:
 
-    - ``"as stored"``: its stored pixels have that size (how COLMAP, which ignores EXIF, read it);
-    - ``"upright"``: only with its EXIF orientation applied (a 90-degree tag; the model was made from
-      upright photos, e.g. by mvs-recon's own staging);
+    - ``"as stored"``: no EXIF orientation, and its pixels have that size;
+    - ``"as stored, EXIF ignored"``: a 90-degree EXIF tag, but the stored pixels fit (how COLMAP, which
+      ignores EXIF, read it);
+    - ``"upright"``: only with its 90-degree EXIF tag applied fits (the model was made from upright
+      copies, e.g. by mvs-recon's own staging);
     - ``"upright, resized"`` / ``"as stored, resized"``: the same aspect at another scale (a model made
       from downscaled copies);
-    - ``"as stored (EXIF orientation ignored)"``: a size-keeping tag (180 degrees, flips) the sizes
-      cannot decide;
+    - ``"as stored, EXIF ambiguous"``: a size-keeping tag (180 degrees, flips) the sizes cannot decide;
     - ``"mismatch: ..."``: neither fits.
+
+    Every plan but ``"as stored"`` means the photo is re-encoded for the model without its EXIF tag,
+    so that no later reader rotates it again.
     """
     w0, h0 = _image_size(path, oriented=False)
     orientation = exif_orientation(path)
     turned = orientation in (5, 6, 7, 8)
     stored, upright = (w0, h0), ((h0, w0) if turned else (w0, h0))
     if stored == camera_size and not turned:
-        return "as stored" if orientation == 1 else "as stored (EXIF orientation ignored)"
+        return "as stored" if orientation == 1 else "as stored, EXIF ambiguous"
     if upright == camera_size:
         return "upright"
     if stored == camera_size:
-        return "as stored"
+        return "as stored, EXIF ignored"
     for label, size in ([("upright", upright)] if turned else []) + [("as stored", stored)]:
         s = camera_size[0] / size[0]
         if abs(round(size[1] * s) - camera_size[1]) <= 1:
@@ -450,12 +456,14 @@ def photo_for_camera(path: Path, camera_size: tuple[int, int]) -> str:
 
 def stage_for_model(how: dict[str, str], photo_folder: Path, dest: Path, sizes: dict[str, tuple[int, int]]) -> Path:
     """The folder to undistort the model's images from: ``photo_folder`` itself when every photo is
-    used as stored, else ``dest`` holding every image at its camera's size (``sizes`` {name: (w, h)}):
-    rotated upright and/or resized where :func:`photo_for_camera` says so, linked or copied otherwise.
-    Images already in ``dest`` are kept (resume)."""
+    used as stored and has no EXIF orientation, else ``dest`` holding every image at its camera's size
+    (``sizes`` {name: (w, h)}): rotated upright and/or resized where :func:`photo_for_camera` says so,
+    re-encoded without the EXIF tag (pycolmap copies undistorted files byte for byte, and a tag left
+    in would turn the image again for every later reader), linked or copied when plain. Images
+    already in ``dest`` are kept (resume)."""
     import cv2
 
-    if all(h.startswith("as stored") and "resized" not in h for h in how.values()):
+    if all(h == "as stored" for h in how.values()):
         return photo_folder
     for name in progress(sorted(how), desc="sfm: match photos to the model", total=len(how)):
         src, target = photo_folder / name, dest / name
@@ -463,7 +471,7 @@ def stage_for_model(how: dict[str, str], photo_folder: Path, dest: Path, sizes: 
             continue
         target.parent.mkdir(parents=True, exist_ok=True)
         plan = how[name]
-        if plan.startswith("as stored") and "resized" not in plan:
+        if plan == "as stored":
             with atomic_path(target) as tmp:
                 tmp.unlink()
                 try:

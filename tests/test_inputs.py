@@ -272,10 +272,10 @@ def test_photo_for_camera_decides_from_the_sizes(tmp_path):
     _save(tmp_path / "upside.jpg", px, orientation=3)
     assert photo_for_camera(tmp_path / "plain.jpg", (160, 120)) == "as stored"
     assert photo_for_camera(tmp_path / "turned.jpg", (160, 120)) == "upright"
-    assert photo_for_camera(tmp_path / "turned.jpg", (120, 160)) == "as stored"  # a model made as COLMAP reads it
+    assert photo_for_camera(tmp_path / "turned.jpg", (120, 160)) == "as stored, EXIF ignored"  # as COLMAP reads
     assert photo_for_camera(tmp_path / "turned.jpg", (80, 60)) == "upright, resized"
     assert photo_for_camera(tmp_path / "plain.jpg", (80, 60)) == "as stored, resized"
-    assert photo_for_camera(tmp_path / "upside.jpg", (160, 120)) == "as stored (EXIF orientation ignored)"
+    assert photo_for_camera(tmp_path / "upside.jpg", (160, 120)) == "as stored, EXIF ambiguous"
     assert photo_for_camera(tmp_path / "plain.jpg", (100, 100)).startswith("mismatch: the photo is 160x120")
 
 
@@ -308,6 +308,36 @@ def test_sfm_model_with_exif_rotated_photos(tmp_path):
         assert got.shape == (120, 160, 3)
         assert np.abs(got.astype(int) - upright[cam.name]).mean() < 3  # upright, not sideways
         assert np.abs(got.astype(int) - upright[cam.name][::-1, ::-1]).mean() > 30
+
+
+def test_sfm_model_made_from_sideways_photos_as_colmap_reads_them(tmp_path):
+    """Photos tagged EXIF 6 whose stored size is the model's: used as stored, and written without the
+    tag, so the images every later stage reads have the camera's size (a tag copied along would make
+    them turn again)."""
+    import cv2
+    from PIL import Image
+
+    cams = ring_cameras(n=3, step_deg=15)
+    for cam in cams:
+        cam.width, cam.height, cam.K = 120, 160, cam.K.copy()
+        cam.K[0, 2], cam.K[1, 2] = 60.0, 80.0
+        cam.name = cam.name.replace(".png", ".jpg")
+    write_model(tmp_path / "model", cams, blob_points(200))
+    rng = np.random.default_rng(0)
+    stored = {}
+    for cam in cams:
+        stored[cam.name] = np.repeat(np.kron(rng.integers(0, 255, (16, 12, 1)), np.ones((10, 10, 1))), 3, axis=2
+                                     ).astype(np.uint8)
+        _save(tmp_path / "photos" / cam.name, stored[cam.name], orientation=6)
+    ws = Workspace(tmp_path / "out")
+    summary = run_stage("sfm", ws, sfm.SfmConfig(), photos=tmp_path / "photos", sfm_model=tmp_path / "model")
+    assert summary["photos_read"] == {"as stored, EXIF ignored": 3}
+    for cam in cams:
+        path = ws.images_dir / cam.name
+        with Image.open(path) as im:
+            assert im.getexif().get(0x0112, 1) == 1
+        got = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)  # as the depth stage reads it
+        assert got.shape == (160, 120, 3) and np.abs(got.astype(int) - stored[cam.name]).mean() < 3
 
 
 def test_undistortion_has_a_progress_bar(tmp_path, monkeypatch):
