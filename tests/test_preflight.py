@@ -217,3 +217,13 @@ def test_missing_inputs_and_masks_are_refused_up_front(finished, tmp_path):
         check_run(tmp_path / "o2", load_pipeline_config(), ["sfm"], photos=finished / "scan" / "images",
                   sfm_model=tmp_path)
     assert not (tmp_path / "fresh").exists() and not (tmp_path / "o2").exists()
+
+
+def test_doctests_of_the_ranges_and_the_working_size():
+    import doctest
+
+    from mvs_pipeline import config, depth_method
+
+    for module in (config, depth_method):
+        result = doctest.testmod(module)
+        assert result.attempted > 0 and result.failed == 0, module.__name__
