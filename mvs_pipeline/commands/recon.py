@@ -11,7 +11,9 @@ from ..log import setup_console
 from ..workspace import STAGES, Workspace
 from . import ADAPT_HELP, CONFIG_HELP, EXECUTOR_HELP, METHOD_HELP, RAY_ADDRESS_HELP, WEIGHTS_HELP
 
-PHOTOS_HELP = "Folder of photos (or an MVSNet folder with images/, cams/, pair.txt)."
+PHOTOS_HELP = "Folder of photos, a video (mp4, mov, ...), or an MVSNet folder with images/, cams/, pair.txt."
+RECURSIVE_HELP = "Also use the photos in subfolders (names keep the subfolder, as COLMAP's)."
+MAX_FRAMES_HELP = "Video input: most frames kept for SfM (sfm.max_frames)."
 OUT_HELP = "Output folder (workspace); rerunning the same command resumes it."
 
 
@@ -40,15 +42,18 @@ def run(
     adapt: bool | None = typer.Option(None, "--adapt/--no-adapt", help=ADAPT_HELP),
     executor: str | None = typer.Option(None, "--executor", help=EXECUTOR_HELP),
     ray_address: str | None = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
+    recursive: bool | None = typer.Option(None, "--recursive/--no-recursive", help=RECURSIVE_HELP),
+    max_frames: int | None = typer.Option(None, "--max-frames", help=MAX_FRAMES_HELP),
 ) -> None:
-    """Photos to point cloud (and mesh): sfm, views, (adapt,) depth, fuse, mesh."""
+    """Photos (or a video) to point cloud (and mesh): sfm, views, (adapt,) depth, fuse, mesh."""
     from ..pipeline import option_overrides, run_pipeline
 
     setup_console()
     run_pipeline(photos, out, config=config,
                  overrides=option_overrides(max_image_size=max_image_size, device=device, num_views=num_views,
                                             weights=weights, depth_method=depth_method, adapt=adapt,
-                                            executor=executor, ray_address=ray_address),
+                                            executor=executor, ray_address=ray_address, recursive=recursive,
+                                            max_frames=max_frames),
                  from_stage=from_stage, until_stage=until_stage, overwrite=overwrite, mesh=mesh,
                  sfm_model=sfm_model)
 
@@ -60,15 +65,19 @@ def sfm(
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stage if its config changed."),
     max_image_size: int | None = typer.Option(None, "--max-image-size", help="Working resolution (longest side)."),
     sfm_model: Path | None = typer.Option(None, "--sfm-model", help="Existing COLMAP model: skip SfM."),
+    recursive: bool | None = typer.Option(None, "--recursive/--no-recursive", help=RECURSIVE_HELP),
+    max_frames: int | None = typer.Option(None, "--max-frames", help=MAX_FRAMES_HELP),
 ) -> None:
     """Stage sfm: features, matching, mapping, undistortion (or import known cameras)."""
     from ..errors import InputError
-    from ..pipeline import load_pipeline_config, open_workspace, option_overrides, run_stage
+    from ..pipeline import check_run, load_pipeline_config, open_workspace, option_overrides, run_stage
 
     setup_console()
-    cfgs = load_pipeline_config(config, option_overrides(max_image_size=max_image_size))
+    cfgs = load_pipeline_config(config, option_overrides(max_image_size=max_image_size, recursive=recursive,
+                                                         max_frames=max_frames))
     if not photos.exists():
         raise InputError(f"photo folder {photos} does not exist")
+    check_run(out, cfgs, ["sfm"], photos=photos, sfm_model=sfm_model, overwrite=overwrite)
     with open_workspace(out) as ws:
         run_stage("sfm", ws, cfgs["sfm"], overwrite, photos=photos, sfm_model=sfm_model)
 
@@ -80,12 +89,13 @@ def views(
 ) -> None:
     """Stage views: source views and depth range per image (OUT/views/pairs.json, pair.txt)."""
     from ..errors import InputError
-    from ..pipeline import load_pipeline_config, open_workspace, run_stage
+    from ..pipeline import check_run, load_pipeline_config, open_workspace, run_stage
 
     setup_console()
     cfgs = load_pipeline_config(config)
     if not Workspace(out).is_done("sfm"):
         raise InputError(f"no finished sfm stage in {out}; run `mvs-recon sfm PHOTOS {out}` first")
+    check_run(out, cfgs, ["views"], overwrite=overwrite, earlier_done=False)
     with open_workspace(out) as ws:
         run_stage("views", ws, cfgs["views"], overwrite)
 
@@ -126,7 +136,13 @@ def _describe(stage: str, summary: dict) -> list[str]:
     if stage == "sfm":
         out = [f"method {summary.get('method')}: registered {summary.get('num_registered')}/"
                f"{summary.get('num_images')} images, {summary.get('num_points', 0)} sparse points"]
-        if summary.get("method") == "sfm":
+        if summary.get("method") == "video":
+            rejected = summary.get("frames_rejected") or {}
+            out.append(f"video {summary.get('photos')}: {summary.get('frames_kept')} frames kept of "
+                       f"{summary.get('frames_analysed')} analysed, {len(rejected)} rejected as blurred"
+                       f"{' (' + ', '.join(sorted(rejected, key=int)[:10]) + ')' if rejected else ''}; "
+                       f"see {summary.get('frames_json')}")
+        if summary.get("method") in ("sfm", "video"):
             out.append(f"matcher {summary.get('matcher')}, {summary.get('intrinsics')} intrinsics, mean reprojection "
                        f"error {summary.get('mean_reprojection_error')} px, track length "
                        f"{summary.get('mean_track_length')}")

@@ -26,10 +26,11 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
+from ..config import Bounds, check_bounds
 from ..errors import InputError, StageError
 from ..io.colmap import read_sparse_model
 from ..io.depthmap import load_map, save_map
@@ -68,15 +69,15 @@ class AdaptConfig:
     num_threads: int = 0
     """torch CPU threads (0 = leave torch's setting)."""
 
+    BOUNDS: ClassVar[dict[str, Bounds]] = {
+        "budget_s": Bounds(0, lo_open=True), "steps": Bounds(0, 1_000_000), "resolution": Bounds(128, 8192),
+        "lr": Bounds(0, 1, lo_open=True), "seed": Bounds(0), "teacher_planes": Bounds(8, 1024),
+        "min_views": Bounds(1, 64), "holdout": Bounds(1, 1000), "train_views": Bounds(2, 16),
+        "adabn_samples": Bounds(0, 100_000), "num_threads": Bounds(0, 1024),
+    }
+
     def __post_init__(self) -> None:
-        if self.budget_s <= 0 or self.steps < 0:
-            raise ValueError("budget_s must be positive and steps >= 0")
-        if self.resolution < 128:
-            raise ValueError(f"resolution must be >= 128, got {self.resolution}")
-        if self.holdout < 1 or self.min_views < 1 or self.train_views < 2:
-            raise ValueError("need holdout >= 1, min_views >= 1 and train_views >= 2")
-        if self.teacher_planes < 8:
-            raise ValueError(f"teacher_planes must be >= 8, got {self.teacher_planes}")
+        check_bounds(self)
 
 
 VOLATILE = ("num_threads",)

@@ -5,8 +5,9 @@ colour-mapped previews ``<stem>.depth.png`` / ``<stem>.conf.png``.
 The estimator is a depth method (:class:`~mvs_pipeline.depth_method.DepthMethod`) chosen by
 ``depth.method`` from :data:`METHODS`: MVSTER with its weights, or the classical NCC plane sweep.
 Per reference image: its ranked source views and depth range from ``OUT/views/pairs.json``; the
-first ``num_views - 1`` sources are used (the first repeated when fewer exist, as the official
-code does). Images are read once, downscaled to the working size, and kept in a small LRU cache;
+first ``num_views - 1`` sources are used, or as many as exist (a stereo pair has one): both methods
+average over their sources, so repeating one, as the official code does to fill its batch, would only
+cost time. Images are read once, downscaled to the working size, and kept in a small LRU cache;
 finished images are skipped on a rerun (resume). A working size whose estimated peak memory does not
 fit is refused up front with a suggested ``--max-image-size``.
 
@@ -20,12 +21,12 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import cv2
 import numpy as np
 
-from ..config import to_dict
+from ..config import Bounds, check_bounds, to_dict
 from ..depth_method import DepthMethod
 from ..errors import InputError, MVSError, StageError
 from ..geometry.intrinsics import PinholeCamera
@@ -48,7 +49,8 @@ class DepthConfig:
     num_views: int = 5
     """Views per depth map including the reference (paper: 5); the best num_views - 1 sources are used."""
     max_image_size: int = 1152
-    """Longest side of the working resolution (each side then floored to a multiple of 64)."""
+    """Longest side of the working resolution (images are downscaled to it, never cropped or floored to a
+    size multiple: MVSTER pads to multiples of 64 and crops its maps back)."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Inference device: 'auto' uses a CUDA GPU when present."""
     memory_limit_gb: float = 0.0
@@ -93,14 +95,15 @@ class DepthConfig:
     """executor ray: times an image whose task failed (an error, or its worker lost) is tried again, on a
     new worker, before it is reported by name."""
 
+    BOUNDS: ClassVar[dict[str, Bounds]] = {
+        "num_views": Bounds(2, 64), "max_image_size": Bounds(64, 16384), "memory_limit_gb": Bounds(0),
+        "preview_size": Bounds(16, 4096), "image_cache": Bounds(2), "num_threads": Bounds(0, 1024),
+        "planes": Bounds(2, 1024), "ray_workers": Bounds(0, 100000), "ray_threads": Bounds(1, 1024),
+        "ray_gpus": Bounds(0, 64), "ray_retries": Bounds(0, 100),
+    }
+
     def __post_init__(self) -> None:
-        if self.num_views < 2:
-            raise ValueError(f"num_views must be >= 2 (a reference and a source), got {self.num_views}")
-        if self.planes < 2:
-            raise ValueError(f"planes must be >= 2, got {self.planes}")
-        if self.ray_workers < 0 or self.ray_threads < 1 or self.ray_gpus < 0 or self.ray_retries < 0:
-            raise ValueError(f"need ray_workers >= 0, ray_threads >= 1, ray_gpus >= 0 and ray_retries >= 0, got "
-                             f"{self.ray_workers}, {self.ray_threads}, {self.ray_gpus}, {self.ray_retries}")
+        check_bounds(self)
 
     @property
     def chosen_method(self) -> str:
@@ -108,8 +111,6 @@ class DepthConfig:
         if self.method != "auto":
             return self.method
         return "mvster" if self.weights else AUTO_METHOD
-        if self.max_image_size < 64:
-            raise ValueError(f"max_image_size must be >= 64, got {self.max_image_size}")
 
 
 @dataclass(frozen=True)
@@ -268,11 +269,10 @@ def prepare(ws: Workspace, cfg: DepthConfig, method: DepthMethod | None = None) 
 
 
 def _sources(name: str, listed: list[str], cameras: dict, num_views: int, notes: list[str]) -> list[str]:
-    """The first num_views - 1 listed sources with a camera, the first repeated when fewer exist."""
+    """The first num_views - 1 listed sources with a camera (fewer when fewer exist)."""
     sources = [s for s in listed if s in cameras][: num_views - 1]
     if sources and len(sources) < num_views - 1:
-        notes.append(f"{name}: {len(sources)} source(s) for {num_views - 1}; the first is repeated")
-        sources = sources + [sources[0]] * (num_views - 1 - len(sources))
+        notes.append(f"{name}: {len(sources)} source(s) for {num_views - 1}")
     return sources
 
 

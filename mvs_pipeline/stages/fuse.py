@@ -21,11 +21,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import cv2
 import numpy as np
 
+from ..config import Bounds, check_bounds
 from ..errors import ConfigError, InputError, StageError
 from ..geometry.intrinsics import PinholeCamera
 from ..io.atomic import write_bytes_atomic
@@ -82,11 +83,16 @@ class FuseConfig:
     num_threads: int = 0
     """torch threads (0 = leave torch's setting)."""
 
+    BOUNDS: ClassVar[dict[str, Bounds]] = {
+        "min_confidence": Bounds(0, 1, hi_open=True), "max_reproj_px": Bounds(0, lo_open=True),
+        "max_rel_depth": Bounds(0, 1, lo_open=True), "min_views": Bounds(1),
+        "dynamic_px_per_level": Bounds(0, lo_open=True), "dynamic_rel_per_level": Bounds(0, 1, lo_open=True),
+        "dynamic_max_level": Bounds(2), "max_sources": Bounds(0),
+        "cache_maps": Bounds(2), "num_threads": Bounds(0, 1024),
+    }
+
     def __post_init__(self) -> None:
-        if not 0.0 <= self.min_confidence < 1.0:
-            raise ValueError(f"min_confidence must be in [0, 1), got {self.min_confidence}")
-        if self.min_views < 1:
-            raise ValueError(f"min_views must be >= 1, got {self.min_views}")
+        check_bounds(self)
         if self.bbox is not None and (len(self.bbox) != 6 or any(
                 self.bbox[i] >= self.bbox[i + 3] for i in range(3))):
             raise ValueError(f"bbox must be [xmin, ymin, zmin, xmax, ymax, zmax] with min < max, got {self.bbox}")
@@ -290,6 +296,7 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
     totals = dict.fromkeys(STEPS, 0)
     per_image: dict[str, dict[str, Any]] = {}
     notes: list[str] = []
+    lowered: dict[str, int] = {}
     without = len(views) - len(names)
     if without:
         notes.append(f"{without} image(s) of the view selection have no depth map; they are skipped")
@@ -305,6 +312,7 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
                 notes.append(f"{name}: {len(absent)} source(s) without depth map skipped")
             if cfg.geometric == "static" and 0 < len(sources) < cfg.min_views:
                 notes.append(f"{name}: only {len(sources)} source(s); min_views lowered to {len(sources)}")
+                lowered[name] = len(sources)
             if not sources:
                 notes.append(f"{name}: no source view with a depth map; image contributes no points")
             shape = tuple(ref.depth.shape)
@@ -323,9 +331,15 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
             raise StageError(f"fusion kept no point: {_describe_empty(totals, cfg)}")
     for note in notes:
         logger.info("fuse: note: %s", note)
+    if lowered:
+        logger.warning("fuse: %d of %d image(s) have fewer source depth maps than min_views = %d (as few as %d); "
+                       "their min_views is lowered to the sources they have, so their points are checked against "
+                       "fewer views (expect more noise)", len(lowered), len(names), cfg.min_views,
+                       min(lowered.values()))
     logger.info("fuse: total %d px -> photometric %d -> geometric %d -> mask/bbox %d points in %s",
                 *(totals[k] for k in STEPS), ws.fused_ply_path)
     return {"points": totals["after_mask_bbox"], "totals": totals, "images": per_image, "notes": notes,
+            "min_views_lowered": lowered,
             "ply": str(ws.fused_ply_path), "geometric": cfg.geometric}
 
 
