@@ -4,7 +4,9 @@ Steps: optional voxel thinning of the cloud, Open3D screened Poisson (octree ``d
 vertices whose Poisson density is below the ``trim_quantile`` (the surface Poisson invents far from
 any point), removal of connected pieces smaller than ``min_component_fraction`` of the largest,
 optional quadric decimation. Vertex colours are interpolated by Poisson from the point colours.
-OBJ and GLB copies are written through trimesh on request.
+With ``texture`` on (the default), :mod:`mvs_pipeline.texture` then bakes a textured copy
+(``textured.obj``/``.mtl``/``.png``, ``textured.glb``) from the registered photos and recolours the
+vertices from them. OBJ and GLB copies of the plain mesh are written through trimesh on request.
 """
 
 from __future__ import annotations
@@ -42,7 +44,18 @@ class MeshConfig:
     exports: list[str] = field(default_factory=list)
     """Extra formats written beside mesh.ply: any of 'obj', 'glb'."""
     num_threads: int = 0
-    """Threads for Poisson (0 = Open3D's choice)."""
+    """Threads for Poisson and the UV atlas (0 = Open3D's choice)."""
+    texture: bool = True
+    """Bake a textured mesh from the registered photos (OUT/mesh/textured.obj/.mtl/.png and textured.glb)
+    and colour mesh.ply's vertices from the photos; off: mesh.ply keeps Poisson's colours from the cloud."""
+    texture_size: int = 2048
+    """Side of the square texture atlas in pixels (256..8192); time grows with its square."""
+    texture_photos: int = 20
+    """Photos projected onto the texture, picked for coverage and resolution (0 = every registered photo)."""
+    texture_max_triangles: int = 150_000
+    """The textured mesh is a copy decimated to at most this many triangles (0 = as many as mesh.ply)."""
+    texture_exposure: bool = True
+    """Even out exposure differences: one colour gain per photo, from the colours overlapping photos share."""
 
     def __post_init__(self) -> None:
         if not 4 <= self.depth <= 14:
@@ -52,6 +65,10 @@ class MeshConfig:
         bad = sorted(set(self.exports) - set(EXPORT_FORMATS))
         if bad:
             raise ValueError(f"unknown mesh export format(s) {bad}; choose from {list(EXPORT_FORMATS)}")
+        if not 256 <= self.texture_size <= 8192:
+            raise ValueError(f"texture_size must be in 256..8192, got {self.texture_size}")
+        if self.texture_photos < 0 or self.texture_max_triangles < 0:
+            raise ValueError("texture_photos and texture_max_triangles must be >= 0 (0 = no limit)")
 
 
 def _auto_voxel(points: np.ndarray, max_points: int) -> float:
@@ -140,6 +157,10 @@ def run(ws: Workspace, cfg: MeshConfig | None = None, overwrite: bool = False) -
         mesh, info = poisson_mesh(pcd, cfg)
         if len(mesh.triangles) == 0:
             raise StageError("the Poisson mesh is empty after trimming; lower mesh.trim_quantile")
+        if cfg.texture:
+            from .texture import texture_mesh
+
+            info["texture"] = texture_mesh(ws, mesh, cfg)  # also recolours the vertices from the photos
         write_mesh(ws.mesh_ply_path, mesh)
         exports = {}
         for fmt in cfg.exports:

@@ -10,7 +10,8 @@ Layout (documented in README.md)::
     OUT/views/pairs.json, pair.txt            source views, scores, depth range per image
     OUT/depth/<stem>.depth.npy, <stem>.conf.npy   float32 HxW, 0 = invalid
     OUT/fused/fused.ply                       fused coloured point cloud
-    OUT/mesh/mesh.ply                         Poisson mesh
+    OUT/mesh/mesh.ply                         Poisson mesh (vertex colours)
+    OUT/mesh/textured.obj, .mtl, .png, .glb   textured mesh (UV atlas + texture baked from the photos)
     OUT/report.html                           run report
 """
 
@@ -147,6 +148,25 @@ class Workspace:
     @property
     def mesh_ply_path(self) -> Path:
         return self.mesh_dir / "mesh.ply"
+
+    @property
+    def textured_obj_path(self) -> Path:
+        """Textured mesh as OBJ; its material is ``textured.mtl`` and its texture ``textured.png``."""
+        return self.mesh_dir / "textured.obj"
+
+    @property
+    def textured_mtl_path(self) -> Path:
+        return self.mesh_dir / "textured.mtl"
+
+    @property
+    def texture_png_path(self) -> Path:
+        """The texture atlas (square RGB PNG) of the textured mesh."""
+        return self.mesh_dir / "textured.png"
+
+    @property
+    def textured_glb_path(self) -> Path:
+        """Textured mesh as one glTF 2.0 binary file (geometry, UVs and texture inside)."""
+        return self.mesh_dir / "textured.glb"
 
     # --- stage bookkeeping ------------------------------------------------------------------
     def is_done(self, stage: str) -> bool:

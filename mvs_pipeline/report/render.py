@@ -257,9 +257,14 @@ def camera_rays(cam: ViewCamera) -> np.ndarray:
 
 class MeshRenderer:
     """Ray-cast renders of one triangle mesh (vertices [N,3], faces [F,3] int, vertex_colors [N,3]
-    uint8) with Open3D's CPU RaycastingScene; the scene (and its BVH) is built once for all views."""
+    uint8) with Open3D's CPU RaycastingScene; the scene (and its BVH) is built once for all views.
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndarray | None = None) -> None:
+    With corner_uvs [F,3,2] (OBJ convention: v = 0 at the bottom row) and texture [S,T,3] uint8 the
+    colour comes from the texture (bilinear), with lighter shading: the photos already hold light.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndarray | None = None,
+                 corner_uvs: np.ndarray | None = None, texture: np.ndarray | None = None) -> None:
         import open3d as o3d
 
         self._o3d = o3d
@@ -267,6 +272,9 @@ class MeshRenderer:
         self.faces = np.ascontiguousarray(faces, np.int64).reshape(-1, 3)
         ok = vertex_colors is not None and len(vertex_colors) == len(self.vertices)
         self.colors = np.asarray(vertex_colors, np.float64).reshape(-1, 3) if ok else None
+        textured = texture is not None and corner_uvs is not None and np.shape(corner_uvs) == (len(self.faces), 3, 2)
+        self.corner_uvs = np.asarray(corner_uvs, np.float64) if textured else None
+        self.texture = np.asarray(texture, np.float64)[..., :3] if textured else None
         self.normals = vertex_normals(self.vertices, self.faces)
         self.scene = o3d.t.geometry.RaycastingScene()
         if len(self.faces):
@@ -290,11 +298,32 @@ class MeshRenderer:
         tri = self.faces[prim]
         nrm = np.einsum("nk,nkc->nc", bary, self.normals[tri])
         nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-12
-        shade = 0.3 + 0.7 * np.abs(np.sum(nrm * rays[ok][:, 3:], axis=1))
-        col = (np.einsum("nk,nkc->nc", bary, self.colors[tri]) if self.colors is not None
-               else np.full((len(prim), 3), 190.0))
+        cos = np.abs(np.sum(nrm * rays[ok][:, 3:], axis=1))
+        shade = 0.3 + 0.7 * cos
+        if self.texture is not None:
+            uvs = np.einsum("nk,nkc->nc", bary, self.corner_uvs[prim])
+            col = sample_texture(self.texture, uvs)
+            shade = 0.75 + 0.25 * cos
+        elif self.colors is not None:
+            col = np.einsum("nk,nkc->nc", bary, self.colors[tri])
+        else:
+            col = np.full((len(prim), 3), 190.0)
         img[ok] = np.clip(col * shade[:, None], 0, 255).astype(np.uint8)
         return img
+
+
+def sample_texture(texture: np.ndarray, uvs: np.ndarray) -> np.ndarray:
+    """Bilinear colours [N,3] of texture [S,T,3] at uvs [N,2] in [0,1] (v = 0 at the bottom row), repeating."""
+    h, w = texture.shape[:2]
+    x = np.mod(uvs[:, 0], 1.0) * w - 0.5
+    y = (1.0 - np.mod(uvs[:, 1], 1.0)) * h - 0.5
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    xa, xb = np.clip(x0, 0, w - 1), np.clip(x0 + 1, 0, w - 1)
+    ya, yb = np.clip(y0, 0, h - 1), np.clip(y0 + 1, 0, h - 1)
+    top = texture[ya, xa] * (1 - fx) + texture[ya, xb] * fx
+    bottom = texture[yb, xa] * (1 - fx) + texture[yb, xb] * fx
+    return top * (1 - fy) + bottom * fy
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -307,10 +336,12 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return out / (np.linalg.norm(out, axis=1, keepdims=True) + 1e-12)
 
 
-def mesh_renderer(vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndarray | None = None):
-    """A function cam -> [H,W,3] uint8: Open3D ray casting, or vertex splats when Open3D cannot load."""
+def mesh_renderer(vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndarray | None = None,
+                  corner_uvs: np.ndarray | None = None, texture: np.ndarray | None = None):
+    """A function cam -> [H,W,3] uint8: Open3D ray casting (textured when corner_uvs [F,3,2] and
+    texture [S,T,3] are given), or vertex splats when Open3D cannot load."""
     try:
-        return MeshRenderer(vertices, faces, vertex_colors).render
+        return MeshRenderer(vertices, faces, vertex_colors, corner_uvs, texture).render
     except (ImportError, OSError) as exc:  # open3d missing, or a system library it needs (libusb)
         logger.warning("open3d unavailable (%s); mesh preview shows splatted vertices", exc)
         return lambda cam: splat_points(cam, vertices, vertex_colors)

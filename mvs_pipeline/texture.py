@@ -1,0 +1,482 @@
+"""Textured mesh (part of the mesh stage): a UV atlas and a texture baked from the registered photos.
+
+From the Poisson mesh, the undistorted photos in ``OUT/images`` and their cameras in ``OUT/sfm/sparse``:
+
+1. Every registered photo must be in ``OUT/images`` (one error names the missing ones); a model
+   with no registered photo is refused.
+2. **Visibility** of a subsample of the mesh vertices in every photo: in front of the camera, inside
+   the frame, and not hidden by the mesh itself (the ray from the camera centre reaches the vertex
+   before anything else; Open3D ``RaycastingScene``). A visible vertex gets the quality
+   ``f^2 |cos| / d^2``: how many pixels of the photo cover a unit of its surface.
+3. **Photo selection**: greedily the photos that most raise the summed best quality over the
+   vertices, ``texture_photos`` of them (more photos cost time and blur the texture a little).
+4. **Exposure**: one gain per photo and colour channel so that the photos agree where they overlap
+   (Brown and Lowe's gain compensation on the mean colours of vertices two photos share, with a
+   prior towards gain 1), applied to every photo before baking.
+5. **Vertex colours** of ``mesh.ply`` from the gain-corrected photos, weighted towards the best view.
+6. **Atlas**: the mesh, decimated to ``texture_max_triangles``, is unwrapped with
+   ``compute_uvatlas`` and the photos are projected with ``project_images_to_albedo``, which drops
+   texels hidden from a photo and blends the photos by a softmax of their footprint weights. That
+   blend also counts every photo that does not see a texel as black (weight e^-10), which darkens
+   texels seen by few photos or at grazing angles; a second pass with white photos measures that
+   fraction per texel and the texture is divided by it. Texels no photo sees take the vertex colours
+   (``bake_vertex_attr_textures``).
+7. ``OUT/mesh/textured.obj`` + ``textured.mtl`` + ``textured.png`` and ``OUT/mesh/textured.glb``
+   (one file, glTF 2.0 binary) through trimesh.
+
+Shape key: V photos, N points or vertices, F faces, M unshared (position, uv) vertices, S texture
+side, H, W image height and width.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import cv2
+import numpy as np
+
+from .errors import InputError, StageError
+from .io.atomic import write_bytes_atomic, write_text_atomic
+from .io.colmap import PinholeCamera, read_sparse_model
+from .log import logger, progress
+from .workspace import Workspace
+
+if TYPE_CHECKING:
+    from .mesh import MeshConfig
+
+SAMPLE_VERTICES = 20_000
+"""Vertices sampled for photo selection and exposure gains (all vertices get colours)."""
+MIN_SHARED = 30
+"""Vertices two photos must share before their colours enter the exposure gains."""
+
+
+# --- pure geometry and colour helpers -------------------------------------------------------------
+def project(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates uv [N,2] (x right, y down, pixel centres at integers) and depth z [N] of
+    world points [N,3] in a pinhole camera K [3,3], cam_from_world [4,4].
+
+    >>> uv, z = project(np.array([[0.0, 0.0, 2.0]]), np.diag([100.0, 100.0, 1.0]), np.eye(4))
+    >>> uv.tolist(), z.tolist()
+    ([[0.0, 0.0]], [2.0])
+    """
+    pc = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (pc @ K.T)[:, :2] / z[:, None]
+    return uv, z
+
+
+def view_quality(points: np.ndarray, normals: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+                 width: int, height: int, unoccluded: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Quality weight [N] (0 = not seen) and pixel coordinates uv [N,2] of points [N,3] with unit
+    normals [N,3] in one photo.
+
+    The weight is ``fx fy |cos| / d^2``, the photo's pixels per unit of surface around the point
+    (|cos| so that open surfaces seen from behind count too); points behind the camera, outside the
+    frame or flagged False in ``unoccluded`` [N] get 0.
+    """
+    uv, z = project(points, K, cam_from_world)
+    center = -cam_from_world[:3, :3].T @ cam_from_world[:3, 3]
+    ray = points - center
+    dist = np.linalg.norm(ray, axis=1)
+    cos = np.abs(np.sum(ray * normals, axis=1)) / np.maximum(dist, 1e-12)
+    inside = (z > 0) & np.isfinite(uv).all(1) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) \
+        & (uv[:, 0] <= width - 1) & (uv[:, 1] <= height - 1)
+    if unoccluded is not None:
+        inside &= unoccluded
+    weight = np.where(inside, K[0, 0] * K[1, 1] * cos / np.maximum(dist, 1e-12) ** 2, 0.0)
+    return weight, uv
+
+
+def select_views(weights: np.ndarray, count: int) -> list[int]:
+    """Indices of ``count`` photos (rows of weights [V,N], 0 = unseen) chosen greedily to maximise
+    the summed best weight over the N points, best first; photos that add nothing are left out.
+
+    >>> select_views(np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 0.1], [0.0, 0.0, 2.0]]), 2)
+    [2, 0]
+    """
+    if weights.ndim != 2:
+        raise ValueError(f"weights must be [V,N], got shape {weights.shape}")
+    best = np.zeros(weights.shape[1])
+    chosen: list[int] = []
+    left = np.ones(len(weights), bool)
+    for _ in range(min(count, len(weights))):
+        gain = np.where(left, np.maximum(weights - best, 0).sum(1), -1.0)
+        i = int(np.argmax(gain))
+        if gain[i] <= 0:
+            break
+        chosen.append(i)
+        left[i] = False
+        best = np.maximum(best, weights[i])
+    return chosen
+
+
+def exposure_gains(colors: np.ndarray, seen: np.ndarray, sigma_noise: float = 10 / 255,
+                   sigma_gain: float = 0.1, min_shared: int = MIN_SHARED,
+                   clip: tuple[float, float] = (0.5, 2.0)) -> np.ndarray:
+    """Per-photo, per-channel gains [V,3] that make photos agree on the points they share.
+
+    colors [V,N,3] in [0,1] (the colour of point n in photo v), seen [V,N] bool. Minimises Brown and
+    Lowe's (IJCV 2007) gain-compensation error
+    ``sum_ij N_ij ((g_i I_ij - g_j I_ji)^2 / sigma_noise^2 + (1 - g_i)^2 / sigma_gain^2)``, where
+    ``I_ij`` is photo i's mean colour over the N_ij points it shares with photo j (pairs sharing
+    fewer than ``min_shared`` points, and clipped or black samples, are left out). Linear in g.
+
+    >>> c = np.full((2, 100, 3), 0.5); c[1] *= 0.8
+    >>> g = exposure_gains(c, np.ones((2, 100), bool), sigma_gain=10.0)
+    >>> bool(np.allclose(g[0] * 0.5, g[1] * 0.4, atol=1e-3))
+    True
+    """
+    V = colors.shape[0]
+    if colors.shape[:2] != seen.shape or colors.shape[2] != 3:
+        raise ValueError(f"colors [V,N,3] and seen [V,N] do not match: {colors.shape}, {seen.shape}")
+    usable = seen & np.all((colors > 0.02) & (colors < 0.98), axis=2)
+    u = usable.astype(np.float64)
+    shared = u @ u.T  # [V,V] points seen (unclipped) by both
+    sums = np.einsum("in,jn,inc->ijc", u, u, colors)  # [V,V,3] sum of photo i's colour over shared points
+    gains = np.ones((V, 3))
+    pair = (shared >= min_shared) & ~np.eye(V, dtype=bool)
+    mean = np.where(pair[..., None], sums / np.maximum(shared, 1)[..., None], 0.0)  # I_ij
+    n = np.where(pair, shared, 0.0)
+    for c in range(3):
+        A = np.zeros((V, V))
+        b = np.zeros(V)
+        Iij, Iji = mean[..., c], mean[..., c].T
+        A[np.diag_indices(V)] = (n * (Iij ** 2 / sigma_noise ** 2 + 1 / sigma_gain ** 2)).sum(1)
+        A -= n * Iij * Iji / sigma_noise ** 2
+        b += n.sum(1) / sigma_gain ** 2
+        alone = n.sum(1) == 0
+        A[alone, :] = 0
+        A[alone, alone] = 1
+        b[alone] = 1
+        gains[:, c] = np.linalg.solve(A, b)
+    return np.clip(gains, *clip)
+
+
+def blend_colors(colors: np.ndarray, weights: np.ndarray, sharpness: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+    """Colours [N,3] blended over photos from colors [V,N,3] with quality weights [V,N] (0 = unseen),
+    each photo weighted by ``(w / w_best)^sharpness`` so the best view dominates; and seen [N].
+
+    >>> c, s = blend_colors(np.array([[[1.0, 0, 0]], [[0, 0, 1.0]]]), np.array([[2.0], [1.0]]))
+    >>> c.round(3).tolist(), s.tolist()
+    ([[0.941, 0.0, 0.059]], [True])
+    """
+    best = weights.max(0)
+    seen = best > 0
+    rel = np.where(seen[None], weights / np.where(seen, best, 1)[None], 0.0) ** sharpness
+    total = rel.sum(0)
+    out = np.einsum("vn,vnc->nc", rel, colors) / np.where(seen, total, 1)[:, None]
+    return out, seen
+
+
+def unshare_uv_seams(faces: np.ndarray, corner_uvs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-vertex UVs for formats that store one UV per vertex (OBJ through trimesh, glTF).
+
+    faces [F,3] int, corner_uvs [F,3,2] (the UV of each face corner, as ``compute_uvatlas`` stores
+    them). A vertex whose corners carry different UVs (it lies on a chart seam) is split. Returns
+    source [M] (the original vertex of each new vertex), uvs [M,2] and new faces [F,3].
+
+    >>> src, uv, f = unshare_uv_seams(np.array([[0, 1, 2], [2, 1, 3]]),
+    ...     np.array([[[0, 0], [1, 0], [0, 1]], [[0, 1], [1, 0.5], [1, 1]]], float))
+    >>> src.tolist(), f.tolist()
+    ([0, 1, 1, 2, 3], [[0, 1, 3], [3, 2, 4]])
+    """
+    if faces.ndim != 2 or faces.shape[1] != 3 or corner_uvs.shape != (*faces.shape, 2):
+        raise ValueError(f"faces [F,3] and corner_uvs [F,3,2] expected, got {faces.shape}, {corner_uvs.shape}")
+    q = np.round(corner_uvs.reshape(-1, 2).astype(np.float64) * (1 << 20)).astype(np.int64)
+    keys = np.stack([faces.reshape(-1).astype(np.int64), q[:, 0], q[:, 1]], 1)
+    uniq, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    uvs = corner_uvs.reshape(-1, 2)[first].astype(np.float64)
+    return uniq[:, 0], uvs, inverse.reshape(-1, 3)
+
+
+def normalise_albedo(albedo: np.ndarray, coverage: np.ndarray, fallback: np.ndarray,
+                     low: float = 0.02, high: float = 0.15) -> np.ndarray:
+    """Undo the darkening of ``project_images_to_albedo``'s blend and fill what no photo sees.
+
+    albedo [S,S,3] and coverage [S,S] (the same projection of white photos) in [0,1]; fallback
+    [S,S,3] (e.g. baked vertex colours). Where coverage >= high the result is albedo / coverage,
+    below low it is the fallback, in between a linear mix. Returns [S,S,3] in [0,1].
+    """
+    cov = coverage[..., None]
+    fixed = np.clip(albedo / np.maximum(cov, 1e-6), 0, 1)
+    alpha = np.clip((cov - low) / (high - low), 0, 1)
+    return alpha * fixed + (1 - alpha) * fallback
+
+
+# --- workspace steps --------------------------------------------------------------------------------
+@dataclass
+class Photo:
+    """A registered photo: its camera K [3,3] at the stored image size and cam_from_world [4,4]."""
+
+    name: str
+    K: np.ndarray
+    cam_from_world: np.ndarray
+    width: int
+    height: int
+
+
+def registered_photos(ws: Workspace) -> list[Photo]:
+    """Every registered photo of ``OUT/sfm/sparse``, refusing a model with none or photos missing
+    from ``OUT/images`` (one error naming them)."""
+    model = read_sparse_model(ws.sparse_dir, with_points=False)
+    if not model.cameras:
+        raise StageError(f"cannot texture the mesh: the SfM model in {ws.sparse_dir} has no registered photo "
+                         "(set mesh.texture: false to keep the untextured mesh)")
+    missing = sorted(n for n in model.cameras if not (ws.images_dir / n).is_file())
+    if missing:
+        shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        raise InputError(f"cannot texture the mesh: {len(missing)} registered photo(s) missing from "
+                         f"{ws.images_dir}: {shown}; rerun the sfm stage (mvs-recon sfm PHOTOS OUT --overwrite) "
+                         "or set mesh.texture: false")
+    return [_photo(c) for _, c in sorted(model.cameras.items())]
+
+
+def _photo(cam: PinholeCamera) -> Photo:
+    return Photo(cam.name, cam.K, cam.cam_from_world, cam.width, cam.height)
+
+
+def load_photo(ws: Workspace, photo: Photo) -> tuple[np.ndarray, np.ndarray]:
+    """RGB float32 [H,W,3] in [0,1] of a photo and its K [3,3] for the size as stored."""
+    path = ws.images_dir / photo.name
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(f"cannot texture the mesh: {path} is not a readable image")
+    h, w = img.shape[:2]
+    sx, sy = w / photo.width, h / photo.height
+    if max(sx, sy) / min(sx, sy) > 1.02:
+        raise InputError(f"cannot texture the mesh: {path} is {w}x{h} but its camera is "
+                         f"{photo.width}x{photo.height}; rerun the sfm stage with --overwrite")
+    K = photo.K.copy()
+    K[0] *= sx
+    K[1] *= sy
+    return np.ascontiguousarray(img[..., ::-1], np.float32) / 255.0, K
+
+
+class Visibility:
+    """Which mesh points each photo sees, through one Open3D ray-casting scene of the mesh."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, scale: float) -> None:
+        import open3d as o3d
+
+        self._o3d = o3d
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, np.float32)),
+                                 o3d.core.Tensor(np.ascontiguousarray(faces, np.uint32)))
+        self.tol = 1e-3 * scale
+
+    def unoccluded(self, points: np.ndarray, center: np.ndarray) -> np.ndarray:
+        """[N] bool: the segment from the camera centre [3] to each point [N,3] hits nothing
+        more than ``tol`` before the point."""
+        d = points - center
+        length = np.linalg.norm(d, axis=1)
+        rays = np.concatenate([np.broadcast_to(center, d.shape), d], 1).astype(np.float32)
+        t = self.scene.cast_rays(self._o3d.core.Tensor(rays))["t_hit"].numpy()
+        return t * length >= length - self.tol
+
+    def quality(self, points: np.ndarray, normals: np.ndarray, K: np.ndarray, photo: Photo,
+                width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`view_quality` with the occlusion test: weight [N], uv [N,2]."""
+        weight, uv = view_quality(points, normals, K, photo.cam_from_world, width, height)
+        idx = np.nonzero(weight > 0)[0]
+        if len(idx):
+            center = -photo.cam_from_world[:3, :3].T @ photo.cam_from_world[:3, 3]
+            weight[idx[~self.unoccluded(points[idx], center)]] = 0
+        return weight, uv
+
+
+def sample_colors(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear colours [N,3] of an image [H,W,3] at pixel coordinates uv [N,2]."""
+    h, w = image.shape[:2]
+    x = np.clip(np.nan_to_num(uv[:, 0], nan=0.0), 0, w - 1)
+    y = np.clip(np.nan_to_num(uv[:, 1], nan=0.0), 0, h - 1)
+    x0 = np.minimum(np.floor(x).astype(np.int64), w - 2) if w > 1 else np.zeros(len(x), np.int64)
+    y0 = np.minimum(np.floor(y).astype(np.int64), h - 2) if h > 1 else np.zeros(len(y), np.int64)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    top = image[y0, x0] * (1 - fx) + image[y0, x1] * fx
+    bottom = image[y1, x0] * (1 - fx) + image[y1, x1] * fx
+    return (top * (1 - fy) + bottom * fy).astype(np.float32)
+
+
+def _texture_mesh_copy(mesh, max_triangles: int):
+    """Legacy Open3D copy of ``mesh`` decimated to ``max_triangles``, cleaned of what the UV atlas
+    (which needs a manifold) refuses."""
+    import open3d as o3d
+
+    out = o3d.geometry.TriangleMesh(mesh)
+    if max_triangles > 0 and len(out.triangles) > max_triangles:
+        out = out.simplify_quadric_decimation(max_triangles)
+    for _ in range(3):
+        out.remove_degenerate_triangles()
+        out.remove_duplicated_triangles()
+        out.remove_non_manifold_edges()
+        bad = np.asarray(out.get_non_manifold_vertices())
+        if len(bad) == 0:
+            break
+        out.remove_vertices_by_index(bad.tolist())
+    out.remove_unreferenced_vertices()
+    out.compute_vertex_normals()
+    return out
+
+
+def bake_atlas(tmesh, images: list[np.ndarray], Ks: list[np.ndarray], photos: list[Photo], size: int,
+               fill: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+    """Texture [S,S,3] uint8 of an Open3D tensor mesh that has ``texture_uvs`` and vertex colours:
+    photos [H,W,3] float in [0,1] projected with ``project_images_to_albedo`` and normalised by the
+    same projection of white photos (see :func:`normalise_albedo`); chart-free texels get ``fill`` [3]."""
+    import open3d as o3d
+
+    Kt = [o3d.core.Tensor(K) for K in Ks]
+    Tt = [o3d.core.Tensor(p.cam_from_world) for p in photos]
+    t0 = time.perf_counter()
+    albedo = tmesh.project_images_to_albedo([o3d.t.geometry.Image(o3d.core.Tensor(im)) for im in images],
+                                            Kt, Tt, size, False).as_tensor().numpy()
+    white = [o3d.t.geometry.Image(o3d.core.Tensor(np.ones((im.shape[0], im.shape[1], 3), np.float32)))
+             for im in images]
+    coverage = tmesh.project_images_to_albedo(white, Kt, Tt, size, False).as_tensor().numpy()
+    t1 = time.perf_counter()
+    margin = max(2, size // 256)
+    baked = tmesh.bake_vertex_attr_textures(size, {"colors"}, margin, -1.0, False)["colors"].numpy()
+    charts = baked[..., 0] >= 0
+    fallback = np.where(charts[..., None], baked, fill[None, None, :])
+    tex = normalise_albedo(albedo.astype(np.float32) / 255.0, coverage[..., 0].astype(np.float32) / 255.0, fallback)
+    tex = np.where(charts[..., None], tex, fill[None, None, :])
+    seen = charts & (coverage[..., 0] >= 0.15 * 255)
+    info = {"project_s": round(t1 - t0, 2), "chart_fraction": round(float(charts.mean()), 4),
+            "photo_texel_fraction": round(float(seen.sum() / max(charts.sum(), 1)), 4)}
+    return np.clip(tex * 255 + 0.5, 0, 255).astype(np.uint8), info
+
+
+def textured_trimesh(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, corner_uvs: np.ndarray,
+                     texture: np.ndarray):
+    """trimesh.Trimesh with per-vertex UVs (seams split) and a PBR material whose base colour is
+    texture [S,S,3] uint8 (row 0 = top, Open3D's and OBJ's v = 0 at the bottom)."""
+    import trimesh
+    from PIL import Image
+
+    src, uvs, new_faces = unshare_uv_seams(faces, corner_uvs)
+    material = trimesh.visual.material.PBRMaterial(
+        name="textured", baseColorTexture=Image.fromarray(texture), metallicFactor=0.0, roughnessFactor=1.0,
+        doubleSided=True)
+    visual = trimesh.visual.TextureVisuals(uv=uvs, material=material)
+    return trimesh.Trimesh(vertices=vertices[src], faces=new_faces, vertex_normals=normals[src], visual=visual,
+                           process=False)
+
+
+def write_textured(ws: Workspace, tm) -> dict[str, str]:
+    """``textured.obj`` + ``textured.mtl`` + ``textured.png`` and ``textured.glb`` in OUT/mesh
+    (each written atomically); returns {kind: path}."""
+    from trimesh.exchange.obj import export_obj
+
+    text, files = export_obj(tm, include_normals=True, include_color=False, include_texture=True,
+                             return_texture=True, mtl_name=ws.textured_mtl_path.name)
+    # trimesh names the image after the material: rename it to textured.png in the MTL too
+    images = [k for k in files if k.lower().endswith((".png", ".jpg", ".jpeg"))]
+    mtl = files[ws.textured_mtl_path.name].decode("utf-8")
+    for name in images:
+        mtl = mtl.replace(name, ws.texture_png_path.name)
+    buf = io.BytesIO()
+    tm.visual.material.baseColorTexture.save(buf, format="PNG")
+    write_bytes_atomic(ws.texture_png_path, buf.getvalue())
+    write_text_atomic(ws.textured_mtl_path, mtl)
+    write_text_atomic(ws.textured_obj_path, text)
+    write_bytes_atomic(ws.textured_glb_path, tm.export(file_type="glb"))
+    return {"obj": str(ws.textured_obj_path), "mtl": str(ws.textured_mtl_path),
+            "png": str(ws.texture_png_path), "glb": str(ws.textured_glb_path)}
+
+
+def texture_mesh(ws: Workspace, mesh, cfg: MeshConfig) -> dict[str, Any]:
+    """Bake the textured mesh of the Open3D legacy ``mesh`` (with vertex normals) into OUT/mesh and
+    replace its vertex colours by colours from the photos; returns what was done (for the summary)."""
+    import open3d as o3d
+
+    t_start = time.perf_counter()
+    photos = registered_photos(ws)
+    vertices = np.asarray(mesh.vertices, np.float64)
+    faces = np.asarray(mesh.triangles, np.int64)
+    if not mesh.has_vertex_normals():
+        mesh.compute_vertex_normals()
+    normals = np.asarray(mesh.vertex_normals, np.float64)
+    scale = float(np.linalg.norm(vertices.max(0) - vertices.min(0))) or 1.0
+    vis = Visibility(vertices, faces, scale)
+
+    # 2-3: which photos see the surface best
+    rng = np.random.default_rng(0)
+    sample = np.sort(rng.choice(len(vertices), min(SAMPLE_VERTICES, len(vertices)), replace=False))
+    qualities = np.stack([vis.quality(vertices[sample], normals[sample], p.K, p, p.width, p.height)[0]
+                          for p in photos])
+    if not (qualities > 0).any():
+        raise StageError("cannot texture the mesh: none of the registered photos sees it "
+                         "(the mesh and OUT/sfm/sparse do not belong together?)")
+    count = cfg.texture_photos if cfg.texture_photos > 0 else len(photos)
+    chosen = select_views(qualities, count)
+    photos = [photos[i] for i in chosen]
+    logger.info("mesh: texturing from %d of %d registered photos (%s)", len(photos), len(qualities),
+                ", ".join(p.name for p in photos[:8]) + (" ..." if len(photos) > 8 else ""))
+
+    # 4: exposure gains from the sampled vertices the chosen photos share
+    images, Ks = [], []
+    for p in progress(photos, desc="texture: photos"):
+        img, K = load_photo(ws, p)
+        images.append(img)
+        Ks.append(K)
+    sample_w, sample_c = [], []
+    for p, img, K in zip(photos, images, Ks, strict=True):
+        w, uv = vis.quality(vertices[sample], normals[sample], K, p, img.shape[1], img.shape[0])
+        sample_w.append(w)
+        sample_c.append(sample_colors(img, uv))
+    gains = np.ones((len(photos), 3))
+    if cfg.texture_exposure and len(photos) > 1:
+        gains = exposure_gains(np.stack(sample_c), np.stack(sample_w) > 0)
+        images = [np.clip(img * g.astype(np.float32)[None, None, :], 0, 1) for img, g in zip(images, gains, strict=True)]
+
+    # 5: vertex colours of the full mesh
+    all_w, all_c = [], []
+    for p, img, K in zip(photos, images, Ks, strict=True):
+        w, uv = vis.quality(vertices, normals, K, p, img.shape[1], img.shape[0])
+        all_w.append(w)
+        all_c.append(sample_colors(img, uv))
+    colors, seen = blend_colors(np.stack(all_c), np.stack(all_w))
+    old = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.full((len(vertices), 3), 0.7)
+    mesh.vertex_colors = o3d.utility.Vector3dVector(np.where(seen[:, None], colors, old))
+    t_colors = time.perf_counter()
+
+    # 6: atlas and texture on the decimated copy
+    tex_legacy = _texture_mesh_copy(mesh, cfg.texture_max_triangles)
+    tmesh = o3d.t.geometry.TriangleMesh.from_legacy(tex_legacy)
+    partitions = max(1, len(tex_legacy.triangles) // 20_000)
+    try:
+        stretch, charts, _ = tmesh.compute_uvatlas(size=cfg.texture_size, gutter=2.0, max_stretch=1 / 6,
+                                                   parallel_partitions=partitions,
+                                                   nthreads=cfg.num_threads or 0)
+    except RuntimeError as exc:
+        raise StageError(f"the UV atlas of the mesh failed ({str(exc).splitlines()[0]}); "
+                         "set mesh.texture: false to keep the untextured mesh") from None
+    t_atlas = time.perf_counter()
+    fill = np.clip(colors[seen].mean(0) if seen.any() else np.full(3, 0.5), 0, 1).astype(np.float32)
+    texture, bake_info = bake_atlas(tmesh, images, Ks, photos, cfg.texture_size, fill)
+    t_bake = time.perf_counter()
+
+    # 7: files
+    tm = textured_trimesh(np.asarray(tex_legacy.vertices), np.asarray(tex_legacy.triangles),
+                          np.asarray(tex_legacy.vertex_normals), tmesh.triangle.texture_uvs.numpy(), texture)
+    files = write_textured(ws, tm)
+    t_end = time.perf_counter()
+    info = {
+        "photos": [p.name for p in photos], "registered_photos": len(qualities),
+        "texture_size": cfg.texture_size, "triangles": len(tex_legacy.triangles),
+        "vertices": len(tm.vertices), "charts": int(charts), "max_stretch": round(float(stretch), 4),
+        "vertex_colour_fraction": round(float(seen.mean()), 4),
+        "gains": {p.name: [round(float(v), 3) for v in g] for p, g in zip(photos, gains, strict=True)},
+        **bake_info, "files": files,
+        "seconds": {"views_and_colours": round(t_colors - t_start, 2), "uv_atlas": round(t_atlas - t_colors, 2),
+                    "bake": round(t_bake - t_atlas, 2), "write": round(t_end - t_bake, 2),
+                    "total": round(t_end - t_start, 2)},
+    }
+    logger.info("mesh: textured mesh %d triangles, %d charts, %dx%d atlas, %.1f s -> %s", info["triangles"],
+                info["charts"], cfg.texture_size, cfg.texture_size, info["seconds"]["total"], ws.textured_glb_path)
+    return info
