@@ -19,3 +19,7 @@ fuse:
 mesh:
   depth: 9
   trim_quantile: 0.05
+  texture: true           # UV atlas + texture from the photos: OUT/mesh/textured.obj/.mtl/.png, textured.glb
+  texture_size: 2048
+  texture_photos: 20
+  texture_max_triangles: 150000

@@ -15,3 +15,7 @@ fuse:
   min_views: 4
 mesh:
   depth: 10
+  texture: true
+  texture_size: 4096
+  texture_photos: 24
+  texture_max_triangles: 300000

@@ -115,7 +115,7 @@ def select_views(weights: np.ndarray, count: int) -> list[int]:
 
 
 def exposure_gains(colors: np.ndarray, seen: np.ndarray, sigma_noise: float = 10 / 255,
-                   sigma_gain: float = 0.1, min_shared: int = MIN_SHARED,
+                   sigma_gain: float = 0.5, min_shared: int = MIN_SHARED,
                    clip: tuple[float, float] = (0.5, 2.0)) -> np.ndarray:
     """Per-photo, per-channel gains [V,3] that make photos agree on the points they share.
 
@@ -124,6 +124,9 @@ def exposure_gains(colors: np.ndarray, seen: np.ndarray, sigma_noise: float = 10
     ``sum_ij N_ij ((g_i I_ij - g_j I_ji)^2 / sigma_noise^2 + (1 - g_i)^2 / sigma_gain^2)``, where
     ``I_ij`` is photo i's mean colour over the N_ij points it shares with photo j (pairs sharing
     fewer than ``min_shared`` points, and clipped or black samples, are left out). Linear in g.
+    The gains are then divided by their median, so the photo of typical exposure keeps its colours;
+    as that fixes the overall level, the prior is weaker than Brown and Lowe's sigma_gain = 0.1, which
+    would leave a photo 40% too dark still 25% too dark.
 
     >>> c = np.full((2, 100, 3), 0.5); c[1] *= 0.8
     >>> g = exposure_gains(c, np.ones((2, 100), bool), sigma_gain=10.0)
@@ -153,6 +156,8 @@ def exposure_gains(colors: np.ndarray, seen: np.ndarray, sigma_noise: float = 10
         A[alone, alone] = 1
         b[alone] = 1
         gains[:, c] = np.linalg.solve(A, b)
+    # the prior only fixes the overall level loosely: keep the typical photo's exposure as it is
+    gains /= np.median(gains, axis=0, keepdims=True)
     return np.clip(gains, *clip)
 
 
@@ -432,7 +437,8 @@ def texture_mesh(ws: Workspace, mesh, cfg: MeshConfig) -> dict[str, Any]:
     gains = np.ones((len(photos), 3))
     if cfg.texture_exposure and len(photos) > 1:
         gains = exposure_gains(np.stack(sample_c), np.stack(sample_w) > 0)
-        images = [np.clip(img * g.astype(np.float32)[None, None, :], 0, 1) for img, g in zip(images, gains, strict=True)]
+        images = [np.clip(img * g.astype(np.float32)[None, None, :], 0, 1)
+                  for img, g in zip(images, gains, strict=True)]
 
     # 5: vertex colours of the full mesh
     all_w, all_c = [], []
@@ -448,7 +454,8 @@ def texture_mesh(ws: Workspace, mesh, cfg: MeshConfig) -> dict[str, Any]:
     # 6: atlas and texture on the decimated copy
     tex_legacy = _texture_mesh_copy(mesh, cfg.texture_max_triangles)
     tmesh = o3d.t.geometry.TriangleMesh.from_legacy(tex_legacy)
-    partitions = max(1, len(tex_legacy.triangles) // 20_000)
+    # one partition is often 10-20x slower than a few (isochart's global stage), even on 10k triangles
+    partitions = max(4, len(tex_legacy.triangles) // 20_000)
     try:
         stretch, charts, _ = tmesh.compute_uvatlas(size=cfg.texture_size, gutter=2.0, max_stretch=1 / 6,
                                                    parallel_partitions=partitions,

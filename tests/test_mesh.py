@@ -24,7 +24,7 @@ def test_mesh_of_closed_object_is_on_the_surface(obj, tmp_path):
     # Two rings of 8 cameras around a torus: each surface point is seen by only a few views, so the
     # test asks for 2 agreeing sources (the mesh, not the filter, is under test here).
     fuse(ws, FuseConfig(min_views=2))
-    summary = run(ws, MeshConfig(depth=8, exports=["obj", "glb"]))
+    summary = run(ws, MeshConfig(depth=8, exports=["obj", "glb"], texture=False))  # texture: test_texture.py
     mesh = o3d.io.read_triangle_mesh(str(ws.mesh_ply_path))
     assert len(mesh.triangles) == summary["triangles"] > 1000
     assert mesh.has_vertex_colors()
@@ -42,8 +42,8 @@ def test_mesh_of_closed_object_is_on_the_surface(obj, tmp_path):
 def test_trimming_removes_low_density_surface(obj, tmp_path):
     ws = write_workspace(obj, tmp_path / "ws")
     fuse(ws, FuseConfig(min_views=2))
-    untrimmed = run(ws, MeshConfig(depth=7, trim_quantile=0.0, min_component_fraction=0.0))
-    trimmed = run(ws, MeshConfig(depth=7, trim_quantile=0.2), overwrite=True)
+    untrimmed = run(ws, MeshConfig(depth=7, trim_quantile=0.0, min_component_fraction=0.0, texture=False))
+    trimmed = run(ws, MeshConfig(depth=7, trim_quantile=0.2, texture=False), overwrite=True)
     assert trimmed["vertices"] < 0.9 * untrimmed["vertices"]
 
 
@@ -68,8 +68,8 @@ def test_cli_fuse_then_mesh(obj, tmp_path, capsys):
 
     ws = write_workspace(obj, tmp_path / "ws")
     assert main(["fuse", str(ws.root), "--min-views", "2", "--config", "fast"]) == 0
-    assert main(["mesh", str(ws.root), "--depth", "7", "--format", "obj"]) == 0
+    assert main(["mesh", str(ws.root), "--depth", "7", "--format", "obj", "--no-texture"]) == 0
     assert ws.mesh_ply_path.is_file() and ws.mesh_ply_path.with_suffix(".obj").is_file()
     assert "triangles" in capsys.readouterr().out
-    assert main(["mesh", str(ws.root), "--depth", "8"]) != 0  # changed config without --overwrite
+    assert main(["mesh", str(ws.root), "--depth", "8", "--no-texture"]) != 0  # changed config, no --overwrite
     assert "different config" in capsys.readouterr().err

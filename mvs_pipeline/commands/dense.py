@@ -97,11 +97,19 @@ def mesh(
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo the mesh if the config changed."),
     depth: int | None = typer.Option(None, "--depth", help="Poisson octree depth."),
     formats: list[str] | None = typer.Option(None, "--format", help="Extra format: obj or glb (repeatable)."),
+    texture: bool | None = typer.Option(None, "--texture/--no-texture",
+                                        help="Bake the textured mesh from the photos (mesh.texture)."),
 ) -> None:
-    """Stage mesh: screened Poisson mesh of the fused cloud (OUT/mesh/mesh.ply)."""
-    ws, summary = _run_stage(out, config, "mesh", {"depth": depth, "exports": formats or None}, overwrite)
+    """Stage mesh: screened Poisson mesh of the fused cloud (OUT/mesh/mesh.ply) and, by default, a
+    textured copy (OUT/mesh/textured.obj/.mtl/.png, textured.glb)."""
+    ws, summary = _run_stage(out, config, "mesh", {"depth": depth, "exports": formats or None, "texture": texture},
+                             overwrite)
     typer.echo(f"{summary.get('vertices', 0)} vertices, {summary.get('triangles', 0)} triangles -> "
                f"{ws.mesh_ply_path}")
+    if summary.get("texture"):
+        tex = summary["texture"]
+        typer.echo(f"textured: {tex['triangles']} triangles, {tex['texture_size']}x{tex['texture_size']} texture "
+                   f"from {len(tex['photos'])} photos -> {ws.textured_obj_path}, {ws.textured_glb_path}")
 
 
 def export(

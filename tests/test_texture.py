@@ -1,0 +1,298 @@
+"""Textured mesh: the baked texture reproduces the photos, exposure differences are evened out, the
+OBJ and GLB load back in trimesh with their texture, and bad workspaces give one clear error."""
+
+from __future__ import annotations
+
+import doctest
+import shutil
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pycolmap
+import pytest
+import trimesh
+from scenes import render_scene, write_workspace
+
+from mvs_pipeline import texture
+from mvs_pipeline.errors import InputError, StageError
+from mvs_pipeline.fusion import FuseConfig
+from mvs_pipeline.fusion import run as fuse
+from mvs_pipeline.mesh import MeshConfig
+from mvs_pipeline.mesh import run as mesh_run
+from mvs_pipeline.report.render import BACKGROUND, MeshRenderer, ViewCamera
+from mvs_pipeline.workspace import Workspace
+
+TEX = dict(depth=7, texture_size=512, texture_photos=8, texture_max_triangles=20_000)
+
+
+@pytest.fixture(scope="module")
+def obj():
+    return render_scene("object", num_cams=16, width=240, height=180)
+
+
+@pytest.fixture(scope="module")
+def fused(obj, tmp_path_factory):
+    """A workspace of the rendered torus with its fused cloud (copied by each test that changes it)."""
+    ws = write_workspace(obj, tmp_path_factory.mktemp("fused") / "ws")
+    fuse(ws, FuseConfig(min_views=2))
+    return ws
+
+
+@pytest.fixture(scope="module")
+def textured(fused, tmp_path_factory):
+    ws = Workspace(tmp_path_factory.mktemp("textured") / "ws")
+    shutil.copytree(fused.root, ws.root)
+    return ws, mesh_run(ws, MeshConfig(**TEX))
+
+
+def _copy(ws: Workspace, dest) -> Workspace:
+    shutil.copytree(ws.root, dest)
+    return Workspace(dest)
+
+
+def _render_from_photo(tm: trimesh.Trimesh, scene, name: str, flip: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Render of a textured trimesh [H,W,3] from photo ``name``'s camera, and where it hit [H,W]."""
+    tex = np.asarray(tm.visual.material.baseColorTexture.convert("RGB"))
+    faces = np.asarray(tm.faces)
+    cam = ViewCamera(name, scene.K[name], scene.cam_from_world[name], scene.width, scene.height)
+    uvs = np.asarray(tm.visual.uv)[faces]
+    img = MeshRenderer(tm.vertices, faces, None, uvs, tex[::-1] if flip else tex).render(cam)
+    probe = MeshRenderer(tm.vertices, faces, np.full((len(tm.vertices), 3), 255.0)).render(cam)
+    return img, np.any(probe != BACKGROUND, axis=-1)
+
+
+def _photo_error(tm, scene, names, flip=False, photos=None) -> float:
+    """Median colour difference [0..255] between renders of the texture and the photos, on the
+    object (inner pixels: eroded hit and depth masks), after one least-squares gain per channel
+    (the render's shading and the photos' own light differ by a smooth factor)."""
+    errs = []
+    for name in names:
+        img, hit = _render_from_photo(tm, scene, name, flip)
+        photo = (photos or scene.images)[name].astype(np.float64)
+        mask = hit & (scene.depths[name] > 0)
+        mask = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        a, b = img[mask].astype(np.float64), photo[mask]
+        gain = (a * b).sum(0) / np.maximum((a * a).sum(0), 1e-9)
+        errs.append(np.median(np.abs(a * gain - b)))
+    return float(np.median(errs))
+
+
+# --- the stage ----------------------------------------------------------------------------------
+def test_textured_obj_and_glb_load_back_with_the_texture(textured):
+    ws, summary = textured
+    info = summary["texture"]
+    for key in ("obj", "mtl", "png", "glb"):
+        assert (ws.mesh_dir / f"textured.{key}").is_file()
+    assert "map_Kd textured.png" in ws.textured_mtl_path.read_text()
+    assert "mtllib textured.mtl" in ws.textured_obj_path.read_text()
+    for path in (ws.textured_obj_path, ws.textured_glb_path):
+        tm = trimesh.load(str(path), force="mesh")
+        assert isinstance(tm.visual, trimesh.visual.TextureVisuals), path
+        image = tm.visual.material.baseColorTexture if path.suffix == ".glb" else tm.visual.material.image
+        assert image.size == (512, 512), path
+        assert tm.visual.uv.shape == (len(tm.vertices), 2)
+        assert len(tm.faces) == info["triangles"] > 1000
+        assert 0 <= tm.visual.uv.min() and tm.visual.uv.max() <= 1
+    glb = ws.textured_glb_path.read_bytes()
+    assert glb[:4] == b"glTF" and int.from_bytes(glb[4:8], "little") == 2
+    assert int.from_bytes(glb[8:12], "little") == len(glb)
+    assert len(info["photos"]) == 8 and info["registered_photos"] == 16
+    assert info["chart_fraction"] > 0.3 and info["photo_texel_fraction"] > 0.8
+
+
+def test_texture_reproduces_the_photos(textured, obj):
+    """Rendered from a photo's own camera, the textured mesh looks like the photo; the same texture
+    read upside down (the other UV convention) does not: the check can fail."""
+    ws, _ = textured
+    tm = trimesh.load(str(ws.textured_glb_path), force="mesh")
+    names = obj.names[::5]
+    good = _photo_error(tm, obj, names)
+    bad = _photo_error(tm, obj, names, flip=True)
+    assert good < 12, good
+    assert bad > 2 * good, (good, bad)
+
+
+def test_plain_mesh_gets_vertex_colours_from_the_photos(textured, obj):
+    ws, _ = textured
+    m = o3d.io.read_triangle_mesh(str(ws.mesh_ply_path))
+    assert m.has_vertex_colors()
+    cols = np.asarray(m.vertex_colors) * 255
+    v = np.asarray(m.vertices)
+    name = obj.names[0]
+    uv, z = texture.project(v, obj.K[name], obj.cam_from_world[name])
+    ui, vi = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+    ok = (z > 0) & (ui >= 0) & (vi >= 0) & (ui < obj.width) & (vi < obj.height)
+    depth = np.zeros(len(v))
+    depth[ok] = obj.depths[name][vi[ok], ui[ok]]
+    ok &= np.abs(depth - z) < 0.01 * z  # vertices this photo sees
+    assert ok.sum() > 100
+    diff = np.abs(cols[ok] - obj.images[name][vi[ok], ui[ok]].astype(float))
+    assert np.median(diff) < 15, np.median(diff)
+
+
+def test_exposure_differences_are_evened_out(fused, textured, obj, tmp_path):
+    """Three of the eight photos used darkened to 60%: their gains come out ~1/0.6 and the texture
+    matches the original photos better than without exposure compensation."""
+    ws = _copy(fused, tmp_path / "ws")
+    chosen = textured[1]["texture"]["photos"]  # the photo selection depends on geometry only
+    dark = chosen[1:7:2]
+    for name in dark:
+        img = cv2.imread(str(ws.images_dir / name))
+        cv2.imwrite(str(ws.images_dir / name), (img * 0.6).astype(np.uint8))
+    on = mesh_run(ws, MeshConfig(**TEX))["texture"]
+    assert on["photos"] == chosen
+    tm_on = trimesh.load(str(ws.textured_glb_path), force="mesh")
+    gains = {n: np.mean(g) for n, g in on["gains"].items()}
+    for name in dark:
+        assert 1.45 < gains[name] < 1.9, gains[name]
+    assert all(0.9 < g < 1.1 for n, g in gains.items() if n not in dark), gains
+    mesh_run(ws, MeshConfig(**TEX, texture_exposure=False), overwrite=True)
+    tm_off = trimesh.load(str(ws.textured_glb_path), force="mesh")
+    err_on, err_off = _photo_error(tm_on, obj, chosen), _photo_error(tm_off, obj, chosen)
+    assert err_on < 0.8 * err_off, (err_on, err_off)
+
+
+def test_missing_photo_is_one_clear_error(fused, tmp_path):
+    ws = _copy(fused, tmp_path / "ws")
+    gone = sorted(p.name for p in ws.images_dir.iterdir())[3]
+    (ws.images_dir / gone).unlink()
+    with pytest.raises(InputError, match=f"1 registered photo.*missing from .*images.*{gone}") as err:
+        mesh_run(ws, MeshConfig(**TEX))
+    assert "\n" not in str(err.value)
+    assert not ws.textured_glb_path.exists()
+
+
+def test_missing_photo_through_the_cli(fused, tmp_path, capsys):
+    from mvs_pipeline.cli import main
+
+    ws = _copy(fused, tmp_path / "ws")
+    (ws.images_dir / sorted(p.name for p in ws.images_dir.iterdir())[0]).unlink()
+    assert main(["mesh", str(ws.root), "--depth", "7"]) != 0
+    err = capsys.readouterr().err
+    assert "missing from" in err and "Traceback" not in err
+
+
+def test_no_registered_photo_is_refused(fused, tmp_path):
+    ws = _copy(fused, tmp_path / "ws")
+    shutil.rmtree(ws.sparse_dir)
+    ws.sparse_dir.mkdir()
+    pycolmap.Reconstruction().write(str(ws.sparse_dir))
+    with pytest.raises(StageError, match="no registered photo"):
+        mesh_run(ws, MeshConfig(**TEX))
+
+
+def test_mesh_no_photo_sees_is_refused(fused, tmp_path):
+    ws = _copy(fused, tmp_path / "ws")
+    far = o3d.geometry.TriangleMesh.create_sphere(0.5).translate((100.0, 0, 0))
+    far.compute_vertex_normals()
+    with pytest.raises(StageError, match="none of the registered photos sees it"):
+        texture.texture_mesh(ws, far, MeshConfig(**TEX))
+
+
+def test_texture_off_keeps_the_plain_mesh(fused, tmp_path):
+    ws = _copy(fused, tmp_path / "ws")
+    summary = mesh_run(ws, MeshConfig(depth=7, texture=False))
+    assert "texture" not in summary and not ws.textured_glb_path.exists() and ws.mesh_ply_path.is_file()
+
+
+def test_bad_texture_config_is_rejected():
+    from mvs_pipeline.config import from_dict
+    from mvs_pipeline.errors import ConfigError
+
+    with pytest.raises(ConfigError):
+        from_dict(MeshConfig, {"texture_size": 100})
+    with pytest.raises(ConfigError):
+        from_dict(MeshConfig, {"texture_photos": -1})
+
+
+def test_presets_texture_settings():
+    from mvs_pipeline.pipeline import load_pipeline_config
+
+    for preset in ("fast", "default", "high"):
+        cfg = load_pipeline_config(preset, {})["mesh"]
+        assert cfg.texture, preset
+    assert load_pipeline_config("fast", {})["mesh"].texture_size < load_pipeline_config("high", {})["mesh"].texture_size
+
+
+# --- pure helpers -------------------------------------------------------------------------------
+def test_doctests():
+    assert doctest.testmod(texture).failed == 0
+
+
+def test_select_views_prefers_complementary_photos():
+    w = np.zeros((4, 100))
+    w[0, :60] = 1.0  # left part
+    w[1, :55] = 1.1  # left part again, slightly better
+    w[2, 50:] = 0.8  # right part
+    w[3, 40:70] = 0.1
+    assert texture.select_views(w, 2) == [1, 2]
+    assert texture.select_views(w, 10)[:3] == [1, 2, 0]
+    with pytest.raises(ValueError):
+        texture.select_views(np.zeros(3), 1)
+
+
+def test_exposure_gains_recover_known_gains():
+    rng = np.random.default_rng(0)
+    true = np.array([[1.0, 1.0, 1.0], [0.7, 0.75, 0.8], [1.0, 1.0, 1.0], [1.3, 1.2, 1.25], [1.0, 1.0, 1.0]])
+    albedo = rng.uniform(0.1, 0.7, (500, 3))
+    seen = rng.uniform(size=(5, 500)) < 0.6
+    colors = np.clip(albedo[None] * true[:, None] + rng.normal(0, 0.005, (5, 500, 3)), 0, 1)
+    g = texture.exposure_gains(colors, seen)
+    np.testing.assert_allclose(g * true, np.ones_like(true), atol=0.03)
+    # a photo that shares nothing keeps gain 1
+    seen[4] = False
+    seen[4, :3] = True
+    assert np.allclose(texture.exposure_gains(colors, seen)[4], 1.0)
+    with pytest.raises(ValueError):
+        texture.exposure_gains(colors, seen[:, :10])
+
+
+def test_unshare_uv_seams_round_trip():
+    rng = np.random.default_rng(1)
+    faces = rng.integers(0, 30, (50, 3))
+    corner = rng.uniform(size=(50, 3, 2))
+    corner[faces == 7] = (0.25, 0.5)  # vertex 7 has one UV everywhere: not split
+    src, uvs, new = texture.unshare_uv_seams(faces, corner)
+    np.testing.assert_array_equal(src[new], faces)
+    np.testing.assert_allclose(uvs[new], corner, atol=1e-6)
+    assert (src == 7).sum() == 1
+    with pytest.raises(ValueError):
+        texture.unshare_uv_seams(faces, corner[:, :2])
+
+
+def test_normalise_albedo_undoes_darkening_and_fills_unseen():
+    true = np.full((4, 4, 3), 0.6)
+    cov = np.array([1.0, 0.5, 0.1, 0.0])[None, :].repeat(4, 0)
+    fallback = np.full((4, 4, 3), 0.2)
+    out = texture.normalise_albedo(true * cov[..., None], cov, fallback)
+    np.testing.assert_allclose(out[:, 0], 0.6)
+    np.testing.assert_allclose(out[:, 1], 0.6)
+    np.testing.assert_allclose(out[:, 3], 0.2)
+    assert 0.2 < out[0, 2, 0] < 0.6
+
+
+def test_view_quality_occlusion_and_frame():
+    K = np.array([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]])
+    pts = np.array([[0, 0, 2.0], [0, 0, 4.0], [5, 0, 2.0], [0, 0, -1.0]])
+    nrm = np.array([[0, 0, -1.0]] * 4)
+    w, _ = texture.view_quality(pts, nrm, K, np.eye(4), 101, 101)
+    assert w[0] == pytest.approx(100 * 100 / 4) and w[1] == pytest.approx(w[0] / 4)
+    assert w[2] == 0 and w[3] == 0  # outside the frame, behind the camera
+    # a wall between camera and the far point hides it
+    wall = o3d.geometry.TriangleMesh.create_box(2, 2, 0.01).translate((-1, -1, 3.0))
+    vis = texture.Visibility(np.asarray(wall.vertices), np.asarray(wall.triangles), 1.0)
+    photo = texture.Photo("p", K, np.eye(4), 101, 101)
+    w2, _ = vis.quality(pts, nrm, K, photo, 101, 101)
+    assert w2[0] > 0 and w2[1] == 0
+
+
+def test_texture_mesh_copy_is_manifold():
+    a = o3d.geometry.TriangleMesh.create_tetrahedron()
+    v = np.asarray(a.vertices)
+    b = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(2 * v[0] - v), a.triangles)  # mirrored through v0
+    bowtie = a + b
+    bowtie.merge_close_vertices(1e-9)
+    assert not bowtie.is_vertex_manifold()
+    out = texture._texture_mesh_copy(bowtie, 0)
+    assert out.is_vertex_manifold() and out.is_edge_manifold() and len(out.triangles) > 0
