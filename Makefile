@@ -19,7 +19,8 @@ $(BIN)/mvs-recon: pyproject.toml
 
 venv: deps $(BIN)/mvs-recon
 
-# headless Chromium for the report screenshot test (skipped with a reason when it cannot be installed)
+# headless Chromium (report screenshot and 3D viewer tests) and the npm glTF validator (GLB export test);
+# each test skips with a reason when its tool cannot be installed
 test-deps:
 	@bash scripts/install_test_deps.sh
 

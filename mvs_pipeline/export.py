@@ -1,4 +1,5 @@
-"""Exporters of a workspace's depth maps for other tools.
+"""Exporters of a workspace for other tools: the depth maps here, the cloud and meshes in
+:mod:`mvs_pipeline.export_models` (``ply``, ``obj``, ``glb``); :func:`export` picks by format.
 
 * :func:`export_colmap`: a COLMAP dense workspace (``images/``, ``sparse/``,
   ``stereo/depth_maps/<name>.geometric.bin``, ``stereo/normal_maps/<name>.geometric.bin``,
@@ -30,7 +31,8 @@ from .io.views import read_views
 from .log import logger, progress
 from .workspace import Workspace
 
-FORMATS = ("colmap", "mvsnet")
+DEPTH_FORMATS = ("colmap", "mvsnet")
+FORMATS = ("ply", "obj", "glb", *DEPTH_FORMATS)
 
 
 def _depth_names(ws: Workspace) -> list[str]:
@@ -142,9 +144,54 @@ def export_mvsnet(ws: Workspace, dest: Path | str, min_confidence: float = 0.0, 
     return {"images": len(names), "path": str(dest)}
 
 
-def export(ws: Workspace, fmt: str, dest: Path | str | None = None, **kwargs) -> dict:
-    """Export ``ws`` as ``fmt`` ('colmap' or 'mvsnet') to ``dest`` (default OUT/export/<fmt>)."""
+def written_files(dest: Path | str) -> list[str]:
+    """Every file under ``dest``, as sorted paths relative to it."""
+    dest = Path(dest)
+    return sorted(p.relative_to(dest).as_posix() for p in dest.rglob("*") if p.is_file())
+
+
+def describe_files(dest: Path | str, files: list[str], max_per_folder: int = 6) -> list[str]:
+    """One line per written file (``path  size``); a folder with more than ``max_per_folder`` files
+    becomes one line ``folder/  (N files, size)``."""
+    dest = Path(dest)
+    groups: dict[str, list[str]] = {}
+    for f in files:
+        groups.setdefault(f.rsplit("/", 1)[0] if "/" in f else "", []).append(f)
+    lines = []
+    for folder, names in sorted(groups.items()):
+        sizes = [(dest / n).stat().st_size for n in names]
+        if folder and len(names) > max_per_folder:
+            lines.append(f"{folder}/  ({len(names)} files, {_size(sum(sizes))})")
+        else:
+            lines += [f"{n}  ({_size(s)})" for n, s in zip(names, sizes, strict=True)]
+    return lines
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1024 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n} B"
+
+
+def export(ws: Workspace, fmt: str, dest: Path | str | None = None, overwrite: bool = False, **kwargs) -> dict:
+    """Export ``ws`` as ``fmt`` to ``dest`` (default OUT/export/<fmt>); returns {"path", "files", ...}.
+
+    'ply', 'obj', 'glb': the cloud and meshes (:mod:`mvs_pipeline.export_models`); 'colmap',
+    'mvsnet': the depth maps (``min_confidence``, ``filtered`` apply to these only).
+    """
     if fmt not in FORMATS:
         raise InputError(f"unknown export format '{fmt}'; choose one of {', '.join(FORMATS)}")
     dest = Path(dest) if dest is not None else ws.root / "export" / fmt
-    return (export_colmap if fmt == "colmap" else export_mvsnet)(ws, dest, **kwargs)
+    if fmt in DEPTH_FORMATS:
+        res = (export_colmap if fmt == "colmap" else export_mvsnet)(ws, dest, overwrite=overwrite, **kwargs)
+    else:
+        from .export_models import export_model
+
+        if kwargs.get("min_confidence") or kwargs.get("filtered"):
+            raise InputError(f"--min-confidence and --filtered apply to the depth-map exports "
+                             f"({', '.join(DEPTH_FORMATS)}), not to {fmt}")
+        res = export_model(ws, fmt, dest, prepare=lambda d: _check_dest(d, overwrite))
+    res["files"] = written_files(dest)
+    return res

@@ -1,8 +1,21 @@
 #!/usr/bin/env bash
-# Test-only system dependency: headless Chromium for tests/test_report_screenshot.py (Debian package
-# `chromium`). Idempotent: does nothing when a chromium binary is already on PATH. Without it the
-# screenshot tests skip with a reason; nothing else needs it.
+# Test-only dependencies, each idempotent and optional (the tests that need one skip with a reason):
+# 1. the Khronos glTF validator (npm package gltf-validator, pinned) in .test_deps/ for
+#    tests/test_export_models.py, when node and npm are on PATH;
+# 2. headless Chromium for tests/test_report_screenshot.py and tests/test_viewer.py (Debian package
+#    `chromium`); nothing is done when a chromium binary is already on PATH.
 set -u
+ROOT="$(cd "$(dirname "$0")/.." && pwd)"
+GLTF_VALIDATOR="gltf-validator@2.0.0-dev.3.10"
+if command -v node >/dev/null 2>&1 && command -v npm >/dev/null 2>&1; then
+  if [ ! -f "$ROOT/.test_deps/node_modules/gltf-validator/package.json" ]; then
+    echo "mvs_pipeline: installing the glTF validator ($GLTF_VALIDATOR) into .test_deps/ for the GLB export test."
+    npm install --silent --no-save --no-audit --no-fund --prefix "$ROOT/.test_deps" "$GLTF_VALIDATOR" >/dev/null 2>&1 \
+      || echo "mvs_pipeline: could not install $GLTF_VALIDATOR; the GLB validation test will be skipped." >&2
+  fi
+else
+  echo "mvs_pipeline: node/npm not found; the GLB validation test will be skipped (trimesh round trip still runs)."
+fi
 if command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1; then
   exit 0
 fi

@@ -114,18 +114,23 @@ def mesh(
 
 def export(
     out: Path = typer.Argument(..., help=OUT_HELP),
-    fmt: str = typer.Option(..., "--format", "-f", help="colmap (dense workspace) or mvsnet (cams/, pair.txt)."),
+    fmt: str = typer.Option(..., "--format", "-f",
+                            help="ply, obj or glb (cloud and meshes), colmap (dense workspace) or mvsnet (cams/)."),
     to: Path | None = typer.Option(None, "--to", help="Destination folder (default OUT/export/<format>)."),
     min_confidence: float = typer.Option(0.0, "--min-confidence", help="Zero depth where confidence <= this."),
     filtered: bool = typer.Option(False, "--filtered", help="Apply the fuse stage's per-image filter masks."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty destination."),
 ) -> None:
-    """Export the depth maps as a COLMAP dense workspace or in the MVSNet layout."""
+    """Export the cloud and meshes (ply, obj, glb) or the depth maps (colmap, mvsnet); lists what it wrote."""
+    from ..export import describe_files
     from ..export import export as run_export
 
     with _open(out) as ws:
         res = run_export(ws, fmt, to, min_confidence=min_confidence, filtered=filtered, overwrite=overwrite)
-    typer.echo(f"exported {res['images']} images -> {res['path']}")
+    what = f"{res['images']} images" if "images" in res else f"{len(res['files'])} files"
+    typer.echo(f"exported {what} as {fmt} -> {res['path']}")
+    for line in describe_files(res["path"], res["files"]):
+        typer.echo(f"  {line}")
 
 
 def eval_cloud(
