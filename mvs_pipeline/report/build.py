@@ -18,6 +18,7 @@ from .html import Assets, esc, note, page, section
 # (anchor, nav title, section title, builder)
 SECTIONS = (
     ("overview", "Timings", "Run overview: stages, timings and peak memory", sections.overview),
+    ("viewer", "3D", "Interactive 3D view: cloud, mesh and cameras", sections.viewer),
     ("sfm", "SfM", "Structure from motion", sections.sfm),
     ("views", "Views", "View selection and depth ranges", sections.views),
     ("depth", "Depth", "Depth maps, confidence and filter masks", sections.depth),

@@ -1,6 +1,7 @@
 """Small HTML building blocks for the run report: escaped text, tables, images and the page frame.
 
-Everything is inline (CSS and one tiny script): the page opens offline with no external fetches.
+Everything is inline (CSS, one tiny script and the 3D viewer's script and data): the page opens
+offline with no external fetches.
 Images are files under ``OUT/report/`` referenced relatively, or data URIs when inlined.
 """
 
@@ -171,6 +172,11 @@ pre { background: var(--panel); padding: 8px; overflow-x: auto; font-size: 12px;
 details { margin: 4px 0; }
 summary { cursor: pointer; color: #21527a; }
 .broken { color: var(--bad); font-size: 12px; padding: 20px 6px; border: 1px dashed var(--bad); width: 210px; }
+.viewer canvas { display: block; width: 100%; height: 560px; border: 1px solid var(--line); background: #f5f7f9;
+                 touch-action: none; cursor: grab; }
+.viewer-bar { margin: 4px 0; display: flex; flex-wrap: wrap; gap: 12px; align-items: center; }
+.viewer-bar input[type=range] { vertical-align: middle; width: 90px; }
+@media print { .viewer { display: none; } }
 """
 
 # Counts images that loaded and replaces broken ones with a visible message (e.g. when report.html

@@ -426,6 +426,26 @@ def mesh(d: RunData) -> Html:
     return "".join(out)
 
 
+# --- interactive 3D view -----------------------------------------------------------------------
+def viewer(d: RunData) -> Html:
+    """The WebGL view of the cloud (or the sparse points before fusion), the mesh and the cameras."""
+    from . import viewer as v
+
+    cloud_xyz, cloud_rgb, source = None, None, "fused.ply"
+    if d.cloud is not None and len(d.cloud.xyz):
+        cloud_xyz, cloud_rgb = d.cloud.xyz, d.cloud.colors
+    elif d.sparse is not None and len(d.sparse.points):
+        cloud_xyz, cloud_rgb, source = d.sparse.points, d.sparse.colors, "SfM sparse points"
+    mesh = v.textured_viewer_mesh(d.ws.textured_glb_path)
+    if mesh is None and d.mesh is not None and len(d.mesh.faces):
+        mesh = v.plain_viewer_mesh(d.mesh.vertices, d.mesh.faces, d.mesh.vertex_colors)
+    cams = v.viewer_cameras(d.ws) if d.sparse is not None else []
+    meta, blob = v.viewer_data(d.frame, cloud_xyz, cloud_rgb, mesh, cams, cloud_source=source)
+    if not any(k in meta for k in ("cloud", "mesh", "cameras")):
+        return note("Nothing to show in 3D yet: no cameras, cloud or mesh. Run or resume the pipeline.")
+    return v.viewer_html(meta, blob)
+
+
 # --- versions and configs ----------------------------------------------------------------------
 def _version(dist: str) -> str:
     from importlib import metadata
