@@ -45,6 +45,7 @@ def gather(ws: Workspace, assets: Assets) -> sections.RunData:
     views, views_err = _attempt("views/pairs.json", lambda: data.load_views_raw(ws))
     cloud, cloud_err = _attempt("fused/fused.ply", lambda: data.load_cloud(ws.fused_ply_path))
     mesh, mesh_err = _attempt("mesh/mesh.ply", lambda: data.load_mesh(ws.mesh_ply_path))
+    textured, textured_err = _attempt("mesh/textured.glb", lambda: data.load_textured_mesh(ws.textured_glb_path))
     names = data.image_names(ws, sparse, views, summaries.get("fuse"))
     if cloud is not None and len(cloud.xyz):
         scene_pts = cloud.xyz[:: max(1, len(cloud.xyz) // 200_000)]
@@ -54,7 +55,8 @@ def gather(ws: Workspace, assets: Assets) -> sections.RunData:
         scene_pts = sparse.points if sparse is not None else np.zeros((0, 3))
     frame = render.scene_frame(scene_pts, sparse.centers if sparse else None, sparse.rotations if sparse else None)
     return sections.RunData(ws, assets, summaries, sparse, sparse_err, views, views_err, names,
-                            cloud, cloud_err, mesh, mesh_err, frame, np.asarray(scene_pts).reshape(-1, 3))
+                            cloud, cloud_err, mesh, mesh_err, frame, np.asarray(scene_pts).reshape(-1, 3),
+                            textured, textured_err)
 
 
 def build_report(ws: Workspace | str | Path, inline: bool = False) -> Path:

@@ -155,6 +155,30 @@ def load_mesh(path: Path) -> Mesh | None:
         return Mesh(np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64), colors)
 
 
+@dataclass
+class TexturedMesh:
+    vertices: np.ndarray  # [N,3]
+    faces: np.ndarray  # [F,3]
+    uvs: np.ndarray  # [N,2] per vertex, v = 0 at the bottom row of the texture
+    texture: np.ndarray  # [S,T,3] uint8
+
+
+def load_textured_mesh(path: Path) -> TexturedMesh | None:
+    """The textured GLB of the mesh stage (geometry, UVs, base-colour texture) via trimesh, or None
+    when there is none."""
+    if not path.is_file():
+        return None
+    import trimesh
+
+    tm = trimesh.load(str(path), force="mesh", process=False)
+    image = getattr(getattr(tm.visual, "material", None), "baseColorTexture", None)
+    uvs = getattr(tm.visual, "uv", None)
+    if image is None or uvs is None or len(uvs) != len(tm.vertices):
+        raise ValueError(f"{path.name} has no texture or no UVs")
+    return TexturedMesh(np.asarray(tm.vertices, np.float64), np.asarray(tm.faces, np.int64),
+                        np.asarray(uvs, np.float64), np.asarray(image.convert("RGB")))
+
+
 def read_summary(ws: Workspace, stage: str) -> dict[str, Any] | None:
     try:
         data = ws.read_summary(stage)

@@ -14,7 +14,7 @@ import numpy as np
 from ..io.depthmap import load_map
 from ..workspace import STAGES, Workspace, stem
 from . import plots, render
-from .data import Cloud, Mesh, SparseInfo, flat_items, stage_outputs, timing
+from .data import Cloud, Mesh, SparseInfo, TexturedMesh, flat_items, stage_outputs, timing
 from .html import Assets, Html, badge, details, esc, figure, fmt, kv_table, note, pre, table, tag
 
 THUMB_W = 240
@@ -37,6 +37,8 @@ class RunData:
     mesh_error: str | None
     frame: render.SceneFrame
     scene_points: np.ndarray  # [N,3] subsample of the cloud (or mesh vertices) that previews frame
+    textured: TexturedMesh | None = None
+    textured_error: str | None = None
 
 
 def _missing_stage(ws: Workspace, stage: str, what: str) -> Html:
@@ -423,7 +425,24 @@ def mesh(d: RunData) -> Html:
     out.append(kv_table(items) + _notes(summary))
     out.append(tag("h3", "Mesh previews")
                + _renders(d, "mesh", render.mesh_renderer(m.vertices, m.faces, m.vertex_colors)))
+    out.append(_textured_mesh(d))
     return "".join(out)
+
+
+def _textured_mesh(d: RunData) -> Html:
+    """The texture atlas and renders of the textured mesh (textured.glb), when the stage baked one."""
+    t = d.textured
+    if t is None:
+        return note(d.textured_error) if d.textured_error else ""
+    info = (d.summaries.get("mesh") or {}).get("texture") or {}
+    atlas = plots.encode_png(t.texture if max(t.texture.shape[:2]) <= 1024 else t.texture[::2, ::2])
+    secs = (info.get("seconds") or {}).get("total")
+    cap = (f"{t.texture.shape[1]}x{t.texture.shape[0]} atlas, {len(t.faces):,} triangles"
+           + (f", {len(info.get('photos', []))} photos, {secs} s" if info else ""))
+    fig = figure(d.assets.add("texture_atlas.png", atlas), esc(cap), alt="texture atlas", cls="render")
+    draw = render.mesh_renderer(t.vertices, t.faces, None, t.uvs[t.faces], t.texture)
+    return (tag("h3", "Textured mesh (mesh/textured.glb, .obj)") + tag("div", fig, cls="row")
+            + _renders(d, "textured", draw))
 
 
 # --- interactive 3D view -----------------------------------------------------------------------
@@ -436,7 +455,10 @@ def viewer(d: RunData) -> Html:
         cloud_xyz, cloud_rgb = d.cloud.xyz, d.cloud.colors
     elif d.sparse is not None and len(d.sparse.points):
         cloud_xyz, cloud_rgb, source = d.sparse.points, d.sparse.colors, "SfM sparse points"
-    mesh = v.textured_viewer_mesh(d.ws.textured_glb_path)
+    mesh = None
+    if d.textured is not None and len(d.textured.faces) <= v.MAX_TRIANGLES:
+        t = d.textured
+        mesh = v.ViewerMesh(t.vertices, t.faces, None, t.uvs, t.texture, source="textured.glb")
     if mesh is None and d.mesh is not None and len(d.mesh.faces):
         mesh = v.plain_viewer_mesh(d.mesh.vertices, d.mesh.faces, d.mesh.vertex_colors)
     cams = v.viewer_cameras(d.ws) if d.sparse is not None else []

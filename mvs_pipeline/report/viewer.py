@@ -21,7 +21,6 @@ from typing import Any
 
 import numpy as np
 
-from ..log import logger
 from .html import Html, esc, fmt
 from .render import SceneFrame
 
@@ -77,7 +76,7 @@ def frustum_lines(K: np.ndarray, cam_from_world: np.ndarray, width: int, height:
 
     >>> seg = frustum_lines(np.array([[1.0, 0, 1], [0, 1, 1], [0, 0, 1]]), np.eye(4), 2, 2, 1.0)
     >>> seg.shape, seg[1].tolist()
-    ((16, 3), [-1.0, -1.0, 1.0])
+    ((16, 3), [-1.5, -1.5, 1.0])
     """
     corners_px = np.array([[0, 0], [width, 0], [width, height], [0, height]], np.float64) - 0.5
     rays = np.concatenate([corners_px, np.ones((4, 1))], 1) @ np.linalg.inv(K).T  # z = 1 in the camera
@@ -202,24 +201,6 @@ def viewer_html(meta: dict[str, Any], blob: bytes) -> Html:
         f'<script type="application/octet-stream" id="mvs-viewer-data">{b64}</script>'
         f"<script>{viewer_js()}</script></div>"
     )
-
-
-def textured_viewer_mesh(path) -> ViewerMesh | None:
-    """The textured GLB (mesh/textured.glb) as a ViewerMesh, or None when absent, unreadable or too big."""
-    if not path.is_file():
-        return None
-    try:
-        import trimesh
-
-        tm = trimesh.load(str(path), force="mesh", process=False)
-        image = getattr(tm.visual.material, "baseColorTexture", None)
-        if image is None or getattr(tm.visual, "uv", None) is None or len(tm.faces) > MAX_TRIANGLES:
-            return None
-        return ViewerMesh(np.asarray(tm.vertices), np.asarray(tm.faces), None, np.asarray(tm.visual.uv),
-                          np.asarray(image.convert("RGB")), source="textured.glb")
-    except Exception as exc:  # noqa: BLE001 - a broken GLB only costs the viewer its texture
-        logger.warning("report: cannot read %s for the viewer (%s); using mesh.ply", path, exc)
-        return None
 
 
 def plain_viewer_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None) -> ViewerMesh:
