@@ -51,6 +51,9 @@ SAMPLE_VERTICES = 20_000
 """Vertices sampled for photo selection and exposure gains (all vertices get colours)."""
 MIN_SHARED = 30
 """Vertices two photos must share before their colours enter the exposure gains."""
+BAKE_BYTES_SHARED, BAKE_BYTES_PER_WORKER = 64, 128
+"""Bytes per texel of ``project_images_to_albedo``: position map and sum (shared) plus, per worker
+thread (one photo each), its ray, hit and remap buffers; ~1.3 GB measured at 2048^2 with 2 threads."""
 
 
 # --- pure geometry and colour helpers -------------------------------------------------------------
@@ -96,7 +99,7 @@ def select_views(weights: np.ndarray, count: int) -> list[int]:
     the summed best weight over the N points, best first; photos that add nothing are left out.
 
     >>> select_views(np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 0.1], [0.0, 0.0, 2.0]]), 2)
-    [2, 0]
+    [1, 2]
     """
     if weights.ndim != 2:
         raise ValueError(f"weights must be [V,N], got shape {weights.shape}")
@@ -196,6 +199,23 @@ def unshare_uv_seams(faces: np.ndarray, corner_uvs: np.ndarray) -> tuple[np.ndar
     uniq, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
     uvs = corner_uvs.reshape(-1, 2)[first].astype(np.float64)
     return uniq[:, 0], uvs, inverse.reshape(-1, 3)
+
+
+def bake_memory_bytes(size: int, workers: int) -> int:
+    """Estimated peak bytes of baking a size x size texture with ``workers`` threads."""
+    return size * size * (BAKE_BYTES_SHARED + BAKE_BYTES_PER_WORKER * max(1, workers))
+
+
+def fit_texture_size(size: int, workers: int, available: int, minimum: int = 256) -> int:
+    """The largest of size, size/2, size/4, ... (not below ``minimum``) whose bake fits in 80% of
+    ``available`` bytes.
+
+    >>> fit_texture_size(4096, 8, 16 * 2**30), fit_texture_size(4096, 2, 16 * 2**30)
+    (2048, 4096)
+    """
+    while size > minimum and bake_memory_bytes(size, workers) > 0.8 * available:
+        size //= 2
+    return size
 
 
 def normalise_albedo(albedo: np.ndarray, coverage: np.ndarray, fallback: np.ndarray,
@@ -451,13 +471,25 @@ def texture_mesh(ws: Workspace, mesh, cfg: MeshConfig) -> dict[str, Any]:
     mesh.vertex_colors = o3d.utility.Vector3dVector(np.where(seen[:, None], colors, old))
     t_colors = time.perf_counter()
 
-    # 6: atlas and texture on the decimated copy
+    # 6: atlas and texture on the decimated copy, at a size whose bake fits in memory
+    import os
+
+    from .depth import available_memory_bytes
+
+    workers = min(os.cpu_count() or 1, len(photos))
+    size = fit_texture_size(cfg.texture_size, workers, available_memory_bytes("cpu"))
+    notes = []
+    if size < cfg.texture_size:
+        notes.append(f"texture_size lowered from {cfg.texture_size} to {size}: baking {cfg.texture_size}^2 with "
+                     f"{workers} threads needs ~{bake_memory_bytes(cfg.texture_size, workers) / 2**30:.1f} GB, "
+                     "more than 80% of the memory available")
+        logger.warning("mesh: %s", notes[-1])
     tex_legacy = _texture_mesh_copy(mesh, cfg.texture_max_triangles)
     tmesh = o3d.t.geometry.TriangleMesh.from_legacy(tex_legacy)
     # one partition is often 10-20x slower than a few (isochart's global stage), even on 10k triangles
     partitions = max(4, len(tex_legacy.triangles) // 20_000)
     try:
-        stretch, charts, _ = tmesh.compute_uvatlas(size=cfg.texture_size, gutter=2.0, max_stretch=1 / 6,
+        stretch, charts, _ = tmesh.compute_uvatlas(size=size, gutter=2.0, max_stretch=1 / 6,
                                                    parallel_partitions=partitions,
                                                    nthreads=cfg.num_threads or 0)
     except RuntimeError as exc:
@@ -465,7 +497,7 @@ def texture_mesh(ws: Workspace, mesh, cfg: MeshConfig) -> dict[str, Any]:
                          "set mesh.texture: false to keep the untextured mesh") from None
     t_atlas = time.perf_counter()
     fill = np.clip(colors[seen].mean(0) if seen.any() else np.full(3, 0.5), 0, 1).astype(np.float32)
-    texture, bake_info = bake_atlas(tmesh, images, Ks, photos, cfg.texture_size, fill)
+    texture, bake_info = bake_atlas(tmesh, images, Ks, photos, size, fill)
     t_bake = time.perf_counter()
 
     # 7: files
@@ -475,15 +507,15 @@ def texture_mesh(ws: Workspace, mesh, cfg: MeshConfig) -> dict[str, Any]:
     t_end = time.perf_counter()
     info = {
         "photos": [p.name for p in photos], "registered_photos": len(qualities),
-        "texture_size": cfg.texture_size, "triangles": len(tex_legacy.triangles),
+        "texture_size": size, "triangles": len(tex_legacy.triangles),
         "vertices": len(tm.vertices), "charts": int(charts), "max_stretch": round(float(stretch), 4),
         "vertex_colour_fraction": round(float(seen.mean()), 4),
         "gains": {p.name: [round(float(v), 3) for v in g] for p, g in zip(photos, gains, strict=True)},
-        **bake_info, "files": files,
+        **bake_info, "files": files, "notes": notes,
         "seconds": {"views_and_colours": round(t_colors - t_start, 2), "uv_atlas": round(t_atlas - t_colors, 2),
                     "bake": round(t_bake - t_atlas, 2), "write": round(t_end - t_bake, 2),
                     "total": round(t_end - t_start, 2)},
     }
     logger.info("mesh: textured mesh %d triangles, %d charts, %dx%d atlas, %.1f s -> %s", info["triangles"],
-                info["charts"], cfg.texture_size, cfg.texture_size, info["seconds"]["total"], ws.textured_glb_path)
+                info["charts"], size, size, info["seconds"]["total"], ws.textured_glb_path)
     return info

@@ -220,6 +220,16 @@ def test_doctests():
     assert doctest.testmod(texture).failed == 0
 
 
+def test_texture_size_is_lowered_to_fit_memory(fused, tmp_path, monkeypatch):
+    ws = _copy(fused, tmp_path / "ws")
+    monkeypatch.setattr("mvs_pipeline.depth.available_memory_bytes", lambda device: 100 * 2**20)
+    info = mesh_run(ws, MeshConfig(**TEX))["texture"]
+    assert info["texture_size"] == 256 and "lowered from 512 to 256" in info["notes"][0]
+    tm = trimesh.load(str(ws.textured_glb_path), force="mesh")
+    assert tm.visual.material.baseColorTexture.size == (256, 256)
+    assert texture.fit_texture_size(2048, 4, 2**40) == 2048 and texture.fit_texture_size(2048, 4, 0) == 256
+
+
 def test_select_views_prefers_complementary_photos():
     w = np.zeros((4, 100))
     w[0, :60] = 1.0  # left part

@@ -149,11 +149,11 @@ def viewer_data(frame: SceneFrame, cloud_xyz: np.ndarray | None = None, cloud_rg
             meta["texture"] = _jpeg_data_uri(mesh.texture)
         meta["mesh"] = {"vertices": len(mesh.vertices), "triangles": len(mesh.faces), "lo": lo, "scale": ext,
                         "source": mesh.source}
-    # start far enough for the scene's bounding sphere (45 degree field of view) and most cameras
-    distance = 1.25 * float(frame.radius) / np.sin(np.deg2rad(22.5))
+    # start just far enough to see the scene's bounding sphere (45 degree field of view); the
+    # cameras may lie outside: zooming out shows them
+    distance = 1.15 * float(frame.radius) / np.sin(np.deg2rad(22.5))
     if len(cameras):
         cam_dist = float(np.median([np.linalg.norm(-T[:3, :3].T @ T[:3, 3] - frame.center) for _, T, _, _ in cameras]))
-        distance = max(distance, 1.2 * cam_dist)
         depth = 0.12 * cam_dist if cam_dist > 0 else 0.1 * frame.radius
         lines = np.concatenate([frustum_lines(K, T, w, h, depth) for K, T, w, h in cameras])
         arrays["cam_lines"] = lines
