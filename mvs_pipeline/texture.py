@@ -127,7 +127,8 @@ def exposure_gains(colors: np.ndarray, seen: np.ndarray, sigma_noise: float = 10
     ``sum_ij N_ij ((g_i I_ij - g_j I_ji)^2 / sigma_noise^2 + (1 - g_i)^2 / sigma_gain^2)``, where
     ``I_ij`` is photo i's mean colour over the N_ij points it shares with photo j (pairs sharing
     fewer than ``min_shared`` points, and clipped or black samples, are left out). Linear in g.
-    The gains are then divided by their median, so the photo of typical exposure keeps its colours;
+    The gains are then divided by their median, so the photo of typical exposure keeps its colours
+    (a photo that shares too little with the others keeps gain 1);
     as that fixes the overall level, the prior is weaker than Brown and Lowe's sigma_gain = 0.1, which
     would leave a photo 40% too dark still 25% too dark.
 
@@ -160,7 +161,9 @@ def exposure_gains(colors: np.ndarray, seen: np.ndarray, sigma_noise: float = 10
         b[alone] = 1
         gains[:, c] = np.linalg.solve(A, b)
     # the prior only fixes the overall level loosely: keep the typical photo's exposure as it is
-    gains /= np.median(gains, axis=0, keepdims=True)
+    linked = n.sum(1) > 0
+    if linked.any():
+        gains[linked] /= np.median(gains[linked], axis=0, keepdims=True)
     return np.clip(gains, *clip)
 
 

@@ -140,14 +140,15 @@ def test_exposure_differences_are_evened_out(fused, textured, obj, tmp_path):
     for name in dark:
         img = cv2.imread(str(ws.images_dir / name))
         cv2.imwrite(str(ws.images_dir / name), (img * 0.6).astype(np.uint8))
-    on = mesh_run(ws, MeshConfig(**TEX))["texture"]
+    quick = dict(TEX, texture_size=256, texture_max_triangles=8000)  # same photo choice, cheaper atlas
+    on = mesh_run(ws, MeshConfig(**quick))["texture"]
     assert on["photos"] == chosen
     tm_on = trimesh.load(str(ws.textured_glb_path), force="mesh")
     gains = {n: np.mean(g) for n, g in on["gains"].items()}
     for name in dark:
         assert 1.45 < gains[name] < 1.9, gains[name]
     assert all(0.9 < g < 1.1 for n, g in gains.items() if n not in dark), gains
-    mesh_run(ws, MeshConfig(**TEX, texture_exposure=False), overwrite=True)
+    mesh_run(ws, MeshConfig(**quick, texture_exposure=False), overwrite=True)
     tm_off = trimesh.load(str(ws.textured_glb_path), force="mesh")
     err_on, err_off = _photo_error(tm_on, obj, chosen), _photo_error(tm_off, obj, chosen)
     assert err_on < 0.8 * err_off, (err_on, err_off)
@@ -222,8 +223,8 @@ def test_doctests():
 
 def test_texture_size_is_lowered_to_fit_memory(fused, tmp_path, monkeypatch):
     ws = _copy(fused, tmp_path / "ws")
-    monkeypatch.setattr("mvs_pipeline.depth.available_memory_bytes", lambda device: 100 * 2**20)
-    info = mesh_run(ws, MeshConfig(**TEX))["texture"]
+    monkeypatch.setattr("mvs_pipeline.depth.available_memory_bytes", lambda device: 50 * 2**20)
+    info = mesh_run(ws, MeshConfig(depth=6, texture_size=512, texture_photos=4, texture_max_triangles=3000))["texture"]
     assert info["texture_size"] == 256 and "lowered from 512 to 256" in info["notes"][0]
     tm = trimesh.load(str(ws.textured_glb_path), force="mesh")
     assert tm.visual.material.baseColorTexture.size == (256, 256)
