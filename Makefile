@@ -30,7 +30,7 @@ DEPTH_METHOD ?= planesweep
 
 demo: venv
 	$(BIN)/mvs-recon $(EXAMPLE) $(DEMO_OUT) --config fast --depth-method $(DEPTH_METHOD)
-	@echo "Demo done: open $(DEMO_OUT)/fused/fused.ply (and $(DEMO_OUT)/report.html if present)"
+	@echo "Demo done: open $(DEMO_OUT)/fused/fused.ply, $(DEMO_OUT)/mesh/textured.glb and $(DEMO_OUT)/report.html"
 
 lint: venv
 	$(BIN)/ruff check mvs_pipeline tests bench scripts

@@ -31,6 +31,7 @@ side, H, W image height and width.
 from __future__ import annotations
 
 import io
+import re
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -402,11 +403,12 @@ def write_textured(ws: Workspace, tm) -> dict[str, str]:
 
     text, files = export_obj(tm, include_normals=True, include_color=False, include_texture=True,
                              return_texture=True, mtl_name=ws.textured_mtl_path.name)
-    # trimesh names the image after the material: rename it to textured.png in the MTL too
-    images = [k for k in files if k.lower().endswith((".png", ".jpg", ".jpeg"))]
-    mtl = files[ws.textured_mtl_path.name].decode("utf-8")
-    for name in images:
-        mtl = mtl.replace(name, ws.texture_png_path.name)
+    # our own MTL: trimesh's sets Kd/Ks to 0.4, and the MTL rules multiply map_Kd by Kd (darker in
+    # Blender or MeshLab) and add a specular highlight the photos already hold
+    names = re.findall(r"^newmtl\s+(\S+)", files[ws.textured_mtl_path.name].decode("utf-8"), re.M)
+    mtl = (f"# textured mesh written by mvs-recon\nnewmtl {names[0] if names else 'textured'}\n"
+           "Ka 1.0 1.0 1.0\nKd 1.0 1.0 1.0\nKs 0.0 0.0 0.0\nNs 1.0\nd 1.0\nillum 1\n"
+           f"map_Kd {ws.texture_png_path.name}\n")
     buf = io.BytesIO()
     tm.visual.material.baseColorTexture.save(buf, format="PNG")
     write_bytes_atomic(ws.texture_png_path, buf.getvalue())

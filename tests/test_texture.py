@@ -4,6 +4,7 @@ OBJ and GLB load back in trimesh with their texture, and bad workspaces give one
 from __future__ import annotations
 
 import doctest
+import re
 import shutil
 
 import cv2
@@ -84,7 +85,9 @@ def test_textured_obj_and_glb_load_back_with_the_texture(textured):
     info = summary["texture"]
     for key in ("obj", "mtl", "png", "glb"):
         assert (ws.mesh_dir / f"textured.{key}").is_file()
-    assert "map_Kd textured.png" in ws.textured_mtl_path.read_text()
+    mtl = ws.textured_mtl_path.read_text()
+    assert "map_Kd textured.png" in mtl and "Kd 1.0 1.0 1.0" in mtl  # MTL multiplies the texture by Kd
+    assert re.search(r"^newmtl (\S+)", mtl, re.M).group(1) in ws.textured_obj_path.read_text()[:300]
     assert "mtllib textured.mtl" in ws.textured_obj_path.read_text()
     for path in (ws.textured_obj_path, ws.textured_glb_path):
         tm = trimesh.load(str(path), force="mesh")
