@@ -33,7 +33,6 @@ from __future__ import annotations
 import io
 import re
 import time
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import cv2
@@ -237,18 +236,7 @@ def normalise_albedo(albedo: np.ndarray, coverage: np.ndarray, fallback: np.ndar
 
 
 # --- workspace steps --------------------------------------------------------------------------------
-@dataclass
-class Photo:
-    """A registered photo: its camera K [3,3] at the stored image size and cam_from_world [4,4]."""
-
-    name: str
-    K: np.ndarray
-    cam_from_world: np.ndarray
-    width: int
-    height: int
-
-
-def registered_photos(ws: Workspace) -> list[Photo]:
+def registered_photos(ws: Workspace) -> list[PinholeCamera]:
     """Every registered photo of ``OUT/sfm/sparse``, refusing a model with none or photos missing
     from ``OUT/images`` (one error naming them)."""
     model = read_sparse_model(ws.sparse_dir, with_points=False)
@@ -261,14 +249,10 @@ def registered_photos(ws: Workspace) -> list[Photo]:
         raise InputError(f"cannot texture the mesh: {len(missing)} registered photo(s) missing from "
                          f"{ws.images_dir}: {shown}; rerun the sfm stage (mvs-recon sfm PHOTOS OUT --overwrite) "
                          "or set mesh.texture: false")
-    return [_photo(c) for _, c in sorted(model.cameras.items())]
+    return [c for _, c in sorted(model.cameras.items())]
 
 
-def _photo(cam: PinholeCamera) -> Photo:
-    return Photo(cam.name, cam.K, cam.cam_from_world, cam.width, cam.height)
-
-
-def load_photo(ws: Workspace, photo: Photo) -> tuple[np.ndarray, np.ndarray]:
+def load_photo(ws: Workspace, photo: PinholeCamera) -> tuple[np.ndarray, np.ndarray]:
     """RGB float32 [H,W,3] in [0,1] of a photo and its K [3,3] for the size as stored."""
     path = ws.images_dir / photo.name
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -306,7 +290,7 @@ class Visibility:
         t = self.scene.cast_rays(self._o3d.core.Tensor(rays))["t_hit"].numpy()
         return t * length >= length - self.tol
 
-    def quality(self, points: np.ndarray, normals: np.ndarray, K: np.ndarray, photo: Photo,
+    def quality(self, points: np.ndarray, normals: np.ndarray, K: np.ndarray, photo: PinholeCamera,
                 width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
         """:func:`view_quality` with the occlusion test: weight [N], uv [N,2]."""
         weight, uv = view_quality(points, normals, K, photo.cam_from_world, width, height)
@@ -331,6 +315,27 @@ def sample_colors(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return (top * (1 - fy) + bottom * fy).astype(np.float32)
 
 
+def photo_vertex_colors(vis: Visibility, vertices: np.ndarray, normals: np.ndarray, photos: list[PinholeCamera],
+                        images: list[np.ndarray], Ks: list[np.ndarray],
+                        sharpness: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`blend_colors` of vertices [N,3] (unit normals [N,3]) over photos (images [H,W,3],
+    Ks [3,3]) in two passes, so that only the weights [V,N] (float32) are held, not V colour arrays.
+    Returns colours [N,3] and seen [N]."""
+    weights = np.stack([vis.quality(vertices, normals, K, p, img.shape[1], img.shape[0])[0].astype(np.float32)
+                        for p, img, K in zip(photos, images, Ks, strict=True)])
+    best = weights.max(0)
+    seen = best > 0
+    total = np.zeros(len(vertices))
+    acc = np.zeros((len(vertices), 3))
+    for w, p, img, K in zip(weights, photos, images, Ks, strict=True):
+        idx = np.nonzero(w > 0)[0]
+        uv, _ = project(vertices[idx], K, p.cam_from_world)
+        rel = (w[idx] / best[idx]).astype(np.float64) ** sharpness
+        acc[idx] += rel[:, None] * sample_colors(img, uv)
+        total[idx] += rel
+    return acc / np.where(seen, total, 1)[:, None], seen
+
+
 def _texture_mesh_copy(mesh, max_triangles: int):
     """Legacy Open3D copy of ``mesh`` decimated to ``max_triangles``, cleaned of what the UV atlas
     (which needs a manifold) refuses."""
@@ -352,7 +357,7 @@ def _texture_mesh_copy(mesh, max_triangles: int):
     return out
 
 
-def bake_atlas(tmesh, images: list[np.ndarray], Ks: list[np.ndarray], photos: list[Photo], size: int,
+def bake_atlas(tmesh, images: list[np.ndarray], Ks: list[np.ndarray], photos: list[PinholeCamera], size: int,
                fill: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
     """Texture [S,S,3] uint8 of an Open3D tensor mesh that has ``texture_uvs`` and vertex colours:
     photos [H,W,3] float in [0,1] projected with ``project_images_to_albedo`` and normalised by the
@@ -466,12 +471,7 @@ def texture_mesh(ws: Workspace, mesh, cfg: MeshConfig) -> dict[str, Any]:
                   for img, g in zip(images, gains, strict=True)]
 
     # 5: vertex colours of the full mesh
-    all_w, all_c = [], []
-    for p, img, K in zip(photos, images, Ks, strict=True):
-        w, uv = vis.quality(vertices, normals, K, p, img.shape[1], img.shape[0])
-        all_w.append(w)
-        all_c.append(sample_colors(img, uv))
-    colors, seen = blend_colors(np.stack(all_c), np.stack(all_w))
+    colors, seen = photo_vertex_colors(vis, vertices, normals, photos, images, Ks)
     old = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.full((len(vertices), 3), 0.7)
     mesh.vertex_colors = o3d.utility.Vector3dVector(np.where(seen[:, None], colors, old))
     t_colors = time.perf_counter()

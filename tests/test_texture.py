@@ -19,6 +19,7 @@ from mvs_pipeline import texture
 from mvs_pipeline.errors import InputError, StageError
 from mvs_pipeline.fusion import FuseConfig
 from mvs_pipeline.fusion import run as fuse
+from mvs_pipeline.io.colmap import PinholeCamera
 from mvs_pipeline.mesh import MeshConfig
 from mvs_pipeline.mesh import run as mesh_run
 from mvs_pipeline.report.render import BACKGROUND, MeshRenderer, ViewCamera
@@ -296,9 +297,32 @@ def test_view_quality_occlusion_and_frame():
     # a wall between camera and the far point hides it
     wall = o3d.geometry.TriangleMesh.create_box(2, 2, 0.01).translate((-1, -1, 3.0))
     vis = texture.Visibility(np.asarray(wall.vertices), np.asarray(wall.triangles), 1.0)
-    photo = texture.Photo("p", K, np.eye(4), 101, 101)
+    photo = PinholeCamera("p", K, np.eye(4), 101, 101)
     w2, _ = vis.quality(pts, nrm, K, photo, 101, 101)
     assert w2[0] > 0 and w2[1] == 0
+
+
+def test_streamed_vertex_colours_equal_the_blend():
+    rng = np.random.default_rng(2)
+    K = np.array([[50.0, 0, 31.5], [0, 50, 23.5], [0, 0, 1]])
+    pts = np.concatenate([rng.uniform(-0.5, 0.5, (200, 2)), np.full((200, 1), 3.0)], 1)
+    nrm = np.tile([0, 0, -1.0], (200, 1))
+    cams, images = [], []
+    for i in range(3):
+        T = np.eye(4)
+        T[0, 3] = 0.3 * (i - 1)
+        cams.append(PinholeCamera(f"p{i}", K, T, 64, 48))
+        images.append(rng.uniform(size=(48, 64, 3)).astype(np.float32))
+    wall = o3d.geometry.TriangleMesh.create_box(0.1, 0.1, 0.01).translate((5, 5, 5))  # occludes nothing
+    vis = texture.Visibility(np.asarray(wall.vertices), np.asarray(wall.triangles), 1.0)
+    got, seen = texture.photo_vertex_colors(vis, pts, nrm, cams, images, [K] * 3)
+    w = np.stack([vis.quality(pts, nrm, K, c, 64, 48)[0] for c in cams])
+    cols = np.stack([texture.sample_colors(im, vis.quality(pts, nrm, K, c, 64, 48)[1])
+                     for c, im in zip(cams, images, strict=True)])
+    want, want_seen = texture.blend_colors(cols, w)
+    np.testing.assert_array_equal(seen, want_seen)
+    np.testing.assert_allclose(got[seen], want[seen], atol=1e-5)
+    assert seen.mean() > 0.5
 
 
 def test_texture_mesh_copy_is_manifold():
