@@ -18,4 +18,4 @@ mesh:
   texture: true
   texture_size: 4096
   texture_photos: 24
-  texture_max_triangles: 300000
+  texture_max_triangles: 200000    # <= the report viewer's 200k, so it shows the texture
