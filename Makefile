@@ -19,8 +19,9 @@ $(BIN)/mvs-recon: pyproject.toml
 
 venv: deps $(BIN)/mvs-recon
 
-# headless Chromium for the report screenshot test, Ray for the Ray executor tests (each skipped with a
-# reason when it cannot be installed; neither is part of the default install)
+# headless Chromium (report screenshot and 3D viewer tests), the npm glTF validator (GLB export test)
+# and Ray (Ray executor tests); each test skips with a reason when its tool cannot be installed, and none
+# of them is part of the default install
 test-deps:
 	@bash scripts/install_test_deps.sh
 	@$(BIN)/python -c "import ray" 2>/dev/null || $(BIN)/pip install -q -e '.[ray]' \
@@ -32,7 +33,7 @@ DEPTH_METHOD ?= planesweep
 
 demo: venv
 	$(BIN)/mvs-recon $(EXAMPLE) $(DEMO_OUT) --config fast --depth-method $(DEPTH_METHOD)
-	@echo "Demo done: open $(DEMO_OUT)/fused/fused.ply (and $(DEMO_OUT)/report.html if present)"
+	@echo "Demo done: open $(DEMO_OUT)/fused/fused.ply, $(DEMO_OUT)/mesh/textured.glb and $(DEMO_OUT)/report.html"
 
 lint: venv
 	$(BIN)/ruff check mvs_pipeline tests bench scripts

@@ -14,3 +14,7 @@ fuse:
   min_views: 4
 mesh:
   depth: 10
+  texture: true
+  texture_size: 4096
+  texture_photos: 24
+  texture_max_triangles: 200000    # <= the report viewer's 200k, so it shows the texture

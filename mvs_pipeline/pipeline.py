@@ -47,6 +47,7 @@ OPTION_KEYS: dict[str, tuple[str, ...]] = {
     "bbox": ("fuse.bbox",),
     "mesh_depth": ("mesh.depth",),
     "mesh_formats": ("mesh.exports",),
+    "mesh_texture": ("mesh.texture",),
 }
 
 

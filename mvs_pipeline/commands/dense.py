@@ -117,27 +117,40 @@ def mesh(
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo the mesh if the config changed."),
     depth: int | None = typer.Option(None, "--depth", help="Poisson octree depth."),
     formats: list[str] | None = typer.Option(None, "--format", help="Extra format: obj or glb (repeatable)."),
+    texture: bool | None = typer.Option(None, "--texture/--no-texture",
+                                        help="Bake the textured mesh from the photos (mesh.texture)."),
 ) -> None:
-    """Stage mesh: screened Poisson mesh of the fused cloud (OUT/mesh/mesh.ply)."""
-    ws, summary = _run_stage(out, config, "mesh", overwrite, mesh_depth=depth, mesh_formats=formats)
+    """Stage mesh: screened Poisson mesh of the fused cloud (OUT/mesh/mesh.ply) and, by default, a
+    textured copy (OUT/mesh/textured.obj/.mtl/.png, textured.glb)."""
+    ws, summary = _run_stage(out, config, "mesh", overwrite, mesh_depth=depth, mesh_formats=formats,
+                             mesh_texture=texture)
     typer.echo(f"{summary.get('vertices', 0)} vertices, {summary.get('triangles', 0)} triangles -> "
                f"{ws.mesh_ply_path}")
+    if summary.get("texture"):
+        tex = summary["texture"]
+        typer.echo(f"textured: {tex['triangles']} triangles, {tex['texture_size']}x{tex['texture_size']} texture "
+                   f"from {len(tex['photos'])} photos -> {ws.textured_obj_path}, {ws.textured_glb_path}")
 
 
 def export(
     out: Path = typer.Argument(..., help=OUT_HELP),
-    fmt: str = typer.Option(..., "--format", "-f", help="colmap (dense workspace) or mvsnet (cams/, pair.txt)."),
+    fmt: str = typer.Option(..., "--format", "-f",
+                            help="ply, obj or glb (cloud and meshes), colmap (dense workspace) or mvsnet (cams/)."),
     to: Path | None = typer.Option(None, "--to", help="Destination folder (default OUT/export/<format>)."),
     min_confidence: float = typer.Option(0.0, "--min-confidence", help="Zero depth where confidence <= this."),
     filtered: bool = typer.Option(False, "--filtered", help="Apply the fuse stage's per-image filter masks."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty destination."),
 ) -> None:
-    """Export the depth maps as a COLMAP dense workspace or in the MVSNet layout."""
+    """Export the cloud and meshes (ply, obj, glb) or the depth maps (colmap, mvsnet); lists what it wrote."""
+    from ..export import describe_files
     from ..export import export as run_export
 
     with _open(out) as ws:
         res = run_export(ws, fmt, to, min_confidence=min_confidence, filtered=filtered, overwrite=overwrite)
-    typer.echo(f"exported {res['images']} images -> {res['path']}")
+    what = f"{res['images']} images" if "images" in res else f"{len(res['files'])} files"
+    typer.echo(f"exported {what} as {fmt} -> {res['path']}")
+    for line in describe_files(res["path"], res["files"]):
+        typer.echo(f"  {line}")
 
 
 def eval_cloud(
