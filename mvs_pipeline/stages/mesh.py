@@ -61,7 +61,8 @@ class MeshConfig:
     BOUNDS: ClassVar[dict[str, Bounds]] = {
         "depth": Bounds(4, 14), "trim_quantile": Bounds(0, 1, hi_open=True), "min_component_fraction": Bounds(0, 1),
         "target_triangles": Bounds(0), "voxel_size": Bounds(0), "max_points": Bounds(1000), "point_weight": Bounds(0),
-        "num_threads": Bounds(0, 1024),
+        "num_threads": Bounds(0, 1024), "texture_size": Bounds(256, 8192), "texture_photos": Bounds(0, 100000),
+        "texture_max_triangles": Bounds(0),
     }
 
     def __post_init__(self) -> None:
@@ -69,10 +70,6 @@ class MeshConfig:
         bad = sorted(set(self.exports) - set(EXPORT_FORMATS))
         if bad:
             raise ValueError(f"unknown mesh export format(s) {bad}; choose from {list(EXPORT_FORMATS)}")
-        if not 256 <= self.texture_size <= 8192:
-            raise ValueError(f"texture_size must be in 256..8192, got {self.texture_size}")
-        if self.texture_photos < 0 or self.texture_max_triangles < 0:
-            raise ValueError("texture_photos and texture_max_triangles must be >= 0 (0 = no limit)")
 
 
 def _auto_voxel(points: np.ndarray, max_points: int) -> float:
