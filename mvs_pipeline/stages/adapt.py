@@ -183,16 +183,63 @@ def _adabn(trainer, samples: int) -> None:
     logger.info("adapt: BatchNorm statistics re-estimated on %d scene samples (AdaBN)", n)
 
 
+def _labels(ws: Workspace, cfg: AdaptConfig, names: list[str], views: dict[str, ViewInfo], cameras: dict,
+            held: list[str]) -> dict[str, Any]:
+    """The pseudo-label scene of the teacher maps (reused once its scene.json exists)."""
+    from ..pseudo_labels import LabelConfig, write_label_scene
+
+    scene_dir = ws.adapt_labels_dir / "scene"
+    if (scene_dir / "scene.json").is_file():
+        return json.loads((scene_dir / "scene.json").read_text(encoding="utf-8"))
+    labelled = [n for n in names if _maps_path(ws.adapt_teacher_dir, n, "depth").is_file()]
+    labels = write_label_scene(scene_dir, ws.images_dir, labelled, views, cameras, _loader(ws.adapt_teacher_dir),
+                               LabelConfig(min_views=cfg.min_views),
+                               info={"source": str(ws.root), "method": "planesweep"}, withhold=held)
+    if labels["mean_coverage"] < 0.005:
+        raise StageError(f"the teacher's depth agrees across views on only {100 * labels['mean_coverage']:.2f}% "
+                         "of the pixels: too little to adapt on; run without --adapt")
+    return labels
+
+
+def _finetune(ws: Workspace, cfg: AdaptConfig, init: str, crop: list[int], seconds: float, device: str
+              ) -> tuple[dict[str, Any], Path]:
+    """AdaBN, then fine-tuning on the labels for at most ``seconds`` (resumes a cut-short run);
+    returns the training summary and its log CSV. The result is exported to ws.adapt_weights_path."""
+    from ..depth_method import resolve_device
+    from ..training import Trainer, export_weights
+
+    trainer = Trainer(_train_config(ws, cfg, init, cfg.steps, crop, max(0.0, seconds)), resolve_device(device))
+    resume = trainer.paths.state.is_file()
+    if not resume:
+        _adabn(trainer, cfg.adabn_samples)
+    summary = trainer.run(resume=resume) if seconds > 0 or resume else trainer.meta()
+    if not trainer.paths.weights.is_file():
+        trainer.save_state()
+    export_weights(ws.adapt_train_dir, ws.adapt_weights_path)
+    return summary, trainer.paths.log_csv
+
+
+def _self_check(ws: Workspace, candidates: dict[str, Any], held: list[str], views: dict[str, ViewInfo],
+                cameras: dict, num_views: int) -> dict[str, dict[str, float]]:
+    """Consistency of each candidate's depth on the withheld images (maps of them and their two best
+    sources in OUT/adapt/check/<candidate>/)."""
+    check_names = sorted({*held, *(s for h in held for s in views[h].sources[:2] if s in cameras)})
+    scores = {}
+    for key, method in candidates.items():
+        folder = ws.adapt_check_dir / key
+        compute_maps(ws, method, check_names, views, cameras, folder, num_views, f"adapt check {key}")
+        scores[key] = consistency(held, views, cameras, folder)
+    return scores
+
+
 def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
     """Teacher, labels, fine-tuning and self-check (see the module docstring); returns the summary."""
     import torch
 
     from ..baseline.plane_sweep import PlaneSweepConfig
     from ..baseline.predictor import PlaneSweepPredictor
-    from ..depth_method import resolve_device
     from ..models.checkpoint import DEFAULT_WEIGHTS
     from ..models.predictor import DepthPredictor
-    from ..pseudo_labels import LabelConfig, write_label_scene
     from .depth import DepthConfig
 
     depth_cfg = depth_cfg or DepthConfig()
@@ -208,60 +255,32 @@ def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
                 cfg.budget_s)
     times: dict[str, float] = {}
 
-    # 1. teacher
     t0 = time.perf_counter()
     teacher = PlaneSweepPredictor(PlaneSweepConfig(num_planes=cfg.teacher_planes), device=depth_cfg.device,
                                   max_image_size=cfg.resolution)
     compute_maps(ws, teacher, names, views, cameras, ws.adapt_teacher_dir, depth_cfg.num_views, "adapt teacher")
     times["teacher_s"] = round(time.perf_counter() - t0, 1)
 
-    # 2. labels (the scene is complete once its scene.json exists)
     t0 = time.perf_counter()
-    scene_dir = ws.adapt_labels_dir / "scene"
-    labelled = [n for n in names if _maps_path(ws.adapt_teacher_dir, n, "depth").is_file()]
-    if (scene_dir / "scene.json").is_file():
-        labels = json.loads((scene_dir / "scene.json").read_text(encoding="utf-8"))
-    else:
-        labels = write_label_scene(scene_dir, ws.images_dir, labelled, views, cameras,
-                                   _loader(ws.adapt_teacher_dir), LabelConfig(min_views=cfg.min_views),
-                                   info={"source": str(ws.root), "method": "planesweep"}, withhold=held)
-    coverage = dict(zip(labels["image_names"], labels["valid_fraction"], strict=True))
-    if labels["mean_coverage"] < 0.005:
-        raise StageError(f"the teacher's depth agrees across views on only {100 * labels['mean_coverage']:.2f}% "
-                         "of the pixels: too little to adapt on; run without --adapt")
+    labels = _labels(ws, cfg, names, views, cameras, held)
     times["labels_s"] = round(time.perf_counter() - t0, 1)
 
-    # 3. student: AdaBN + fine-tuning within what is left of the budget
-    from ..training import Trainer, export_weights
-
-    init = depth_cfg.weights or str(DEFAULT_WEIGHTS)
-    shape = load_map(_maps_path(ws.adapt_teacher_dir, labelled[0], "depth")).shape
-    crop = [max(64, shape[0] // 64 * 64), max(64, shape[1] // 64 * 64)]
-    check_reserve = 0.15 * cfg.budget_s
-    left = cfg.budget_s - (time.perf_counter() - t_start) - check_reserve
     t0 = time.perf_counter()
-    trainer = Trainer(_train_config(ws, cfg, init, cfg.steps, crop, max(0.0, left)), resolve_device(depth_cfg.device))
-    resume = trainer.paths.state.is_file()
-    if not resume:
-        _adabn(trainer, cfg.adabn_samples)
-    train_summary = trainer.run(resume=resume) if left > 0 or resume else trainer.meta()
-    if not trainer.paths.weights.is_file():
-        trainer.save_state()
-    export_weights(ws.adapt_train_dir, ws.adapt_weights_path)
+    init = depth_cfg.weights or str(DEFAULT_WEIGHTS)
+    shape = load_map(_maps_path(ws.adapt_teacher_dir, labels["image_names"][0], "depth")).shape
+    crop = [max(64, shape[0] // 64 * 64), max(64, shape[1] // 64 * 64)]
+    # what is left of the budget, less a reserve for the self-check
+    seconds = cfg.budget_s - (time.perf_counter() - t_start) - 0.15 * cfg.budget_s
+    train, log_csv = _finetune(ws, cfg, init, crop, seconds, depth_cfg.device)
     times["finetune_s"] = round(time.perf_counter() - t0, 1)
 
-    # 4. self-check on the withheld images and their best sources
     t0 = time.perf_counter()
-    check_names = sorted({*held, *(s for h in held for s in views[h].sources[:2] if s in cameras)})
-    methods = {"teacher": teacher,
-               "unadapted": DepthPredictor.from_weights(init, device=depth_cfg.device, max_image_size=cfg.resolution),
-               "adapted": DepthPredictor.from_weights(ws.adapt_weights_path, device=depth_cfg.device,
-                                                      max_image_size=cfg.resolution)}
-    scores: dict[str, dict[str, float]] = {}
-    for key, method in methods.items():
-        folder = ws.adapt_check_dir / key
-        compute_maps(ws, method, check_names, views, cameras, folder, depth_cfg.num_views, f"adapt check {key}")
-        scores[key] = consistency(held, views, cameras, folder)
+    candidates = {"teacher": teacher,
+                  "unadapted": DepthPredictor.from_weights(init, device=depth_cfg.device,
+                                                           max_image_size=cfg.resolution),
+                  "adapted": DepthPredictor.from_weights(ws.adapt_weights_path, device=depth_cfg.device,
+                                                         max_image_size=cfg.resolution)}
+    scores = _self_check(ws, candidates, held, views, cameras, depth_cfg.num_views)
     means = {k: float(np.mean(list(v.values()))) for k, v in scores.items()}
     winner = max(CANDIDATES, key=lambda k: (means[k], -CANDIDATES.index(k)))
     times["check_s"] = round(time.perf_counter() - t0, 1)
@@ -273,10 +292,10 @@ def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
         "method": "planesweep" if winner == "teacher" else "mvster",
         "weights": str(ws.adapt_weights_path) if winner == "adapted" else (init if winner == "unadapted" else None),
         "consistency": means, "consistency_per_image": scores, "withheld": held,
-        "label_coverage": coverage, "mean_label_coverage": labels["mean_coverage"],
-        "train": {"steps": train_summary.get("steps"), "samples": train_summary.get("samples_seen"),
-                  "wall_s": train_summary.get("wall_s"), "init": init, "crop": crop,
-                  "log_csv": str(trainer.paths.log_csv)},
+        "label_coverage": dict(zip(labels["image_names"], labels["valid_fraction"], strict=True)),
+        "mean_label_coverage": labels["mean_coverage"],
+        "train": {"steps": train.get("steps"), "samples": train.get("samples_seen"), "wall_s": train.get("wall_s"),
+                  "init": init, "crop": crop, "log_csv": str(log_csv)},
         "times": times, "budget_s": cfg.budget_s,
     }
 
