@@ -151,6 +151,13 @@ def _describe(stage: str, summary: dict) -> list[str]:
         if summary.get("unreadable"):
             out.append(f"unreadable: {', '.join(summary['unreadable'])}")
         return out
+    if stage == "adapt":
+        cons = summary.get("consistency") or {}
+        train = summary.get("train") or {}
+        return [f"self-check winner {summary.get('winner')} (used by depth): "
+                + ", ".join(f"{k} {100 * v:.1f}%" for k, v in cons.items()) + " of withheld pixels consistent",
+                f"{train.get('steps')} fine-tuning steps, mean label coverage "
+                f"{100 * (summary.get('mean_label_coverage') or 0):.1f}%, times {summary.get('times')}"]
     if stage == "views":
         out = [f"{summary.get('num_images')} images, {summary.get('mean_sources')} ranked sources on average; "
                f"score {summary.get('score')}",
