@@ -7,7 +7,7 @@
    depth difference < 1 %) and coverage (share of masked object pixels with a confident depth).
 
     python bench/eval_weights.py --synth data/synth_test --dtu ../shared/datasets/dtu_scan24 \
-        [--weights mvs_pipeline/weights/mvster_synth_v2.pt] [--json out.json]
+        [--weights mvs_pipeline/weights/mvster_synth_v3.pt] [--json out.json]
 """
 
 from __future__ import annotations

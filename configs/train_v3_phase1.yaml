@@ -12,7 +12,7 @@ val:
   root: data/synth_v3_val
   min_valid: 0.1
 model:
-  init: mvs_pipeline/weights/mvster_synth_v2.pt
+  init: mvs_pipeline/weights/mvster_synth_v2.pt  # in git history (commit ad28dd5); the next phase starts from v3
   guided_ranges: 0.3      # stages 2-4 also learn where stage 1 is still wrong
 optim:
   lr: 0.0003              # fine-tuning from v2
