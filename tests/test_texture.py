@@ -147,9 +147,10 @@ def test_exposure_differences_are_evened_out(fused, textured, obj, tmp_path):
     for name in dark:
         img = cv2.imread(str(ws.images_dir / name))
         cv2.imwrite(str(ws.images_dir / name), (img * 0.6).astype(np.uint8))
-    quick = dict(TEX, texture_size=256, texture_max_triangles=8000)  # same photo choice, cheaper atlas
+    # every photo (Poisson is multi-threaded, so a new mesh may pick other photos), cheaper atlas
+    quick = dict(TEX, texture_size=256, texture_max_triangles=8000, texture_photos=0)
     on = mesh_run(ws, MeshConfig(**quick))["texture"]
-    assert on["photos"] == chosen
+    assert set(dark) <= set(on["photos"]), (dark, on["photos"])
     tm_on = trimesh.load(str(ws.textured_glb_path), force="mesh")
     gains = {n: np.mean(g) for n, g in on["gains"].items()}
     for name in dark:
@@ -157,7 +158,7 @@ def test_exposure_differences_are_evened_out(fused, textured, obj, tmp_path):
     assert all(0.9 < g < 1.1 for n, g in gains.items() if n not in dark), gains
     mesh_run(ws, MeshConfig(**quick, texture_exposure=False), overwrite=True)
     tm_off = trimesh.load(str(ws.textured_glb_path), force="mesh")
-    err_on, err_off = _photo_error(tm_on, obj, chosen), _photo_error(tm_off, obj, chosen)
+    err_on, err_off = _photo_error(tm_on, obj, on["photos"]), _photo_error(tm_off, obj, on["photos"])
     assert err_on < 0.8 * err_off, (err_on, err_off)
 
 
