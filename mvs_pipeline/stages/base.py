@@ -4,13 +4,16 @@ A stage module is its config dataclass plus ``run(ws, cfg, **inputs) -> summary`
 work. :func:`execute` wraps it the same way for every stage:
 
 1. ``record`` turns the config (and inputs such as the photo folder) into the dict stored in
-   ``OUT/<stage>/config.yaml``; ``prepare`` does what must succeed before that config is recorded
-   (loading weights, checking the input folder), so a failed start never locks a stage;
-2. the config is claimed: a changed one is refused unless ``overwrite`` (keys in ``volatile`` never
-   count as a change), and a changed or first config clears earlier outputs (``clear``);
+   ``OUT/<stage>/config.yaml``;
+2. it is compared with the recorded one: a changed config is refused unless ``overwrite`` (keys in
+   ``volatile`` never count as a change);
 3. a stage that is done with the same config and still has its ``outputs`` is skipped;
-4. otherwise ``run`` works (resuming per item where the stage can), timed; its summary gets the timing
-   and is written last, which marks the stage done.
+4. ``prepare`` does what must succeed before anything is written (loading weights, checking the
+   input folder), so a failed start never locks a stage to a config;
+5. the config is recorded, the stage marked not done, and on a fresh start (first run or changed
+   config) ``clear`` removes earlier outputs;
+6. ``run`` works (resuming per item where the stage can), timed; its summary gets the timing and is
+   written last, which marks the stage done.
 """
 
 from __future__ import annotations
