@@ -25,7 +25,7 @@ from .config import check_sections, from_dict, load_config_file, merge_sections
 from .errors import ConfigError, InputError
 from .log import add_file_log, logger
 from .preflight import check_run
-from .stages import STAGES, execute
+from .stages import STAGES, execute, stage_inputs
 from .workspace import Workspace
 
 # command-line option -> the config keys it sets
@@ -212,15 +212,10 @@ def run_pipeline(photos: Path | str | None, out: Path | str, config: str | Path 
         logger.info("mvs-recon: %s -> %s, stages %s", photos, ws.root, ", ".join(names))
         logger.info("preflight: options, inputs and weights checked; this run writes about %s, %.1f GB free",
                     estimate.describe(), estimate.free / 1e9)
-        for earlier in list(STAGES)[:list(STAGES).index(names[0])]:
-            if not ws.is_done(earlier) and (earlier != "adapt" or adapting):
-                raise InputError(f"--from {names[0]}: stage '{earlier}' is not done in {ws.root}; "
-                                 f"run it first (or start earlier)")
         summaries: dict[str, dict] = {}
         for name in names:
-            inputs = {"photos": photos, "sfm_model": sfm_model} if name == "sfm" else \
-                {"depth_cfg": cfgs["depth"]} if name == "adapt" else {}
-            summaries[name] = run_stage(name, ws, cfgs[name], overwrite, **inputs)
+            summaries[name] = run_stage(name, ws, cfgs[name], overwrite,
+                                        **stage_inputs(name, cfgs, photos, sfm_model))
         if names[-1] in ("fuse", "mesh"):
             _write_report(ws)
         logger.info("mvs-recon: done (%s); see `mvs-recon info %s`", ", ".join(summaries), ws.root)

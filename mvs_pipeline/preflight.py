@@ -83,7 +83,7 @@ def check_run(out: Path | str, cfgs: dict[str, Any], names: list[str], photos: P
     command run on a workspace laid out by hand checks its own inputs). Returns the disk estimate.
     Writes nothing.
     """
-    from .stages import STAGES
+    from .stages import STAGES, stage_inputs
 
     check_output_folder(out)
     ws = Workspace(Path(out))
@@ -101,8 +101,7 @@ def check_run(out: Path | str, cfgs: dict[str, Any], names: list[str], photos: P
         if writes:  # an earlier stage of this run computes: this one recomputes after it
             writes.append(name)
             continue
-        inputs = {"photos": photos, "sfm_model": sfm_model} if name == "sfm" else \
-            {"depth_cfg": cfgs.get("depth")} if name == "adapt" else {}
+        inputs = stage_inputs(name, cfgs, photos, sfm_model)
         resolved = stage.record(ws, cfgs[name], **inputs) if stage.record else to_dict(cfgs[name])
         if name == "sfm":
             source = resolved["input"]

@@ -70,10 +70,8 @@ def label_maps(names: list[str], views: dict[str, ViewInfo], cameras: dict[str, 
 
     A reference with fewer than ``min_views`` sources that have maps gets an empty mask.
     """
-    import torch
-
     from .lru import LRUCache
-    from .stages.fuse import FuseConfig, _View, filter_reference
+    from .stages.fuse import FuseConfig, _View, filter_reference, view_of
 
     fuse_cfg = FuseConfig(min_confidence=cfg.min_confidence, min_views=cfg.min_views,
                           max_reproj_px=cfg.max_reproj_px, max_rel_depth=cfg.max_rel_depth,
@@ -84,11 +82,7 @@ def label_maps(names: list[str], views: dict[str, ViewInfo], cameras: dict[str, 
         if maps is None or name not in cameras:
             return None
         depth, conf = maps
-        cam = cameras[name]
-        cam.check_map_size(depth.shape)
-        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
-        return _View(torch.from_numpy(depth), torch.from_numpy(cam.K_at(*depth.shape)),
-                     torch.from_numpy(cam.cam_from_world)), np.nan_to_num(conf, nan=0.0).astype(np.float32)
+        return view_of(cameras[name], depth), np.nan_to_num(conf, nan=0.0).astype(np.float32)
 
     cache = LRUCache(view, 24)
     for name in names:

@@ -15,6 +15,8 @@ around ``run`` (config recording and checks, skip when done, timing, summary) is
 
 from __future__ import annotations
 
+from typing import Any
+
 from ..workspace import STAGES as STAGE_NAMES
 from . import adapt, depth, fuse, mesh, sfm, views
 from .base import Stage, execute
@@ -23,4 +25,16 @@ STAGES: dict[str, Stage] = {s.name: s for s in (sfm.STAGE, views.STAGE, adapt.ST
                                                 mesh.STAGE)}
 assert tuple(STAGES) == STAGE_NAMES, "the registry and the workspace layout list the stages in one order"
 
-__all__ = ["STAGES", "Stage", "execute"]
+
+
+def stage_inputs(name: str, cfgs: dict[str, Any], photos: Any = None, sfm_model: Any = None) -> dict[str, Any]:
+    """What stage ``name`` takes besides its config in a whole run: sfm the photo folder (and a known
+    model), adapt the depth stage's config (the weights it starts from, the views per depth map)."""
+    if name == "sfm":
+        return {"photos": photos, "sfm_model": sfm_model}
+    if name == "adapt":
+        return {"depth_cfg": cfgs.get("depth")}
+    return {}
+
+
+__all__ = ["STAGES", "Stage", "execute", "stage_inputs"]

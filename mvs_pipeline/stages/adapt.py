@@ -92,24 +92,17 @@ def _maps_path(folder: Path, name: str, kind: str) -> Path:
 def compute_maps(ws: Workspace, method, names: list[str], views: dict[str, ViewInfo], cameras: dict,
                  folder: Path, num_views: int, desc: str) -> None:
     """Depth + confidence of ``names`` with ``method`` into ``folder`` (finished maps are kept)."""
-    from .depth import _sources, load_image
+    from .depth import load_image, predict_image
 
     folder.mkdir(parents=True, exist_ok=True)
     todo = [n for n in names if not _maps_path(folder, n, "depth").is_file()]
     cache = LRUCache(lambda n: load_image(ws, cameras[n], method), 12)
     notes: list[str] = []
     for name in progress(todo, desc=desc):
-        sources = _sources(name, views[name].sources, cameras, num_views, notes)
-        if not sources:
-            continue
-        items = [cache.get(n) for n in [name, *sources]]
-        res = method.predict([img for img, _ in items], np.stack([K for _, K in items]),
-                             np.stack([cameras[n].cam_from_world for n in [name, *sources]]),
-                             views[name].depth_min, views[name].depth_max)
-        depth = np.where(np.isfinite(res.depth) & (res.depth > 0), res.depth, 0).astype(np.float32)
-        save_map(_maps_path(folder, name, "conf"), np.where(depth > 0, np.nan_to_num(res.confidence), 0)
-                 .astype(np.float32))
-        save_map(_maps_path(folder, name, "depth"), depth)
+        maps = predict_image(method, name, views, cameras, cache, num_views, notes)
+        if maps is not None:
+            save_map(_maps_path(folder, name, "conf"), maps[1])
+            save_map(_maps_path(folder, name, "depth"), maps[0])
 
 
 def _loader(folder: Path):

@@ -288,6 +288,28 @@ def _write_maps(ws: Workspace, cfg: DepthConfig, name: str, depth: np.ndarray, c
                            colorize(np.where(depth > 0, conf, 0), 0.0, 1.0, cfg.preview_size, cv2.COLORMAP_VIRIDIS))
 
 
+def predict_image(method: DepthMethod, name: str, views: dict, cameras: dict[str, PinholeCamera],
+                  images: LRUCache, num_views: int, notes: list[str]
+                  ) -> tuple[np.ndarray, np.ndarray, list[str]] | None:
+    """Depth [h,w] and confidence [h,w] float32 of image ``name`` (0 = no depth; confidence 0 there)
+    with its first ``num_views - 1`` sources, and those sources; None (with a note) when it has none.
+
+    images: a cache whose ``get(name)`` gives (image [h,w,3] uint8 RGB, K [3,3]) at the working size.
+    """
+    info = views[name]
+    sources = _sources(name, info.sources, cameras, num_views, notes)
+    if not sources:
+        notes.append(f"{name}: no source view with a camera; no depth map")
+        return None
+    items = [images.get(n) for n in [name, *sources]]
+    poses = np.stack([cameras[n].cam_from_world for n in [name, *sources]])
+    res = method.predict([img for img, _ in items], np.stack([K for _, K in items]), poses,
+                         info.depth_min, info.depth_max)
+    depth = np.where(np.isfinite(res.depth) & (res.depth > 0), res.depth, 0).astype(np.float32)
+    conf = np.where(depth > 0, np.nan_to_num(res.confidence, nan=0.0), 0).astype(np.float32)
+    return depth, conf, sources
+
+
 def compute_image(ws: Workspace, cfg: DepthConfig, method: DepthMethod, name: str, views: dict,
                   cameras: dict[str, PinholeCamera], images: LRUCache) -> tuple[dict[str, Any] | None, list[str]]:
     """Depth and confidence maps of image ``name``, written atomically to ``ws``: the work of one image,
@@ -299,17 +321,11 @@ def compute_image(ws: Workspace, cfg: DepthConfig, method: DepthMethod, name: st
     """
     notes: list[str] = []
     info = views[name]
-    sources = _sources(name, info.sources, cameras, cfg.num_views, notes)
-    if not sources:
-        notes.append(f"{name}: no source view with a camera; no depth map")
-        return None, notes
     t0 = time.perf_counter()
-    items = [images.get(n) for n in [name, *sources]]
-    poses = np.stack([cameras[n].cam_from_world for n in [name, *sources]])
-    res = method.predict([img for img, _ in items], np.stack([K for _, K in items]), poses,
-                         info.depth_min, info.depth_max)
-    depth = np.where(np.isfinite(res.depth) & (res.depth > 0), res.depth, 0).astype(np.float32)
-    conf = np.where(depth > 0, np.nan_to_num(res.confidence, nan=0.0), 0).astype(np.float32)
+    maps = predict_image(method, name, views, cameras, images, cfg.num_views, notes)
+    if maps is None:
+        return None, notes
+    depth, conf, sources = maps
     _write_maps(ws, cfg, name, depth, conf, (info.depth_min, info.depth_max))
     dt = time.perf_counter() - t0
     return {"size": [int(depth.shape[0]), int(depth.shape[1])], "sources": sources,

@@ -114,19 +114,23 @@ class _View:
             self.prepared = prepare_depth(self.depth)
 
 
-def load_view(ws: Workspace, cameras: dict[str, PinholeCamera], name: str) -> _View | None:
-    """The depth map of ``name`` with its camera at the map's size; None without map or camera."""
+def view_of(cam: PinholeCamera, depth: np.ndarray) -> _View:
+    """A depth map [h,w] (non-finite or <= 0 = none) with ``cam`` scaled to the map's size; a map whose
+    aspect cannot belong to the camera's image is refused."""
     import torch
 
-    path = ws.depth_path(name)
-    if not path.is_file() or name not in cameras:
-        return None
-    depth = load_map(path)
-    cam = cameras[name]
     cam.check_map_size(depth.shape)
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
     return _View(torch.from_numpy(depth), torch.from_numpy(cam.K_at(*depth.shape)),
                  torch.from_numpy(cam.cam_from_world))
+
+
+def load_view(ws: Workspace, cameras: dict[str, PinholeCamera], name: str) -> _View | None:
+    """The depth map of ``name`` with its camera at the map's size; None without map or camera."""
+    path = ws.depth_path(name)
+    if not path.is_file() or name not in cameras:
+        return None
+    return view_of(cameras[name], load_map(path))
 
 
 def load_mask(mask_dir: Path, name: str, shape: tuple[int, int]) -> np.ndarray:
