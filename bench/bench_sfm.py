@@ -26,6 +26,7 @@ sys.path.insert(0, str(REPO))
 
 from mvs_pipeline.geometry.similarity import apply_similarity, umeyama  # noqa: E402
 from mvs_pipeline.io.colmap import read_sparse_model  # noqa: E402
+from mvs_pipeline.io.idr import read_idr_cameras  # noqa: E402
 from mvs_pipeline.pipeline import load_pipeline_config, open_workspace, run_stage  # noqa: E402
 
 DATASETS = REPO.parent / "shared" / "datasets"
@@ -45,15 +46,8 @@ def middlebury_centers(par_file: Path) -> dict[str, np.ndarray]:
 
 def dtu_centers(npz_file: Path, names: list[str]) -> dict[str, np.ndarray]:
     """Camera centres from ``cameras_sphere.npz`` ``world_mat_i`` (top 3x4 = K[R|t]), image i = sorted name i."""
-    import cv2
-
-    data = np.load(npz_file)
-    out = {}
-    for i, name in enumerate(sorted(names)):
-        P = data[f"world_mat_{i}"][:3, :4]
-        _, _, C, *_ = cv2.decomposeProjectionMatrix(P)
-        out[name] = (C[:3] / C[3]).ravel()
-    return out
+    poses = read_idr_cameras(npz_file)[1]
+    return {name: -poses[i, :3, :3].T @ poses[i, :3, 3] for i, name in enumerate(sorted(names))}
 
 
 def center_errors(sparse_dir: Path, reference: dict[str, np.ndarray]) -> dict[str, float]:

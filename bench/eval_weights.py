@@ -1,10 +1,12 @@
 """Must-show evaluation of the shipped weights (docs/training.md):
 
 1. held-out synthetic scenes (exact GT): EPE, e1, e3, >1 %, >3 % (final and per stage) for the
-   shipped weights, a randomly initialised MVSTER and the NCC plane-sweep baseline;
+   shipped weights, the same followed by the depth stage's photometric refinement (``depth.refine``),
+   a randomly initialised MVSTER and the NCC plane-sweep baseline;
 2. DTU scan24 with its calibrated cameras (no GT depth): geometric consistency (share of masked
    object pixels whose depth agrees with >= 2 neighbouring views: reprojection < 1 px and relative
-   depth difference < 1 %) and coverage (share of masked object pixels with a confident depth).
+   depth difference < 1 %), coverage (share of masked object pixels with a confident depth) and
+   calibration (share of those confident pixels that are consistent).
 
     python bench/eval_weights.py --synth data/synth_test --dtu ../shared/datasets/dtu_scan24 \
         [--weights mvs_pipeline/weights/mvster_synth_v3.pt] [--json out.json]
@@ -22,20 +24,31 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mvs_pipeline.baseline.plane_sweep import PlaneSweepConfig, plane_sweep
+from mvs_pipeline.baseline.plane_sweep import PlaneSweepConfig, plane_sweep, refine_depth
 from mvs_pipeline.data.datasets import DataConfig, MVSDataset, collate, find_scenes
 from mvs_pipeline.evaluation.depth import DepthMetrics, format_table
 from mvs_pipeline.geometry import backproject_depth, invert_pose, project_points, transform_points
+from mvs_pipeline.io.idr import read_idr_cameras
 from mvs_pipeline.models import DEFAULT_WEIGHTS, MVSTER, load_checkpoint
 from mvs_pipeline.models.predictor import DepthPredictor
 
-METHODS = ("trained", "random", "ps_cascade", "ps_flat")
+METHODS = ("trained", "refined", "random", "ps_cascade", "ps_flat")
+REFINE = {"refine": 0.03, "refine_steps": 13}  # the depth stage's defaults (depth.refine, depth.refine_steps)
+
+
+class Refined:
+    """The network followed by the depth stage's photometric refinement (DepthPredictor ``refine``)."""
+
+    def __init__(self, model: MVSTER):
+        self.model = model
 
 
 def methods(weights: Path, ps_flat: int, which: tuple[str, ...] = METHODS) -> dict:
     out = {}
     if "trained" in which:
         out["MVSTER shipped weights"] = load_checkpoint(weights)[0]
+    if "refined" in which:
+        out[f"MVSTER shipped + NCC refine {REFINE['refine']:g}"] = Refined(load_checkpoint(weights)[0])
     if "random" in which:
         torch.manual_seed(0)
         out["MVSTER random init"] = MVSTER().eval()
@@ -61,6 +74,11 @@ def eval_synthetic(root: Path, weights: Path, count: int, views: int, ps_flat: i
                 out = m(s["images"], s["K"], s["cam_from_world"], s["depth_min"], s["depth_max"])
                 metrics.add_output(out, s["depth"], s["mask"])
                 depth = out["depth"]
+            elif isinstance(m, Refined):
+                out = m.model(s["images"], s["K"], s["cam_from_world"], s["depth_min"], s["depth_max"])
+                depth = refine_depth(s["images"][0], s["K"][0], s["cam_from_world"][0], out["depth"][0],
+                                     REFINE["refine"], REFINE["refine_steps"])[0][None]
+                metrics.add("final", depth, s["depth"], s["mask"])
             else:
                 r = plane_sweep(s["images"][0], s["K"][0], s["cam_from_world"][0], float(s["depth_min"][0]),
                                 float(s["depth_max"][0]), m)
@@ -83,23 +101,6 @@ def eval_synthetic(root: Path, weights: Path, count: int, views: int, ps_flat: i
 
 
 # ---------------------------------------------------------------------------- DTU scan24
-
-
-def load_dtu(root: Path):
-    cams = np.load(root / "cameras_sphere.npz")
-    n = len([k for k in cams.files if k.startswith("world_mat_") and "inv" not in k])
-    Ks, poses = [], []
-    for i in range(n):
-        P = cams[f"world_mat_{i}"][:3, :4]
-        K, R, c = cv2.decomposeProjectionMatrix(P)[:3]
-        K = K / K[2, 2]
-        c = (c[:3] / c[3]).reshape(3)
-        T = np.eye(4)
-        T[:3, :3] = R
-        T[:3, 3] = -R @ c
-        Ks.append(K)
-        poses.append(T)
-    return np.stack(Ks), np.stack(poses)
 
 
 def neighbours(poses: np.ndarray, ref: int, k: int) -> list[int]:
@@ -147,7 +148,7 @@ def consistency(depths: dict, Ks: dict, poses: dict, ref: int, others: list[int]
 @torch.no_grad()
 def eval_dtu(root: Path, weights: Path, refs: list[int], max_size: int, ps_flat: int, which: tuple[str, ...]
              ) -> dict:
-    Ks_full, poses_all = load_dtu(root)
+    Ks_full, poses_all = read_idr_cameras(root / "cameras_sphere.npz")
     dmin, dmax = 425.0, 935.0
     needed = sorted(set(refs))
     images = {}
@@ -161,7 +162,12 @@ def eval_dtu(root: Path, weights: Path, refs: list[int], max_size: int, ps_flat:
     for name, m in methods(weights, ps_flat, which).items():
         t0 = time.perf_counter()
         depths, confs, Ks = {}, {}, {}
-        pred = DepthPredictor(m, device="cpu", max_image_size=max_size) if isinstance(m, torch.nn.Module) else None
+        if isinstance(m, torch.nn.Module):
+            pred = DepthPredictor(m, device="cpu", max_image_size=max_size)
+        elif isinstance(m, Refined):
+            pred = DepthPredictor(m.model, device="cpu", max_image_size=max_size, **REFINE)
+        else:
+            pred = None
         for i in needed:
             views = [i] + neighbours(poses_all, i, 4)
             imgs = np.stack([image(v) for v in views])
@@ -182,7 +188,7 @@ def eval_dtu(root: Path, weights: Path, refs: list[int], max_size: int, ps_flat:
                                 dmin, dmax, m)
                 depths[i], confs[i], Ks[i] = r["depth"].numpy(), r["confidence"].numpy(), K[0]
                 conf_thr = 0.5
-        cons_shares, cov_shares = [], []
+        cons_shares, cov_shares, calib = [], [], []
         for i in needed:
             h, w = depths[i].shape
             mask = cv2.resize(cv2.imread(str(root / "mask" / f"{i:03d}.png"), cv2.IMREAD_GRAYSCALE), (w, h),
@@ -190,17 +196,23 @@ def eval_dtu(root: Path, weights: Path, refs: list[int], max_size: int, ps_flat:
             others = [j for j in needed if j != i]
             cnt = consistency(depths, Ks, {j: poses_all[j] for j in needed}, i, others).numpy()
             cons_shares.append(float(((cnt >= 2) & mask).sum() / max(mask.sum(), 1)))
-            cov_shares.append(float(((confs[i] > conf_thr) & mask).sum() / max(mask.sum(), 1)))
+            confident = (confs[i] > conf_thr) & mask
+            cov_shares.append(float(confident.sum() / max(mask.sum(), 1)))
+            calib.append(float((confident & (cnt >= 2)).sum() / max(confident.sum(), 1)))
         results[name] = {"consistent_pct": 100 * float(np.mean(cons_shares)),
                          "confident_pct": 100 * float(np.mean(cov_shares)),
+                         "confident_consistent_pct": 100 * float(np.mean(calib)),
                          "seconds_per_view": (time.perf_counter() - t0) / len(needed),
                          "size": list(depths[needed[0]].shape)}
         print(f"  {name}: {results[name]}", flush=True)
     print(f"DTU scan24 ({len(needed)} views {needed}, each with its 4 nearest views, max side {max_size}; "
-          "consistency among these views; MVSTER confident = stage-4 probability > 0.5, plane sweep = NCC > 0.5)")
-    print(f"{'':34s} {'consistent >=2 views %':>22s} {'confident %':>12s} {'s/view':>7s}")
+          "consistency among these views; MVSTER confident = stage-4 probability > 0.5; refined MVSTER and "
+          "plane sweep: NCC > 0.5)")
+    print(f"{'':34s} {'consistent >=2 views %':>22s} {'confident %':>12s} {'of them consistent %':>21s} "
+          f"{'s/view':>7s}")
     for name, r in results.items():
-        print(f"{name:34s} {r['consistent_pct']:22.1f} {r['confident_pct']:12.1f} {r['seconds_per_view']:7.1f}")
+        print(f"{name:34s} {r['consistent_pct']:22.1f} {r['confident_pct']:12.1f} "
+              f"{r['confident_consistent_pct']:21.1f} {r['seconds_per_view']:7.1f}")
     return results
 
 

@@ -17,7 +17,6 @@ median depth_max / depth_min of the cam files and the share of GT pixels inside 
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import tempfile
 import time
@@ -29,6 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mvs_pipeline.data.stats import axis_neighbour_angles, source_angles, texture_level  # noqa: E402
+from mvs_pipeline.io.idr import read_idr_cameras  # noqa: E402
 from mvs_pipeline.io.mvsnet import read_cam_txt, read_pair_txt  # noqa: E402
 
 IMAGE_EXT = (".png", ".jpg", ".jpeg")
@@ -60,21 +60,8 @@ def photo_stats(root: Path, min_grey: float) -> dict:
            "texture": float(np.nanmedian(fg)), "texture_all": float(np.median(every))}
     cams = root / "cameras_sphere.npz"
     if cams.exists():
-        out["axis_angles"] = np.median(axis_neighbour_angles(_dtu_poses(cams)), axis=0).tolist()
+        out["axis_angles"] = np.median(axis_neighbour_angles(read_idr_cameras(cams)[1]), axis=0).tolist()
     return out
-
-
-def _dtu_poses(path: Path) -> np.ndarray:
-    cams = np.load(path)
-    n = len([k for k in cams.files if re.fullmatch(r"world_mat_\d+", k)])
-    poses = []
-    for i in range(n):
-        _, R, c = cv2.decomposeProjectionMatrix(cams[f"world_mat_{i}"][:3, :4])[:3]
-        c = (c[:3] / c[3]).reshape(3)
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R, -R @ c
-        poses.append(T)
-    return np.stack(poses)
 
 
 def synth_stats(root: Path, ranks: int = 4) -> dict:

@@ -62,3 +62,29 @@ def test_subplane_offset_is_zero_at_the_ends_and_without_a_peak():
     idx = s.argmax(0)
     off = subplane_offset(s, idx)
     assert off.tolist() == [[0.0, 0.0, 0.0]]  # winners at an end, and a flat profile
+
+
+def test_refine_depth_pulls_a_noisy_depth_onto_the_plane():
+    from mvs_pipeline.baseline.plane_sweep import ncc_scores, refine_depth
+
+    images, K, poses = _fronto_parallel_views(500.0)
+    # errors like a coarse stage's: piecewise constant over 12x16-pixel blocks, 1.2-2.5 % of the depth
+    rng = np.random.default_rng(1)
+    field = rng.choice([-1.0, 1.0], (4, 4)) * rng.uniform(0.012, 0.025, (4, 4))
+    noisy = torch.from_numpy(500.0 * (1 + np.kron(field, np.ones((12, 16))))).float()
+    noisy[:2] = 0.0  # invalid pixels stay invalid
+    cfg = PlaneSweepConfig(window=5)
+    depth, score = refine_depth(images, K, poses, noisy, 0.03, 13, cfg)
+    inner = (slice(4, -4), slice(23, -23))
+    before = torch.abs(noisy[inner] - 500.0) / 500.0
+    after = torch.abs(depth[inner] - 500.0) / 500.0
+    assert float(before.median()) > 0.01 and float(after.median()) < 0.2 * float(before.median())
+    assert (after < 0.005).float().mean() > 0.7  # the block edges (2-5 % jumps) are the rest
+    assert (depth[:2] == 0).all() and (score[:2] == -1).all()
+    # the score is the NCC at the refined depth: better than at the noisy one
+    at_noisy = ncc_scores(images, K, poses, noisy[None], cfg)[0]
+    assert float(score[inner].mean()) > float(at_noisy[inner].mean())
+    with pytest.raises(ValueError, match="steps >= 3"):
+        refine_depth(images, K, poses, noisy, 0.03, 2, cfg)
+    with pytest.raises(ValueError, match="odd smooth"):
+        refine_depth(images, K, poses, noisy, 0.03, 13, cfg, smooth=4)

@@ -4,6 +4,7 @@ import pytest
 from mvs_pipeline.errors import InputError
 from mvs_pipeline.io.atomic import atomic_path, save_npy_atomic
 from mvs_pipeline.io.depthmap import load_map, save_map
+from mvs_pipeline.io.idr import read_idr_cameras
 from mvs_pipeline.io.mvsnet import (
     MVSNetCam,
     read_cam_txt,
@@ -73,3 +74,37 @@ def test_views_roundtrip(tmp_path):
     assert read_views(tmp_path / "pairs.json") == views
     with pytest.raises(InputError):
         read_views(tmp_path / "missing.json")
+
+
+def _rotation(rx: float, ry: float, rz: float) -> np.ndarray:
+    import cv2
+
+    return cv2.Rodrigues(np.array([rx, ry, rz], np.float64))[0]
+
+
+def test_idr_cameras_recover_k_and_pose(tmp_path):
+    K = np.array([[2892.3, 0.0, 823.2], [0.0, 2883.2, 619.1], [0.0, 0.0, 1.0]])
+    poses = []
+    mats = {}
+    for i, (r, t) in enumerate([((0.1, -0.3, 0.05), (10.0, -5.0, 600.0)), ((-0.2, 0.4, 0.0), (-30.0, 2.0, 650.0))]):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = _rotation(*r), t
+        poses.append(T)
+        P = np.eye(4)
+        P[:3, :4] = 3.0 * K @ T[:3]  # a projection is defined up to scale
+        mats[f"world_mat_{i}"] = P
+        mats[f"scale_mat_{i}"] = np.eye(4)
+    np.savez(tmp_path / "cameras_sphere.npz", **mats)
+    Ks, Ts = read_idr_cameras(tmp_path / "cameras_sphere.npz")
+    assert Ks.shape == (2, 3, 3) and Ts.shape == (2, 4, 4)
+    np.testing.assert_allclose(Ks, np.stack([K, K]), atol=1e-6)
+    np.testing.assert_allclose(Ts, np.stack(poses), atol=1e-6)
+
+
+def test_idr_cameras_refuse_a_file_without_projections(tmp_path):
+    np.savez(tmp_path / "c.npz", scale_mat_0=np.eye(4))
+    with pytest.raises(InputError, match="no world_mat"):
+        read_idr_cameras(tmp_path / "c.npz")
+    (tmp_path / "bad.npz").write_text("not numpy")
+    with pytest.raises(InputError, match="cannot read IDR cameras"):
+        read_idr_cameras(tmp_path / "bad.npz")

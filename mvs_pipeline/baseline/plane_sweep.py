@@ -162,3 +162,38 @@ def plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Ten
         inv_hi = (inv_best + 0.5 * itv).clamp(max=1.0 / depth_min)
     depth = (1.0 / inv_best).float()
     return {"depth": depth, "confidence": best, "hypotheses_total": int(sum(cfg.stage_planes))}
+
+
+@torch.no_grad()
+def refine_depth(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth: torch.Tensor,
+                 rel_range: float, steps: int, cfg: PlaneSweepConfig | None = None, smooth: int = 5
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Photometric refinement of a depth map: (depth [H,W], best NCC [H,W]).
+
+    images [V,3,H,W] in [0,1] (reference first), K [V,3,3], cam_from_world [V,4,4], depth [H,W] (> 0;
+    0 = invalid, kept 0 with score -1). Per pixel, ``steps`` hypotheses uniform in inverse depth over
+    inverse depth (1 +- rel_range) / base are scored by the plane sweep's aggregated NCC, and the winner
+    is refined by a parabola through its neighbours' scores (as the flat schedule's ``subplane``). The
+    base is ``depth`` median-filtered over ``smooth`` x ``smooth`` pixels (1 = none): the NCC window
+    averages per-pixel warps, which measure a surface only where neighbours share their hypotheses.
+    """
+    cfg = cfg or PlaneSweepConfig()
+    if steps < 3 or not 0 < rel_range < 1 or smooth < 1 or smooth % 2 == 0:
+        raise ValueError(f"refine_depth needs steps >= 3, 0 < rel_range < 1 and an odd smooth >= 1, got "
+                         f"{steps}, {rel_range}, {smooth}")
+    valid = depth > 0
+    base = depth
+    if smooth > 1:
+        H, W = depth.shape
+        patches = F.unfold(F.pad(depth[None, None].float(), [smooth // 2] * 4, mode="replicate"), smooth)
+        base = patches[0].median(dim=0).values.reshape(H, W).to(depth.dtype)
+        base = torch.where(base > 0, base, depth)
+    inv0 = 1.0 / torch.where(valid, base, torch.ones_like(base)).double()
+    factors = torch.linspace(1.0 - rel_range, 1.0 + rel_range, steps, dtype=torch.float64, device=depth.device)
+    inv = inv0[None] * factors[:, None, None]  # far to near
+    scores = ncc_scores(images.float(), K.float(), cam_from_world.float(), (1.0 / inv).float(), cfg)
+    scores = scores.to(depth.device)
+    best, idx = scores.max(0)
+    inv_best = inv.gather(0, idx[None])[0] + subplane_offset(scores, idx).double() * (inv[1] - inv[0])
+    refined = torch.where(valid, (1.0 / inv_best).float(), torch.zeros_like(depth))
+    return refined, torch.where(valid, best, torch.full_like(best, -1.0))

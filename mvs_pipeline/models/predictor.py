@@ -2,6 +2,13 @@
 size: downscaled to the working size (longest side <= max_image_size, K rescaled), zero-padded at the
 bottom and right to multiples of 64 for the network (K unchanged) and the maps cropped back.
 
+With ``refine`` > 0 the network's depth is then refined photometrically (R-MVSNet refines its depth
+maps in the same spirit): per pixel, ``refine_steps`` hypotheses within +-``refine`` (relative, in
+inverse depth) of the network's depth are scored by the plane sweep's NCC
+(:func:`~mvs_pipeline.baseline.plane_sweep.refine_depth`) and the best one, refined by a parabola, is
+the depth. The confidence is then that best NCC clamped to [0, 1], as the plane sweep's: a measured
+photo-consistency, where the network's own stage-4 probability (``refine`` = 0) is not calibrated.
+
 Shape key: V views (reference first), H, W photo size, h, w working size.
 """
 
@@ -12,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..baseline.plane_sweep import PlaneSweepConfig, refine_depth
 from ..depth_method import (
     DepthPrediction,
     check_views,
@@ -39,18 +47,23 @@ class DepthPredictor:
     """Runs an MVSTER on one reference view plus sources; resizing, device and precision handled here."""
 
     def __init__(self, model: MVSTER, device: str | torch.device = "auto", max_image_size: int = 1152,
-                 autocast: bool = False):
+                 autocast: bool = False, refine: float = 0.0, refine_steps: int = 13):
+        if not 0 <= refine < 1 or (refine > 0 and refine_steps < 3):
+            raise ValueError(f"refine must be in [0, 1) and refine_steps >= 3, got {refine}, {refine_steps}")
         self.device = resolve_device(device)
         if self.device.type == "cpu":
             reuse_freed_memory()
         self.model = model.to(self.device).eval()
         self.max_image_size = int(max_image_size)
         self.autocast = bool(autocast) and self.device.type == "cuda"
+        self.refine = float(refine)
+        self.refine_steps = int(refine_steps)
         self.info: dict = {"method": "mvster"}
 
     @classmethod
     def from_weights(cls, path: Path | str | None = None, device: str | torch.device = "auto",
-                     max_image_size: int = 1152, autocast: bool = False, **overrides) -> DepthPredictor:
+                     max_image_size: int = 1152, autocast: bool = False, refine: float = 0.0,
+                     refine_steps: int = 13, **overrides) -> DepthPredictor:
         """Predictor from a checkpoint; ``None`` = the weights shipped in the package."""
         from .checkpoint import DEFAULT_WEIGHTS, load_checkpoint
 
@@ -61,8 +74,10 @@ class DepthPredictor:
                                "`mvs-recon train` first")
             path = DEFAULT_WEIGHTS
         model, info = load_checkpoint(path, **overrides)
-        pred = cls(model, device=device, max_image_size=max_image_size, autocast=autocast)
-        pred.info = {"method": "mvster", **info}
+        pred = cls(model, device=device, max_image_size=max_image_size, autocast=autocast, refine=refine,
+                   refine_steps=refine_steps)
+        pred.info = {"method": "mvster", **info, "refine": pred.refine,
+                     **({"refine_steps": pred.refine_steps} if pred.refine else {})}
         return pred
 
     def working_size(self, height: int, width: int) -> tuple[int, int]:
@@ -71,7 +86,13 @@ class DepthPredictor:
     def estimate_memory(self, height: int, width: int, num_views: int) -> int:
         """Estimated peak resident bytes of :meth:`predict` for a photo size and view count (CPU model)."""
         h, w = padded_size(*self.working_size(height, width), SIZE_MULTIPLE)
-        return int(_MEM_BASE + h * w * (_MEM_PER_PIXEL + _MEM_PER_VIEW_PIXEL * num_views))
+        network = _MEM_BASE + h * w * (_MEM_PER_PIXEL + _MEM_PER_VIEW_PIXEL * num_views)
+        if not self.refine:
+            return int(network)
+        # the refinement runs after the network's volumes are freed: NCC of one hypothesis chunk
+        chunk = min(PlaneSweepConfig.chunk, self.refine_steps)
+        refine = _MEM_BASE + h * w * 4 * (chunk * num_views * 8 + self.refine_steps + 32)
+        return int(max(network, refine))
 
     def predict(self, images, K, cam_from_world, depth_min: float, depth_max: float) -> DepthPrediction:
         """Depth and confidence of view 0.
@@ -94,7 +115,14 @@ class DepthPredictor:
                     out = self.model(*args)
             else:
                 out = self.model(*args)
-            depth = out["depth"][0, :h, :w].float().cpu().numpy()
-            conf = out["confidence"][0, :h, :w].float().cpu().numpy()
+            if self.refine:
+                d, score = refine_depth(imgs[0], torch.from_numpy(Ks).float().to(dev),
+                                        torch.from_numpy(cam_from_world).float().to(dev),
+                                        out["depth"][0, :h, :w].float(), self.refine, self.refine_steps)
+                del out
+                depth, conf = d.cpu().numpy(), score.clamp(0, 1).cpu().numpy()
+            else:
+                depth = out["depth"][0, :h, :w].float().cpu().numpy()
+                conf = out["confidence"][0, :h, :w].float().cpu().numpy()
         return DepthPrediction(depth=depth.astype(np.float32), confidence=conf.astype(np.float32), K=Ks[0],
                                size=size, photo_size=(H, W))

@@ -11,9 +11,11 @@ a self-check decides which depth method the depth stage then uses.
    ``budget_s`` is spent (``OUT/adapt/train/``: resumable state, log.csv); the result is
    ``OUT/adapt/weights.pt``.
 4. **Self-check**: teacher, unadapted and adapted MVSTER each compute depth for the withheld images
-   and their best sources at ``resolution``; each is scored by multi-view consistency (share of pixels
-   that >= 2 sources agree with at 1 px / 1 %). The winner is what the depth stage runs, so adapting
-   never makes the result worse than the best of the three; the summary and the report say which won
+   and their best sources as the depth stage would run them (at ``depth.max_image_size``, the plane
+   sweep with ``depth.planes``, the networks with the photometric refinement ``depth.refine``); each
+   is scored by multi-view consistency (share of pixels that >= 2 sources agree with at 1 px / 1 %).
+   The winner is what the depth stage runs, so adapting never makes the result worse than the best of
+   the three; the summary and the report say which won
    and by how much.
 
 Every part resumes: finished teacher and check maps are kept, the label scene is reused once complete,
@@ -41,6 +43,8 @@ from ..workspace import Workspace, stem
 from .base import Stage
 
 CANDIDATES = ("teacher", "unadapted", "adapted")
+CHECK_RESERVE = 0.2
+"""Share of ``budget_s`` kept for the self-check (its maps are computed at the depth stage's size)."""
 
 
 @dataclass
@@ -51,7 +55,8 @@ class AdaptConfig:
     steps: int = 400
     """Most fine-tuning steps (the budget usually ends it first on a CPU)."""
     resolution: int = 448
-    """Longest image side for the teacher, the training crops and the self-check."""
+    """Longest image side for the teacher and the training crops (the self-check runs at the depth
+    stage's ``max_image_size``)."""
     lr: float = 1e-4
     """Peak learning rate of the fine-tuning (warm-up then halvings, as in training)."""
     seed: int = 0
@@ -263,16 +268,20 @@ def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
     shape = load_map(_maps_path(ws.adapt_teacher_dir, labels["image_names"][0], "depth")).shape
     crop = [max(64, shape[0] // 64 * 64), max(64, shape[1] // 64 * 64)]
     # what is left of the budget, less a reserve for the self-check
-    seconds = cfg.budget_s - (time.perf_counter() - t_start) - 0.15 * cfg.budget_s
+    seconds = cfg.budget_s - (time.perf_counter() - t_start) - CHECK_RESERVE * cfg.budget_s
     train, log_csv = _finetune(ws, cfg, init, crop, seconds, depth_cfg.device)
     times["finetune_s"] = round(time.perf_counter() - t0, 1)
 
     t0 = time.perf_counter()
-    candidates = {"teacher": teacher,
-                  "unadapted": DepthPredictor.from_weights(init, device=depth_cfg.device,
-                                                           max_image_size=cfg.resolution),
-                  "adapted": DepthPredictor.from_weights(ws.adapt_weights_path, device=depth_cfg.device,
-                                                         max_image_size=cfg.resolution)}
+    # every candidate as the depth stage would run it: its resolution, the plane sweep's planes (the
+    # teacher's are fewer, for speed), the networks with the photometric refinement
+    check_size = depth_cfg.max_image_size
+    as_run = {"device": depth_cfg.device, "max_image_size": check_size, "refine": depth_cfg.refine,
+              "refine_steps": depth_cfg.refine_steps}
+    candidates = {"teacher": PlaneSweepPredictor(PlaneSweepConfig(num_planes=depth_cfg.planes),
+                                                 device=depth_cfg.device, max_image_size=check_size),
+                  "unadapted": DepthPredictor.from_weights(init, **as_run),
+                  "adapted": DepthPredictor.from_weights(ws.adapt_weights_path, **as_run)}
     scores = _self_check(ws, candidates, held, views, cameras, depth_cfg.num_views)
     means = {k: float(np.mean(list(v.values()))) for k, v in scores.items()}
     winner = max(CANDIDATES, key=lambda k: (means[k], -CANDIDATES.index(k)))
@@ -304,9 +313,13 @@ def prepare(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
 
 def record(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
     from ..config import to_dict
+    from .depth import DepthConfig
 
-    return {**to_dict(cfg), "init": (depth_cfg.weights if depth_cfg is not None else None) or "default",
-            "num_views": depth_cfg.num_views if depth_cfg is not None else 5}
+    depth_cfg = depth_cfg or DepthConfig()
+    # the depth options the self-check runs the candidates with belong to the adapt config too
+    return {**to_dict(cfg), "init": depth_cfg.weights or "default", "num_views": depth_cfg.num_views,
+            "check": {"max_image_size": depth_cfg.max_image_size, "planes": depth_cfg.planes,
+                      "refine": depth_cfg.refine, "refine_steps": depth_cfg.refine_steps}}
 
 
 def _clear(ws: Workspace) -> None:

@@ -70,6 +70,13 @@ class DepthConfig:
     ``weights`` names a checkpoint."""
     weights: str | None = None
     """method mvster: checkpoint (official or mvs_pipeline format); None = the weights shipped in the package."""
+    refine: float = 0.03
+    """method mvster: after the network, search +-refine (relative, in inverse depth) around its depth
+    by the plane sweep's NCC and keep the best (sub-step) depth, with that NCC as the confidence
+    (docs/dense.md, "MVSTER with photometric refinement"); 0 = the network's own depth and stage-4
+    probability. On by default: with today's weights it lifts DTU consistency from ~23 % to ~65 %."""
+    refine_steps: int = 13
+    """method mvster, refine > 0: hypotheses of the refinement search."""
     planes: int = 96
     """method planesweep: inverse-depth planes."""
     adapt: Literal["off", "on"] = "off"
@@ -98,7 +105,8 @@ class DepthConfig:
     BOUNDS: ClassVar[dict[str, Bounds]] = {
         "num_views": Bounds(2, 64), "max_image_size": Bounds(64, 16384), "memory_limit_gb": Bounds(0),
         "preview_size": Bounds(16, 4096), "image_cache": Bounds(2), "num_threads": Bounds(0, 1024),
-        "planes": Bounds(2, 1024), "ray_workers": Bounds(0, 100000), "ray_threads": Bounds(1, 1024),
+        "planes": Bounds(2, 1024), "refine": Bounds(0, 0.5), "refine_steps": Bounds(3, 256),
+        "ray_workers": Bounds(0, 100000), "ray_threads": Bounds(1, 1024),
         "ray_gpus": Bounds(0, 64), "ray_retries": Bounds(0, 100),
     }
 
@@ -125,7 +133,8 @@ class MethodSpec:
 def _build_mvster(cfg: DepthConfig) -> DepthMethod:
     from ..models.predictor import DepthPredictor
 
-    return DepthPredictor.from_weights(cfg.weights, device=cfg.device, max_image_size=cfg.max_image_size)
+    return DepthPredictor.from_weights(cfg.weights, device=cfg.device, max_image_size=cfg.max_image_size,
+                                       refine=cfg.refine, refine_steps=cfg.refine_steps)
 
 
 def _build_planesweep(cfg: DepthConfig) -> DepthMethod:
@@ -137,7 +146,7 @@ def _build_planesweep(cfg: DepthConfig) -> DepthMethod:
 
 
 METHODS: dict[str, MethodSpec] = {
-    "mvster": MethodSpec(_build_mvster, keys=("weights",)),
+    "mvster": MethodSpec(_build_mvster, keys=("weights", "refine", "refine_steps")),
     "planesweep": MethodSpec(_build_planesweep, keys=("planes",)),
 }
 _METHOD_KEYS = {k for spec in METHODS.values() for k in spec.keys}

@@ -3,6 +3,7 @@ import pytest
 import torch
 from mvster_helpers import randomise_batchnorm
 
+from mvs_pipeline.baseline.plane_sweep import PlaneSweepConfig, ncc_scores
 from mvs_pipeline.errors import InputError, MVSError
 from mvs_pipeline.geometry.plane_scene import render_plane_scene
 from mvs_pipeline.models import DEFAULT_WEIGHTS, MVSTER, DepthPredictor, load_checkpoint, save_checkpoint
@@ -150,3 +151,42 @@ def test_load_checkpoint_errors(tmp_path):
     torch.save({"model": {"feature.conv0.0.conv.weight": torch.zeros(1)}}, wrong)
     with pytest.raises(InputError, match="does not match"):
         load_checkpoint(wrong)
+
+
+class _OffNetwork(torch.nn.Module):
+    """Stands in for MVSTER: the true depth of view 0, off by 1.2-2.5 % in 32x32-pixel blocks (as a
+    coarse stage's bins), zero-padded like the network's output."""
+
+    def __init__(self, depth: torch.Tensor):
+        super().__init__()
+        rng = np.random.default_rng(3)
+        h, w = depth.shape
+        field = rng.choice([-1.0, 1.0], (h // 32, w // 32)) * rng.uniform(0.012, 0.025, (h // 32, w // 32))
+        self.depth = depth * (1 + torch.from_numpy(np.kron(field, np.ones((32, 32))))).float()
+
+    def forward(self, images, K, cam_from_world, depth_min, depth_max):
+        out = torch.zeros(1, *images.shape[-2:])
+        out[0, :self.depth.shape[0], :self.depth.shape[1]] = self.depth
+        return {"depth": out, "confidence": torch.full_like(out, 0.99)}
+
+
+def test_refine_pulls_the_network_depth_onto_the_surface_with_an_ncc_confidence():
+    imgs, K, T, s = _photos(128, 160, V=4)
+    gt = s.depth[0]
+    net = _OffNetwork(gt)
+    raw = DepthPredictor(net, device="cpu").predict(imgs, K, T, s.depth_min, s.depth_max)
+    pred = DepthPredictor(net, device="cpu", refine=0.03, refine_steps=13)
+    res = pred.predict(imgs, K, T, s.depth_min, s.depth_max)
+    ok = gt.numpy() > 0
+    err_raw = np.abs(raw.depth - gt.numpy())[ok] / gt.numpy()[ok]
+    err = np.abs(res.depth - gt.numpy())[ok] / gt.numpy()[ok]
+    assert np.median(err_raw) > 0.01 and np.median(err) < 0.3 * np.median(err_raw), (np.median(err), np.median(err_raw))
+    assert np.allclose(raw.confidence, 0.99)  # refine 0: the network's own maps
+    # the confidence is the NCC at (about) the refined depth, clamped to [0, 1]
+    x = torch.from_numpy(imgs).permute(0, 3, 1, 2).float() / 255
+    ncc = ncc_scores(x, torch.from_numpy(K).float(), torch.from_numpy(T).float(),
+                     torch.from_numpy(res.depth)[None], PlaneSweepConfig())[0].clamp(0, 1).numpy()
+    assert np.median(np.abs(res.confidence - ncc)) < 0.02
+    assert res.confidence.min() >= 0 and res.confidence.max() <= 1
+    with pytest.raises(ValueError, match="refine"):
+        DepthPredictor(net, device="cpu", refine=1.5)
