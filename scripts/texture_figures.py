@@ -20,10 +20,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mvs_pipeline.geometry.intrinsics import PinholeCamera
+from mvs_pipeline.geometry.lookat import look_at
 from mvs_pipeline.io.colmap import read_sparse_model
 from mvs_pipeline.report import build_report
 from mvs_pipeline.report.data import load_textured_mesh
-from mvs_pipeline.report.render import MeshRenderer, ViewCamera, look_at, scene_frame
+from mvs_pipeline.report.render import MeshRenderer, scene_frame
 from mvs_pipeline.workspace import Workspace
 
 
@@ -40,7 +42,7 @@ def textured_figure(ws: Workspace, photo: str | None, height: int = 420) -> np.n
     K[:2] *= scale
     w = round(cam.width * scale)
     renderer = MeshRenderer(t.vertices, t.faces, None, t.uvs[t.faces], t.texture)
-    same = renderer.render(ViewCamera(name, K, cam.cam_from_world, w, height))
+    same = renderer.render(PinholeCamera(name, K, cam.cam_from_world, w, height))
     # a new viewpoint: 60 degrees around the scene's up axis from the photo, a little higher
     centers = np.stack([c.center for c in cams.values()])
     rots = np.stack([c.cam_from_world[:3, :3] for c in cams.values()])
@@ -50,7 +52,7 @@ def textured_figure(ws: Workspace, photo: str | None, height: int = 420) -> np.n
     u = frame.up
     d = d * np.cos(a) + np.cross(u, d) * np.sin(a) + u * (u @ d) * (1 - np.cos(a))
     d = d + 0.25 * np.linalg.norm(d) * u
-    novel = renderer.render(ViewCamera("novel", K, look_at(frame.center + d, frame.center, u), w, height))
+    novel = renderer.render(PinholeCamera("novel", K, look_at(frame.center + d, frame.center, u), w, height))
     photo_img = cv2.resize(np.ascontiguousarray(img), (w, height), interpolation=cv2.INTER_AREA)
     gap = np.full((height, 8, 3), 255, np.uint8)
     return np.concatenate([photo_img, gap, same, gap, novel], 1)

@@ -13,7 +13,8 @@ from scenes import render_scene, write_workspace
 from mvs_pipeline.errors import ConfigError, InputError
 from mvs_pipeline.io.depthmap import load_map
 from mvs_pipeline.pipeline import load_pipeline_config, run_stage
-from mvs_pipeline.stages.adapt import CANDIDATES, AdaptConfig
+from mvs_pipeline.stages.adapt import CANDIDATES, CHECK_NETWORKS, AdaptConfig, _check_reserve
+from mvs_pipeline.stages.depth import DepthConfig
 
 TINY = {"budget_s": 60.0, "steps": 6, "resolution": 320, "teacher_planes": 48, "holdout": 2, "adabn_samples": 2}
 
@@ -88,3 +89,13 @@ def test_report_shows_the_decision(adapted):
     assert "Per-scene adaptation" in html and "used by the depth stage" in html
     assert "Fine-tuning loss" in html and "withheld" in html
     assert f"{100 * s['consistency'][s['winner']]:.1f}%" in html
+
+
+def test_check_reserve_scales_the_teacher_time_to_the_depth_stage_size_and_planes():
+    cfg = AdaptConfig(resolution=320, teacher_planes=64)
+    # 10 images of 480x640: the teacher worked at 240x320, the check at 480x640 with 96 planes
+    got = _check_reserve(20.0, 10, 9, cfg, DepthConfig(max_image_size=640, planes=96), (480, 640))
+    per_image = 2.0 * (96 / 64) * 4.0
+    assert got == pytest.approx(9 * per_image * (1 + 2 * CHECK_NETWORKS))
+    smaller = _check_reserve(20.0, 10, 9, cfg, DepthConfig(max_image_size=320, planes=64), (480, 640))
+    assert smaller == pytest.approx(9 * 2.0 * (1 + 2 * CHECK_NETWORKS))

@@ -43,8 +43,9 @@ from ..workspace import Workspace, stem
 from .base import Stage
 
 CANDIDATES = ("teacher", "unadapted", "adapted")
-CHECK_RESERVE = 0.2
-"""Share of ``budget_s`` kept for the self-check (its maps are computed at the depth stage's size)."""
+CHECK_NETWORKS = 0.3
+"""Time of one network candidate (MVSTER + refinement) in the self-check, relative to the plane sweep's
+(DTU, 640x480, 4 views: ~2.7 s against ~9 s per image)."""
 
 
 @dataclass
@@ -217,11 +218,29 @@ def _finetune(ws: Workspace, cfg: AdaptConfig, init: str, crop: list[int], secon
     return summary, trainer.paths.log_csv
 
 
+def _check_names(held: list[str], views: dict[str, ViewInfo], cameras: dict) -> list[str]:
+    """The withheld images and their two best sources: the maps the self-check computes."""
+    return sorted({*held, *(s for h in held for s in views[h].sources[:2] if s in cameras)})
+
+
+def _check_reserve(teacher_s: float, teacher_images: int, check_images: int, cfg: AdaptConfig, depth_cfg,
+                   size: tuple[int, int]) -> float:
+    """Seconds the self-check will take, scaled from the teacher's measured time per image: the plane
+    sweep at the depth stage's size with its planes, plus the two networks with their refinement
+    (measured at about 0.3 of a 96-plane sweep each: CHECK_NETWORKS)."""
+    from ..depth_method import working_size
+
+    check_px = np.prod(working_size(*size, depth_cfg.max_image_size))
+    teacher_px = np.prod(working_size(*size, cfg.resolution))
+    sweep = teacher_s / max(teacher_images, 1) * (depth_cfg.planes / cfg.teacher_planes) * (check_px / teacher_px)
+    return float(check_images * sweep * (1 + 2 * CHECK_NETWORKS))
+
+
 def _self_check(ws: Workspace, candidates: dict[str, Any], held: list[str], views: dict[str, ViewInfo],
                 cameras: dict, num_views: int) -> dict[str, dict[str, float]]:
     """Consistency of each candidate's depth on the withheld images (maps of them and their two best
     sources in OUT/adapt/check/<candidate>/)."""
-    check_names = sorted({*held, *(s for h in held for s in views[h].sources[:2] if s in cameras)})
+    check_names = _check_names(held, views, cameras)
     scores = {}
     for key, method in candidates.items():
         folder = ws.adapt_check_dir / key
@@ -267,8 +286,15 @@ def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
     init = depth_cfg.weights or str(DEFAULT_WEIGHTS)
     shape = load_map(_maps_path(ws.adapt_teacher_dir, labels["image_names"][0], "depth")).shape
     crop = [max(64, shape[0] // 64 * 64), max(64, shape[1] // 64 * 64)]
-    # what is left of the budget, less a reserve for the self-check
-    seconds = cfg.budget_s - (time.perf_counter() - t_start) - CHECK_RESERVE * cfg.budget_s
+    # what is left of the budget, less what the self-check will take (it runs at the depth stage's size)
+    first = cameras[names[0]]
+    # (a floor of 10 % for a resumed run, whose teacher time is not measured)
+    reserve = max(0.1 * cfg.budget_s, _check_reserve(times["teacher_s"], len(names),
+                                                     len(_check_names(held, views, cameras)), cfg, depth_cfg,
+                                                     (first.height, first.width)))
+    seconds = cfg.budget_s - (time.perf_counter() - t_start) - reserve
+    logger.info("adapt: %.0f s of the budget kept for the self-check, %.0f s left for fine-tuning", reserve,
+                max(0.0, seconds))
     train, log_csv = _finetune(ws, cfg, init, crop, seconds, depth_cfg.device)
     times["finetune_s"] = round(time.perf_counter() - t0, 1)
 

@@ -74,7 +74,7 @@ class DepthConfig:
     """method mvster: after the network, search +-refine (relative, in inverse depth) around its depth
     by the plane sweep's NCC and keep the best (sub-step) depth, with that NCC as the confidence
     (docs/dense.md, "MVSTER with photometric refinement"); 0 = the network's own depth and stage-4
-    probability. On by default: with today's weights it lifts DTU consistency from ~23 % to ~65 %."""
+    probability. On by default: with the shipped v4 weights it lifts DTU consistency 28.6 -> 70.4 %."""
     refine_steps: int = 13
     """method mvster, refine > 0: hypotheses of the refinement search."""
     planes: int = 96
