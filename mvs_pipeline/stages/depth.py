@@ -287,14 +287,15 @@ def _sources(name: str, listed: list[str], cameras: dict, num_views: int, notes:
 
 def _write_maps(ws: Workspace, cfg: DepthConfig, name: str, depth: np.ndarray, conf: np.ndarray,
                 depth_range: tuple[float, float]) -> None:
-    # confidence first: a depth map without its confidence is not 'done' on resume
-    save_map(ws.conf_path(name), conf)
-    save_map(ws.depth_path(name), depth)
+    # the depth map last: it marks the image done on resume, so a run killed in between redoes the image
+    # instead of leaving it without its confidence or previews
     if cfg.previews:
         write_bytes_atomic(ws.depth_preview_path(name),
                            colorize(depth, *depth_range, cfg.preview_size, cv2.COLORMAP_TURBO))
         write_bytes_atomic(ws.conf_preview_path(name),
                            colorize(np.where(depth > 0, conf, 0), 0.0, 1.0, cfg.preview_size, cv2.COLORMAP_VIRIDIS))
+    save_map(ws.conf_path(name), conf)
+    save_map(ws.depth_path(name), depth)
 
 
 def predict_image(method: DepthMethod, name: str, views: dict, cameras: dict[str, PinholeCamera],
