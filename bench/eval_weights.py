@@ -9,7 +9,7 @@
    calibration (share of those confident pixels that are consistent).
 
     python bench/eval_weights.py --synth data/synth_test --dtu ../shared/datasets/dtu_scan24 \
-        [--weights mvs_pipeline/weights/mvster_synth_v3.pt] [--json out.json]
+        [--weights mvs_pipeline/weights/mvster_synth_v4.pt] [--json out.json]
 """
 
 from __future__ import annotations
@@ -31,9 +31,10 @@ from mvs_pipeline.geometry import backproject_depth, invert_pose, project_points
 from mvs_pipeline.io.idr import read_idr_cameras
 from mvs_pipeline.models import DEFAULT_WEIGHTS, MVSTER, load_checkpoint
 from mvs_pipeline.models.predictor import DepthPredictor
+from mvs_pipeline.stages.depth import DepthConfig
 
 METHODS = ("trained", "refined", "random", "ps_cascade", "ps_flat")
-REFINE = {"refine": 0.03, "refine_steps": 13}  # the depth stage's defaults (depth.refine, depth.refine_steps)
+REFINE = {"refine": DepthConfig.refine, "refine_steps": DepthConfig.refine_steps}  # the depth stage's defaults
 
 
 class Refined:
