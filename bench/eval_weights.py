@@ -26,6 +26,7 @@ import torch.nn.functional as F
 
 from mvs_pipeline.baseline.plane_sweep import PlaneSweepConfig, plane_sweep, refine_depth
 from mvs_pipeline.data.datasets import DataConfig, MVSDataset, collate, find_scenes
+from mvs_pipeline.data.stats import axis_neighbours
 from mvs_pipeline.evaluation.depth import DepthMetrics, format_table
 from mvs_pipeline.geometry import backproject_depth, invert_pose, project_points, transform_points
 from mvs_pipeline.io.idr import read_idr_cameras
@@ -106,10 +107,7 @@ def eval_synthetic(root: Path, weights: Path, count: int, views: int, ps_flat: i
 
 def neighbours(poses: np.ndarray, ref: int, k: int) -> list[int]:
     """The k views whose optical axes are closest to the reference's (excluding itself)."""
-    axes = poses[:, 2, :3]
-    cos = axes @ axes[ref]
-    order = [int(i) for i in np.argsort(-cos) if i != ref]
-    return order[:k]
+    return [i for i, _ in axis_neighbours(poses, ref, k)]
 
 
 def consistency(depths: dict, Ks: dict, poses: dict, ref: int, others: list[int], rel: float = 0.01,

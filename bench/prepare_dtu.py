@@ -14,8 +14,7 @@ import argparse
 import shutil
 from pathlib import Path
 
-import numpy as np
-
+from mvs_pipeline.data.stats import axis_neighbours
 from mvs_pipeline.io.idr import read_idr_cameras
 from mvs_pipeline.io.mvsnet import MVSNetCam, write_cam_txt, write_pair_txt
 
@@ -63,12 +62,8 @@ def main() -> None:
         write_cam_txt(args.out / "cams" / f"{stem}_cam.txt",
                       MVSNetCam(K=Ks[i], cam_from_world=poses[i], depth_min=DTU_DEPTH_MIN,
                                 depth_interval=interval, depth_num=192, depth_max=DTU_DEPTH_MAX))
-    axes = poses[ids, 2, :3]
-    cos = axes @ axes.T
-    pairs = {}
-    for a, i in enumerate(ids):
-        order = [b for b in np.argsort(-cos[a]) if b != a][:PAIRS]
-        pairs[i] = [(ids[b], float(cos[a, b])) for b in order]
+    chosen = poses[ids]
+    pairs = {i: [(ids[b], cos) for b, cos in axis_neighbours(chosen, a, PAIRS)] for a, i in enumerate(ids)}
     write_pair_txt(args.out / "pair.txt", pairs)
     print(f"wrote {len(ids)} views of {args.scan.name} to {args.out} (depth {DTU_DEPTH_MIN:g}-{DTU_DEPTH_MAX:g})")
 

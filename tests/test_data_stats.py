@@ -12,6 +12,7 @@ from mvs_pipeline.data.photometric import (
 )
 from mvs_pipeline.data.stats import (
     axis_neighbour_angles,
+    axis_neighbours,
     local_std,
     source_angles,
     texture_level,
@@ -118,3 +119,14 @@ def test_auto_exposure_follows_views_only_partly():
     assert np.isclose(e[0] / e[1], 2.0)  # half the 4x difference is compensated
     assert np.isclose(np.sqrt(e[0] * e[1]), 0.18 / 0.18)  # the capture's median maps to the target
     assert np.allclose(auto_exposures([0.09, 0.36], CaptureLook(adaptation=0.0)), 1.0)
+
+
+def test_axis_neighbours_rank_by_optical_axis_angle():
+    poses = np.tile(np.eye(4), (4, 1, 1))
+    for i, deg in enumerate([0.0, 30.0, 5.0, 12.0]):  # rotations about y: axes 0, 30, 5, 12 degrees off
+        a = np.radians(deg)
+        poses[i, :3, :3] = [[np.cos(a), 0, -np.sin(a)], [0, 1, 0], [np.sin(a), 0, np.cos(a)]]
+    got = axis_neighbours(poses, 0, 2)
+    assert [i for i, _ in got] == [2, 3]
+    assert got[0][1] == pytest.approx(np.cos(np.radians(5.0)))
+    assert [i for i, _ in axis_neighbours(poses, 1, 5)] == [3, 2, 0]  # itself excluded, k capped

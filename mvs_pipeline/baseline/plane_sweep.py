@@ -62,6 +62,12 @@ def inverse_depth_planes(depth_min: float, depth_max: float, num: int) -> torch.
     return (1.0 / inv).float()
 
 
+def ncc_bytes_per_pixel(num_views: int, hypotheses: int, chunk: int) -> int:
+    """Peak bytes per reference pixel of :func:`ncc_scores`: the warped chunk of hypotheses for every
+    source plus their windowed statistics (float32), and the score volume."""
+    return 4 * (chunk * num_views * 8 + hypotheses + 32)
+
+
 def ncc_scores(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, hyp: torch.Tensor,
                cfg: PlaneSweepConfig) -> torch.Tensor:
     """Aggregated NCC [D,H,W] in [-1,1] of per-pixel depth hypotheses hyp [D,H,W] for the reference

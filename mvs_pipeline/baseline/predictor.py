@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from ..depth_method import DepthPrediction, check_views, prepare_views, resolve_device, working_size
-from .plane_sweep import PlaneSweepConfig, plane_sweep
+from .plane_sweep import PlaneSweepConfig, ncc_bytes_per_pixel, plane_sweep
 
 
 class PlaneSweepPredictor:
@@ -30,8 +30,7 @@ class PlaneSweepPredictor:
     def estimate_memory(self, height: int, width: int, num_views: int) -> int:
         """Peak bytes: warped chunk of sources plus their windowed statistics (float32), and the score volume."""
         h, w = self.working_size(height, width)
-        per_pixel = 4 * (self.cfg.chunk * num_views * 8 + self.cfg.num_planes + 32)
-        return int(300e6 + h * w * per_pixel)
+        return int(300e6 + h * w * ncc_bytes_per_pixel(num_views, self.cfg.num_planes, self.cfg.chunk))
 
     def predict(self, images, K, cam_from_world, depth_min: float, depth_max: float) -> DepthPrediction:
         """Depth and NCC confidence of view 0 (arguments as DepthMethod.predict)."""

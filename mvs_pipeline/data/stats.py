@@ -87,6 +87,14 @@ def source_angles(K: np.ndarray, cam_from_world: np.ndarray, depths: np.ndarray,
     return out
 
 
+def axis_neighbours(cam_from_world: np.ndarray, ref: int, k: int) -> list[tuple[int, float]]:
+    """The ``k`` cameras whose optical axes are closest to camera ``ref``'s (itself excluded), nearest
+    first, each with the cosine of the angle between the axes; cam_from_world [V,4,4]."""
+    axes = cam_from_world[:, 2, :3]
+    cos = axes @ axes[ref]
+    return [(int(i), float(cos[i])) for i in np.argsort(-cos) if i != ref][:k]
+
+
 def axis_neighbour_angles(cam_from_world: np.ndarray, ranks: int = 4) -> np.ndarray:
     """Angles (degrees) [V,ranks] between each camera's optical axis and those of its ``ranks``
     nearest cameras by axis angle (how bench/eval_weights.py picks DTU sources)."""

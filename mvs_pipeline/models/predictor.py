@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..baseline.plane_sweep import PlaneSweepConfig, refine_depth
+from ..baseline.plane_sweep import PlaneSweepConfig, ncc_bytes_per_pixel, refine_depth
 from ..depth_method import (
     DepthPrediction,
     check_views,
@@ -91,7 +91,7 @@ class DepthPredictor:
             return int(network)
         # the refinement runs after the network's volumes are freed: NCC of one hypothesis chunk
         chunk = min(PlaneSweepConfig.chunk, self.refine_steps)
-        refine = _MEM_BASE + h * w * 4 * (chunk * num_views * 8 + self.refine_steps + 32)
+        refine = _MEM_BASE + h * w * ncc_bytes_per_pixel(num_views, self.refine_steps, chunk)
         return int(max(network, refine))
 
     def predict(self, images, K, cam_from_world, depth_min: float, depth_max: float) -> DepthPrediction:
@@ -106,8 +106,9 @@ class DepthPredictor:
         with torch.inference_mode():
             imgs, Ks = prepare_views(images, K, size, self.device)
             dev = self.device
-            args = (pad_views(imgs, SIZE_MULTIPLE), torch.from_numpy(Ks).float().to(dev)[None],
-                    torch.from_numpy(cam_from_world).float().to(dev)[None],
+            K_t = torch.from_numpy(Ks).float().to(dev)
+            T_t = torch.from_numpy(cam_from_world).float().to(dev)
+            args = (pad_views(imgs, SIZE_MULTIPLE), K_t[None], T_t[None],
                     torch.tensor([depth_min], dtype=torch.float32, device=dev),
                     torch.tensor([depth_max], dtype=torch.float32, device=dev))
             if self.autocast:
@@ -116,9 +117,8 @@ class DepthPredictor:
             else:
                 out = self.model(*args)
             if self.refine:
-                d, score = refine_depth(imgs[0], torch.from_numpy(Ks).float().to(dev),
-                                        torch.from_numpy(cam_from_world).float().to(dev),
-                                        out["depth"][0, :h, :w].float(), self.refine, self.refine_steps)
+                d, score = refine_depth(imgs[0], K_t, T_t, out["depth"][0, :h, :w].float(), self.refine,
+                                        self.refine_steps)
                 del out
                 depth, conf = d.cpu().numpy(), score.clamp(0, 1).cpu().numpy()
             else:

@@ -236,11 +236,10 @@ def _check_reserve(teacher_s: float, teacher_images: int, check_images: int, cfg
     return float(check_images * sweep * (1 + 2 * CHECK_NETWORKS))
 
 
-def _self_check(ws: Workspace, candidates: dict[str, Any], held: list[str], views: dict[str, ViewInfo],
-                cameras: dict, num_views: int) -> dict[str, dict[str, float]]:
-    """Consistency of each candidate's depth on the withheld images (maps of them and their two best
-    sources in OUT/adapt/check/<candidate>/)."""
-    check_names = _check_names(held, views, cameras)
+def _self_check(ws: Workspace, candidates: dict[str, Any], held: list[str], check_names: list[str],
+                views: dict[str, ViewInfo], cameras: dict, num_views: int) -> dict[str, dict[str, float]]:
+    """Consistency of each candidate's depth on the withheld images (maps of ``check_names``, the
+    withheld images and their two best sources, in OUT/adapt/check/<candidate>/)."""
     scores = {}
     for key, method in candidates.items():
         folder = ws.adapt_check_dir / key
@@ -288,10 +287,10 @@ def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
     crop = [max(64, shape[0] // 64 * 64), max(64, shape[1] // 64 * 64)]
     # what is left of the budget, less what the self-check will take (it runs at the depth stage's size)
     first = cameras[names[0]]
+    check_names = _check_names(held, views, cameras)
     # (a floor of 10 % for a resumed run, whose teacher time is not measured)
-    reserve = max(0.1 * cfg.budget_s, _check_reserve(times["teacher_s"], len(names),
-                                                     len(_check_names(held, views, cameras)), cfg, depth_cfg,
-                                                     (first.height, first.width)))
+    reserve = max(0.1 * cfg.budget_s, _check_reserve(times["teacher_s"], len(names), len(check_names), cfg,
+                                                     depth_cfg, (first.height, first.width)))
     seconds = cfg.budget_s - (time.perf_counter() - t_start) - reserve
     logger.info("adapt: %.0f s of the budget kept for the self-check, %.0f s left for fine-tuning", reserve,
                 max(0.0, seconds))
@@ -308,7 +307,7 @@ def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
                                                  device=depth_cfg.device, max_image_size=check_size),
                   "unadapted": DepthPredictor.from_weights(init, **as_run),
                   "adapted": DepthPredictor.from_weights(ws.adapt_weights_path, **as_run)}
-    scores = _self_check(ws, candidates, held, views, cameras, depth_cfg.num_views)
+    scores = _self_check(ws, candidates, held, check_names, views, cameras, depth_cfg.num_views)
     means = {k: float(np.mean(list(v.values()))) for k, v in scores.items()}
     winner = max(CANDIDATES, key=lambda k: (means[k], -CANDIDATES.index(k)))
     times["check_s"] = round(time.perf_counter() - t0, 1)
