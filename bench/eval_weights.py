@@ -1,8 +1,9 @@
 """Must-show evaluation of the shipped weights (docs/training.md):
 
 1. held-out synthetic scenes (exact GT): EPE, e1, e3, >1 %, >3 % (final and per stage) for the
-   shipped weights, the same followed by the depth stage's photometric refinement (``depth.refine``),
-   a randomly initialised MVSTER and the NCC plane-sweep baseline;
+   shipped weights, the same followed by the depth stage's photometric refinement (``depth.refine``:
+   local search and neighbour propagation), a randomly initialised MVSTER and the NCC plane-sweep
+   baseline, alone and with the same refinement;
 2. DTU scan24 with its calibrated cameras (no GT depth): geometric consistency (share of masked
    object pixels whose depth agrees with >= 2 neighbouring views: reprojection < 1 px and relative
    depth difference < 1 %), coverage (share of masked object pixels with a confident depth) and
@@ -24,7 +25,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mvs_pipeline.baseline.plane_sweep import PlaneSweepConfig, plane_sweep, refine_depth
+from mvs_pipeline.baseline.plane_sweep import PlaneSweepConfig, plane_sweep
+from mvs_pipeline.baseline.predictor import PlaneSweepPredictor
+from mvs_pipeline.baseline.refinement import photometric_refine
 from mvs_pipeline.data.datasets import DataConfig, MVSDataset, collate, find_scenes
 from mvs_pipeline.data.stats import axis_neighbours
 from mvs_pipeline.evaluation.depth import DepthMetrics, format_table
@@ -34,15 +37,22 @@ from mvs_pipeline.models import DEFAULT_WEIGHTS, MVSTER, load_checkpoint
 from mvs_pipeline.models.predictor import DepthPredictor
 from mvs_pipeline.stages.depth import DepthConfig
 
-METHODS = ("trained", "refined", "random", "ps_cascade", "ps_flat")
-REFINE = {"refine": DepthConfig.refine, "refine_steps": DepthConfig.refine_steps}  # the depth stage's defaults
+METHODS = ("trained", "refined", "random", "ps_cascade", "ps_flat", "ps_refined")
+REFINE = {"refine": DepthConfig.refine, "refine_steps": DepthConfig.refine_steps,
+          "refine_rounds": DepthConfig.refine_rounds}  # the depth stage's defaults
 
 
 class Refined:
-    """The network followed by the depth stage's photometric refinement (DepthPredictor ``refine``)."""
+    """A method (an MVSTER or a plane-sweep config) followed by the depth stage's photometric refinement."""
 
-    def __init__(self, model: MVSTER):
-        self.model = model
+    def __init__(self, base: MVSTER | PlaneSweepConfig):
+        self.base = base
+
+
+def refine(s: dict, depth: torch.Tensor) -> torch.Tensor:
+    """[1,H,W] ``depth`` [1,H,W] of sample ``s`` refined with the depth stage's defaults."""
+    return photometric_refine(s["images"][0], s["K"][0], s["cam_from_world"][0], depth[0], REFINE["refine"],
+                              REFINE["refine_steps"], REFINE["refine_rounds"])[0][None]
 
 
 def methods(weights: Path, ps_flat: int, which: tuple[str, ...] = METHODS) -> dict:
@@ -50,7 +60,8 @@ def methods(weights: Path, ps_flat: int, which: tuple[str, ...] = METHODS) -> di
     if "trained" in which:
         out["MVSTER shipped weights"] = load_checkpoint(weights)[0]
     if "refined" in which:
-        out[f"MVSTER shipped + NCC refine {REFINE['refine']:g}"] = Refined(load_checkpoint(weights)[0])
+        out[f"MVSTER shipped + NCC refine {REFINE['refine']:g} x{REFINE['refine_rounds']}"] = \
+            Refined(load_checkpoint(weights)[0])
     if "random" in which:
         torch.manual_seed(0)
         out["MVSTER random init"] = MVSTER().eval()
@@ -58,6 +69,9 @@ def methods(weights: Path, ps_flat: int, which: tuple[str, ...] = METHODS) -> di
         out["plane sweep NCC cascade 8-8-4-4"] = PlaneSweepConfig(schedule="cascade")
     if "ps_flat" in which:
         out[f"plane sweep NCC flat {ps_flat}"] = PlaneSweepConfig(schedule="flat", num_planes=ps_flat)
+    if "ps_refined" in which:
+        out[f"plane sweep {ps_flat} + NCC refine {REFINE['refine']:g} x{REFINE['refine_rounds']}"] = \
+            Refined(PlaneSweepConfig(schedule="flat", num_planes=ps_flat))
     return out
 
 
@@ -76,10 +90,14 @@ def eval_synthetic(root: Path, weights: Path, count: int, views: int, ps_flat: i
                 out = m(s["images"], s["K"], s["cam_from_world"], s["depth_min"], s["depth_max"])
                 metrics.add_output(out, s["depth"], s["mask"])
                 depth = out["depth"]
+            elif isinstance(m, Refined) and isinstance(m.base, torch.nn.Module):
+                out = m.base(s["images"], s["K"], s["cam_from_world"], s["depth_min"], s["depth_max"])
+                depth = refine(s, out["depth"])
+                metrics.add("final", depth, s["depth"], s["mask"])
             elif isinstance(m, Refined):
-                out = m.model(s["images"], s["K"], s["cam_from_world"], s["depth_min"], s["depth_max"])
-                depth = refine_depth(s["images"][0], s["K"][0], s["cam_from_world"][0], out["depth"][0],
-                                     REFINE["refine"], REFINE["refine_steps"])[0][None]
+                r = plane_sweep(s["images"][0], s["K"][0], s["cam_from_world"][0], float(s["depth_min"][0]),
+                                float(s["depth_max"][0]), m.base)
+                depth = refine(s, r["depth"][None])
                 metrics.add("final", depth, s["depth"], s["mask"])
             else:
                 r = plane_sweep(s["images"][0], s["K"][0], s["cam_from_world"][0], float(s["depth_min"][0]),
@@ -163,30 +181,17 @@ def eval_dtu(root: Path, weights: Path, refs: list[int], max_size: int, ps_flat:
         depths, confs, Ks = {}, {}, {}
         if isinstance(m, torch.nn.Module):
             pred = DepthPredictor(m, device="cpu", max_image_size=max_size)
+        elif isinstance(m, Refined) and isinstance(m.base, torch.nn.Module):
+            pred = DepthPredictor(m.base, device="cpu", max_image_size=max_size, **REFINE)
         elif isinstance(m, Refined):
-            pred = DepthPredictor(m.model, device="cpu", max_image_size=max_size, **REFINE)
+            pred = PlaneSweepPredictor(m.base, device="cpu", max_image_size=max_size, **REFINE)
         else:
-            pred = None
+            pred = PlaneSweepPredictor(m, device="cpu", max_image_size=max_size)
+        conf_thr = 0.5
         for i in needed:
             views = [i] + neighbours(poses_all, i, 4)
-            imgs = np.stack([image(v) for v in views])
-            if pred is not None:
-                r = pred.predict(imgs, Ks_full[views], poses_all[views], dmin, dmax)
-                depths[i], confs[i], Ks[i] = r.depth, r.confidence, r.K
-                conf_thr = 0.5
-            else:
-                H, W = imgs.shape[1:3]
-                s = max_size / max(H, W)
-                h, w = int(H * s) // 64 * 64, int(W * s) // 64 * 64
-                small = torch.from_numpy(np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA)
-                                                   for im in imgs])).permute(0, 3, 1, 2).float() / 255
-                K = Ks_full[views].copy()
-                K[:, 0] *= w / W
-                K[:, 1] *= h / H
-                r = plane_sweep(small, torch.from_numpy(K).float(), torch.from_numpy(poses_all[views]).float(),
-                                dmin, dmax, m)
-                depths[i], confs[i], Ks[i] = r["depth"].numpy(), r["confidence"].numpy(), K[0]
-                conf_thr = 0.5
+            r = pred.predict(np.stack([image(v) for v in views]), Ks_full[views], poses_all[views], dmin, dmax)
+            depths[i], confs[i], Ks[i] = r.depth, r.confidence, r.K
         cons_shares, cov_shares, calib = [], [], []
         for i in needed:
             h, w = depths[i].shape

@@ -13,10 +13,10 @@ from scenes import render_scene, write_workspace
 from mvs_pipeline.errors import ConfigError, InputError
 from mvs_pipeline.io.depthmap import load_map
 from mvs_pipeline.pipeline import load_pipeline_config, run_stage
-from mvs_pipeline.stages.adapt import CANDIDATES, CHECK_NETWORKS, AdaptConfig, _check_reserve
+from mvs_pipeline.stages.adapt import CANDIDATES, NETWORK_PLANES, AdaptConfig, _check_reserve
 from mvs_pipeline.stages.depth import DepthConfig
 
-TINY = {"budget_s": 60.0, "steps": 6, "resolution": 320, "teacher_planes": 48, "holdout": 2, "adabn_samples": 2}
+TINY = {"budget_s": 300.0, "steps": 6, "resolution": 320, "teacher_planes": 48, "holdout": 2, "adabn_samples": 2}
 
 
 @pytest.fixture(scope="module")
@@ -93,9 +93,10 @@ def test_report_shows_the_decision(adapted):
 
 def test_check_reserve_scales_the_teacher_time_to_the_depth_stage_size_and_planes():
     cfg = AdaptConfig(resolution=320, teacher_planes=64)
-    # 10 images of 480x640: the teacher worked at 240x320, the check at 480x640 with 96 planes
+    # 10 images of 480x640: the teacher worked at 240x320, the check at 480x640 with 96 planes; the
+    # refinement adds its hypotheses to every candidate (43 with 13 steps and 2 rounds)
     got = _check_reserve(20.0, 10, 9, cfg, DepthConfig(max_image_size=640, planes=96), (480, 640))
-    per_image = 2.0 * (96 / 64) * 4.0
-    assert got == pytest.approx(9 * per_image * (1 + 2 * CHECK_NETWORKS))
-    smaller = _check_reserve(20.0, 10, 9, cfg, DepthConfig(max_image_size=320, planes=64), (480, 640))
-    assert smaller == pytest.approx(9 * 2.0 * (1 + 2 * CHECK_NETWORKS))
+    per_hyp = 2.0 / (64 + 43)  # per teacher image at 240x320
+    assert got == pytest.approx(9 * 4.0 * per_hyp * (96 + 43 + 2 * (NETWORK_PLANES + 43)))
+    smaller = _check_reserve(20.0, 10, 9, cfg, DepthConfig(max_image_size=320, planes=64, refine=0), (480, 640))
+    assert smaller == pytest.approx(9 * 2.0 / 64 * (64 + 2 * NETWORK_PLANES))

@@ -88,3 +88,56 @@ def test_refine_depth_pulls_a_noisy_depth_onto_the_plane():
         refine_depth(images, K, poses, noisy, 0.03, 2, cfg)
     with pytest.raises(ValueError, match="odd smooth"):
         refine_depth(images, K, poses, noisy, 0.03, 13, cfg, smooth=4)
+
+
+def test_propagation_fixes_what_the_local_search_cannot_reach():
+    from mvs_pipeline.baseline.refinement import photometric_refine, refine_hypotheses, shifted_depths
+
+    images, K, poses = _fronto_parallel_views(500.0)
+    # a 12x16 block 8 % off: outside the +-3 % window of the local search, inside its neighbours' reach
+    start = torch.full((48, 64), 500.0)
+    start[18:30, 24:40] = 540.0
+    start[:2] = 0.0
+    cfg = PlaneSweepConfig(window=5)
+    block = (slice(20, 28), slice(26, 38))
+    local, _ = photometric_refine(images, K, poses, start, 0.03, 13, rounds=0, cfg=cfg)
+    assert float((torch.abs(local[block] - 500.0) / 500.0).median()) > 0.04
+    depth, score = photometric_refine(images, K, poses, start, 0.03, 13, rounds=2, cfg=cfg)
+    assert (torch.abs(depth[block] - 500.0) / 500.0 < 0.005).float().mean() > 0.9
+    assert (depth[:2] == 0).all() and (score[:2] == -1).all()  # invalid stays invalid
+    assert refine_hypotheses(13, 2) == 13 + 2 * (8 + 7)
+    d = torch.arange(6.0).reshape(2, 3)
+    assert shifted_depths(d, [(1, 0)])[0].tolist() == [[0.0, 1.0, 2.0], [0.0, 1.0, 2.0]]
+    with pytest.raises(ValueError, match="rounds must be >= 0"):
+        photometric_refine(images, K, poses, start, 0.03, 13, rounds=-1, cfg=cfg)
+
+
+def test_doctests_of_the_plane_sweep_and_the_refinement():
+    import doctest
+
+    from mvs_pipeline.baseline import plane_sweep as ps_module
+    from mvs_pipeline.baseline import refinement
+
+    for module in (ps_module, refinement):
+        result = doctest.testmod(module)
+        assert result.attempted > 0 and result.failed == 0, module.__name__
+
+
+def test_plane_sweep_predictor_refines_its_depth_when_asked():
+    from mvs_pipeline.baseline.predictor import PlaneSweepPredictor
+
+    images, K, poses = _fronto_parallel_views(500.0)
+    photos = images.permute(0, 2, 3, 1).numpy()  # [V,H,W,3] in [0,1]
+    errs, infos = {}, {}
+    for refine in (0.0, 0.03):
+        pred = PlaneSweepPredictor(PlaneSweepConfig(num_planes=12, window=5), device="cpu", max_image_size=64,
+                                   refine=refine)
+        r = pred.predict(photos, K.numpy(), poses.numpy(), 300.0, 900.0)
+        errs[refine] = float(np.median(np.abs(r.depth[4:-4, 23:-23] - 500.0) / 500.0))
+        infos[refine] = pred.info
+        assert r.confidence.min() >= 0 and r.confidence.max() <= 1
+    assert errs[0.03] < 0.5 * errs[0.0], errs
+    assert infos[0.0]["refine"] == 0.0 and "refine_rounds" not in infos[0.0]
+    assert infos[0.03]["refine_rounds"] == 2
+    with pytest.raises(ValueError, match="refine_rounds >= 0"):
+        PlaneSweepPredictor(refine=0.03, refine_rounds=-1)

@@ -2,7 +2,9 @@
 
 A classical estimator for the depth stage: same inputs, working size and outputs as MVSTER's
 :class:`~mvs_pipeline.models.predictor.DepthPredictor`, no learned weights. Confidence is the best
-NCC score clamped to [0, 1], so the fuse stage's photometric threshold reads "NCC above c".
+NCC score clamped to [0, 1], so the fuse stage's photometric threshold reads "NCC above c". With
+``refine`` > 0 its depth is refined as MVSTER's is (:func:`~.refinement.photometric_refine`: a local
+search, then rounds of neighbour propagation), and the confidence is the NCC after it.
 """
 
 from __future__ import annotations
@@ -12,17 +14,22 @@ import torch
 
 from ..depth_method import DepthPrediction, check_views, prepare_views, resolve_device, working_size
 from .plane_sweep import PlaneSweepConfig, ncc_bytes_per_pixel, plane_sweep
+from .refinement import check_refine_options, photometric_refine, refine_info
 
 
 class PlaneSweepPredictor:
-    """Winner-take-all NCC plane sweep over ``num_planes`` inverse-depth planes."""
+    """Winner-take-all NCC plane sweep over ``num_planes`` inverse-depth planes, optionally refined
+    (``refine``, ``refine_steps``, ``refine_rounds`` as :class:`~mvs_pipeline.models.predictor.DepthPredictor`'s)."""
 
     def __init__(self, cfg: PlaneSweepConfig | None = None, device: str | torch.device = "auto",
-                 max_image_size: int = 1152):
+                 max_image_size: int = 1152, refine: float = 0.0, refine_steps: int = 13, refine_rounds: int = 2):
+        check_refine_options(refine, refine_steps, refine_rounds)
         self.cfg = cfg or PlaneSweepConfig()
         self.device = resolve_device(device)
         self.max_image_size = int(max_image_size)
-        self.info = {"method": "planesweep", "num_planes": self.cfg.num_planes, "window": self.cfg.window}
+        self.refine, self.refine_steps, self.refine_rounds = float(refine), int(refine_steps), int(refine_rounds)
+        self.info = {"method": "planesweep", "num_planes": self.cfg.num_planes, "window": self.cfg.window,
+                     **refine_info(refine, refine_steps, refine_rounds)}
 
     def working_size(self, height: int, width: int) -> tuple[int, int]:
         return working_size(height, width, self.max_image_size)
@@ -39,9 +46,13 @@ class PlaneSweepPredictor:
         size = self.working_size(H, W)
         with torch.inference_mode():
             imgs, Ks = prepare_views(images, K, size, self.device)
-            out = plane_sweep(imgs[0], torch.from_numpy(Ks).float().to(self.device),
-                              torch.from_numpy(cam_from_world).float().to(self.device),
-                              float(depth_min), float(depth_max), self.cfg)
-        depth = out["depth"].float().cpu().numpy().astype(np.float32)
-        conf = out["confidence"].float().clamp(0, 1).cpu().numpy().astype(np.float32)
+            K_t = torch.from_numpy(Ks).float().to(self.device)
+            T_t = torch.from_numpy(cam_from_world).float().to(self.device)
+            out = plane_sweep(imgs[0], K_t, T_t, float(depth_min), float(depth_max), self.cfg)
+            depth, conf = out["depth"], out["confidence"]
+            if self.refine:
+                depth, conf = photometric_refine(imgs[0], K_t, T_t, depth, self.refine, self.refine_steps,
+                                                 self.refine_rounds, self.cfg)
+        depth = depth.float().cpu().numpy().astype(np.float32)
+        conf = conf.float().clamp(0, 1).cpu().numpy().astype(np.float32)
         return DepthPrediction(depth=depth, confidence=conf, K=Ks[0], size=size, photo_size=(H, W))

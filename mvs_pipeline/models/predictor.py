@@ -4,10 +4,11 @@ bottom and right to multiples of 64 for the network (K unchanged) and the maps c
 
 With ``refine`` > 0 the network's depth is then refined photometrically (R-MVSNet refines its depth
 maps in the same spirit): per pixel, ``refine_steps`` hypotheses within +-``refine`` (relative, in
-inverse depth) of the network's depth are scored by the plane sweep's NCC
-(:func:`~mvs_pipeline.baseline.plane_sweep.refine_depth`) and the best one, refined by a parabola, is
-the depth. The confidence is then that best NCC clamped to [0, 1], as the plane sweep's: a measured
-photo-consistency, where the network's own stage-4 probability (``refine`` = 0) is not calibrated.
+inverse depth) of the network's depth are scored by the plane sweep's NCC and the best one, refined by
+a parabola, is the depth; then ``refine_rounds`` rounds of neighbour propagation and a narrower search
+(:func:`~mvs_pipeline.baseline.refinement.photometric_refine`). The confidence is then the final NCC
+clamped to [0, 1], as the plane sweep's: a measured photo-consistency, where the network's own stage-4
+probability (``refine`` = 0) is not calibrated.
 
 Shape key: V views (reference first), H, W photo size, h, w working size.
 """
@@ -19,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..baseline.plane_sweep import PlaneSweepConfig, ncc_bytes_per_pixel, refine_depth
+from ..baseline.plane_sweep import PlaneSweepConfig, ncc_bytes_per_pixel
+from ..baseline.refinement import check_refine_options, photometric_refine, refine_info
 from ..depth_method import (
     DepthPrediction,
     check_views,
@@ -47,9 +49,8 @@ class DepthPredictor:
     """Runs an MVSTER on one reference view plus sources; resizing, device and precision handled here."""
 
     def __init__(self, model: MVSTER, device: str | torch.device = "auto", max_image_size: int = 1152,
-                 autocast: bool = False, refine: float = 0.0, refine_steps: int = 13):
-        if not 0 <= refine < 1 or (refine > 0 and refine_steps < 3):
-            raise ValueError(f"refine must be in [0, 1) and refine_steps >= 3, got {refine}, {refine_steps}")
+                 autocast: bool = False, refine: float = 0.0, refine_steps: int = 13, refine_rounds: int = 2):
+        check_refine_options(refine, refine_steps, refine_rounds)
         self.device = resolve_device(device)
         if self.device.type == "cpu":
             reuse_freed_memory()
@@ -58,12 +59,13 @@ class DepthPredictor:
         self.autocast = bool(autocast) and self.device.type == "cuda"
         self.refine = float(refine)
         self.refine_steps = int(refine_steps)
+        self.refine_rounds = int(refine_rounds)
         self.info: dict = {"method": "mvster"}
 
     @classmethod
     def from_weights(cls, path: Path | str | None = None, device: str | torch.device = "auto",
                      max_image_size: int = 1152, autocast: bool = False, refine: float = 0.0,
-                     refine_steps: int = 13, **overrides) -> DepthPredictor:
+                     refine_steps: int = 13, refine_rounds: int = 2, **overrides) -> DepthPredictor:
         """Predictor from a checkpoint; ``None`` = the weights shipped in the package."""
         from .checkpoint import DEFAULT_WEIGHTS, load_checkpoint
 
@@ -75,9 +77,8 @@ class DepthPredictor:
             path = DEFAULT_WEIGHTS
         model, info = load_checkpoint(path, **overrides)
         pred = cls(model, device=device, max_image_size=max_image_size, autocast=autocast, refine=refine,
-                   refine_steps=refine_steps)
-        pred.info = {"method": "mvster", **info, "refine": pred.refine,
-                     **({"refine_steps": pred.refine_steps} if pred.refine else {})}
+                   refine_steps=refine_steps, refine_rounds=refine_rounds)
+        pred.info = {"method": "mvster", **info, **refine_info(refine, refine_steps, refine_rounds)}
         return pred
 
     def working_size(self, height: int, width: int) -> tuple[int, int]:
@@ -117,8 +118,8 @@ class DepthPredictor:
             else:
                 out = self.model(*args)
             if self.refine:
-                d, score = refine_depth(imgs[0], K_t, T_t, out["depth"][0, :h, :w].float(), self.refine,
-                                        self.refine_steps)
+                d, score = photometric_refine(imgs[0], K_t, T_t, out["depth"][0, :h, :w].float(), self.refine,
+                                              self.refine_steps, self.refine_rounds)
                 del out
                 depth, conf = d.cpu().numpy(), score.clamp(0, 1).cpu().numpy()
             else:

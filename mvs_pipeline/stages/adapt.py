@@ -1,8 +1,8 @@
 """Stage ``adapt`` (with ``depth.adapt: on``): MVSTER fine-tunes itself on the user's own photos, and
 a self-check decides which depth method the depth stage then uses.
 
-1. **Teacher**: the NCC plane sweep (no training needed) on every image at ``resolution``
-   (``OUT/adapt/teacher/``).
+1. **Teacher**: the NCC plane sweep (no training needed) with the depth stage's photometric refinement
+   (``depth.refine``) on every image at ``resolution`` (``OUT/adapt/teacher/``).
 2. **Labels**: teacher depth kept where >= ``min_views`` other views agree (1 px / 1 %), written as a
    training scene (``OUT/adapt/labels/scene``, :mod:`mvs_pipeline.pseudo_labels`). ``holdout`` images
    are withheld (sources only, no labels) for step 4.
@@ -12,7 +12,7 @@ a self-check decides which depth method the depth stage then uses.
    ``OUT/adapt/weights.pt``.
 4. **Self-check**: teacher, unadapted and adapted MVSTER each compute depth for the withheld images
    and their best sources as the depth stage would run them (at ``depth.max_image_size``, the plane
-   sweep with ``depth.planes``, the networks with the photometric refinement ``depth.refine``); each
+   sweep with ``depth.planes``, all with the photometric refinement ``depth.refine``); each
    is scored by multi-view consistency (share of pixels that >= 2 sources agree with at 1 px / 1 %).
    The winner is what the depth stage runs, so adapting never makes the result worse than the best of
    the three; the summary and the report say which won
@@ -43,9 +43,9 @@ from ..workspace import Workspace, stem
 from .base import Stage
 
 CANDIDATES = ("teacher", "unadapted", "adapted")
-CHECK_NETWORKS = 0.3
-"""Time of one network candidate (MVSTER + refinement) in the self-check, relative to the plane sweep's
-(DTU, 640x480, 4 views: ~2.7 s against ~9 s per image)."""
+NETWORK_PLANES = 13
+"""Time of MVSTER's network in plane-sweep hypotheses at the same size and views (DTU, 640x480, 4 views:
+~1.2 s against ~9 s for 96 planes): the self-check's time model."""
 
 
 @dataclass
@@ -225,15 +225,18 @@ def _check_names(held: list[str], views: dict[str, ViewInfo], cameras: dict) -> 
 
 def _check_reserve(teacher_s: float, teacher_images: int, check_images: int, cfg: AdaptConfig, depth_cfg,
                    size: tuple[int, int]) -> float:
-    """Seconds the self-check will take, scaled from the teacher's measured time per image: the plane
-    sweep at the depth stage's size with its planes, plus the two networks with their refinement
-    (measured at about 0.3 of a 96-plane sweep each: CHECK_NETWORKS)."""
+    """Seconds the self-check will take, scaled from the teacher's measured time per image and pixel
+    and hypothesis: the plane sweep at the depth stage's size with its planes, and the two networks
+    (NETWORK_PLANES each), all with their refinement's hypotheses."""
+    from ..baseline.refinement import refine_hypotheses
     from ..depth_method import working_size
 
+    refine = refine_hypotheses(depth_cfg.refine_steps, depth_cfg.refine_rounds) if depth_cfg.refine else 0
     check_px = np.prod(working_size(*size, depth_cfg.max_image_size))
     teacher_px = np.prod(working_size(*size, cfg.resolution))
-    sweep = teacher_s / max(teacher_images, 1) * (depth_cfg.planes / cfg.teacher_planes) * (check_px / teacher_px)
-    return float(check_images * sweep * (1 + 2 * CHECK_NETWORKS))
+    per_hyp_px = teacher_s / max(teacher_images, 1) / teacher_px / (cfg.teacher_planes + refine)
+    hypotheses = depth_cfg.planes + refine + 2 * (NETWORK_PLANES + refine)
+    return float(check_images * check_px * per_hyp_px * hypotheses)
 
 
 def _self_check(ws: Workspace, candidates: dict[str, Any], held: list[str], check_names: list[str],
@@ -273,7 +276,7 @@ def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     teacher = PlaneSweepPredictor(PlaneSweepConfig(num_planes=cfg.teacher_planes), device=depth_cfg.device,
-                                  max_image_size=cfg.resolution)
+                                  max_image_size=cfg.resolution, **depth_cfg.refine_options)
     compute_maps(ws, teacher, names, views, cameras, ws.adapt_teacher_dir, depth_cfg.num_views, "adapt teacher")
     times["teacher_s"] = round(time.perf_counter() - t0, 1)
 
@@ -299,12 +302,10 @@ def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     # every candidate as the depth stage would run it: its resolution, the plane sweep's planes (the
-    # teacher's are fewer, for speed), the networks with the photometric refinement
+    # teacher's are fewer, for speed), the photometric refinement
     check_size = depth_cfg.max_image_size
-    as_run = {"device": depth_cfg.device, "max_image_size": check_size, "refine": depth_cfg.refine,
-              "refine_steps": depth_cfg.refine_steps}
-    candidates = {"teacher": PlaneSweepPredictor(PlaneSweepConfig(num_planes=depth_cfg.planes),
-                                                 device=depth_cfg.device, max_image_size=check_size),
+    as_run = {"device": depth_cfg.device, "max_image_size": check_size, **depth_cfg.refine_options}
+    candidates = {"teacher": PlaneSweepPredictor(PlaneSweepConfig(num_planes=depth_cfg.planes), **as_run),
                   "unadapted": DepthPredictor.from_weights(init, **as_run),
                   "adapted": DepthPredictor.from_weights(ws.adapt_weights_path, **as_run)}
     scores = _self_check(ws, candidates, held, check_names, views, cameras, depth_cfg.num_views)
@@ -344,7 +345,7 @@ def record(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
     # the depth options the self-check runs the candidates with belong to the adapt config too
     return {**to_dict(cfg), "init": depth_cfg.weights or "default", "num_views": depth_cfg.num_views,
             "check": {"max_image_size": depth_cfg.max_image_size, "planes": depth_cfg.planes,
-                      "refine": depth_cfg.refine, "refine_steps": depth_cfg.refine_steps}}
+                      **depth_cfg.refine_options}}
 
 
 def _clear(ws: Workspace) -> None:

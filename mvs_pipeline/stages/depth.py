@@ -39,6 +39,9 @@ from ..lru import LRUCache
 from ..workspace import Workspace
 from .base import Stage
 
+REFINE_KEYS = ("refine", "refine_steps", "refine_rounds")
+"""DepthConfig keys of the photometric refinement (both methods)."""
+
 AUTO_METHOD = "planesweep"
 """What ``method: auto`` runs without explicit weights: the plane sweep until the shipped MVSTER weights
 give the better cloud (measured in docs/training.md)."""
@@ -71,12 +74,18 @@ class DepthConfig:
     weights: str | None = None
     """method mvster: checkpoint (official or mvs_pipeline format); None = the weights shipped in the package."""
     refine: float = 0.03
-    """method mvster: after the network, search +-refine (relative, in inverse depth) around its depth
-    by the plane sweep's NCC and keep the best (sub-step) depth, with that NCC as the confidence
-    (docs/dense.md, "MVSTER with photometric refinement"); 0 = the network's own depth and stage-4
-    probability. On by default: with the shipped v4 weights it lifts DTU consistency 28.6 -> 70.4 %."""
+    """Photometric refinement of either method's depth: search +-refine (relative, in inverse depth)
+    around it by the plane sweep's NCC, keep the best (sub-step) depth, then ``refine_rounds`` rounds of
+    neighbour propagation; the final NCC is the confidence (docs/dense.md, "Photometric refinement").
+    0 = off (MVSTER: the network's own depth and stage-4 probability). On by default: on DTU scan24 it
+    lifts MVSTER v4's consistency 28.6 -> 89.1 % and the plane sweep's 78.5 -> 90.1 %."""
     refine_steps: int = 13
-    """method mvster, refine > 0: hypotheses of the refinement search."""
+    """refine > 0: hypotheses of the first local search (each later round searches +-refine / 2 with
+    half as many)."""
+    refine_rounds: int = 2
+    """refine > 0: rounds of neighbour propagation after the first search (each pixel tries the depths
+    found 4 and 12 pixels away and keeps the better NCC, then searches around it again), which carry a
+    good depth across a surface where the first search could not reach it (docs/dense.md)."""
     planes: int = 96
     """method planesweep: inverse-depth planes."""
     adapt: Literal["off", "on"] = "off"
@@ -106,12 +115,18 @@ class DepthConfig:
         "num_views": Bounds(2, 64), "max_image_size": Bounds(64, 16384), "memory_limit_gb": Bounds(0),
         "preview_size": Bounds(16, 4096), "image_cache": Bounds(2), "num_threads": Bounds(0, 1024),
         "planes": Bounds(2, 1024), "refine": Bounds(0, 0.5), "refine_steps": Bounds(3, 256),
+        "refine_rounds": Bounds(0, 16),
         "ray_workers": Bounds(0, 100000), "ray_threads": Bounds(1, 1024),
         "ray_gpus": Bounds(0, 64), "ray_retries": Bounds(0, 100),
     }
 
     def __post_init__(self) -> None:
         check_bounds(self)
+
+    @property
+    def refine_options(self) -> dict[str, float | int]:
+        """The refinement keyword arguments of both methods' predictors."""
+        return {k: getattr(self, k) for k in REFINE_KEYS}
 
     @property
     def chosen_method(self) -> str:
@@ -134,7 +149,7 @@ def _build_mvster(cfg: DepthConfig) -> DepthMethod:
     from ..models.predictor import DepthPredictor
 
     return DepthPredictor.from_weights(cfg.weights, device=cfg.device, max_image_size=cfg.max_image_size,
-                                       refine=cfg.refine, refine_steps=cfg.refine_steps)
+                                       **cfg.refine_options)
 
 
 def _build_planesweep(cfg: DepthConfig) -> DepthMethod:
@@ -142,12 +157,12 @@ def _build_planesweep(cfg: DepthConfig) -> DepthMethod:
     from ..baseline.predictor import PlaneSweepPredictor
 
     return PlaneSweepPredictor(PlaneSweepConfig(num_planes=cfg.planes), device=cfg.device,
-                               max_image_size=cfg.max_image_size)
+                               max_image_size=cfg.max_image_size, **cfg.refine_options)
 
 
 METHODS: dict[str, MethodSpec] = {
-    "mvster": MethodSpec(_build_mvster, keys=("weights", "refine", "refine_steps")),
-    "planesweep": MethodSpec(_build_planesweep, keys=("planes",)),
+    "mvster": MethodSpec(_build_mvster, keys=("weights", *REFINE_KEYS)),
+    "planesweep": MethodSpec(_build_planesweep, keys=("planes", *REFINE_KEYS)),
 }
 _METHOD_KEYS = {k for spec in METHODS.values() for k in spec.keys}
 

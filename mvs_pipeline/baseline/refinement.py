@@ -1,0 +1,92 @@
+"""Photometric refinement of a depth map by local search and neighbour propagation.
+
+Any depth map (the network's, the plane sweep's) is improved with the plane sweep's aggregated NCC as
+the only measure: a local search around each pixel's depth (:func:`~.plane_sweep.refine_depth`), then
+``rounds`` of PatchMatch-style propagation (Bleyer et al. 2011; Schoenberger et al. 2016: a pixel
+tries the depths its neighbours found and keeps the better one) each followed by a narrower local
+search. The local search alone cannot leave its window, so a pixel whose start is several percent off
+stays wrong; propagation carries a good depth across a surface in a few rounds, as far as its
+neighbours reach (2 x 4 and 12 pixels per round here).
+
+Shape key: V views (reference first), N candidates, H, W.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from .plane_sweep import PlaneSweepConfig, ncc_scores, refine_depth
+
+SPREAD = 4
+"""Propagation distance in pixels: each round offers a pixel the depths found SPREAD and 3 * SPREAD
+pixels away in the four axis directions."""
+
+
+def shifted_depths(depth: torch.Tensor, offsets: list[tuple[int, int]]) -> torch.Tensor:
+    """Candidates [N,H,W]: depth [H,W] moved by each (dy, dx) of ``offsets``, so that candidate n at
+    pixel (y, x) is the depth at (y - dy, x - dx), borders repeated (never wrapped around).
+
+    >>> d = torch.arange(3.0)[None].expand(2, 3)
+    >>> shifted_depths(d, [(0, 1)])[0].tolist()
+    [[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]]
+    """
+    H, W = depth.shape
+    p = max(max(abs(dy), abs(dx)) for dy, dx in offsets)
+    padded = F.pad(depth[None, None], [p, p, p, p], mode="replicate")[0, 0]
+    return torch.stack([padded[p - dy:p - dy + H, p - dx:p - dx + W] for dy, dx in offsets])
+
+
+def propagate_depth(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth: torch.Tensor,
+                    score: torch.Tensor, spread: int = SPREAD, cfg: PlaneSweepConfig | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """One propagation round: (depth [H,W], score [H,W]) where each pixel keeps its depth or takes the
+    neighbour depth (``spread`` and 3 x ``spread`` pixels away, four directions) with the higher NCC.
+
+    images [V,3,H,W], K [V,3,3], cam_from_world [V,4,4], depth [H,W] (0 = invalid, kept), score [H,W]
+    its NCC (as :func:`~.plane_sweep.refine_depth` returns it).
+    """
+    if spread < 1:
+        raise ValueError(f"propagation spread must be >= 1 pixel, got {spread}")
+    offsets = [(dy * s, dx * s) for s in (spread, 3 * spread)
+               for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0))]
+    cands = shifted_depths(depth, offsets)
+    cands = torch.where(cands > 0, cands, depth[None])  # an invalid neighbour offers nothing new
+    scores = ncc_scores(images.float(), K.float(), cam_from_world.float(), cands, cfg or PlaneSweepConfig())
+    best, idx = scores.to(depth.device).max(0)
+    take = (best > score) & (depth > 0)
+    return (torch.where(take, cands.gather(0, idx[None])[0], depth),
+            torch.where(take, best, score))
+
+
+def photometric_refine(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth: torch.Tensor,
+                       rel_range: float, steps: int, rounds: int, cfg: PlaneSweepConfig | None = None
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Refined (depth [H,W], NCC [H,W]): a local search of ``steps`` hypotheses within +-``rel_range``
+    (inverse depth), then ``rounds`` x (propagation, local search within +-rel_range / 2 with
+    (steps + 1) // 2 hypotheses). Arguments as :func:`~.plane_sweep.refine_depth`; 0 = invalid, kept.
+    """
+    if rounds < 0:
+        raise ValueError(f"refinement rounds must be >= 0, got {rounds}")
+    depth, score = refine_depth(images, K, cam_from_world, depth, rel_range, steps, cfg)
+    for _ in range(rounds):
+        depth, score = propagate_depth(images, K, cam_from_world, depth, score, cfg=cfg)
+        depth, score = refine_depth(images, K, cam_from_world, depth, rel_range / 2, max(3, (steps + 1) // 2), cfg)
+    return depth, score
+
+
+def check_refine_options(refine: float, steps: int, rounds: int) -> None:
+    """ValueError unless 0 <= refine < 1 (0 = off), steps >= 3 and rounds >= 0 (the predictors' options)."""
+    if not 0 <= refine < 1 or (refine > 0 and steps < 3) or rounds < 0:
+        raise ValueError(f"refine must be in [0, 1), refine_steps >= 3 and refine_rounds >= 0, got "
+                         f"{refine}, {steps}, {rounds}")
+
+
+def refine_info(refine: float, steps: int, rounds: int) -> dict[str, float | int]:
+    """The refinement settings as a depth method records them in its ``info`` (steps, rounds only when on)."""
+    return {"refine": float(refine), **({"refine_steps": int(steps), "refine_rounds": int(rounds)} if refine else {})}
+
+
+def refine_hypotheses(steps: int, rounds: int) -> int:
+    """NCC evaluations per pixel of :func:`photometric_refine` (its cost, against a plane sweep's planes)."""
+    return steps + rounds * (8 + max(3, (steps + 1) // 2))
