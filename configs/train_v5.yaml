@@ -8,7 +8,7 @@
 #   (mvs-recon pseudo-labels of plane-sweep workspaces; DTU scan24 is the evaluation set, not used)
 base: train_v4.yaml
 model:
-  init: mvs_pipeline/weights/mvster_synth_v4.pt
+  init: mvs_pipeline/weights/mvster_synth_v4.pt  # in git history (commit 7c69d85); the next phase starts from v5
 optim:
   lr: 0.0003
 train:

@@ -287,7 +287,8 @@ def prepare(ws: Workspace, cfg: DepthConfig, method: DepthMethod | None = None) 
                     f" with {cfg.weights}" if cfg.weights else "")
     elif cfg.method == "auto":
         why = "weights were given" if cfg.weights else \
-            "the shipped MVSTER weights are still undertrained; --depth-method mvster runs the network"
+            "with the shipped MVSTER weights the plane sweep gives the better cloud (README \"Weights\"); " \
+            "--depth-method mvster runs the network, about 3x faster"
         logger.info("depth: method auto -> %s (%s)", cfg.chosen_method, why)
     return {"method": method if method is not None else METHODS[cfg.chosen_method].build(cfg)}
 
