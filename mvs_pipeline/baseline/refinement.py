@@ -23,6 +23,21 @@ SPREAD = 4
 pixels away in the four axis directions."""
 
 
+def propagation_offsets(spread: int = SPREAD) -> list[tuple[int, int]]:
+    """The (dy, dx) a propagation round takes depths from: ``spread`` and 3 x ``spread`` pixels away in
+    the four axis directions.
+
+    >>> len(propagation_offsets(4)), propagation_offsets(4)[4]
+    (8, (0, 12))
+    """
+    return [(dy * s, dx * s) for s in (spread, 3 * spread) for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0))]
+
+
+def round_steps(steps: int) -> int:
+    """Hypotheses of the local search after each propagation round (half of the first search's)."""
+    return max(3, (steps + 1) // 2)
+
+
 def shifted_depths(depth: torch.Tensor, offsets: list[tuple[int, int]]) -> torch.Tensor:
     """Candidates [N,H,W]: depth [H,W] moved by each (dy, dx) of ``offsets``, so that candidate n at
     pixel (y, x) is the depth at (y - dy, x - dx), borders repeated (never wrapped around).
@@ -48,9 +63,7 @@ def propagate_depth(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch
     """
     if spread < 1:
         raise ValueError(f"propagation spread must be >= 1 pixel, got {spread}")
-    offsets = [(dy * s, dx * s) for s in (spread, 3 * spread)
-               for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0))]
-    cands = shifted_depths(depth, offsets)
+    cands = shifted_depths(depth, propagation_offsets(spread))
     cands = torch.where(cands > 0, cands, depth[None])  # an invalid neighbour offers nothing new
     scores = ncc_scores(images.float(), K.float(), cam_from_world.float(), cands, cfg or PlaneSweepConfig())
     best, idx = scores.to(depth.device).max(0)
@@ -64,14 +77,14 @@ def photometric_refine(images: torch.Tensor, K: torch.Tensor, cam_from_world: to
                        ) -> tuple[torch.Tensor, torch.Tensor]:
     """Refined (depth [H,W], NCC [H,W]): a local search of ``steps`` hypotheses within +-``rel_range``
     (inverse depth), then ``rounds`` x (propagation, local search within +-rel_range / 2 with
-    (steps + 1) // 2 hypotheses). Arguments as :func:`~.plane_sweep.refine_depth`; 0 = invalid, kept.
+    :func:`round_steps` hypotheses). Arguments as :func:`~.plane_sweep.refine_depth`; 0 = invalid, kept.
     """
     if rounds < 0:
         raise ValueError(f"refinement rounds must be >= 0, got {rounds}")
     depth, score = refine_depth(images, K, cam_from_world, depth, rel_range, steps, cfg)
     for _ in range(rounds):
         depth, score = propagate_depth(images, K, cam_from_world, depth, score, cfg=cfg)
-        depth, score = refine_depth(images, K, cam_from_world, depth, rel_range / 2, max(3, (steps + 1) // 2), cfg)
+        depth, score = refine_depth(images, K, cam_from_world, depth, rel_range / 2, round_steps(steps), cfg)
     return depth, score
 
 
@@ -89,4 +102,4 @@ def refine_info(refine: float, steps: int, rounds: int) -> dict[str, float | int
 
 def refine_hypotheses(steps: int, rounds: int) -> int:
     """NCC evaluations per pixel of :func:`photometric_refine` (its cost, against a plane sweep's planes)."""
-    return steps + rounds * (8 + max(3, (steps + 1) // 2))
+    return steps + rounds * (len(propagation_offsets()) + round_steps(steps))
