@@ -27,7 +27,6 @@ import torch.nn.functional as F
 
 from mvs_pipeline.baseline.plane_sweep import PlaneSweepConfig, plane_sweep
 from mvs_pipeline.baseline.predictor import PlaneSweepPredictor
-from mvs_pipeline.baseline.refinement import photometric_refine
 from mvs_pipeline.data.datasets import DataConfig, MVSDataset, collate, find_scenes
 from mvs_pipeline.data.stats import axis_neighbours
 from mvs_pipeline.evaluation.depth import DepthMetrics, format_table
@@ -38,8 +37,8 @@ from mvs_pipeline.models.predictor import DepthPredictor
 from mvs_pipeline.stages.depth import DepthConfig
 
 METHODS = ("trained", "refined", "random", "ps_cascade", "ps_flat", "ps_refined")
-REFINE = {"refine": DepthConfig.refine, "refine_steps": DepthConfig.refine_steps,
-          "refine_rounds": DepthConfig.refine_rounds}  # the depth stage's defaults
+REFINEMENT = DepthConfig().refinement  # the depth stage's defaults
+REFINE = DepthConfig().refine_options
 
 
 class Refined:
@@ -51,8 +50,7 @@ class Refined:
 
 def refine(s: dict, depth: torch.Tensor) -> torch.Tensor:
     """[1,H,W] ``depth`` [1,H,W] of sample ``s`` refined with the depth stage's defaults."""
-    return photometric_refine(s["images"][0], s["K"][0], s["cam_from_world"][0], depth[0], REFINE["refine"],
-                              REFINE["refine_steps"], REFINE["refine_rounds"])[0][None]
+    return REFINEMENT(s["images"][0], s["K"][0], s["cam_from_world"][0], depth[0])[0][None]
 
 
 def methods(weights: Path, ps_flat: int, which: tuple[str, ...] = METHODS) -> dict:
@@ -94,26 +92,23 @@ def eval_synthetic(root: Path, weights: Path, count: int, views: int, ps_flat: i
                 out = m.base(s["images"], s["K"], s["cam_from_world"], s["depth_min"], s["depth_max"])
                 depth = refine(s, out["depth"])
                 metrics.add("final", depth, s["depth"], s["mask"])
-            elif isinstance(m, Refined):
+            else:  # the plane sweep, refined or not
                 r = plane_sweep(s["images"][0], s["K"][0], s["cam_from_world"][0], float(s["depth_min"][0]),
-                                float(s["depth_max"][0]), m.base)
-                depth = refine(s, r["depth"][None])
+                                float(s["depth_max"][0]), m.base if isinstance(m, Refined) else m)
+                depth = refine(s, r["depth"][None]) if isinstance(m, Refined) else r["depth"][None]
                 metrics.add("final", depth, s["depth"], s["mask"])
-            else:
-                r = plane_sweep(s["images"][0], s["K"][0], s["cam_from_world"][0], float(s["depth_min"][0]),
-                                float(s["depth_max"][0]), m)
-                metrics.add("final", r["depth"][None], s["depth"], s["mask"])
-                depth = r["depth"][None]
             # EPE is a mean: a few pixels beyond the range (far half-bins) can dominate it
             clamped = depth.clamp(float(s["depth_min"][0]), float(s["depth_max"][0]))
             metrics.add("clamped", clamped, s["depth"], s["mask"])
         res = metrics.result()
         times[name] = (time.perf_counter() - t0) / len(idx)
         rows[name] = res["final"]
-        rows[f"  {name.split()[-1]} clamped to range"] = res["clamped"]
+        # sub-rows named after their method (two refined methods share the last word of their name)
+        short = name.replace("MVSTER shipped", "MVSTER").replace(" + NCC refine", " + refine")
+        rows[f"  {short}, clamped to range"] = res["clamped"]
         for k in ("stage1", "stage2", "stage3"):
             if k in res:
-                rows[f"  {name.split()[-1]} {k}"] = res[k]
+                rows[f"  {short}, {k}"] = res[k]
         print(f"  {name}: {times[name]:.1f} s/view", flush=True)
     print(format_table(rows, f"Synthetic held-out set {root} ({len(idx)} reference views, {views} views each, "
                              "256x320)"))

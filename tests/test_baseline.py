@@ -105,7 +105,7 @@ def test_propagation_fixes_what_the_local_search_cannot_reach():
     depth, score = photometric_refine(images, K, poses, start, 0.03, 13, rounds=2, cfg=cfg)
     assert (torch.abs(depth[block] - 500.0) / 500.0 < 0.005).float().mean() > 0.9
     assert (depth[:2] == 0).all() and (score[:2] == -1).all()  # invalid stays invalid
-    assert refine_hypotheses(13, 2) == 13 + 2 * (8 + 7)
+    assert refine_hypotheses(13, 2) == 13 + 2 * (16 + 7)
     d = torch.arange(6.0).reshape(2, 3)
     assert shifted_depths(d, [(1, 0)])[0].tolist() == [[0.0, 1.0, 2.0], [0.0, 1.0, 2.0]]
     with pytest.raises(ValueError, match="rounds must be >= 0"):

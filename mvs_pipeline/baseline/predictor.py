@@ -14,7 +14,7 @@ import torch
 
 from ..depth_method import DepthPrediction, check_views, prepare_views, resolve_device, working_size
 from .plane_sweep import PlaneSweepConfig, ncc_bytes_per_pixel, plane_sweep
-from .refinement import check_refine_options, photometric_refine, refine_info
+from .refinement import Refinement
 
 
 class PlaneSweepPredictor:
@@ -23,13 +23,12 @@ class PlaneSweepPredictor:
 
     def __init__(self, cfg: PlaneSweepConfig | None = None, device: str | torch.device = "auto",
                  max_image_size: int = 1152, refine: float = 0.0, refine_steps: int = 13, refine_rounds: int = 2):
-        check_refine_options(refine, refine_steps, refine_rounds)
+        self.refinement = Refinement(refine, refine_steps, refine_rounds)
         self.cfg = cfg or PlaneSweepConfig()
         self.device = resolve_device(device)
         self.max_image_size = int(max_image_size)
-        self.refine, self.refine_steps, self.refine_rounds = float(refine), int(refine_steps), int(refine_rounds)
         self.info = {"method": "planesweep", "num_planes": self.cfg.num_planes, "window": self.cfg.window,
-                     **refine_info(refine, refine_steps, refine_rounds)}
+                     **self.refinement.info}
 
     def working_size(self, height: int, width: int) -> tuple[int, int]:
         return working_size(height, width, self.max_image_size)
@@ -50,9 +49,8 @@ class PlaneSweepPredictor:
             T_t = torch.from_numpy(cam_from_world).float().to(self.device)
             out = plane_sweep(imgs[0], K_t, T_t, float(depth_min), float(depth_max), self.cfg)
             depth, conf = out["depth"], out["confidence"]
-            if self.refine:
-                depth, conf = photometric_refine(imgs[0], K_t, T_t, depth, self.refine, self.refine_steps,
-                                                 self.refine_rounds, self.cfg)
+            if self.refinement:
+                depth, conf = self.refinement(imgs[0], K_t, T_t, depth, self.cfg)
         depth = depth.float().cpu().numpy().astype(np.float32)
         conf = conf.float().clamp(0, 1).cpu().numpy().astype(np.float32)
         return DepthPrediction(depth=depth, confidence=conf, K=Ks[0], size=size, photo_size=(H, W))

@@ -6,12 +6,14 @@ the only measure: a local search around each pixel's depth (:func:`~.plane_sweep
 tries the depths its neighbours found and keeps the better one) each followed by a narrower local
 search. The local search alone cannot leave its window, so a pixel whose start is several percent off
 stays wrong; propagation carries a good depth across a surface in a few rounds, as far as its
-neighbours reach (2 x 4 and 12 pixels per round here).
+neighbours reach (4 and 12 pixels per round here, in the eight axis and diagonal directions).
 
 Shape key: V views (reference first), N candidates, H, W.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -20,17 +22,22 @@ from .plane_sweep import PlaneSweepConfig, ncc_scores, refine_depth
 
 SPREAD = 4
 """Propagation distance in pixels: each round offers a pixel the depths found SPREAD and 3 * SPREAD
-pixels away in the four axis directions."""
+pixels away in the four axis and the four diagonal directions."""
+
+DIRECTIONS = ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (-1, -1), (1, -1), (-1, 1))
+"""(dy, dx) unit steps of propagation. The diagonals (16 candidates a round, not 8) lift DTU scan24's
+consistency after two rounds from 89.7 to 91.0 % (MVSTER v5) and 90.1 to 91.1 % (plane sweep), more
+than a third round along the axes does (90.6, 90.4 %) for the same time (docs/dense.md)."""
 
 
 def propagation_offsets(spread: int = SPREAD) -> list[tuple[int, int]]:
     """The (dy, dx) a propagation round takes depths from: ``spread`` and 3 x ``spread`` pixels away in
-    the four axis directions.
+    each of the eight :data:`DIRECTIONS`.
 
-    >>> len(propagation_offsets(4)), propagation_offsets(4)[4]
-    (8, (0, 12))
+    >>> len(propagation_offsets(4)), propagation_offsets(4)[4], propagation_offsets(4)[-1]
+    (16, (4, 4), (-12, 12))
     """
-    return [(dy * s, dx * s) for s in (spread, 3 * spread) for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0))]
+    return [(dy * s, dx * s) for s in (spread, 3 * spread) for dy, dx in DIRECTIONS]
 
 
 def round_steps(steps: int) -> int:
@@ -56,7 +63,7 @@ def propagate_depth(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch
                     score: torch.Tensor, spread: int = SPREAD, cfg: PlaneSweepConfig | None = None
                     ) -> tuple[torch.Tensor, torch.Tensor]:
     """One propagation round: (depth [H,W], score [H,W]) where each pixel keeps its depth or takes the
-    neighbour depth (``spread`` and 3 x ``spread`` pixels away, four directions) with the higher NCC.
+    neighbour depth (``spread`` and 3 x ``spread`` pixels away, eight directions) with the higher NCC.
 
     images [V,3,H,W], K [V,3,3], cam_from_world [V,4,4], depth [H,W] (0 = invalid, kept), score [H,W]
     its NCC (as :func:`~.plane_sweep.refine_depth` returns it).
@@ -88,18 +95,44 @@ def photometric_refine(images: torch.Tensor, K: torch.Tensor, cam_from_world: to
     return depth, score
 
 
-def check_refine_options(refine: float, steps: int, rounds: int) -> None:
-    """ValueError unless 0 <= refine < 1 (0 = off), steps >= 3 and rounds >= 0 (the predictors' options)."""
-    if not 0 <= refine < 1 or (refine > 0 and steps < 3) or rounds < 0:
-        raise ValueError(f"refine must be in [0, 1), refine_steps >= 3 and refine_rounds >= 0, got "
-                         f"{refine}, {steps}, {rounds}")
-
-
-def refine_info(refine: float, steps: int, rounds: int) -> dict[str, float | int]:
-    """The refinement settings as a depth method records them in its ``info`` (steps, rounds only when on)."""
-    return {"refine": float(refine), **({"refine_steps": int(steps), "refine_rounds": int(rounds)} if refine else {})}
-
-
 def refine_hypotheses(steps: int, rounds: int) -> int:
     """NCC evaluations per pixel of :func:`photometric_refine` (its cost, against a plane sweep's planes)."""
     return steps + rounds * (len(propagation_offsets()) + round_steps(steps))
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """The refinement as a depth method runs it (the depth stage's ``refine``, ``refine_steps`` and
+    ``refine_rounds``); false when off (``rel_range`` 0).
+
+    >>> bool(Refinement()), Refinement(0.03).hypotheses, Refinement(0.03).info["refine_rounds"]
+    (False, 59, 2)
+    """
+
+    rel_range: float = 0.0
+    steps: int = 13
+    rounds: int = 2
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.rel_range < 1 or (self.rel_range > 0 and self.steps < 3) or self.rounds < 0:
+            raise ValueError(f"refine must be in [0, 1), refine_steps >= 3 and refine_rounds >= 0, got "
+                             f"{self.rel_range}, {self.steps}, {self.rounds}")
+
+    def __bool__(self) -> bool:
+        return self.rel_range > 0
+
+    @property
+    def hypotheses(self) -> int:
+        """NCC evaluations per pixel (0 when off)."""
+        return refine_hypotheses(self.steps, self.rounds) if self else 0
+
+    @property
+    def info(self) -> dict[str, float | int]:
+        """The settings as a depth method records them in its ``info`` (steps and rounds only when on)."""
+        on = {"refine_steps": int(self.steps), "refine_rounds": int(self.rounds)} if self else {}
+        return {"refine": float(self.rel_range), **on}
+
+    def __call__(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth: torch.Tensor,
+                 cfg: PlaneSweepConfig | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """:func:`photometric_refine` with these settings (call only when on)."""
+        return photometric_refine(images, K, cam_from_world, depth, self.rel_range, self.steps, self.rounds, cfg)

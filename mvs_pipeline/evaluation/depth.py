@@ -77,9 +77,10 @@ class DepthMetrics:
 def format_table(rows: dict[str, dict[str, float]], title: str = "") -> str:
     """A plain text table of ``{row_name: metrics}``."""
     lines = [title] if title else []
-    lines.append(f"{'':28s} {'EPE':>9s} {'e1 %':>7s} {'e3 %':>7s} {'>1% %':>7s} {'>3% %':>7s} {'pixels':>10s}")
+    width = max([28, *map(len, rows)])
+    lines.append(f"{'':{width}s} {'EPE':>9s} {'e1 %':>7s} {'e3 %':>7s} {'>1% %':>7s} {'>3% %':>7s} {'pixels':>10s}")
     for name, m in rows.items():
-        lines.append(f"{name:28s} {m['epe']:9.3f} {m['e1']:7.2f} {m['e3']:7.2f} {m['rel1']:7.2f} "
+        lines.append(f"{name:{width}s} {m['epe']:9.3f} {m['e1']:7.2f} {m['e3']:7.2f} {m['rel1']:7.2f} "
                      f"{m['rel3']:7.2f} {int(m['pixels']):10d}")
     return "\n".join(lines)
 

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ..baseline.plane_sweep import PlaneSweepConfig, ncc_bytes_per_pixel
-from ..baseline.refinement import check_refine_options, photometric_refine, refine_info
+from ..baseline.refinement import Refinement, propagation_offsets
 from ..depth_method import (
     DepthPrediction,
     check_views,
@@ -50,16 +50,13 @@ class DepthPredictor:
 
     def __init__(self, model: MVSTER, device: str | torch.device = "auto", max_image_size: int = 1152,
                  autocast: bool = False, refine: float = 0.0, refine_steps: int = 13, refine_rounds: int = 2):
-        check_refine_options(refine, refine_steps, refine_rounds)
+        self.refinement = Refinement(refine, refine_steps, refine_rounds)
         self.device = resolve_device(device)
         if self.device.type == "cpu":
             reuse_freed_memory()
         self.model = model.to(self.device).eval()
         self.max_image_size = int(max_image_size)
         self.autocast = bool(autocast) and self.device.type == "cuda"
-        self.refine = float(refine)
-        self.refine_steps = int(refine_steps)
-        self.refine_rounds = int(refine_rounds)
         self.info: dict = {"method": "mvster"}
 
     @classmethod
@@ -78,7 +75,7 @@ class DepthPredictor:
         model, info = load_checkpoint(path, **overrides)
         pred = cls(model, device=device, max_image_size=max_image_size, autocast=autocast, refine=refine,
                    refine_steps=refine_steps, refine_rounds=refine_rounds)
-        pred.info = {"method": "mvster", **info, **refine_info(refine, refine_steps, refine_rounds)}
+        pred.info = {"method": "mvster", **info, **pred.refinement.info}
         return pred
 
     def working_size(self, height: int, width: int) -> tuple[int, int]:
@@ -88,11 +85,12 @@ class DepthPredictor:
         """Estimated peak resident bytes of :meth:`predict` for a photo size and view count (CPU model)."""
         h, w = padded_size(*self.working_size(height, width), SIZE_MULTIPLE)
         network = _MEM_BASE + h * w * (_MEM_PER_PIXEL + _MEM_PER_VIEW_PIXEL * num_views)
-        if not self.refine:
+        if not self.refinement:
             return int(network)
         # the refinement runs after the network's volumes are freed: NCC of one hypothesis chunk
-        chunk = min(PlaneSweepConfig.chunk, self.refine_steps)
-        refine = _MEM_BASE + h * w * ncc_bytes_per_pixel(num_views, self.refine_steps, chunk)
+        steps = max(self.refinement.steps, len(propagation_offsets()))
+        chunk = min(PlaneSweepConfig.chunk, steps)
+        refine = _MEM_BASE + h * w * ncc_bytes_per_pixel(num_views, steps, chunk)
         return int(max(network, refine))
 
     def predict(self, images, K, cam_from_world, depth_min: float, depth_max: float) -> DepthPrediction:
@@ -117,9 +115,8 @@ class DepthPredictor:
                     out = self.model(*args)
             else:
                 out = self.model(*args)
-            if self.refine:
-                d, score = photometric_refine(imgs[0], K_t, T_t, out["depth"][0, :h, :w].float(), self.refine,
-                                              self.refine_steps, self.refine_rounds)
+            if self.refinement:
+                d, score = self.refinement(imgs[0], K_t, T_t, out["depth"][0, :h, :w].float())
                 del out
                 depth, conf = d.cpu().numpy(), score.clamp(0, 1).cpu().numpy()
             else:

@@ -228,10 +228,9 @@ def _check_reserve(teacher_s: float, teacher_images: int, check_images: int, cfg
     """Seconds the self-check will take, scaled from the teacher's measured time per image and pixel
     and hypothesis: the plane sweep at the depth stage's size with its planes, and the two networks
     (NETWORK_PLANES each), all with their refinement's hypotheses."""
-    from ..baseline.refinement import refine_hypotheses
     from ..depth_method import working_size
 
-    refine = refine_hypotheses(depth_cfg.refine_steps, depth_cfg.refine_rounds) if depth_cfg.refine else 0
+    refine = depth_cfg.refinement.hypotheses
     check_px = np.prod(working_size(*size, depth_cfg.max_image_size))
     teacher_px = np.prod(working_size(*size, cfg.resolution))
     per_hyp_px = teacher_s / max(teacher_images, 1) / teacher_px / (cfg.teacher_planes + refine)

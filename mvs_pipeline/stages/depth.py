@@ -21,7 +21,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import cv2
 import numpy as np
@@ -38,6 +38,9 @@ from ..log import logger, progress
 from ..lru import LRUCache
 from ..workspace import Workspace
 from .base import Stage
+
+if TYPE_CHECKING:
+    from ..baseline.refinement import Refinement
 
 REFINE_KEYS = ("refine", "refine_steps", "refine_rounds")
 """DepthConfig keys of the photometric refinement (both methods)."""
@@ -78,14 +81,15 @@ class DepthConfig:
     around it by the plane sweep's NCC, keep the best (sub-step) depth, then ``refine_rounds`` rounds of
     neighbour propagation; the final NCC is the confidence (docs/dense.md, "Photometric refinement").
     0 = off (MVSTER: the network's own depth and stage-4 probability). On by default: on DTU scan24 it
-    lifts MVSTER v4's consistency 28.6 -> 89.1 % and the plane sweep's 78.5 -> 90.1 %."""
+    lifts MVSTER v5's consistency 37.4 -> 91.0 % and the plane sweep's 78.5 -> 91.1 %."""
     refine_steps: int = 13
     """refine > 0: hypotheses of the first local search (each later round searches +-refine / 2 with
     half as many)."""
     refine_rounds: int = 2
     """refine > 0: rounds of neighbour propagation after the first search (each pixel tries the depths
-    found 4 and 12 pixels away and keeps the better NCC, then searches around it again), which carry a
-    good depth across a surface where the first search could not reach it (docs/dense.md)."""
+    found 4 and 12 pixels away in eight directions and keeps the better NCC, then searches around it
+    again), which carry a good depth across a surface where the first search could not reach it
+    (docs/dense.md)."""
     planes: int = 96
     """method planesweep: inverse-depth planes."""
     adapt: Literal["off", "on"] = "off"
@@ -127,6 +131,13 @@ class DepthConfig:
     def refine_options(self) -> dict[str, float | int]:
         """The refinement keyword arguments of both methods' predictors."""
         return {k: getattr(self, k) for k in REFINE_KEYS}
+
+    @property
+    def refinement(self) -> Refinement:
+        """The refinement as :class:`~mvs_pipeline.baseline.refinement.Refinement` (its cost, its info)."""
+        from ..baseline.refinement import Refinement
+
+        return Refinement(self.refine, self.refine_steps, self.refine_rounds)
 
     @property
     def chosen_method(self) -> str:
