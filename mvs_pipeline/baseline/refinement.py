@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from .plane_sweep import PlaneSweepConfig, ncc_scores, refine_depth
+from .plane_sweep import PlaneSweepConfig, ncc_bytes_per_pixel, ncc_scores, refine_depth
 
 SPREAD = 4
 """Propagation distance in pixels: each round offers a pixel the depths found SPREAD and 3 * SPREAD
@@ -125,6 +125,12 @@ class Refinement:
     def hypotheses(self) -> int:
         """NCC evaluations per pixel (0 when off)."""
         return refine_hypotheses(self.steps, self.rounds) if self else 0
+
+    def bytes_per_pixel(self, num_views: int) -> int:
+        """Peak bytes per pixel of its largest NCC call (:func:`~.plane_sweep.ncc_bytes_per_pixel`): the
+        first local search or a propagation round's candidates, whichever has more hypotheses."""
+        largest = max(self.steps, len(propagation_offsets()))
+        return ncc_bytes_per_pixel(num_views, largest, min(PlaneSweepConfig.chunk, largest))
 
     @property
     def info(self) -> dict[str, float | int]:

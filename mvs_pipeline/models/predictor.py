@@ -20,8 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..baseline.plane_sweep import PlaneSweepConfig, ncc_bytes_per_pixel
-from ..baseline.refinement import Refinement, propagation_offsets
+from ..baseline.refinement import Refinement
 from ..depth_method import (
     DepthPrediction,
     check_views,
@@ -88,9 +87,7 @@ class DepthPredictor:
         if not self.refinement:
             return int(network)
         # the refinement runs after the network's volumes are freed: NCC of one hypothesis chunk
-        steps = max(self.refinement.steps, len(propagation_offsets()))
-        chunk = min(PlaneSweepConfig.chunk, steps)
-        refine = _MEM_BASE + h * w * ncc_bytes_per_pixel(num_views, steps, chunk)
+        refine = _MEM_BASE + h * w * self.refinement.bytes_per_pixel(num_views)
         return int(max(network, refine))
 
     def predict(self, images, K, cam_from_world, depth_min: float, depth_max: float) -> DepthPrediction:
