@@ -27,9 +27,9 @@ test-deps:
 	@$(BIN)/python -c "import ray" 2>/dev/null || $(BIN)/pip install -q -e '.[ray]' \
 		|| echo "mvs_pipeline: could not install ray; the Ray executor tests will be skipped" >&2
 
-# The shipped MVSTER weights are undertrained (README "Weights"), so the demo's depth maps come from
-# the classical plane sweep; `make demo DEPTH_METHOD=mvster` runs the network instead.
-DEPTH_METHOD ?= planesweep
+# The demo's depth maps come from MVSTER with its photometric refinement (`auto`, the default of
+# `mvs-recon`); `make demo DEPTH_METHOD=planesweep` runs the classical plane sweep instead.
+DEPTH_METHOD ?= auto
 
 demo: venv
 	$(BIN)/mvs-recon $(EXAMPLE) $(DEMO_OUT) --config fast --depth-method $(DEPTH_METHOD)

@@ -37,8 +37,8 @@ from mvs_pipeline.models.predictor import DepthPredictor
 from mvs_pipeline.stages.depth import DepthConfig
 
 METHODS = ("trained", "refined", "random", "ps_cascade", "ps_flat", "ps_refined")
-REFINEMENT = DepthConfig().refinement  # the depth stage's defaults
-REFINE = DepthConfig().refine_options
+REFINEMENT = {m: DepthConfig().refinement(m) for m in ("mvster", "planesweep")}  # the depth stage's defaults
+REFINE = {m: DepthConfig().refine_options(m) for m in ("mvster", "planesweep")}
 
 
 class Refined:
@@ -48,9 +48,18 @@ class Refined:
         self.base = base
 
 
-def refine(s: dict, depth: torch.Tensor) -> torch.Tensor:
-    """[1,H,W] ``depth`` [1,H,W] of sample ``s`` refined with the depth stage's defaults."""
-    return REFINEMENT(s["images"][0], s["K"][0], s["cam_from_world"][0], depth[0])[0][None]
+def refine(s: dict, depth: torch.Tensor, method: str) -> torch.Tensor:
+    """[1,H,W] ``depth`` [1,H,W] of sample ``s`` refined with the depth stage's defaults for ``method``."""
+    depth_range = (float(s["depth_min"][0]), float(s["depth_max"][0]))
+    return REFINEMENT[method](s["images"][0], s["K"][0], s["cam_from_world"][0], depth[0],
+                              depth_range=depth_range)[0][None]
+
+
+def refine_name(method: str) -> str:
+    """The refinement's part of a row name, e.g. 'NCC refine 0.03 x2 + sweep 64'."""
+    opts = REFINE[method]
+    sweep = f" + sweep {opts['refine_sweep']}" if opts.get("refine_sweep") else ""
+    return f"NCC refine {opts['refine']:g} x{opts['refine_rounds']}{sweep}"
 
 
 def methods(weights: Path, ps_flat: int, which: tuple[str, ...] = METHODS) -> dict:
@@ -58,7 +67,7 @@ def methods(weights: Path, ps_flat: int, which: tuple[str, ...] = METHODS) -> di
     if "trained" in which:
         out["MVSTER shipped weights"] = load_checkpoint(weights)[0]
     if "refined" in which:
-        out[f"MVSTER shipped + NCC refine {REFINE['refine']:g} x{REFINE['refine_rounds']}"] = \
+        out[f"MVSTER shipped + {refine_name('mvster')}"] = \
             Refined(load_checkpoint(weights)[0])
     if "random" in which:
         torch.manual_seed(0)
@@ -68,7 +77,7 @@ def methods(weights: Path, ps_flat: int, which: tuple[str, ...] = METHODS) -> di
     if "ps_flat" in which:
         out[f"plane sweep NCC flat {ps_flat}"] = PlaneSweepConfig(schedule="flat", num_planes=ps_flat)
     if "ps_refined" in which:
-        out[f"plane sweep {ps_flat} + NCC refine {REFINE['refine']:g} x{REFINE['refine_rounds']}"] = \
+        out[f"plane sweep {ps_flat} + {refine_name('planesweep')}"] = \
             Refined(PlaneSweepConfig(schedule="flat", num_planes=ps_flat))
     return out
 
@@ -90,12 +99,12 @@ def eval_synthetic(root: Path, weights: Path, count: int, views: int, ps_flat: i
                 depth = out["depth"]
             elif isinstance(m, Refined) and isinstance(m.base, torch.nn.Module):
                 out = m.base(s["images"], s["K"], s["cam_from_world"], s["depth_min"], s["depth_max"])
-                depth = refine(s, out["depth"])
+                depth = refine(s, out["depth"], "mvster")
                 metrics.add("final", depth, s["depth"], s["mask"])
             else:  # the plane sweep, refined or not
                 r = plane_sweep(s["images"][0], s["K"][0], s["cam_from_world"][0], float(s["depth_min"][0]),
                                 float(s["depth_max"][0]), m.base if isinstance(m, Refined) else m)
-                depth = refine(s, r["depth"][None]) if isinstance(m, Refined) else r["depth"][None]
+                depth = refine(s, r["depth"][None], "planesweep") if isinstance(m, Refined) else r["depth"][None]
                 metrics.add("final", depth, s["depth"], s["mask"])
             # EPE is a mean: a few pixels beyond the range (far half-bins) can dominate it
             clamped = depth.clamp(float(s["depth_min"][0]), float(s["depth_max"][0]))
@@ -177,9 +186,9 @@ def eval_dtu(root: Path, weights: Path, refs: list[int], max_size: int, ps_flat:
         if isinstance(m, torch.nn.Module):
             pred = DepthPredictor(m, device="cpu", max_image_size=max_size)
         elif isinstance(m, Refined) and isinstance(m.base, torch.nn.Module):
-            pred = DepthPredictor(m.base, device="cpu", max_image_size=max_size, **REFINE)
+            pred = DepthPredictor(m.base, device="cpu", max_image_size=max_size, **REFINE["mvster"])
         elif isinstance(m, Refined):
-            pred = PlaneSweepPredictor(m.base, device="cpu", max_image_size=max_size, **REFINE)
+            pred = PlaneSweepPredictor(m.base, device="cpu", max_image_size=max_size, **REFINE["planesweep"])
         else:
             pred = PlaneSweepPredictor(m, device="cpu", max_image_size=max_size)
         conf_thr = 0.5

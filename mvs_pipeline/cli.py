@@ -46,14 +46,26 @@ def main(argv: list[str] | None = None) -> int:
         return exc.exit_code
     except typer.Abort:
         return 1
-    except Exception as exc:  # click usage errors
-        import click
-
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            return exc.exit_code
-        raise
+    except Exception as exc:
+        code = _usage_error(exc)
+        if code is None:
+            raise
+        return code
     return 0
+
+
+def _usage_error(exc: Exception) -> int | None:
+    """A command-line usage error (an unknown option, a missing argument) as one line on stderr: its exit
+    code, or None when ``exc`` is not one. Duck-typed: typer >= 0.20 raises the errors of its own copy of
+    click, which are not ``click.ClickException``."""
+    message = getattr(exc, "format_message", None)
+    code = getattr(exc, "exit_code", None)
+    if not callable(message) or not isinstance(code, int):
+        return None
+    ctx = getattr(exc, "ctx", None)
+    path = getattr(ctx, "command_path", None) or "mvs-recon"
+    print(f"mvs-recon: error: {message()} (see `{path} --help`)", file=sys.stderr)
+    return code
 
 
 if __name__ == "__main__":

@@ -94,9 +94,10 @@ def test_report_shows_the_decision(adapted):
 def test_check_reserve_scales_the_teacher_time_to_the_depth_stage_size_and_planes():
     cfg = AdaptConfig(resolution=320, teacher_planes=64)
     # 10 images of 480x640: the teacher worked at 240x320, the check at 480x640 with 96 planes; the
-    # refinement adds its hypotheses to every candidate (59 with 13 steps and 2 rounds)
+    # refinement adds its hypotheses to every candidate (59 with 13 steps and 2 rounds; the networks'
+    # 88 with their second start from a 64-plane sweep at half size)
     got = _check_reserve(20.0, 10, 9, cfg, DepthConfig(max_image_size=640, planes=96), (480, 640))
     per_hyp = 2.0 / (64 + 59)  # per teacher image at 240x320
-    assert got == pytest.approx(9 * 4.0 * per_hyp * (96 + 59 + 2 * (NETWORK_PLANES + 59)))
+    assert got == pytest.approx(9 * 4.0 * per_hyp * (96 + 59 + 2 * (NETWORK_PLANES + 88)))
     smaller = _check_reserve(20.0, 10, 9, cfg, DepthConfig(max_image_size=320, planes=64, refine=0), (480, 640))
     assert smaller == pytest.approx(9 * 2.0 / 64 * (64 + 2 * NETWORK_PLANES))

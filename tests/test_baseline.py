@@ -112,6 +112,29 @@ def test_propagation_fixes_what_the_local_search_cannot_reach():
         photometric_refine(images, K, poses, start, 0.03, 13, rounds=-1, cfg=cfg)
 
 
+def test_a_coarse_sweep_start_finds_what_a_wrong_start_everywhere_hides():
+    from mvs_pipeline.baseline.plane_sweep import coarse_plane_sweep
+    from mvs_pipeline.baseline.refinement import Refinement
+
+    images, K, poses = _fronto_parallel_views(500.0)
+    cfg = PlaneSweepConfig(window=5)
+    start = torch.full((48, 64), 700.0)  # 40 % off everywhere: no neighbour has a better depth to offer
+    start[:2] = 0.0
+    inner = (slice(8, 40), slice(12, 40))  # seen by all three views
+    coarse = coarse_plane_sweep(images, K, poses, 300.0, 900.0, 32, 2, cfg)
+    assert coarse.shape == (48, 64)
+    assert float((torch.abs(coarse[inner] - 500.0) / 500.0).median()) < 0.03
+    plain, _ = Refinement(0.03)(images, K, poses, start, cfg)
+    assert float((torch.abs(plain[inner] - 500.0) / 500.0).median()) > 0.2
+    depth, score = Refinement(0.03, sweep=32)(images, K, poses, start, cfg, depth_range=(300.0, 900.0))
+    assert (torch.abs(depth[inner] - 500.0) / 500.0 < 0.005).float().mean() > 0.9
+    assert (depth[:2] == 0).all() and (score[:2] == -1).all()  # invalid stays invalid
+    with pytest.raises(ValueError, match="needs the depth range"):
+        Refinement(0.03, sweep=32)(images, K, poses, start, cfg)
+    with pytest.raises(ValueError, match="refine_sweep"):
+        Refinement(0.03, sweep=-1)
+
+
 def test_doctests_of_the_plane_sweep_and_the_refinement():
     import doctest
 

@@ -41,6 +41,19 @@ def test_photos_missing(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("args, pattern", [
+    (["run", "PHOTOS", "OUT", "--stages", "depth"], r"No such option: --stages.*mvs-recon run --help"),
+    (["depth", "OUT", "--bogus"], r"No such option: --bogus"),
+    (["pseudo-labels", "OUT"], r"Missing argument"),
+])
+def test_usage_errors_are_one_line(tmp_path, args, pattern):
+    args = [str(tmp_path / a) if a in ("PHOTOS", "OUT") else a for a in args]
+    proc = mvs_recon(*args)
+    assert_clean_error(proc, pattern)
+    assert proc.stderr.strip().count("\n") == 0
+    assert not (tmp_path / "OUT").exists()
+
+
 def test_photos_empty(tmp_path):
     (tmp_path / "photos").mkdir()
     assert_clean_error(mvs_recon(tmp_path / "photos", tmp_path / "out"), "is empty")

@@ -176,7 +176,7 @@ def test_planesweep_method_needs_no_weights_and_finds_the_surface(scene, tmp_pat
 
 
 def test_auto_method_and_recorded_keys(scene, tmp_path, predictor):
-    assert DepthConfig().chosen_method == "planesweep"  # while the shipped weights are undertrained
+    assert DepthConfig().chosen_method == "mvster"  # the shipped weights give the better cloud (README)
     assert DepthConfig(weights="mine.pt").chosen_method == "mvster"
     assert DepthConfig(method="mvster").chosen_method == "mvster"
     from mvs_pipeline.stages.depth import record
@@ -184,7 +184,10 @@ def test_auto_method_and_recorded_keys(scene, tmp_path, predictor):
     ws = write_workspace(scene, tmp_path / "ws", with_depth=False)
     recorded = record(ws, DepthConfig(method="mvster"))
     assert recorded["method"] == "mvster" and "weights" in recorded and "planes" not in recorded
-    assert "weights" not in record(ws, DepthConfig()) and record(ws, DepthConfig())["method"] == "planesweep"
+    auto = record(ws, DepthConfig())
+    assert auto["method"] == "mvster" and auto["refine_sweep"] == 64 and "planes" not in auto
+    plane_sweep = record(ws, DepthConfig(method="planesweep"))
+    assert "weights" not in plane_sweep and "refine_sweep" not in plane_sweep and plane_sweep["planes"] == 96
     cfg = DepthConfig(method="mvster", num_views=3, max_image_size=256, device="cpu")
     run(ws, cfg, method=predictor)
     # another plane count belongs to the other method: the finished MVSTER maps are reused, not refused

@@ -170,6 +170,48 @@ def plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Ten
     return {"depth": depth, "confidence": best, "hypotheses_total": int(sum(cfg.stage_planes))}
 
 
+def downscale_views(images: torch.Tensor, K: torch.Tensor, factor: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(images [V,3,H//f,W//f], K [V,3,3]) at 1/``factor`` of the size: pixels area-averaged, K moved to the
+    new pixel centres (x' = (x + 0.5) / f - 0.5), so a point projects to the same place in the picture.
+
+    >>> K = torch.tensor([[[100.0, 0, 63.5], [0, 100.0, 31.5], [0, 0, 1]]])
+    >>> x, K4 = downscale_views(torch.zeros(1, 3, 64, 128), K, 4)
+    >>> tuple(x.shape), K4[0, 0].tolist(), K4[0, 1, 2].item()
+    ((1, 3, 16, 32), [25.0, 0.0, 15.5], 7.5)
+    """
+    if factor < 1:
+        raise ValueError(f"downscale factor must be >= 1, got {factor}")
+    H, W = images.shape[-2:]
+    small = F.interpolate(images, size=(H // factor, W // factor), mode="area")
+    K = K.clone()
+    K[:, :2, :2] /= factor
+    K[:, :2, 2] = (K[:, :2, 2] + 0.5) / factor - 0.5
+    return small, K
+
+
+@torch.no_grad()
+def coarse_plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth_min: float,
+                       depth_max: float, num_planes: int, factor: int = 4, cfg: PlaneSweepConfig | None = None
+                       ) -> torch.Tensor:
+    """Depth [H,W] of a flat plane sweep of ``num_planes`` planes run at 1/``factor`` of the size of
+    images [V,3,H,W] (K [V,3,3], cam_from_world [V,4,4]), its inverse depth upsampled bilinearly.
+
+    At a quarter of the size a plane costs 1/16 of a full-size one, and the NCC window covers four
+    times the surface, so it finds the right depth over a large surface that another start got wrong
+    (:func:`~.refinement.photometric_refine`'s second start), though not its detail.
+    """
+    cfg = cfg or PlaneSweepConfig()
+    H, W = images.shape[-2:]
+    if H // factor < cfg.window or W // factor < cfg.window:
+        factor = max(1, min(H, W) // cfg.window)
+    small, Ks = downscale_views(images.float(), K.float(), factor)
+    sweep = PlaneSweepConfig(schedule="flat", num_planes=num_planes, window=cfg.window, top_k=cfg.top_k,
+                             chunk=cfg.chunk, subplane=True)
+    depth = plane_sweep(small, Ks, cam_from_world, depth_min, depth_max, sweep)["depth"]
+    inv = F.interpolate((1.0 / depth)[None, None], size=(H, W), mode="bilinear", align_corners=False)[0, 0]
+    return 1.0 / inv
+
+
 @torch.no_grad()
 def refine_depth(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth: torch.Tensor,
                  rel_range: float, steps: int, cfg: PlaneSweepConfig | None = None, smooth: int = 5

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from .plane_sweep import PlaneSweepConfig, ncc_bytes_per_pixel, ncc_scores, refine_depth
+from .plane_sweep import PlaneSweepConfig, coarse_plane_sweep, ncc_bytes_per_pixel, ncc_scores, refine_depth
 
 SPREAD = 4
 """Propagation distance in pixels: each round offers a pixel the depths found SPREAD and 3 * SPREAD
@@ -38,6 +38,12 @@ def propagation_offsets(spread: int = SPREAD) -> list[tuple[int, int]]:
     (16, (4, 4), (-12, 12))
     """
     return [(dy * s, dx * s) for s in (spread, 3 * spread) for dy, dx in DIRECTIONS]
+
+
+SWEEP_FACTOR = 2
+"""Size reduction of the coarse plane sweep that gives :class:`Refinement` its second start (``sweep``):
+a plane there costs a quarter of a full-size one. On DTU scan24 (MVSTER v5, 64 planes) factor 2 gives
+91.9 % consistency, factor 4 91.6 %, no second start 91.0 % (docs/dense.md)."""
 
 
 def round_steps(steps: int) -> int:
@@ -80,43 +86,61 @@ def propagate_depth(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch
 
 
 def photometric_refine(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth: torch.Tensor,
-                       rel_range: float, steps: int, rounds: int, cfg: PlaneSweepConfig | None = None
-                       ) -> tuple[torch.Tensor, torch.Tensor]:
+                       rel_range: float, steps: int, rounds: int, cfg: PlaneSweepConfig | None = None,
+                       second: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Refined (depth [H,W], NCC [H,W]): a local search of ``steps`` hypotheses within +-``rel_range``
     (inverse depth), then ``rounds`` x (propagation, local search within +-rel_range / 2 with
     :func:`round_steps` hypotheses). Arguments as :func:`~.plane_sweep.refine_depth`; 0 = invalid, kept.
+
+    ``second`` [H,W] (> 0), a second start: the first local search also runs around it, and each valid
+    pixel of ``depth`` keeps the better of the two results before the propagation.
     """
     if rounds < 0:
         raise ValueError(f"refinement rounds must be >= 0, got {rounds}")
+    valid = depth > 0
     depth, score = refine_depth(images, K, cam_from_world, depth, rel_range, steps, cfg)
+    if second is not None:
+        other, other_score = refine_depth(images, K, cam_from_world, second.to(depth), rel_range, steps, cfg)
+        take = valid & (other_score > score)
+        depth, score = torch.where(take, other, depth), torch.where(take, other_score, score)
     for _ in range(rounds):
         depth, score = propagate_depth(images, K, cam_from_world, depth, score, cfg=cfg)
         depth, score = refine_depth(images, K, cam_from_world, depth, rel_range / 2, round_steps(steps), cfg)
     return depth, score
 
 
-def refine_hypotheses(steps: int, rounds: int) -> int:
-    """NCC evaluations per pixel of :func:`photometric_refine` (its cost, against a plane sweep's planes)."""
-    return steps + rounds * (len(propagation_offsets()) + round_steps(steps))
+def refine_hypotheses(steps: int, rounds: int, sweep: int = 0) -> int:
+    """NCC evaluations per pixel of :func:`photometric_refine` (its cost, against a plane sweep's planes),
+    with a second start from a :data:`SWEEP_FACTOR` coarse plane sweep of ``sweep`` planes (0 = none):
+    its planes at 1 / SWEEP_FACTOR^2 the cost and a second first search."""
+    second = -(-sweep // SWEEP_FACTOR ** 2) + steps if sweep else 0
+    return steps + second + rounds * (len(propagation_offsets()) + round_steps(steps))
 
 
 @dataclass(frozen=True)
 class Refinement:
-    """The refinement as a depth method runs it (the depth stage's ``refine``, ``refine_steps`` and
-    ``refine_rounds``); false when off (``rel_range`` 0).
+    """The refinement as a depth method runs it (the depth stage's ``refine``, ``refine_steps``,
+    ``refine_rounds`` and, for MVSTER, ``refine_sweep``); false when off (``rel_range`` 0).
+
+    ``sweep`` > 0: a plane sweep of that many planes at 1 / :data:`SWEEP_FACTOR` of the size gives a second
+    start (:func:`photometric_refine`'s ``second``), so a large region that the first depth got wrong
+    (beyond what propagation carries a good depth across) is found again; calls then need the depth range.
 
     >>> bool(Refinement()), Refinement(0.03).hypotheses, Refinement(0.03).info["refine_rounds"]
     (False, 59, 2)
+    >>> Refinement(0.03, sweep=64).hypotheses, Refinement(0.03, sweep=64).info["refine_sweep"]
+    (88, 64)
     """
 
     rel_range: float = 0.0
     steps: int = 13
     rounds: int = 2
+    sweep: int = 0
 
     def __post_init__(self) -> None:
-        if not 0 <= self.rel_range < 1 or (self.rel_range > 0 and self.steps < 3) or self.rounds < 0:
-            raise ValueError(f"refine must be in [0, 1), refine_steps >= 3 and refine_rounds >= 0, got "
-                             f"{self.rel_range}, {self.steps}, {self.rounds}")
+        if not 0 <= self.rel_range < 1 or (self.rel_range > 0 and self.steps < 3) or self.rounds < 0 or self.sweep < 0:
+            raise ValueError(f"refine must be in [0, 1), refine_steps >= 3 and refine_rounds, refine_sweep >= 0, "
+                             f"got {self.rel_range}, {self.steps}, {self.rounds}, {self.sweep}")
 
     def __bool__(self) -> bool:
         return self.rel_range > 0
@@ -124,21 +148,38 @@ class Refinement:
     @property
     def hypotheses(self) -> int:
         """NCC evaluations per pixel (0 when off)."""
-        return refine_hypotheses(self.steps, self.rounds) if self else 0
+        return refine_hypotheses(self.steps, self.rounds, self.sweep) if self else 0
 
     def bytes_per_pixel(self, num_views: int) -> int:
         """Peak bytes per pixel of its largest NCC call (:func:`~.plane_sweep.ncc_bytes_per_pixel`): the
-        first local search or a propagation round's candidates, whichever has more hypotheses."""
+        first local search, a propagation round's candidates or the coarse sweep (per full-size pixel),
+        whichever needs the most."""
         largest = max(self.steps, len(propagation_offsets()))
-        return ncc_bytes_per_pixel(num_views, largest, min(PlaneSweepConfig.chunk, largest))
+        peak = ncc_bytes_per_pixel(num_views, largest, min(PlaneSweepConfig.chunk, largest))
+        if self.sweep:
+            coarse = ncc_bytes_per_pixel(num_views, self.sweep, min(PlaneSweepConfig.chunk, self.sweep))
+            peak = max(peak, -(-coarse // SWEEP_FACTOR ** 2))
+        return peak
 
     @property
     def info(self) -> dict[str, float | int]:
-        """The settings as a depth method records them in its ``info`` (steps and rounds only when on)."""
+        """The settings as a depth method records them in its ``info`` (steps, rounds and a sweep only
+        when on)."""
         on = {"refine_steps": int(self.steps), "refine_rounds": int(self.rounds)} if self else {}
+        if self and self.sweep:
+            on["refine_sweep"] = int(self.sweep)
         return {"refine": float(self.rel_range), **on}
 
     def __call__(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth: torch.Tensor,
-                 cfg: PlaneSweepConfig | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """:func:`photometric_refine` with these settings (call only when on)."""
-        return photometric_refine(images, K, cam_from_world, depth, self.rel_range, self.steps, self.rounds, cfg)
+                 cfg: PlaneSweepConfig | None = None, depth_range: tuple[float, float] | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:func:`photometric_refine` with these settings (call only when on); ``depth_range`` (min, max)
+        is needed when ``sweep`` > 0."""
+        second = None
+        if self.sweep:
+            if depth_range is None:
+                raise ValueError("a refinement with a coarse sweep needs the depth range")
+            second = coarse_plane_sweep(images, K, cam_from_world, float(depth_range[0]), float(depth_range[1]),
+                                        self.sweep, SWEEP_FACTOR, cfg)
+        return photometric_refine(images, K, cam_from_world, depth, self.rel_range, self.steps, self.rounds, cfg,
+                                  second)

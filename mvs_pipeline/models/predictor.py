@@ -6,9 +6,11 @@ With ``refine`` > 0 the network's depth is then refined photometrically (R-MVSNe
 maps in the same spirit): per pixel, ``refine_steps`` hypotheses within +-``refine`` (relative, in
 inverse depth) of the network's depth are scored by the plane sweep's NCC and the best one, refined by
 a parabola, is the depth; then ``refine_rounds`` rounds of neighbour propagation and a narrower search
-(:func:`~mvs_pipeline.baseline.refinement.photometric_refine`). The confidence is then the final NCC
-clamped to [0, 1], as the plane sweep's: a measured photo-consistency, where the network's own stage-4
-probability (``refine`` = 0) is not calibrated.
+(:func:`~mvs_pipeline.baseline.refinement.photometric_refine`). With ``refine_sweep`` > 0 a plane sweep
+of that many planes at half the size is a second start of the first search, so regions the network got
+wrong by more than the search and the propagation reach are found again. The confidence is then the
+final NCC clamped to [0, 1], as the plane sweep's: a measured photo-consistency, where the network's own
+stage-4 probability (``refine`` = 0) is not calibrated.
 
 Shape key: V views (reference first), H, W photo size, h, w working size.
 """
@@ -48,8 +50,9 @@ class DepthPredictor:
     """Runs an MVSTER on one reference view plus sources; resizing, device and precision handled here."""
 
     def __init__(self, model: MVSTER, device: str | torch.device = "auto", max_image_size: int = 1152,
-                 autocast: bool = False, refine: float = 0.0, refine_steps: int = 13, refine_rounds: int = 2):
-        self.refinement = Refinement(refine, refine_steps, refine_rounds)
+                 autocast: bool = False, refine: float = 0.0, refine_steps: int = 13, refine_rounds: int = 2,
+                 refine_sweep: int = 0):
+        self.refinement = Refinement(refine, refine_steps, refine_rounds, refine_sweep)
         self.device = resolve_device(device)
         if self.device.type == "cpu":
             reuse_freed_memory()
@@ -61,7 +64,8 @@ class DepthPredictor:
     @classmethod
     def from_weights(cls, path: Path | str | None = None, device: str | torch.device = "auto",
                      max_image_size: int = 1152, autocast: bool = False, refine: float = 0.0,
-                     refine_steps: int = 13, refine_rounds: int = 2, **overrides) -> DepthPredictor:
+                     refine_steps: int = 13, refine_rounds: int = 2, refine_sweep: int = 0,
+                     **overrides) -> DepthPredictor:
         """Predictor from a checkpoint; ``None`` = the weights shipped in the package."""
         from .checkpoint import DEFAULT_WEIGHTS, load_checkpoint
 
@@ -73,7 +77,7 @@ class DepthPredictor:
             path = DEFAULT_WEIGHTS
         model, info = load_checkpoint(path, **overrides)
         pred = cls(model, device=device, max_image_size=max_image_size, autocast=autocast, refine=refine,
-                   refine_steps=refine_steps, refine_rounds=refine_rounds)
+                   refine_steps=refine_steps, refine_rounds=refine_rounds, refine_sweep=refine_sweep)
         pred.info = {"method": "mvster", **info, **pred.refinement.info}
         return pred
 
@@ -113,7 +117,8 @@ class DepthPredictor:
             else:
                 out = self.model(*args)
             if self.refinement:
-                d, score = self.refinement(imgs[0], K_t, T_t, out["depth"][0, :h, :w].float())
+                d, score = self.refinement(imgs[0], K_t, T_t, out["depth"][0, :h, :w].float(),
+                                           depth_range=(depth_min, depth_max))
                 del out
                 depth, conf = d.cpu().numpy(), score.clamp(0, 1).cpu().numpy()
             else:

@@ -230,11 +230,11 @@ def _check_reserve(teacher_s: float, teacher_images: int, check_images: int, cfg
     (NETWORK_PLANES each), all with their refinement's hypotheses."""
     from ..depth_method import working_size
 
-    refine = depth_cfg.refinement.hypotheses
+    refine = depth_cfg.refinement("planesweep").hypotheses
     check_px = np.prod(working_size(*size, depth_cfg.max_image_size))
     teacher_px = np.prod(working_size(*size, cfg.resolution))
     per_hyp_px = teacher_s / max(teacher_images, 1) / teacher_px / (cfg.teacher_planes + refine)
-    hypotheses = depth_cfg.planes + refine + 2 * (NETWORK_PLANES + refine)
+    hypotheses = depth_cfg.planes + refine + 2 * (NETWORK_PLANES + depth_cfg.refinement("mvster").hypotheses)
     return float(check_images * check_px * per_hyp_px * hypotheses)
 
 
@@ -275,7 +275,7 @@ def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     teacher = PlaneSweepPredictor(PlaneSweepConfig(num_planes=cfg.teacher_planes), device=depth_cfg.device,
-                                  max_image_size=cfg.resolution, **depth_cfg.refine_options)
+                                  max_image_size=cfg.resolution, **depth_cfg.refine_options("planesweep"))
     compute_maps(ws, teacher, names, views, cameras, ws.adapt_teacher_dir, depth_cfg.num_views, "adapt teacher")
     times["teacher_s"] = round(time.perf_counter() - t0, 1)
 
@@ -303,10 +303,11 @@ def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
     # every candidate as the depth stage would run it: its resolution, the plane sweep's planes (the
     # teacher's are fewer, for speed), the photometric refinement
     check_size = depth_cfg.max_image_size
-    as_run = {"device": depth_cfg.device, "max_image_size": check_size, **depth_cfg.refine_options}
-    candidates = {"teacher": PlaneSweepPredictor(PlaneSweepConfig(num_planes=depth_cfg.planes), **as_run),
-                  "unadapted": DepthPredictor.from_weights(init, **as_run),
-                  "adapted": DepthPredictor.from_weights(ws.adapt_weights_path, **as_run)}
+    as_run = {"device": depth_cfg.device, "max_image_size": check_size}
+    ps_run, mv_run = ({**as_run, **depth_cfg.refine_options(m)} for m in ("planesweep", "mvster"))
+    candidates = {"teacher": PlaneSweepPredictor(PlaneSweepConfig(num_planes=depth_cfg.planes), **ps_run),
+                  "unadapted": DepthPredictor.from_weights(init, **mv_run),
+                  "adapted": DepthPredictor.from_weights(ws.adapt_weights_path, **mv_run)}
     scores = _self_check(ws, candidates, held, check_names, views, cameras, depth_cfg.num_views)
     means = {k: float(np.mean(list(v.values()))) for k, v in scores.items()}
     winner = max(CANDIDATES, key=lambda k: (means[k], -CANDIDATES.index(k)))
@@ -344,7 +345,7 @@ def record(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
     # the depth options the self-check runs the candidates with belong to the adapt config too
     return {**to_dict(cfg), "init": depth_cfg.weights or "default", "num_views": depth_cfg.num_views,
             "check": {"max_image_size": depth_cfg.max_image_size, "planes": depth_cfg.planes,
-                      **depth_cfg.refine_options}}
+                      **depth_cfg.refine_options("mvster")}}
 
 
 def _clear(ws: Workspace) -> None:

@@ -44,10 +44,15 @@ if TYPE_CHECKING:
 
 REFINE_KEYS = ("refine", "refine_steps", "refine_rounds")
 """DepthConfig keys of the photometric refinement (both methods)."""
+MVSTER_REFINE_KEYS = (*REFINE_KEYS, "refine_sweep")
+"""MVSTER's refinement keys: also the coarse sweep of its second start (the plane sweep starts from a
+full sweep already)."""
 
-AUTO_METHOD = "planesweep"
-"""What ``method: auto`` runs without explicit weights: the plane sweep until the shipped MVSTER weights
-give the better cloud (measured in docs/training.md)."""
+AUTO_METHOD = "mvster"
+"""What ``method: auto`` runs without explicit weights: the method that gives the better cloud, MVSTER
+with its photometric refinement and second start since the shipped v5 weights do (DTU scan24, the
+rendered orbit and the demo, in about half the plane sweep's time; docs/dense.md). It was the plane
+sweep while the weights were worse."""
 
 
 @dataclass
@@ -71,9 +76,8 @@ class DepthConfig:
     """torch threads on CPU (0 = leave torch's setting)."""
     method: Literal["auto", "mvster", "planesweep"] = "auto"
     """'mvster' (the network), 'planesweep' (the classical NCC plane sweep of mvs_pipeline.baseline: no
-    weights, slower, no learned prior) or 'auto': the one that gives the better cloud, which is the plane
-    sweep while the shipped MVSTER weights are undertrained (README "Weights"), and MVSTER when
-    ``weights`` names a checkpoint."""
+    weights, about twice as slow, no learned prior) or 'auto': the one that gives the better cloud, which
+    is MVSTER with the shipped weights (README "Weights") and always when ``weights`` names a checkpoint."""
     weights: str | None = None
     """method mvster: checkpoint (official or mvs_pipeline format); None = the weights shipped in the package."""
     refine: float = 0.03
@@ -90,6 +94,12 @@ class DepthConfig:
     found 4 and 12 pixels away in eight directions and keeps the better NCC, then searches around it
     again), which carry a good depth across a surface where the first search could not reach it
     (docs/dense.md)."""
+    refine_sweep: int = 64
+    """method mvster, refine > 0: planes of a plane sweep at half the working size whose depth is a second
+    start of the first search (each pixel keeps the better NCC of the two), so that a region the network
+    got wrong by more than the search and the propagation reach is found again; 0 = off. It costs about
+    29 more NCC hypotheses per pixel (59 -> 88, still fewer than the plane sweep's 96 + 59) and lifts
+    MVSTER v5's DTU scan24 consistency 91.0 -> 91.9 % (docs/dense.md)."""
     planes: int = 96
     """method planesweep: inverse-depth planes."""
     adapt: Literal["off", "on"] = "off"
@@ -119,7 +129,7 @@ class DepthConfig:
         "num_views": Bounds(2, 64), "max_image_size": Bounds(64, 16384), "memory_limit_gb": Bounds(0),
         "preview_size": Bounds(16, 4096), "image_cache": Bounds(2), "num_threads": Bounds(0, 1024),
         "planes": Bounds(2, 1024), "refine": Bounds(0, 0.5), "refine_steps": Bounds(3, 256),
-        "refine_rounds": Bounds(0, 16),
+        "refine_rounds": Bounds(0, 16), "refine_sweep": Bounds(0, 1024),
         "ray_workers": Bounds(0, 100000), "ray_threads": Bounds(1, 1024),
         "ray_gpus": Bounds(0, 64), "ray_retries": Bounds(0, 100),
     }
@@ -127,17 +137,17 @@ class DepthConfig:
     def __post_init__(self) -> None:
         check_bounds(self)
 
-    @property
-    def refine_options(self) -> dict[str, float | int]:
-        """The refinement keyword arguments of both methods' predictors."""
-        return {k: getattr(self, k) for k in REFINE_KEYS}
+    def refine_options(self, method: str) -> dict[str, float | int]:
+        """The refinement keyword arguments of ``method``'s predictor ('mvster' or 'planesweep')."""
+        return {k: getattr(self, k) for k in (MVSTER_REFINE_KEYS if method == "mvster" else REFINE_KEYS)}
 
-    @property
-    def refinement(self) -> Refinement:
-        """The refinement as :class:`~mvs_pipeline.baseline.refinement.Refinement` (its cost, its info)."""
+    def refinement(self, method: str) -> Refinement:
+        """``method``'s refinement as :class:`~mvs_pipeline.baseline.refinement.Refinement` (its cost, its
+        info)."""
         from ..baseline.refinement import Refinement
 
-        return Refinement(self.refine, self.refine_steps, self.refine_rounds)
+        return Refinement(self.refine, self.refine_steps, self.refine_rounds,
+                          self.refine_sweep if method == "mvster" else 0)
 
     @property
     def chosen_method(self) -> str:
@@ -160,7 +170,7 @@ def _build_mvster(cfg: DepthConfig) -> DepthMethod:
     from ..models.predictor import DepthPredictor
 
     return DepthPredictor.from_weights(cfg.weights, device=cfg.device, max_image_size=cfg.max_image_size,
-                                       **cfg.refine_options)
+                                       **cfg.refine_options("mvster"))
 
 
 def _build_planesweep(cfg: DepthConfig) -> DepthMethod:
@@ -168,11 +178,11 @@ def _build_planesweep(cfg: DepthConfig) -> DepthMethod:
     from ..baseline.predictor import PlaneSweepPredictor
 
     return PlaneSweepPredictor(PlaneSweepConfig(num_planes=cfg.planes), device=cfg.device,
-                               max_image_size=cfg.max_image_size, **cfg.refine_options)
+                               max_image_size=cfg.max_image_size, **cfg.refine_options("planesweep"))
 
 
 METHODS: dict[str, MethodSpec] = {
-    "mvster": MethodSpec(_build_mvster, keys=("weights", *REFINE_KEYS)),
+    "mvster": MethodSpec(_build_mvster, keys=("weights", *MVSTER_REFINE_KEYS)),
     "planesweep": MethodSpec(_build_planesweep, keys=("planes", *REFINE_KEYS)),
 }
 _METHOD_KEYS = {k for spec in METHODS.values() for k in spec.keys}
@@ -298,8 +308,8 @@ def prepare(ws: Workspace, cfg: DepthConfig, method: DepthMethod | None = None) 
                     f" with {cfg.weights}" if cfg.weights else "")
     elif cfg.method == "auto":
         why = "weights were given" if cfg.weights else \
-            "with the shipped MVSTER weights the plane sweep gives the better cloud (README \"Weights\"); " \
-            "--depth-method mvster runs the network, about 3x faster"
+            "the shipped MVSTER weights with the photometric refinement give the better cloud, in about " \
+            "half the plane sweep's time (README \"Weights\"); --depth-method planesweep runs the classical one"
         logger.info("depth: method auto -> %s (%s)", cfg.chosen_method, why)
     return {"method": method if method is not None else METHODS[cfg.chosen_method].build(cfg)}
 
