@@ -139,7 +139,7 @@ class Refinement:
 
     def __post_init__(self) -> None:
         if not 0 <= self.rel_range < 1 or (self.rel_range > 0 and self.steps < 3) or self.rounds < 0 or self.sweep < 0:
-            raise ValueError(f"refine must be in [0, 1), refine_steps >= 3 and refine_rounds, refine_sweep >= 0, "
+            raise ValueError(f"refine must be in [0, 1), refine_steps >= 3, refine_rounds >= 0 and refine_sweep >= 0, "
                              f"got {self.rel_range}, {self.steps}, {self.rounds}, {self.sweep}")
 
     def __bool__(self) -> bool:
