@@ -45,6 +45,12 @@ SWEEP_FACTOR = 2
 a plane there costs a quarter of a full-size one. On DTU scan24 (MVSTER v5, 64 planes) factor 2 gives
 91.9 % consistency, factor 4 91.6 %, no second start 91.0 % (docs/dense.md)."""
 
+SWEEP_MIN_NCC = 0.6
+"""The second start replaces the first only where its NCC is also at least this: where the first
+start's NCC is low because the truth is hard to match (occluded in a source, a highlight), the coarse
+sweep finds a wrong depth that matches better. Held-out synthetic `>3%` (MVSTER v5): no second start
+6.9 %, ungated 9.9 %, gate 0.5 7.0 %, 0.6 6.4 %; DTU scan24 91.9 % ungated, 92.0 % at 0.5 and 0.6."""
+
 
 def round_steps(steps: int) -> int:
     """Hypotheses of the local search after each propagation round (half of the first search's)."""
@@ -87,13 +93,14 @@ def propagate_depth(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch
 
 def photometric_refine(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth: torch.Tensor,
                        rel_range: float, steps: int, rounds: int, cfg: PlaneSweepConfig | None = None,
-                       second: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                       second: torch.Tensor | None = None, second_min_score: float = -1.0
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
     """Refined (depth [H,W], NCC [H,W]): a local search of ``steps`` hypotheses within +-``rel_range``
     (inverse depth), then ``rounds`` x (propagation, local search within +-rel_range / 2 with
     :func:`round_steps` hypotheses). Arguments as :func:`~.plane_sweep.refine_depth`; 0 = invalid, kept.
 
     ``second`` [H,W] (> 0), a second start: the first local search also runs around it, and each valid
-    pixel of ``depth`` keeps the better of the two results before the propagation.
+    pixel of ``depth`` takes its result where it has the higher NCC and at least ``second_min_score``.
     """
     if rounds < 0:
         raise ValueError(f"refinement rounds must be >= 0, got {rounds}")
@@ -101,7 +108,7 @@ def photometric_refine(images: torch.Tensor, K: torch.Tensor, cam_from_world: to
     depth, score = refine_depth(images, K, cam_from_world, depth, rel_range, steps, cfg)
     if second is not None:
         other, other_score = refine_depth(images, K, cam_from_world, second.to(depth), rel_range, steps, cfg)
-        take = valid & (other_score > score)
+        take = valid & (other_score > score) & (other_score >= second_min_score)
         depth, score = torch.where(take, other, depth), torch.where(take, other_score, score)
     for _ in range(rounds):
         depth, score = propagate_depth(images, K, cam_from_world, depth, score, cfg=cfg)
@@ -182,4 +189,4 @@ class Refinement:
             second = coarse_plane_sweep(images, K, cam_from_world, float(depth_range[0]), float(depth_range[1]),
                                         self.sweep, SWEEP_FACTOR, cfg)
         return photometric_refine(images, K, cam_from_world, depth, self.rel_range, self.steps, self.rounds, cfg,
-                                  second)
+                                  second, SWEEP_MIN_NCC)

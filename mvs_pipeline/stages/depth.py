@@ -96,10 +96,10 @@ class DepthConfig:
     (docs/dense.md)."""
     refine_sweep: int = 64
     """method mvster, refine > 0: planes of a plane sweep at half the working size whose depth is a second
-    start of the first search (each pixel keeps the better NCC of the two), so that a region the network
-    got wrong by more than the search and the propagation reach is found again; 0 = off. It costs about
-    29 more NCC hypotheses per pixel (59 -> 88, still fewer than the plane sweep's 96 + 59) and lifts
-    MVSTER v5's DTU scan24 consistency 91.0 -> 91.9 % (docs/dense.md)."""
+    start of the first search (a pixel takes it where its NCC is higher and at least 0.6), so that a
+    region the network got wrong by more than the search and the propagation reach is found again; 0 =
+    off. It costs about 29 more NCC hypotheses per pixel (59 -> 88, still fewer than the plane sweep's
+    96 + 59) and lifts MVSTER v5's DTU scan24 consistency 91.0 -> 92.0 % (docs/dense.md)."""
     planes: int = 96
     """method planesweep: inverse-depth planes."""
     adapt: Literal["off", "on"] = "off"
