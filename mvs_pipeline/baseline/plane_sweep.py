@@ -191,13 +191,14 @@ def downscale_views(images: torch.Tensor, K: torch.Tensor, factor: int) -> tuple
 
 @torch.no_grad()
 def coarse_plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth_min: float,
-                       depth_max: float, num_planes: int, factor: int = 4, cfg: PlaneSweepConfig | None = None
+                       depth_max: float, num_planes: int, factor: int = 2, cfg: PlaneSweepConfig | None = None
                        ) -> torch.Tensor:
     """Depth [H,W] of a flat plane sweep of ``num_planes`` planes run at 1/``factor`` of the size of
-    images [V,3,H,W] (K [V,3,3], cam_from_world [V,4,4]), its inverse depth upsampled bilinearly.
+    images [V,3,H,W] (K [V,3,3], cam_from_world [V,4,4]), its inverse depth upsampled bilinearly; the
+    factor is lowered where the small images would be narrower than the NCC window.
 
-    At a quarter of the size a plane costs 1/16 of a full-size one, and the NCC window covers four
-    times the surface, so it finds the right depth over a large surface that another start got wrong
+    At half the size a plane costs a quarter of a full-size one and the NCC window covers four times
+    the surface, so it finds the right depth over a large surface that another start got wrong
     (:func:`~.refinement.photometric_refine`'s second start), though not its detail.
     """
     cfg = cfg or PlaneSweepConfig()
