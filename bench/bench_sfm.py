@@ -27,6 +27,7 @@ sys.path.insert(0, str(REPO))
 from mvs_pipeline.geometry.similarity import apply_similarity, umeyama  # noqa: E402
 from mvs_pipeline.io.colmap import read_sparse_model  # noqa: E402
 from mvs_pipeline.io.idr import read_idr_cameras  # noqa: E402
+from mvs_pipeline.io.middlebury import read_middlebury_par  # noqa: E402
 from mvs_pipeline.pipeline import load_pipeline_config, open_workspace, run_stage  # noqa: E402
 
 DATASETS = REPO.parent / "shared" / "datasets"
@@ -34,14 +35,7 @@ DATASETS = REPO.parent / "shared" / "datasets"
 
 def middlebury_centers(par_file: Path) -> dict[str, np.ndarray]:
     """Camera centres [3] by image name from a Middlebury ``*_par.txt`` (name K R t, P = K[R|t])."""
-    lines = par_file.read_text().split("\n")
-    out = {}
-    for line in lines[1:1 + int(lines[0])]:
-        parts = line.split()
-        R = np.array(parts[10:19], float).reshape(3, 3)
-        t = np.array(parts[19:22], float)
-        out[parts[0]] = -R.T @ t
-    return out
+    return {name: -R.T @ t for name, _, R, t in read_middlebury_par(par_file)}
 
 
 def dtu_centers(npz_file: Path, names: list[str]) -> dict[str, np.ndarray]:

@@ -20,17 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mvs_pipeline.io.middlebury import read_middlebury_par
 from mvs_pipeline.io.mvsnet import MVSNetCam, write_cam_txt, write_pair_txt
-
-
-def read_par(path: Path) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
-    """(image name, K [3,3], R [3,3], t [3]) per line of a Middlebury ``*_par.txt`` (P = K [R t])."""
-    lines = [ln.split() for ln in path.read_text().splitlines()[1:] if ln.strip()]
-    out = []
-    for p in lines:
-        v = np.array(p[1:22], dtype=np.float64)
-        out.append((p[0], v[:9].reshape(3, 3), v[9:18].reshape(3, 3), v[18:21]))
-    return out
 
 
 def depth_range(R: np.ndarray, t: np.ndarray, lo: np.ndarray, hi: np.ndarray, margin: float) -> tuple[float, float]:
@@ -70,7 +61,7 @@ def main() -> None:
     (args.dest / "images").mkdir(parents=True, exist_ok=True)
     (args.dest / "cams").mkdir(exist_ok=True)
     axes = []
-    for i, (name, K, R, t) in enumerate(read_par(par[0])):
+    for i, (name, K, R, t) in enumerate(read_middlebury_par(par[0])):
         dmin, dmax = depth_range(R, t, lo, hi, args.margin)
         E = np.eye(4)
         E[:3, :3], E[:3, 3] = R, t

@@ -12,7 +12,7 @@ Shape key: V views, D hypotheses, H, W. Vectorised torch; planes are processed i
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 import torch.nn.functional as F
@@ -206,8 +206,7 @@ def coarse_plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: to
     if H // factor < cfg.window or W // factor < cfg.window:
         factor = max(1, min(H, W) // cfg.window)
     small, Ks = downscale_views(images.float(), K.float(), factor)
-    sweep = PlaneSweepConfig(schedule="flat", num_planes=num_planes, window=cfg.window, top_k=cfg.top_k,
-                             chunk=cfg.chunk, subplane=True)
+    sweep = replace(cfg, schedule="flat", num_planes=num_planes, subplane=True)
     depth = plane_sweep(small, Ks, cam_from_world, depth_min, depth_max, sweep)["depth"]
     inv = F.interpolate((1.0 / depth)[None, None], size=(H, W), mode="bilinear", align_corners=False)[0, 0]
     return 1.0 / inv

@@ -44,9 +44,9 @@ if TYPE_CHECKING:
 
 REFINE_KEYS = ("refine", "refine_steps", "refine_rounds")
 """DepthConfig keys of the photometric refinement (both methods)."""
-MVSTER_REFINE_KEYS = (*REFINE_KEYS, "refine_sweep")
-"""MVSTER's refinement keys: also the coarse sweep of its second start (the plane sweep starts from a
-full sweep already)."""
+METHOD_REFINE_KEYS = {"mvster": (*REFINE_KEYS, "refine_sweep"), "planesweep": REFINE_KEYS}
+"""Each method's refinement keys: MVSTER's also the coarse sweep of its second start (the plane sweep
+starts from a full sweep already)."""
 
 AUTO_METHOD = "mvster"
 """What ``method: auto`` runs without explicit weights: the method that gives the better cloud, MVSTER
@@ -139,15 +139,15 @@ class DepthConfig:
 
     def refine_options(self, method: str) -> dict[str, float | int]:
         """The refinement keyword arguments of ``method``'s predictor ('mvster' or 'planesweep')."""
-        return {k: getattr(self, k) for k in (MVSTER_REFINE_KEYS if method == "mvster" else REFINE_KEYS)}
+        return {k: getattr(self, k) for k in METHOD_REFINE_KEYS[method]}
 
     def refinement(self, method: str) -> Refinement:
         """``method``'s refinement as :class:`~mvs_pipeline.baseline.refinement.Refinement` (its cost, its
         info)."""
         from ..baseline.refinement import Refinement
 
-        return Refinement(self.refine, self.refine_steps, self.refine_rounds,
-                          self.refine_sweep if method == "mvster" else 0)
+        opts = self.refine_options(method)
+        return Refinement(opts["refine"], opts["refine_steps"], opts["refine_rounds"], opts.get("refine_sweep", 0))
 
     @property
     def chosen_method(self) -> str:
@@ -182,8 +182,8 @@ def _build_planesweep(cfg: DepthConfig) -> DepthMethod:
 
 
 METHODS: dict[str, MethodSpec] = {
-    "mvster": MethodSpec(_build_mvster, keys=("weights", *MVSTER_REFINE_KEYS)),
-    "planesweep": MethodSpec(_build_planesweep, keys=("planes", *REFINE_KEYS)),
+    "mvster": MethodSpec(_build_mvster, keys=("weights", *METHOD_REFINE_KEYS["mvster"])),
+    "planesweep": MethodSpec(_build_planesweep, keys=("planes", *METHOD_REFINE_KEYS["planesweep"])),
 }
 _METHOD_KEYS = {k for spec in METHODS.values() for k in spec.keys}
 
