@@ -25,8 +25,6 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mvs_pipeline.baseline.plane_sweep import PlaneSweepConfig, plane_sweep
-from mvs_pipeline.baseline.predictor import PlaneSweepPredictor
 from mvs_pipeline.data.datasets import DataConfig, MVSDataset, collate, find_scenes
 from mvs_pipeline.data.stats import axis_neighbours
 from mvs_pipeline.evaluation.depth import DepthMetrics, format_table
@@ -34,6 +32,8 @@ from mvs_pipeline.geometry import backproject_depth, invert_pose, project_points
 from mvs_pipeline.io.idr import read_idr_cameras
 from mvs_pipeline.models import DEFAULT_WEIGHTS, MVSTER, load_checkpoint
 from mvs_pipeline.models.predictor import DepthPredictor
+from mvs_pipeline.planesweep.predictor import PlaneSweepPredictor
+from mvs_pipeline.planesweep.sweep import PlaneSweepConfig, plane_sweep
 from mvs_pipeline.stages.depth import DepthConfig
 
 METHODS = ("trained", "refined", "random", "ps_cascade", "ps_flat", "ps_refined")

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from mvs_pipeline.baseline.plane_sweep import PlaneSweepConfig, inverse_depth_planes, plane_sweep
+from mvs_pipeline.planesweep.sweep import PlaneSweepConfig, inverse_depth_planes, plane_sweep
 
 
 def _fronto_parallel_views(depth: float, H: int = 48, W: int = 64):
@@ -56,7 +56,7 @@ def test_subplane_refinement_beats_the_plane_spacing():
 
 
 def test_subplane_offset_is_zero_at_the_ends_and_without_a_peak():
-    from mvs_pipeline.baseline.plane_sweep import subplane_offset
+    from mvs_pipeline.photometric.ncc import subplane_offset
 
     s = torch.tensor([[1.0, 0.0, 0.2], [0.5, 0.5, 0.5], [0.0, 0.4, 1.0]]).T[:, None, :]  # [D=3,1,3]
     idx = s.argmax(0)
@@ -65,7 +65,8 @@ def test_subplane_offset_is_zero_at_the_ends_and_without_a_peak():
 
 
 def test_refine_depth_pulls_a_noisy_depth_onto_the_plane():
-    from mvs_pipeline.baseline.plane_sweep import ncc_scores, refine_depth
+    from mvs_pipeline.photometric.ncc import ncc_scores
+    from mvs_pipeline.photometric.search import refine_depth
 
     images, K, poses = _fronto_parallel_views(500.0)
     # errors like a coarse stage's: piecewise constant over 12x16-pixel blocks, 1.2-2.5 % of the depth
@@ -91,7 +92,7 @@ def test_refine_depth_pulls_a_noisy_depth_onto_the_plane():
 
 
 def test_propagation_fixes_what_the_local_search_cannot_reach():
-    from mvs_pipeline.baseline.refinement import photometric_refine, refine_hypotheses, shifted_depths
+    from mvs_pipeline.photometric.refinement import photometric_refine, refine_hypotheses, shifted_depths
 
     images, K, poses = _fronto_parallel_views(500.0)
     # a 12x16 block 8 % off: outside the +-3 % window of the local search, inside its neighbours' reach
@@ -113,8 +114,8 @@ def test_propagation_fixes_what_the_local_search_cannot_reach():
 
 
 def test_a_coarse_sweep_start_finds_what_a_wrong_start_everywhere_hides():
-    from mvs_pipeline.baseline.plane_sweep import coarse_plane_sweep
-    from mvs_pipeline.baseline.refinement import Refinement
+    from mvs_pipeline.photometric.refinement import Refinement
+    from mvs_pipeline.planesweep.sweep import coarse_plane_sweep
 
     images, K, poses = _fronto_parallel_views(500.0)
     cfg = PlaneSweepConfig(window=5)
@@ -138,8 +139,8 @@ def test_a_coarse_sweep_start_finds_what_a_wrong_start_everywhere_hides():
 def test_doctests_of_the_plane_sweep_and_the_refinement():
     import doctest
 
-    from mvs_pipeline.baseline import plane_sweep as ps_module
-    from mvs_pipeline.baseline import refinement
+    from mvs_pipeline.photometric import refinement
+    from mvs_pipeline.planesweep import sweep as ps_module
 
     for module in (ps_module, refinement):
         result = doctest.testmod(module)
@@ -147,7 +148,7 @@ def test_doctests_of_the_plane_sweep_and_the_refinement():
 
 
 def test_plane_sweep_predictor_refines_its_depth_when_asked():
-    from mvs_pipeline.baseline.predictor import PlaneSweepPredictor
+    from mvs_pipeline.planesweep.predictor import PlaneSweepPredictor
 
     images, K, poses = _fronto_parallel_views(500.0)
     photos = images.permute(0, 2, 3, 1).numpy()  # [V,H,W,3] in [0,1]

@@ -69,7 +69,25 @@ def test_gt_depth_fuses_to_f_above_098(table, gt_points, tmp_path):
     cloud = o3d.io.read_point_cloud(str(ws.fused_ply_path))
     assert len(cloud.points) == len(pts) and cloud.has_colors() and cloud.has_normals()
     ply = read_point_ply(ws.fused_ply_path)
-    assert {"confidence", "views"} <= set(ply) and ply["views"].min() >= 5
+    # min_views 4 agreeing sources, or 2 within half the thresholds (tight_views): >= 3 views a point
+    assert {"confidence", "views"} <= set(ply) and ply["views"].min() >= 3
+
+
+def test_tight_agreement_keeps_surface_seen_by_few_views_and_no_outliers(table, gt_points, tmp_path):
+    depths, outliers = _noisy(table, sigma=0.0005, outlier_frac=0.10)
+    ws = write_workspace(table, tmp_path / "ws", depths=depths)
+    results = {}
+    for tight in (0, 2):
+        summary = run(ws, FuseConfig(tight_views=tight), overwrite=True)
+        views = read_point_ply(ws.fused_ply_path)["views"]
+        kept = sum((cv2.imread(str(ws.filter_mask_path(n)), 0) > 0)[outliers[n]].sum() for n in table.names)
+        results[tight] = (summary["points"], int(views.min()), kept / sum(o.sum() for o in outliers.values()),
+                          precision_recall(_cloud(ws), gt_points, 0.005 * table.scene_size))
+    (n0, v0, out0, (p0, r0, _)), (n2, v2, out2, (p2, r2, _)) = results[0], results[2]
+    assert v0 >= 5 and v2 == 3 and n2 > n0, results  # 2 tightly agreeing sources are enough
+    assert r2 > r0 and p2 > min(0.97, p0 - 0.01) and out0 < 0.05 and out2 < 0.05, results  # more surface, no outliers
+    with pytest.raises(ValueError, match="tight_factor"):
+        FuseConfig(tight_factor=0.0)
 
 
 def test_normals_point_to_the_camera_and_match_the_surface(table, tmp_path):

@@ -6,7 +6,7 @@ With ``refine`` > 0 the network's depth is then refined photometrically (R-MVSNe
 maps in the same spirit): per pixel, ``refine_steps`` hypotheses within +-``refine`` (relative, in
 inverse depth) of the network's depth are scored by the plane sweep's NCC and the best one, refined by
 a parabola, is the depth; then ``refine_rounds`` rounds of neighbour propagation and a narrower search
-(:func:`~mvs_pipeline.baseline.refinement.photometric_refine`). With ``refine_sweep`` > 0 a plane sweep
+(:func:`~mvs_pipeline.photometric.refinement.photometric_refine`). With ``refine_sweep`` > 0 a plane sweep
 of that many planes at half the size is a second start of the first search, so regions the network got
 wrong by more than the search and the propagation reach are found again. The confidence is then the
 final NCC clamped to [0, 1], as the plane sweep's: a measured photo-consistency, where the network's own
@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..baseline.refinement import Refinement
 from ..depth_method import (
     DepthPrediction,
     check_views,
@@ -33,6 +32,7 @@ from ..depth_method import (
     working_size,
 )
 from ..errors import MVSError
+from ..photometric.refinement import Refinement
 from ..runtime import reuse_freed_memory
 from .mvster import MVSTER, SIZE_MULTIPLE
 

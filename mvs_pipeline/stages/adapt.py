@@ -254,10 +254,10 @@ def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
     """Teacher, labels, fine-tuning and self-check (see the module docstring); returns the summary."""
     import torch
 
-    from ..baseline.plane_sweep import PlaneSweepConfig
-    from ..baseline.predictor import PlaneSweepPredictor
     from ..models.checkpoint import DEFAULT_WEIGHTS
     from ..models.predictor import DepthPredictor
+    from ..planesweep.predictor import PlaneSweepPredictor
+    from ..planesweep.sweep import PlaneSweepConfig
     from .depth import DepthConfig
 
     depth_cfg = depth_cfg or DepthConfig()

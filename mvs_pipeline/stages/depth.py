@@ -40,7 +40,7 @@ from ..workspace import Workspace
 from .base import Stage
 
 if TYPE_CHECKING:
-    from ..baseline.refinement import Refinement
+    from ..photometric.refinement import Refinement
 
 REFINE_KEYS = ("refine", "refine_steps", "refine_rounds")
 """DepthConfig keys of the photometric refinement (both methods)."""
@@ -142,9 +142,9 @@ class DepthConfig:
         return {k: getattr(self, k) for k in METHOD_REFINE_KEYS[method]}
 
     def refinement(self, method: str) -> Refinement:
-        """``method``'s refinement as :class:`~mvs_pipeline.baseline.refinement.Refinement` (its cost, its
+        """``method``'s refinement as :class:`~mvs_pipeline.photometric.refinement.Refinement` (its cost, its
         info)."""
-        from ..baseline.refinement import Refinement
+        from ..photometric.refinement import Refinement
 
         opts = self.refine_options(method)
         return Refinement(opts["refine"], opts["refine_steps"], opts["refine_rounds"], opts.get("refine_sweep", 0))
@@ -174,8 +174,8 @@ def _build_mvster(cfg: DepthConfig) -> DepthMethod:
 
 
 def _build_planesweep(cfg: DepthConfig) -> DepthMethod:
-    from ..baseline.plane_sweep import PlaneSweepConfig
-    from ..baseline.predictor import PlaneSweepPredictor
+    from ..planesweep.predictor import PlaneSweepPredictor
+    from ..planesweep.sweep import PlaneSweepConfig
 
     return PlaneSweepPredictor(PlaneSweepConfig(num_planes=cfg.planes), device=cfg.device,
                                max_image_size=cfg.max_image_size, **cfg.refine_options("planesweep"))

@@ -64,6 +64,12 @@ class FuseConfig:
     """Static mode: relative depth difference limit."""
     min_views: int = 4
     """Static mode: agreeing source views needed; capped at the number of sources an image has."""
+    tight_views: int = 2
+    """Static mode: a pixel is also kept when at least this many sources agree within ``tight_factor``
+    times both thresholds (0 = off): a surface seen well by only 2-3 views is kept where the agreement is
+    tight, as a wrong depth rarely agrees that closely with two other views."""
+    tight_factor: float = 0.5
+    """Static mode: the share of max_reproj_px and max_rel_depth within which ``tight_views`` agree."""
     dynamic_px_per_level: float = 0.25
     """Dynamic mode: level n accepts reprojection error < n * this (px)."""
     dynamic_rel_per_level: float = 1.0 / 1300.0
@@ -85,7 +91,8 @@ class FuseConfig:
 
     BOUNDS: ClassVar[dict[str, Bounds]] = {
         "min_confidence": Bounds(0, 1, hi_open=True), "max_reproj_px": Bounds(0, lo_open=True),
-        "max_rel_depth": Bounds(0, 1, lo_open=True), "min_views": Bounds(1),
+        "max_rel_depth": Bounds(0, 1, lo_open=True), "min_views": Bounds(1), "tight_views": Bounds(0),
+        "tight_factor": Bounds(0, 1, lo_open=True),
         "dynamic_px_per_level": Bounds(0, lo_open=True), "dynamic_rel_per_level": Bounds(0, 1, lo_open=True),
         "dynamic_max_level": Bounds(2), "max_sources": Bounds(0),
         "cache_maps": Bounds(2), "num_threads": Bounds(0, 1024),
@@ -201,6 +208,7 @@ def filter_reference(ref: _View, conf: np.ndarray, sources: list[_View], cfg: Fu
     n_src = len(sources)
     depth_sum = d_ref.clone()
     agree = torch.zeros(len(idx), dtype=torch.int16)
+    tight = torch.zeros(len(idx), dtype=torch.int16)
     if cfg.geometric == "dynamic":
         levels = torch.arange(2, max(2, min(cfg.dynamic_max_level, n_src)) + 1)
         level_counts = torch.zeros((len(levels), len(idx)), dtype=torch.int16)
@@ -215,6 +223,9 @@ def filter_reference(ref: _View, conf: np.ndarray, sources: list[_View], cfg: Fu
             ok = static_agreement(rep, loosest * cfg.dynamic_px_per_level, loosest * cfg.dynamic_rel_per_level)
         else:
             ok = static_agreement(rep, cfg.max_reproj_px, cfg.max_rel_depth)
+            if cfg.tight_views:
+                f = cfg.tight_factor
+                tight += static_agreement(rep, f * cfg.max_reproj_px, f * cfg.max_rel_depth)
         agree += ok
         depth_sum += torch.where(ok, rep.depth_back, torch.zeros_like(d_ref))
     if cfg.geometric == "dynamic":
@@ -223,6 +234,8 @@ def filter_reference(ref: _View, conf: np.ndarray, sources: list[_View], cfg: Fu
     else:
         need = min(cfg.min_views, n_src) if n_src > 0 else 1
         keep = agree >= need
+        if cfg.tight_views and cfg.tight_views < need:
+            keep |= tight >= cfg.tight_views
     if n_src == 0:
         keep = torch.zeros_like(keep)
     counts["after_geometric"] = int(keep.sum())

@@ -3,11 +3,12 @@ import pytest
 import torch
 from mvster_helpers import randomise_batchnorm
 
-from mvs_pipeline.baseline.plane_sweep import PlaneSweepConfig, ncc_scores
 from mvs_pipeline.errors import InputError, MVSError
 from mvs_pipeline.geometry.plane_scene import render_plane_scene
 from mvs_pipeline.models import DEFAULT_WEIGHTS, MVSTER, DepthPredictor, load_checkpoint, save_checkpoint
 from mvs_pipeline.models.predictor import working_size
+from mvs_pipeline.photometric.ncc import ncc_scores
+from mvs_pipeline.planesweep.sweep import PlaneSweepConfig
 
 
 def _photos(H, W, V=3):

@@ -1,7 +1,7 @@
 """Photometric refinement of a depth map by local search and neighbour propagation.
 
 Any depth map (the network's, the plane sweep's) is improved with the plane sweep's aggregated NCC as
-the only measure: a local search around each pixel's depth (:func:`~.plane_sweep.refine_depth`), then
+the only measure: a local search around each pixel's depth (:func:`~.search.refine_depth`), then
 ``rounds`` of PatchMatch-style propagation (Bleyer et al. 2011; Schoenberger et al. 2016: a pixel
 tries the depths its neighbours found and keeps the better one) each followed by a narrower local
 search. The local search alone cannot leave its window, so a pixel whose start is several percent off
@@ -18,7 +18,9 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from .plane_sweep import PlaneSweepConfig, coarse_plane_sweep, ncc_bytes_per_pixel, ncc_scores, refine_depth
+from ..planesweep.sweep import PlaneSweepConfig, coarse_plane_sweep
+from .ncc import ncc_bytes_per_pixel, ncc_scores
+from .search import refine_depth
 
 SPREAD = 4
 """Propagation distance in pixels: each round offers a pixel the depths found SPREAD and 3 * SPREAD
@@ -78,7 +80,7 @@ def propagate_depth(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch
     neighbour depth (``spread`` and 3 x ``spread`` pixels away, eight directions) with the higher NCC.
 
     images [V,3,H,W], K [V,3,3], cam_from_world [V,4,4], depth [H,W] (0 = invalid, kept), score [H,W]
-    its NCC (as :func:`~.plane_sweep.refine_depth` returns it).
+    its NCC (as :func:`~.search.refine_depth` returns it).
     """
     if spread < 1:
         raise ValueError(f"propagation spread must be >= 1 pixel, got {spread}")
@@ -97,7 +99,7 @@ def photometric_refine(images: torch.Tensor, K: torch.Tensor, cam_from_world: to
                        ) -> tuple[torch.Tensor, torch.Tensor]:
     """Refined (depth [H,W], NCC [H,W]): a local search of ``steps`` hypotheses within +-``rel_range``
     (inverse depth), then ``rounds`` x (propagation, local search within +-rel_range / 2 with
-    :func:`round_steps` hypotheses). Arguments as :func:`~.plane_sweep.refine_depth`; 0 = invalid, kept.
+    :func:`round_steps` hypotheses). Arguments as :func:`~.search.refine_depth`; 0 = invalid, kept.
 
     ``second`` [H,W] (> 0), a second start: the first local search also runs around it, and each valid
     pixel of ``depth`` takes its result where it has the higher NCC and at least ``second_min_score``.
@@ -158,7 +160,7 @@ class Refinement:
         return refine_hypotheses(self.steps, self.rounds, self.sweep) if self else 0
 
     def bytes_per_pixel(self, num_views: int) -> int:
-        """Peak bytes per pixel of its largest NCC call (:func:`~.plane_sweep.ncc_bytes_per_pixel`): the
+        """Peak bytes per pixel of its largest NCC call (:func:`~.ncc.ncc_bytes_per_pixel`): the
         first local search, a propagation round's candidates or the coarse sweep (per full-size pixel),
         whichever needs the most."""
         largest = max(self.steps, len(propagation_offsets()))

@@ -3,8 +3,9 @@
 A classical estimator for the depth stage: same inputs, working size and outputs as MVSTER's
 :class:`~mvs_pipeline.models.predictor.DepthPredictor`, no learned weights. Confidence is the best
 NCC score clamped to [0, 1], so the fuse stage's photometric threshold reads "NCC above c". With
-``refine`` > 0 its depth is refined as MVSTER's is (:func:`~.refinement.photometric_refine`: a local
-search, then rounds of neighbour propagation), and the confidence is the NCC after it.
+``refine`` > 0 its depth is refined as MVSTER's is
+(:func:`~mvs_pipeline.photometric.refinement.photometric_refine`: a local search, then rounds of neighbour
+propagation), and the confidence is the NCC after it.
 """
 
 from __future__ import annotations
@@ -13,8 +14,9 @@ import numpy as np
 import torch
 
 from ..depth_method import DepthPrediction, check_views, prepare_views, resolve_device, working_size
-from .plane_sweep import PlaneSweepConfig, ncc_bytes_per_pixel, plane_sweep
-from .refinement import Refinement
+from ..photometric.ncc import ncc_bytes_per_pixel
+from ..photometric.refinement import Refinement
+from .sweep import PlaneSweepConfig, plane_sweep
 
 
 class PlaneSweepPredictor:

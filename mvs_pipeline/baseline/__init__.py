@@ -1,1 +1,0 @@
-"""Classical baselines to compare the learned depth against (plane-sweep NCC)."""

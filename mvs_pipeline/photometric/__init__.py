@@ -1,0 +1,3 @@
+"""Photometric depth: the windowed NCC of depth hypotheses (:mod:`.ncc`, a fused CPU kernel and a tensor
+version), the local search around a depth (:mod:`.search`) and the refinement with neighbour propagation
+(:mod:`.refinement`) that turns the network's depth into the default depth method's maps."""
