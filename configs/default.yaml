@@ -4,7 +4,7 @@ sfm:
   max_image_size: 1600          # working resolution of OUT/images (longest side)
   feature_max_image_size: 1600
   max_num_features: 8192
-  matcher: auto                 # exhaustive up to 60 images, else sequential
+  matcher: auto                 # exhaustive up to 30 images, else retrieval (video: sequential)
   intrinsics: auto              # shared when all photos have one size
 views:
   max_sources: 10               # ranked sources kept for fusion

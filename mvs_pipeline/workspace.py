@@ -89,6 +89,17 @@ class Workspace:
         return self.sfm_dir / "colmap.log"
 
     @property
+    def vocab_tree_path(self) -> Path:
+        """(retrieval pairing only) visual words built from the photos' SIFT descriptors (pycolmap
+        VisualIndex); its size and sample beside it in ``vocab_tree.json``."""
+        return self.sfm_dir / "vocab_tree.bin"
+
+    @property
+    def retrieval_path(self) -> Path:
+        """(retrieval pairing only) one JSON line per query image: its most similar images, best first."""
+        return self.sfm_dir / "retrieval.jsonl"
+
+    @property
     def sfm_model_dir(self) -> Path:
         """The largest SfM model before undistortion (or the known model, filtered to the photos)."""
         return self.sfm_dir / "model"

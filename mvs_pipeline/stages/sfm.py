@@ -2,8 +2,9 @@
 (``OUT/sfm/sparse``), with pycolmap on the CPU.
 
 Steps, each resumable: stage the photos upright at the working resolution (``OUT/sfm/input``, per
-image), SIFT extraction (per image; pycolmap skips images already in the database), matching
-(pycolmap skips pairs already matched), incremental mapping keeping the largest model
+image), SIFT extraction (per image; pycolmap skips images already in the database), pair selection
+(exhaustive, sequential or retrieval: :mod:`.sfm_pairing`; retrieval resumes per query image),
+matching (pairs already matched are skipped), incremental or global mapping keeping the largest model
 (``OUT/sfm/model``), undistortion. pycolmap's own log goes to ``OUT/sfm/colmap.log``.
 
 A video as PHOTOS: its sharp frames, spaced by image motion (:mod:`mvs_pipeline.video`), are extracted
@@ -17,11 +18,13 @@ where that is what matches the model's image sizes).
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
 import shutil
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +38,7 @@ from ..io.colmap import load_reconstruction
 from ..io.views import write_views
 from ..log import logger, progress
 from ..workspace import Workspace
+from . import sfm_pairing
 from .base import Stage
 
 MIN_REGISTERED = 3
@@ -51,11 +55,32 @@ class SfmConfig:
     """Longest side SIFT sees; larger images are downscaled for feature extraction only."""
     max_num_features: int = 8192
     """Most SIFT features per image."""
-    matcher: Literal["auto", "exhaustive", "sequential"] = "auto"
-    """Pairs to match: every pair (small or unordered sets), or neighbours in file-name order
-    (video-like ordered captures). auto: exhaustive up to exhaustive_max_images, else sequential."""
-    exhaustive_max_images: int = 60
-    """Image count up to which matcher=auto matches every pair."""
+    matcher: Literal["auto", "exhaustive", "sequential", "retrieval"] = "auto"
+    """Pairs to match: every pair (small sets), neighbours in file-name order (video-like ordered
+    captures), or each photo's most similar photos by visual-word retrieval (big unordered sets; pairs
+    grow linearly with the photo count). auto: video frames sequential; photos exhaustive up to
+    exhaustive_max_images, else retrieval."""
+    exhaustive_max_images: int = 30
+    """Image count up to which matcher=auto matches every pair: n(n-1)/2 pairs stay below what retrieval
+    matches (about n (retrieval_neighbors + retrieval_expansion)) plus its vocabulary and queries."""
+    retrieval_neighbors: int = 12
+    """Retrieval: most similar images each photo is matched with."""
+    retrieval_expansion: int = 4
+    """Retrieval: after the retrieved pairs are verified, each photo is also matched with up to this many
+    neighbours of its verified neighbours (0: off)."""
+    retrieval_sequence_overlap: int = 3
+    """Retrieval: when file names are numbered and the retrieved neighbours agree with that order, each
+    photo is also matched with this many next ones in name order (0: off)."""
+    retrieval_words: int = 2048
+    """Retrieval: visual words of the vocabulary built from the photos' own SIFT descriptors (fewer when
+    the sample is small: at least 40 descriptors per word)."""
+    retrieval_train_descriptors: int = 50_000
+    """Retrieval: SIFT descriptors sampled (evenly over the photos) to build the vocabulary."""
+    retrieval_max_features: int = 4096
+    """Retrieval: largest-scale features per image indexed and queried (-1: all)."""
+    mapper: Literal["incremental", "global"] = "incremental"
+    """Pose estimation: incremental (COLMAP: register images one by one, bundle adjustment as it grows)
+    or global (GLOMAP: rotation averaging, global positioning, one bundle adjustment)."""
     guided_matching: Literal["auto", "always", "never"] = "auto"
     """Re-match each verified pair guided by its epipolar geometry: more matches on weakly textured or
     wide-baseline photos (needed to register all of Middlebury's templeSparseRing) but ~10x slower per
@@ -78,7 +103,8 @@ class SfmConfig:
     matching: dict[str, Any] = field(default_factory=dict)
     """Extra pycolmap FeatureMatchingOptions, e.g. {"sift.max_ratio": 0.85}."""
     mapping: dict[str, Any] = field(default_factory=dict)
-    """Extra pycolmap IncrementalPipelineOptions, e.g. {"mapper.init_min_tri_angle": 8}."""
+    """Extra pycolmap options of the mapper: IncrementalPipelineOptions, e.g. {"mapper.init_min_tri_angle": 8},
+    or with mapper=global GlobalPipelineOptions, e.g. {"mapper.ba_num_iterations": 5}."""
     recursive: bool = False
     """Also search the subfolders of PHOTOS; image names keep the subfolder (``a/b.jpg``), as COLMAP's."""
     max_frames: int = 120
@@ -96,7 +122,11 @@ class SfmConfig:
     BOUNDS: ClassVar[dict[str, Bounds]] = {
         "max_image_size": Bounds(64, 16384, also=(-1,)), "feature_max_image_size": Bounds(64, 16384),
         "max_num_features": Bounds(100, 10_000_000), "exhaustive_max_images": Bounds(2),
-        "guided_max_features": Bounds(0), "sequential_overlap": Bounds(1), "num_threads": Bounds(1, 1024, also=(-1,)),
+        "guided_max_features": Bounds(0), "sequential_overlap": Bounds(1),
+        "retrieval_neighbors": Bounds(1, 1000), "retrieval_expansion": Bounds(0, 1000),
+        "retrieval_sequence_overlap": Bounds(0, 1000), "retrieval_words": Bounds(16, 1 << 20),
+        "retrieval_train_descriptors": Bounds(1000, 100_000_000), "retrieval_max_features": Bounds(16, also=(-1,)),
+        "num_threads": Bounds(1, 1024, also=(-1,)),
         "seed": Bounds(0), "max_frames": Bounds(3, 100_000), "frame_motion": Bounds(0, 1, lo_open=True),
         "blur_ratio": Bounds(0, 1, hi_open=True), "blur_window": Bounds(1, 1000),
     }
@@ -195,7 +225,8 @@ def _clear_outputs(ws: Workspace) -> None:
                  ws.sfm_dir / "undistorted.tmp"):
         if path.exists():
             shutil.rmtree(path)
-    for path in (ws.database_path, ws.known_views_path, ws.frames_json_path):
+    for path in (ws.database_path, ws.known_views_path, ws.frames_json_path, ws.vocab_tree_path,
+                 ws.vocab_tree_path.with_suffix(".json"), ws.retrieval_path):
         path.unlink(missing_ok=True)
 
 
@@ -207,8 +238,7 @@ def _run_sfm(ws: Workspace, cfg: SfmConfig, photo_folder: Path) -> dict:
     shared = cfg.intrinsics == "shared" or (cfg.intrinsics == "auto" and len(set(sizes.values())) == 1)
     logger.info("sfm: %d photos (%d skipped as unreadable), %s intrinsics, camera model %s", len(photos.names),
                 len(photos.skipped), "shared" if shared else "per-image", cfg.camera_model)
-    auto = "exhaustive" if len(photos.names) <= cfg.exhaustive_max_images else "sequential"
-    summary = _reconstruct(ws, cfg, photos.names, shared, auto)
+    summary = _reconstruct(ws, cfg, photos.names, shared, "photos")
     return {"method": "sfm", "photos": str(photo_folder), **summary, "unreadable": sorted(photos.skipped),
             "unreadable_reasons": photos.skipped}
 
@@ -264,16 +294,23 @@ def _choose_frames(ws: Workspace, cfg: SfmConfig, clip: Path) -> dict:
 
 
 def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], shared: bool, auto_matcher: str) -> dict:
-    """Features, matching, mapping and undistortion of the images ``names`` staged in OUT/sfm/input."""
+    """Features, matching, mapping and undistortion of the images ``names`` staged in OUT/sfm/input
+    (``auto_matcher``: 'sequential' for video frames, 'photos' to choose by count)."""
     import pycolmap
 
     staged = ws.sfm_input_dir
     _extract(ws, cfg, staged, names, shared)
-    matcher = cfg.matcher if cfg.matcher != "auto" else auto_matcher
-    logger.info("sfm: %s matching of %d images", matcher, len(names))
-    _match(ws, cfg, names, matcher)
+    choice = sfm_pairing.choose_pairing(len(names), cfg.matcher, auto_matcher, cfg.exhaustive_max_images)
+    logger.info("sfm: %s pairing of %d images (%s)", choice.method, len(names), choice.reason)
+    t0 = time.perf_counter()
+    pairing = _pair_and_match(ws, cfg, names, choice)
+    pairing["pairing_and_matching_s"] = round(time.perf_counter() - t0, 1)
+    matcher = choice.method
+
+    t0 = time.perf_counter()
 
     rec = _map(ws, cfg, staged)
+    mapping_s = time.perf_counter() - t0
     registered = sorted(rec.image(i).name for i in rec.reg_image_ids())
     left_out = sorted(set(names) - set(registered))
     logger.info("sfm: registered %d/%d images, %d points, mean reprojection error %.2f px",
@@ -293,6 +330,9 @@ def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], shared: bool, 
         "registered": registered,
         "left_out": left_out,
         "matcher": matcher,
+        "pairing": pairing,
+        "mapper": cfg.mapper,
+        "mapping_s": round(mapping_s, 1),
         "intrinsics": "shared" if shared else "per_image",
         "num_points": int(rec.num_points3D()),
         "mean_reprojection_error": round(float(rec.compute_mean_reprojection_error()), 4),
@@ -369,28 +409,89 @@ def _first_camera_id(database: Path) -> int | None:
 def image_pairs(names: list[str], matcher: str, overlap: int) -> list[tuple[str, str]]:
     """Pairs to match: every pair (exhaustive), or in name order each image with the next ``overlap``
     ones plus those 2, 4, 8, ... ahead (sequential, COLMAP's quadratic overlap)."""
-    names = sorted(names)
-    if matcher == "exhaustive":
-        return [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
-    pairs = set()
-    for i in range(len(names)):
-        ahead = set(range(i + 1, i + 1 + overlap)) | {i + 2 ** k for k in range(overlap)}
-        pairs |= {(names[i], names[j]) for j in ahead if j < len(names)}
-    return sorted(pairs)
+    return sfm_pairing.image_pairs(names, matcher, overlap)
 
 
-def _match(ws: Workspace, cfg: SfmConfig, names: list[str], matcher: str) -> None:
-    """Match the pairs in chunks (progress bar; pairs matched before an interruption are skipped)."""
+def _pair_and_match(ws: Workspace, cfg: SfmConfig, names: list[str], choice: sfm_pairing.PairingChoice) -> dict:
+    """Choose the pairs (:mod:`.sfm_pairing`) and match them; the counts for the summary."""
+    record: dict[str, Any] = {"method": choice.method, "reason": choice.reason}
+    if choice.method != "retrieval":
+        pairs = image_pairs(names, choice.method, cfg.sequential_overlap)
+        _match(ws, cfg, names, pairs, choice.method)
+        return {**record, "pairs": len(pairs)}
+    if _has_spaces(names):
+        _match_vocabtree(ws, cfg, names)
+        return {**record, "pairs": None}
+    threads = cfg.num_threads
+    t0 = time.perf_counter()
+    log = functools.partial(colmap_log, ws.colmap_log_path)
+    vocab = sfm_pairing.build_vocabulary(ws.database_path, names, ws.vocab_tree_path, cfg.retrieval_words,
+                                         cfg.retrieval_train_descriptors, cfg.seed, threads, log)
+    neighbours = sfm_pairing.retrieve(ws.database_path, names, ws.vocab_tree_path, ws.retrieval_path,
+                                      cfg.retrieval_neighbors, cfg.retrieval_max_features, threads, log)
+    retrieval_s = time.perf_counter() - t0
+    retrieved = set(sfm_pairing.retrieval_pairs(neighbours, cfg.retrieval_neighbors))
+    pairs = set(retrieved)
+    order = sfm_pairing.sequence_order(names)
+    follows, support = sfm_pairing.follows_sequence(order, neighbours) if order else (False, 0.0)
+    sequence: set = set()
+    if follows and cfg.retrieval_sequence_overlap > 0:
+        sequence = set(sfm_pairing.sequential_pairs(order, cfg.retrieval_sequence_overlap, quadratic=False)) - pairs
+        pairs |= sequence
+    logger.info("sfm: retrieval: %d pairs from %d neighbours per image (vocabulary of %d words); names %s%s",
+                len(retrieved), cfg.retrieval_neighbors, vocab["words"],
+                "not numbered" if not order else f"numbered, the best match of {100 * support:.0f}% of images is "
+                f"within 2 in name order ({'a sequence' if follows else 'not a sequence'})",
+                f" -> {len(sequence)} sequential pairs added" if sequence else "")
+    _match(ws, cfg, names, sorted(pairs), "retrieval")
+    expansion: list = []
+    if cfg.retrieval_expansion > 0:
+        verified = _verified_inliers(ws, pairs)
+        expansion = sfm_pairing.expansion_pairs(verified, cfg.retrieval_expansion, pairs)
+        logger.info("sfm: retrieval: %d of %d pairs verified; %d neighbour-of-neighbour pairs to add",
+                    sum(1 for v in verified.values() if v > 0), len(pairs), len(expansion))
+        _match(ws, cfg, names, expansion, "expansion")
+    total = len(pairs) + len(expansion)
+    logger.info("sfm: retrieval matched %d pairs (%.1f per image; exhaustive would be %d)", total,
+                2 * total / max(1, len(names)), len(names) * (len(names) - 1) // 2)
+    return {**record, "pairs": total, "retrieved": len(retrieved), "sequential": len(sequence),
+            "expansion": len(expansion), "vocabulary_words": vocab["words"], "sequence_support": round(support, 3),
+            "retrieval_s": round(retrieval_s, 1)}
+
+
+def _has_spaces(names: list[str]) -> bool:
+    return any(any(c.isspace() for c in n) for n in names)
+
+
+def _verified_inliers(ws: Workspace, pairs: set[tuple[str, str]]) -> dict[tuple[str, str], int]:
+    """Inlier count of each of ``pairs`` in the database (0 when verification rejected it)."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(ws.database_path))
+    try:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, counts = db.read_two_view_geometry_num_inliers()
+    finally:
+        db.close()
+    out = dict.fromkeys(pairs, 0)
+    for pair_id, count in zip(pair_ids, counts, strict=True):
+        a, b = pycolmap.pair_id_to_image_pair(pair_id)
+        key = sfm_pairing.ordered(names[a], names[b])
+        if key in out:
+            out[key] = int(count)
+    return out
+
+
+def _matching_options(ws: Workspace, cfg: SfmConfig, names: list[str]):
+    """FeatureMatchingOptions of this run and whether guided matching is on."""
     import pycolmap
 
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = cfg.num_threads
     matching.use_gpu = False
-    pairs = image_pairs(names, matcher, cfg.sequential_overlap)
     db = pycolmap.Database.open(str(ws.database_path))
     try:
         ids = {im.name: im.image_id for im in db.read_all_images()}
-        todo = [(a, b) for a, b in pairs if not db.exists_two_view_geometry(ids[a], ids[b])]
         mean_features = sum(db.num_keypoints_for_image(ids[n]) for n in names) / max(1, len(names))
     finally:
         db.close()
@@ -398,16 +499,30 @@ def _match(ws: Workspace, cfg: SfmConfig, names: list[str], matcher: str) -> Non
         cfg.guided_matching == "auto" and mean_features <= cfg.guided_max_features)
     matching.guided_matching = guided
     set_options(matching, cfg.matching, "sfm.matching")
-    logger.info("sfm: %d pairs to match, %.0f features per image, guided matching %s", len(todo), mean_features,
-                "on" if guided else "off")
+    return matching, mean_features, guided
+
+
+def _match(ws: Workspace, cfg: SfmConfig, names: list[str], pairs: list[tuple[str, str]], what: str) -> None:
+    """Match ``pairs`` in chunks (progress bar; pairs matched before an interruption are skipped)."""
+    import pycolmap
+
+    matching, mean_features, guided = _matching_options(ws, cfg, names)
+    db = pycolmap.Database.open(str(ws.database_path))
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        todo = [(a, b) for a, b in pairs if not db.exists_two_view_geometry(ids[a], ids[b])]
+    finally:
+        db.close()
+    logger.info("sfm: %d %s pairs to match, %.0f features per image, guided matching %s", len(todo), what,
+                mean_features, "on" if guided else "off")
     if len(todo) < len(pairs):
         logger.info("sfm: %d of %d pairs already matched", len(pairs) - len(todo), len(pairs))
-    if any(any(c.isspace() for c in a + b) for a, b in todo):
+    if _has_spaces([n for pair in todo for n in pair]):
         # COLMAP's pair-list file separates names by whitespace, so such names cannot go in it: let
         # pycolmap pair the images itself (by id, same pairs; no per-chunk progress or resume)
-        logger.info("sfm: image names with spaces: matching with pycolmap's own %s pairing", matcher)
+        logger.info("sfm: image names with spaces: matching with pycolmap's own %s pairing", what)
         with colmap_log(ws.colmap_log_path):
-            if matcher == "exhaustive":
+            if what == "exhaustive":
                 pycolmap.match_exhaustive(ws.database_path, matching_options=matching, device=pycolmap.Device.cpu)
             else:
                 seq = pycolmap.SequentialPairingOptions()
@@ -417,7 +532,7 @@ def _match(ws: Workspace, cfg: SfmConfig, names: list[str], matcher: str) -> Non
         return
     chunk = 64
     list_path = ws.sfm_dir / "pairs.tmp.txt"
-    bar = progress(range(len(todo)), desc="sfm: matching", total=len(todo), unit="pair")
+    bar = progress(range(len(todo)), desc=f"sfm: matching ({what})", total=len(todo), unit="pair")
     for start in range(0, len(todo), chunk):
         part = todo[start:start + chunk]
         list_path.write_text("".join(f"{a} {b}\n" for a, b in part), encoding="utf-8")
@@ -433,26 +548,45 @@ def _match(ws: Workspace, cfg: SfmConfig, names: list[str], matcher: str) -> Non
     list_path.unlink(missing_ok=True)
 
 
+def _match_vocabtree(ws: Workspace, cfg: SfmConfig, names: list[str]) -> None:
+    """Retrieval for names the pair-list file cannot hold (spaces): pycolmap's own vocab-tree matching
+    with the vocabulary built from these photos (no expansion, no per-chunk resume)."""
+    import pycolmap
+
+    vocab = ws.vocab_tree_path
+    sfm_pairing.build_vocabulary(ws.database_path, names, vocab, cfg.retrieval_words, cfg.retrieval_train_descriptors,
+                                 cfg.seed, cfg.num_threads, functools.partial(colmap_log, ws.colmap_log_path))
+    matching, _, _ = _matching_options(ws, cfg, names)
+    pairing = pycolmap.VocabTreePairingOptions()
+    pairing.vocab_tree_path = vocab
+    pairing.num_images = cfg.retrieval_neighbors + 1
+    pairing.max_num_features = cfg.retrieval_max_features
+    pairing.num_threads = cfg.num_threads
+    logger.info("sfm: image names with spaces: matching with pycolmap's own vocab-tree pairing")
+    with colmap_log(ws.colmap_log_path):
+        pycolmap.match_vocabtree(ws.database_path, matching_options=matching, pairing_options=pairing,
+                                 device=pycolmap.Device.cpu)
+
+
 def _map(ws: Workspace, cfg: SfmConfig, staged: Path):
-    """Incremental mapping; keeps the model with most registered images in OUT/sfm/model."""
+    """Incremental or global mapping; keeps the model with most registered images in OUT/sfm/model."""
     import pycolmap
 
     target = ws.sfm_model_dir
     if (target / "images.bin").is_file():
         logger.info("sfm: reusing the mapped model in %s", target)
         return pycolmap.Reconstruction(str(target))
-    options = pycolmap.IncrementalPipelineOptions()
-    options.num_threads = cfg.num_threads
-    options.random_seed = cfg.seed
-    options.min_model_size = MIN_REGISTERED
-    set_options(options, cfg.mapping, "sfm.mapping")
+    options = mapper_options(cfg)
     work = ws.sfm_dir / "models"
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
-    logger.info("sfm: incremental mapping")
+    logger.info("sfm: %s mapping", cfg.mapper)
     with colmap_log(ws.colmap_log_path):
-        models = pycolmap.incremental_mapping(ws.database_path, staged, work, options)
+        if cfg.mapper == "global":
+            models = pycolmap.global_mapping(ws.database_path, staged, work, options)
+        else:
+            models = pycolmap.incremental_mapping(ws.database_path, staged, work, options)
     if not models:
         shutil.rmtree(work, ignore_errors=True)
         raise StageError(
@@ -468,6 +602,25 @@ def _map(ws: Workspace, cfg: SfmConfig, staged: Path):
     inputs.write_model_atomic(rec, target)
     shutil.rmtree(work, ignore_errors=True)
     return rec
+
+
+def mapper_options(cfg: SfmConfig):
+    """pycolmap options of ``cfg.mapper`` (CPU only), with ``cfg.mapping`` applied and checked."""
+    import pycolmap
+
+    if cfg.mapper == "global":
+        options = pycolmap.GlobalPipelineOptions()
+        options.mapper.num_threads = cfg.num_threads
+        options.mapper.random_seed = cfg.seed
+        options.mapper.global_positioning.use_gpu = False
+        options.mapper.bundle_adjustment.ceres.use_gpu = False
+    else:
+        options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = cfg.num_threads
+    options.random_seed = cfg.seed
+    options.min_model_size = MIN_REGISTERED
+    set_options(options, cfg.mapping, "sfm.mapping")
+    return options
 
 
 def _undistort(ws: Workspace, cfg: SfmConfig, model: Path, image_path: Path) -> None:

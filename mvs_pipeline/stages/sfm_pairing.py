@@ -1,0 +1,281 @@
+"""Which image pairs the sfm stage matches: exhaustive, sequential, or retrieval.
+
+- exhaustive: every pair, n(n-1)/2; cheapest for a few dozen photos.
+- sequential: in name order each image with the next ``overlap`` ones plus those 2, 4, 8, ... ahead
+  (COLMAP's quadratic overlap); for video frames and other ordered captures.
+- retrieval: each image with its ``num_neighbors`` most similar images by a visual-word index, so the
+  pair count grows linearly with the photo count and name order does not matter. The vocabulary is
+  built from the photos' own SIFT descriptors (nothing downloads): a sample of every image's
+  descriptors is clustered by pycolmap's :class:`pycolmap.VisualIndex` into ``OUT/sfm/vocab_tree.bin``,
+  and pycolmap's vocab-tree pair generator indexes and queries the database with it. After these pairs
+  are matched and verified, :func:`expansion_pairs` adds neighbours of verified neighbours (pairs the
+  retrieval missed inside a well-connected part), and when the names look numbered in capture order and
+  the retrieval agrees with that order (:func:`sequence_support`), the next few images in name order.
+
+Resume: the vocabulary file is written once (temp + rename); each query image's neighbours are appended
+to ``OUT/sfm/retrieval.jsonl`` as soon as they are known, so a killed run queries only the rest. Pairs
+are keyed by image name throughout; matching (``stages/sfm.py``) skips pairs already in the database.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+from collections.abc import Callable, Iterable
+from contextlib import AbstractContextManager, nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..io.atomic import write_text_atomic
+from ..log import logger, progress
+
+Pair = tuple[str, str]
+
+_NUMBERED = re.compile(r"^(.*?)(\d+)(\D*)$")
+
+
+@dataclass
+class PairingChoice:
+    """The pairing that runs and why (logged, and recorded in the stage summary)."""
+
+    method: str
+    reason: str
+
+
+def choose_pairing(num_images: int, matcher: str, auto_matcher: str, exhaustive_max_images: int) -> PairingChoice:
+    """``matcher`` as configured; ``auto``: ``auto_matcher`` when that is sequential (video), else
+    exhaustive up to ``exhaustive_max_images`` images and retrieval above."""
+    if matcher != "auto":
+        return PairingChoice(matcher, "sfm.matcher: " + matcher)
+    if auto_matcher == "sequential":
+        return PairingChoice("sequential", "video frames are matched in time order")
+    if num_images <= exhaustive_max_images:
+        return PairingChoice("exhaustive", f"{num_images} images <= sfm.exhaustive_max_images "
+                             f"({exhaustive_max_images}): every pair is cheaper than retrieval")
+    return PairingChoice("retrieval", f"{num_images} images > sfm.exhaustive_max_images ({exhaustive_max_images})")
+
+
+def ordered(a: str, b: str) -> Pair:
+    return (a, b) if a < b else (b, a)
+
+
+def exhaustive_pairs(names: Iterable[str]) -> list[Pair]:
+    """Every pair of ``names``, each once (name-sorted within and across pairs)."""
+    names = sorted(names)
+    return [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+
+
+def sequential_pairs(names: list[str], overlap: int, quadratic: bool = True) -> list[Pair]:
+    """In the order of ``names``, each image with the next ``overlap`` ones, plus (``quadratic``) those
+    2, 4, 8, ... ahead up to 2**(overlap-1)."""
+    pairs = set()
+    for i in range(len(names)):
+        ahead = set(range(i + 1, i + 1 + overlap))
+        if quadratic:
+            ahead |= {i + 2 ** k for k in range(overlap)}
+        pairs |= {ordered(names[i], names[j]) for j in ahead if j < len(names)}
+    return sorted(pairs)
+
+
+def image_pairs(names: list[str], matcher: str, overlap: int) -> list[Pair]:
+    """Pairs of the name-only pairings: every pair (exhaustive), or sequential in name order."""
+    if matcher == "exhaustive":
+        return exhaustive_pairs(names)
+    return sequential_pairs(sorted(names), overlap)
+
+
+def sequence_order(names: Iterable[str]) -> list[str] | None:
+    """``names`` in capture order when they look numbered (``IMG_0012.jpg``, ``frame_7.png``: one
+    prefix and suffix around a number, in at least 90 % of them), else None. Sorted by the number, so
+    ``f9`` comes before ``f10``."""
+    names = list(names)
+    if len(names) < 3:
+        return None
+    keyed = []
+    for name in names:
+        m = _NUMBERED.match(name)
+        if m:
+            keyed.append(((m.group(1), m.group(3)), int(m.group(2)), name))
+    if not keyed:
+        return None
+    stems = {}
+    for stem, _, _ in keyed:
+        stems[stem] = stems.get(stem, 0) + 1
+    stem, count = max(stems.items(), key=lambda kv: kv[1])
+    if count < 0.9 * len(names):
+        return None
+    inside = sorted((num, name) for s, num, name in keyed if s == stem)
+    rest = sorted(set(names) - {name for _, name in inside})
+    return [name for _, name in inside] + rest
+
+
+def sequence_support(order: list[str], neighbours: dict[str, list[str]], window: int = 2) -> float:
+    """Share of the images whose best retrieved neighbour is at most ``window`` places away in
+    ``order``: near 1 for a capture named in order, about 2 window / n for shuffled names."""
+    rank = {n: i for i, n in enumerate(order)}
+    hits = [abs(rank[found[0]] - rank[n]) <= window
+            for n, found in neighbours.items() if n in rank and found and found[0] in rank]
+    return sum(hits) / len(hits) if hits else 0.0
+
+
+def follows_sequence(order: list[str], neighbours: dict[str, list[str]], window: int = 2) -> tuple[bool, float]:
+    """(whether the retrieval agrees with the name order, :func:`sequence_support`): support of at least
+    half the images and of three times what shuffled names would give."""
+    support = sequence_support(order, neighbours, window)
+    chance = min(1.0, 2 * window / max(1, len(order) - 1))
+    return support >= max(0.5, 3 * chance), support
+
+
+def retrieval_pairs(neighbours: dict[str, list[str]], num_neighbors: int) -> list[Pair]:
+    """Each image with its first ``num_neighbors`` retrieved images, symmetric (a pair found from
+    either side is matched once)."""
+    pairs = {ordered(a, b) for a, found in neighbours.items() for b in found[:num_neighbors] if a != b}
+    return sorted(pairs)
+
+
+def expansion_pairs(verified: dict[Pair, int], per_image: int, tried: set[Pair], min_inliers: int = 30) -> list[Pair]:
+    """Neighbours of neighbours in the verification graph (``verified``: inlier count by name pair):
+    for each image, up to ``per_image`` untried images reached through one verified neighbour, best
+    first by the weaker of the two links. Links with fewer than ``min_inliers`` inliers are ignored."""
+    graph: dict[str, dict[str, int]] = {}
+    for (a, b), inliers in verified.items():
+        if inliers >= min_inliers:
+            graph.setdefault(a, {})[b] = inliers
+            graph.setdefault(b, {})[a] = inliers
+    out: set[Pair] = set()
+    for a in sorted(graph):
+        reach: dict[str, int] = {}
+        for b, ab in graph[a].items():
+            for c, bc in graph[b].items():
+                if c == a or c in graph[a] or ordered(a, c) in tried:
+                    continue
+                reach[c] = max(reach.get(c, 0), min(ab, bc))
+        best = sorted(reach.items(), key=lambda kv: (-kv[1], kv[0]))[:per_image]
+        out |= {ordered(a, c) for c, _ in best}
+    return sorted(out - tried)
+
+
+# --- retrieval with pycolmap -----------------------------------------------------------------------
+
+def vocabulary_size(total_descriptors: int, num_words: int) -> int:
+    """Visual words for a training sample: ``num_words`` at most, and at least 40 descriptors per word
+    (fewer leaves clusters that the k-means cannot fit)."""
+    return int(max(16, min(num_words, total_descriptors // 40)))
+
+
+def build_vocabulary(database: Path, names: list[str], path: Path, num_words: int, max_descriptors: int,
+                     seed: int, num_threads: int, log: Callable[[], AbstractContextManager] = nullcontext) -> dict:
+    """Cluster a random sample (at most ``max_descriptors``, spread evenly over ``names``) of the
+    images' SIFT descriptors into a visual-word index written to ``path``; reused when it exists.
+    ``log``: context in which pycolmap runs (its output to the stage's log file)."""
+    import pycolmap
+
+    meta_path = path.with_suffix(".json")
+    if path.is_file() and meta_path.is_file():
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        logger.info("sfm: reusing the vocabulary in %s (%d words from %d descriptors)", path, meta["words"],
+                    meta["descriptors"])
+        return meta
+    rng = np.random.default_rng(seed)
+    per_image = max(1, math.ceil(max_descriptors / max(1, len(names))))
+    db = pycolmap.Database.open(str(database))
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        parts = []
+        for name in progress(sorted(names), desc="sfm: vocabulary sample", total=len(names)):
+            desc = db.read_descriptors(ids[name]).data
+            if len(desc) > per_image:
+                desc = desc[np.sort(rng.choice(len(desc), per_image, replace=False))]
+            parts.append(desc)
+    finally:
+        db.close()
+    sample = np.ascontiguousarray(np.concatenate(parts), dtype=np.float32)
+    words = vocabulary_size(len(sample), num_words)
+    logger.info("sfm: building a %d-word vocabulary from %d SIFT descriptors of %d images", words, len(sample),
+                len(names))
+    options = pycolmap.VisualIndex.BuildOptions()
+    options.num_visual_words = words
+    options.num_threads = num_threads
+    # one k-means run of a few iterations: the words only need to split the descriptors of these photos,
+    # and the Hamming embedding refines each word (COLMAP's defaults, 3 x 100, take minutes on a core)
+    options.num_iterations = 10
+    options.num_rounds = 1
+    index = pycolmap.VisualIndex.create(128, 64)  # SIFT, 64-bit Hamming embedding
+    with log():
+        index.build(options, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, sample))
+    tmp = path.with_name(path.name + ".tmp")
+    index.write(tmp)
+    os.replace(tmp, path)
+    meta = {"words": words, "descriptors": int(len(sample)), "images": len(names)}
+    meta_path.write_text(json.dumps(meta), encoding="utf-8")
+    return meta
+
+
+def read_retrieval(path: Path) -> dict[str, list[str]]:
+    """Neighbours by query image from a retrieval log (complete lines only: a kill may cut the last)."""
+    found: dict[str, list[str]] = {}
+    if not path.is_file():
+        return found
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        found[row["query"]] = row["neighbours"]
+    return found
+
+
+def retrieve(database: Path, names: list[str], vocabulary: Path, log_path: Path, num_neighbors: int,
+             max_features: int, num_threads: int,
+             log: Callable[[], AbstractContextManager] = nullcontext) -> dict[str, list[str]]:
+    """The ``num_neighbors`` most similar images of each image (best first), by name. Queries already
+    in ``log_path`` are not redone; new ones are appended there one by one."""
+    import pycolmap
+
+    found = read_retrieval(log_path)
+    if log_path.is_file() and not log_path.read_bytes().endswith(b"\n"):
+        # a kill cut the last line: drop it so that new lines do not run on from it
+        write_text_atomic(log_path, "".join(json.dumps({"query": q, "neighbours": v}) + "\n"
+                                            for q, v in found.items()))
+    todo = [n for n in names if n not in found]
+    if found:
+        logger.info("sfm: retrieval of %d image(s) done before, %d to go", len(names) - len(todo), len(todo))
+    if not todo:
+        return {n: found[n] for n in names}
+    options = pycolmap.VocabTreePairingOptions()
+    options.vocab_tree_path = vocabulary
+    options.num_images = num_neighbors + 1  # the query itself comes back first
+    options.max_num_features = max_features
+    options.num_threads = num_threads
+    db = pycolmap.Database.open(str(database))
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        by_id = {i: n for n, i in ids.items() if n in set(names)}
+        with log():  # indexes every image of the database
+            generator = pycolmap.VocabTreePairGenerator(options, db, [ids[n] for n in todo])
+        with open(log_path, "a", encoding="utf-8") as out:
+            for _ in progress(range(len(todo)), desc="sfm: retrieval", total=len(todo)):
+                if generator.has_finished():
+                    break
+                with log():
+                    block = generator.next()
+                queries: dict[str, list[str]] = {}
+                for a, b in block:
+                    if a in by_id and b in by_id and a != b:
+                        queries.setdefault(by_id[a], []).append(by_id[b])
+                    elif a in by_id:
+                        queries.setdefault(by_id[a], [])
+                for query, neighbours in queries.items():
+                    out.write(json.dumps({"query": query, "neighbours": neighbours}) + "\n")
+                    found[query] = neighbours
+                out.flush()
+    finally:
+        db.close()
+    missing = [n for n in names if n not in found]
+    if missing:
+        logger.warning("sfm: retrieval returned nothing for %d image(s): %s", len(missing), ", ".join(missing[:5]))
+    return {n: found.get(n, []) for n in names}
