@@ -299,6 +299,7 @@ def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], shared: bool, 
     import pycolmap
 
     staged = ws.sfm_input_dir
+    mapper_options(cfg)  # a bad sfm.mapping key fails now, not after the matching
     _extract(ws, cfg, staged, names, shared)
     choice = sfm_pairing.choose_pairing(len(names), cfg.matcher, auto_matcher, cfg.exhaustive_max_images)
     logger.info("sfm: %s pairing of %d images (%s)", choice.method, len(names), choice.reason)
