@@ -211,7 +211,7 @@ def build_vocabulary(database: Path, names: list[str], path: Path, num_words: in
     index.write(tmp)
     os.replace(tmp, path)
     meta = {"words": words, "descriptors": int(len(sample)), "images": len(names)}
-    meta_path.write_text(json.dumps(meta), encoding="utf-8")
+    write_text_atomic(meta_path, json.dumps(meta))
     return meta
 
 
