@@ -96,6 +96,7 @@ def test_median_filter_opencv_path_equals_the_unfold_median(size):
     rng = np.random.default_rng(1)
     d = torch.from_numpy(rng.random((23, 31)).astype(np.float32))
     d[rng.random((23, 31)) < 0.2] = 0.0  # invalid pixels take part as zeros, as before
-    patches = torch.nn.functional.unfold(torch.nn.functional.pad(d[None, None], [size // 2] * 4, mode="replicate"), size)
+    padded = torch.nn.functional.pad(d[None, None], [size // 2] * 4, mode="replicate")
+    patches = torch.nn.functional.unfold(padded, size)
     ref = patches[0].median(dim=0).values.reshape(23, 31)
     assert torch.equal(search.median_filter(d, size), ref)
