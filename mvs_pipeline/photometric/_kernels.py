@@ -2,10 +2,10 @@
 
 :func:`~.ncc.ncc_scores_torch` builds the same scores from whole-image tensor operations: about thirty
 passes over a [hypotheses, H, W] volume per source (projection, sampling, four products, four box
-filters, the normalisation), each one a trip through memory, about 8 s for 16 hypotheses x 4 sources
-at 640x480 on two cores. Here a band of rows of one hypothesis is one job: row by row, each source is
+filters, the normalisation), each one a trip through memory: 4.5 s for 16 hypotheses x 4 sources at
+640x480 on two cores (docs/dense.md). Here a band of rows of one hypothesis is one job: row by row, each source is
 warped into a ring of ``window`` rows, the window sums are kept as running column sums (float64) and
-the sources are aggregated at once, so every value is used while it is in cache (about 0.3 s for the
+the sources are aggregated at once, so every value is used while it is in cache (0.3-0.7 s for the
 same work). Jobs are independent (one thread writes each band), so the result does not depend on the
 thread count.
 
