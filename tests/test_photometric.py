@@ -2,6 +2,10 @@
 and the doctests of the photometric modules."""
 
 import doctest
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -50,7 +54,7 @@ def test_ncc_peaks_at_the_true_depth_and_is_minus_one_where_nothing_is_seen():
 
 
 def test_ncc_does_not_depend_on_the_thread_count():
-    images, K, T, depth = _scene(90, 120)
+    images, K, T, depth = _scene(240, 160)  # tall enough for several bands of rows per hypothesis
     hyp = _hypotheses(depth, 3)
     threads = torch.get_num_threads()
     try:
@@ -61,6 +65,29 @@ def test_ncc_does_not_depend_on_the_thread_count():
     finally:
         torch.set_num_threads(threads)
     assert torch.equal(one, two)
+
+
+_SCORES_IN_A_NEW_PROCESS = """
+import hashlib, sys, torch
+sys.path.insert(0, {tests!r})
+from test_photometric import _hypotheses, _scene
+from mvs_pipeline.photometric.ncc import NCCConfig, ncc_scores
+torch.set_num_threads(1)
+images, K, T, depth = _scene(240, 160)
+print(hashlib.sha256(ncc_scores(images, K, T, _hypotheses(depth, 3), NCCConfig()).numpy().tobytes()).hexdigest())
+"""
+
+
+def test_ncc_is_the_same_freshly_compiled_and_from_the_cache(tmp_path):
+    """numba compiles the kernels on first use and caches them; both must give the same bits (a Ray
+    worker loading the cache must match the run that compiled it: no fastmath)."""
+    code = _SCORES_IN_A_NEW_PROCESS.format(tests=str(Path(__file__).parent))
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    runs = [subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+            for _ in range(2)]  # the first compiles into the empty cache, the second loads it
+    assert all(r.returncode == 0 for r in runs), runs[0].stderr[-2000:] + runs[1].stderr[-2000:]
+    assert any((tmp_path / "numba").rglob("*.nbc"))
+    assert runs[0].stdout == runs[1].stdout
 
 
 def test_ncc_refuses_mismatched_inputs():

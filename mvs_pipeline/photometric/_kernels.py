@@ -66,7 +66,9 @@ def window_stats(ref: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray, np
     return mean, inv_std, inv_count
 
 
-@njit(cache=True, nogil=True, fastmath=True)
+# No fastmath: with it the freshly compiled kernel and the one loaded from numba's cache differ in the
+# last bit (measured), so a Ray worker would not reproduce the run that compiled it (8 % faster with it).
+@njit(cache=True, nogil=True)
 def _ncc_band(ref: np.ndarray, mu_r: np.ndarray, rs_r: np.ndarray, inv_n: np.ndarray, src: np.ndarray,
               M: np.ndarray, b: np.ndarray, hyp: np.ndarray, half: int, k: int, y_lo: int, y_hi: int,
               out: np.ndarray) -> None:
