@@ -181,3 +181,59 @@ def test_retrieval_sfm_on_shuffled_street(street, tmp_path, monkeypatch):
     asked.clear()
     assert sfm_pairing.retrieve(ws.database_path, names, ws.vocab_tree_path, ws.retrieval_path, 5, 4096, 1) == full
     assert asked == []  # everything known: nothing indexed or queried
+
+
+def _matched_pairs(database: Path) -> int:
+    """Rows in the database's two_view_geometries (0 while it is locked or not created yet)."""
+    import sqlite3
+
+    try:
+        with sqlite3.connect(f"file:{database}?mode=ro", uri=True, timeout=0.1) as db:
+            return db.execute("SELECT COUNT(*) FROM two_view_geometries").fetchone()[0]
+    except sqlite3.Error:
+        return 0
+
+
+def test_sigkill_during_matching_then_resume(street, tmp_path):
+    """A real kill (SIGKILL) of `mvs-recon sfm` once its first chunk of retrieval pairs is matched: the
+    rerun keeps the retrieval log and the matched pairs, matches only the others and registers every photo."""
+    import re
+    import signal
+    import subprocess
+    import time
+
+    from mvs_pipeline.workspace import Workspace
+
+    photos, _ = street
+    out = tmp_path / "out"
+    config = tmp_path / "sfm.yaml"
+    config.write_text("sfm:\n  max_num_features: 2000\n  exhaustive_max_images: 10\n  num_threads: 1\n"
+                      "  retrieval_neighbors: 8\n  retrieval_expansion: 2\n")  # > 64 pairs: two chunks
+    cmd = [sys.executable, "-m", "mvs_pipeline", "sfm", str(photos), str(out), "--config", str(config)]
+    repo = Path(__file__).resolve().parent.parent
+    ws = Workspace(out)
+    proc = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and proc.poll() is None and _matched_pairs(ws.database_path) == 0:
+            time.sleep(0.05)
+        assert proc.poll() is None, "sfm finished before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    matched = _matched_pairs(ws.database_path)
+    assert matched > 0 and not ws.is_done("sfm")
+    queried = ws.retrieval_path.read_text().splitlines()
+    assert len(queried) == 24  # retrieval ran to its end before matching began
+    rerun = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    done = re.search(r"sfm: (\d+) of (\d+) pairs already matched", rerun.stderr)
+    assert done, rerun.stderr[-3000:]
+    before, total = int(done[1]), int(done[2])
+    assert before == matched < total
+    assert re.search(rf"sfm: {total - before} retrieval pairs to match", rerun.stderr)
+    assert "building a" not in rerun.stderr  # the vocabulary of the killed run is reused
+    assert ws.retrieval_path.read_text().splitlines() == queried  # no image queried again
+    assert ws.read_summary("sfm")["num_registered"] == 24
