@@ -81,9 +81,10 @@ def find_photos(folder: Path | str, min_images: int = MIN_IMAGES, check_decode: 
     skipped: dict[str, str] = {}
     names: list[str] = []
     stems: dict[str, str] = {}
-    for path in images:
+    reasons = _in_threads(_unreadable_reason, images) if check_decode else (None for _ in images)
+    for path, reason in zip(images, reasons, strict=True):
         name = rel[path]
-        reason, what = (_unreadable_reason(path) if check_decode else None), "unreadable"
+        what = "unreadable"
         if reason is None and stem(name) in stems:
             reason = f"same output name as {stems[stem(name)]} (per-image outputs are named {stem(name)}.*)"
             what = "duplicate-named"
@@ -167,14 +168,34 @@ def stage_photos(photos: PhotoSet, dest: Path, max_image_size: int) -> dict[str,
 
     dest.mkdir(parents=True, exist_ok=True)
     sizes: dict[str, tuple[int, int]] = {}
-    for name in progress(photos.names, desc="sfm: stage photos", total=len(photos.names)):
-        target = dest / name
-        if target.is_file():
-            sizes[name] = _image_size(target)
-            continue
-        sizes[name] = _stage_one(photos.folder / name, target, max_image_size)
+    done = {name for name in photos.names if (dest / name).is_file()}
+    todo = [name for name in photos.names if name not in done]
+    for name in done:
+        sizes[name] = _image_size(dest / name)
+    staged = _in_threads(lambda name: _stage_one(photos.folder / name, dest / name, max_image_size), todo)
+    for name, size in progress(zip(todo, staged, strict=True), desc="sfm: stage photos", total=len(todo)):
+        sizes[name] = size
         _after_stage_hook(name)
-    return sizes
+    return {name: sizes[name] for name in photos.names}
+
+
+def _in_threads(fn, items: list):
+    """``fn`` of each item, in order, on a few threads (decoding, resizing and encoding release the GIL).
+    Stops submitting when the consumer stops (an error, an interrupt); started items finish (atomic writes)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    workers = max(1, min(8, os.cpu_count() or 1, len(items)))
+    with ThreadPoolExecutor(workers) as pool:
+        pending = [pool.submit(fn, item) for item in items[:2 * workers]]
+        try:
+            for i in range(len(items)):
+                result = pending[i].result()
+                if i + 2 * workers < len(items):
+                    pending.append(pool.submit(fn, items[i + 2 * workers]))
+                yield result
+        finally:
+            for future in pending:
+                future.cancel()
 
 
 def _after_stage_hook(name: str) -> None:
