@@ -368,7 +368,7 @@ def _extract(ws: Workspace, cfg: SfmConfig, staged: Path, names: list[str], shar
     todo = [n for n in names if n not in done]
     if done:
         logger.info("sfm: features of %d image(s) already extracted, %d to go", len(names) - len(todo), len(todo))
-    batch = max(2, os.cpu_count() or 2)
+    batch = max(8, 2 * (os.cpu_count() or 2))  # a call's set-up costs: 2 a call was 16 % slower than 8 (DTU)
     bar = progress(range(len(todo)), desc="sfm: features", total=len(todo))
     for start in range(0, len(todo), batch):
         chunk = todo[start:start + batch]
