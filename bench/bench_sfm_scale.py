@@ -11,6 +11,7 @@ the distances to their centroid), and the SfM wall time.
     python bench/bench_sfm_scale.py                          # N = 50 100 200 300, retrieval
     python bench/bench_sfm_scale.py --sizes 50 --compare     # also today's pairing (sfm.matcher: sequential
                                                              # above 60 photos, as before retrieval)
+    python bench/bench_sfm_scale.py --compare 300            # today's pairing at 300 photos only
     python bench/bench_sfm_scale.py --keep /tmp/scale --threads 1
 
 Rendered photos are cached under ``--keep`` (or a temporary folder). Timings are only meaningful on a
@@ -158,8 +159,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=-1, help="sfm.num_threads")
     parser.add_argument("--mapper", choices=["incremental", "global"], help="sfm.mapper (default: the config's)")
-    parser.add_argument("--compare", action="store_true",
-                        help="also run today's pairing: exhaustive up to 60 photos, else sequential in name order")
+    parser.add_argument("--compare", nargs="*", type=int, metavar="N",
+                        help="also run today's pairing (exhaustive up to 60 photos, else sequential in name "
+                             "order): at the sizes N given, at every size without N")
     parser.add_argument("--keep", type=Path, help="keep photos and workspaces under this folder")
     args = parser.parse_args(argv)
     from mvs_pipeline.log import setup_console
@@ -171,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for n in args.sizes:
         runs = {"retrieval": {"matcher": "auto"}}
-        if args.compare:  # before retrieval: every pair up to 60 photos, else sequential in name order
+        if args.compare is not None and (not args.compare or n in args.compare):
+            # before retrieval: every pair up to 60 photos, else sequential in name order
             runs["today"] = {"matcher": "exhaustive" if n <= 60 else "sequential"}
         photos = root / f"street_{n}" / "photos"
         t0 = time.perf_counter()

@@ -100,6 +100,12 @@ class Workspace:
         return self.sfm_dir / "retrieval.jsonl"
 
     @property
+    def retrieval_deep_path(self) -> Path:
+        """(retrieval pairing only) as ``retrieval.jsonl``, for the deeper queries that join groups of
+        photos the first pairs left apart."""
+        return self.sfm_dir / "retrieval_deep.jsonl"
+
+    @property
     def sfm_model_dir(self) -> Path:
         """The largest SfM model before undistortion (or the known model, filtered to the photos)."""
         return self.sfm_dir / "model"

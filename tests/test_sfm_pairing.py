@@ -69,6 +69,31 @@ def test_expansion_adds_neighbours_of_neighbours():
     assert expansion_pairs({}, 3, set()) == []
 
 
+def test_groups_and_the_pairs_that_bridge_them():
+    """A walk past two buildings: every photo's retrieved neighbours show its own building, so the
+    verified pairs form two groups; a deeper retrieval reaches across and bridge_pairs picks those."""
+    names = [f"w{i:02d}" for i in range(20)]
+    near = {n: [m for m in names if m != n and (m < "w10") == (n < "w10")][:5] for n in names}
+    verified = {p: 120 for p in retrieval_pairs(near, 5)}
+    verified[("w00", "w19")] = 12  # a weak link does not join groups
+    found = sfm_pairing.groups(names, verified)
+    assert found == [names[:10], names[10:]]
+    deep = {n: sorted((m for m in names if m != n), key=lambda m: (abs(int(m[1:]) - int(n[1:])), m)) for n in names}
+    bridge = sfm_pairing.bridge_pairs(found, deep, 2, set(verified))
+    # only images of the second group ask, each for its two best images of the first group
+    assert all(a < "w10" <= b for a, b in bridge) and len(bridge) <= 2 * 10
+    assert ("w09", "w10") in bridge and ("w08", "w10") in bridge
+    joined = sfm_pairing.groups(names, {**verified, ("w09", "w10"): 80})
+    assert joined == [names]
+    assert sfm_pairing.groups(["a"], {}) == [["a"]] and sfm_pairing.bridge_pairs([["a"]], {}, 3, set()) == []
+
+
+def test_doctests_of_the_pairing_module():
+    import doctest
+
+    assert doctest.testmod(sfm_pairing).failed == 0
+
+
 def test_sequence_order_and_support():
     names = [f"frame_{i}.png" for i in range(20)]
     order = sequence_order(list(reversed(names)))

@@ -90,7 +90,7 @@ def ncc_scores(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tens
     return _ncc_scores_cpu(images, K, cam_from_world, hyp, cfg)
 
 
-_JOBS = 32  # jobs per call of the CPU kernel, when the hypotheses are few (see _ncc_scores_cpu)
+_JOBS = 32  # jobs a call of the CPU kernel is cut into, when its hypotheses are fewer (_ncc_scores_cpu)
 
 
 def _ncc_scores_cpu(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, hyp: torch.Tensor,
@@ -107,9 +107,9 @@ def _ncc_scores_cpu(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch
     g = gray(images.float())[:, 0].contiguous().numpy()
     mu_r, rs_r, inv_n = _kernels.window_stats(g[0], half)
     M, b = source_homographies(K.cpu(), cam_from_world.cpu())
-    # enough jobs to keep up to 8 threads busy to the end; a band re-warps 2 x half rows of its neighbours.
-    # The split must not depend on the thread count: a band's running sums start at its first row, so
-    # another split rounds differently (and Ray workers with one thread must match a local run).
+    # about _JOBS jobs, to keep many threads busy to the end; a band re-warps 2 x half rows of its
+    # neighbours. The split must not depend on the thread count: a band's running sums start at its first
+    # row, so another split rounds differently (and Ray workers with one thread must match a local run).
     bands = int(min(max(1, -(-_JOBS // D)), max(1, H // (8 * cfg.window))))
     out = np.empty((D, H, W), np.float32)
     _kernels.ncc_volume(g[0], mu_r, rs_r, inv_n, g[1:], M.numpy(), b.float().numpy(),

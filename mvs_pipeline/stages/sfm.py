@@ -68,6 +68,11 @@ class SfmConfig:
     retrieval_expansion: int = 4
     """Retrieval: after the retrieved pairs are verified, each photo is also matched with up to this many
     neighbours of its verified neighbours (0: off)."""
+    retrieval_bridge: int = 3
+    """Retrieval: when the verified pairs still form separate groups (a walk past two different
+    buildings, two sets of photos that only a few views link), each photo outside the largest group is
+    queried again 4x deeper and matched with up to this many of its best images in other groups, a few
+    rounds while that joins groups (0: off)."""
     retrieval_sequence_overlap: int = 3
     """Retrieval: when file names are numbered and the retrieved neighbours agree with that order, each
     photo is also matched with this many next ones in name order (0: off)."""
@@ -124,6 +129,7 @@ class SfmConfig:
         "max_num_features": Bounds(100, 10_000_000), "exhaustive_max_images": Bounds(2),
         "guided_max_features": Bounds(0), "sequential_overlap": Bounds(1),
         "retrieval_neighbors": Bounds(1, 1000), "retrieval_expansion": Bounds(0, 1000),
+        "retrieval_bridge": Bounds(0, 1000),
         "retrieval_sequence_overlap": Bounds(0, 1000), "retrieval_words": Bounds(16, 1 << 20),
         "retrieval_train_descriptors": Bounds(1000, 100_000_000), "retrieval_max_features": Bounds(16, also=(-1,)),
         "num_threads": Bounds(1, 1024, also=(-1,)),
@@ -226,7 +232,7 @@ def _clear_outputs(ws: Workspace) -> None:
         if path.exists():
             shutil.rmtree(path)
     for path in (ws.database_path, ws.known_views_path, ws.frames_json_path, ws.vocab_tree_path,
-                 ws.vocab_tree_path.with_suffix(".json"), ws.retrieval_path):
+                 ws.vocab_tree_path.with_suffix(".json"), ws.retrieval_path, ws.retrieval_deep_path):
         path.unlink(missing_ok=True)
 
 
@@ -452,12 +458,55 @@ def _pair_and_match(ws: Workspace, cfg: SfmConfig, names: list[str], choice: sfm
         logger.info("sfm: retrieval: %d of %d pairs verified; %d neighbour-of-neighbour pairs to add",
                     sum(1 for v in verified.values() if v > 0), len(pairs), len(expansion))
         _match(ws, cfg, names, expansion, "expansion")
-    total = len(pairs) + len(expansion)
+    tried = pairs | set(expansion)
+    bridged, found = _bridge_groups(ws, cfg, names, tried, log)
+    total = len(tried) + bridged
     logger.info("sfm: retrieval matched %d pairs (%.1f per image; exhaustive would be %d)", total,
                 2 * total / max(1, len(names)), len(names) * (len(names) - 1) // 2)
     return {**record, "pairs": total, "retrieved": len(retrieved), "sequential": len(sequence),
-            "expansion": len(expansion), "vocabulary_words": vocab["words"], "sequence_support": round(support, 3),
+            "expansion": len(expansion), "bridge": bridged, "groups": [len(g) for g in found],
+            "vocabulary_words": vocab["words"], "sequence_support": round(support, 3),
             "retrieval_s": round(retrieval_s, 1)}
+
+
+BRIDGE_ROUNDS = 3
+"""Rounds of :func:`_bridge_groups` at most (each one queries and matches only while groups join)."""
+
+
+def _bridge_groups(ws: Workspace, cfg: SfmConfig, names: list[str], tried: set[tuple[str, str]],
+                   log) -> tuple[int, list[list[str]]]:
+    """Join the groups of the verified pairs (:func:`.sfm_pairing.groups`) by deeper retrieval and
+    matching of :func:`.sfm_pairing.bridge_pairs`; returns the pairs added and the groups at the end."""
+    tried = set(tried)
+    found = sfm_pairing.groups(names, _verified_inliers(ws, tried))
+    added = 0
+    for _ in range(BRIDGE_ROUNDS if cfg.retrieval_bridge > 0 else 0):
+        if len(found) == 1:
+            break
+        outside = sorted(n for g in found[1:] for n in g)
+        deep = sfm_pairing.retrieve(ws.database_path, names, ws.vocab_tree_path, ws.retrieval_deep_path,
+                                    min(len(names) - 1, 4 * cfg.retrieval_neighbors), cfg.retrieval_max_features,
+                                    cfg.num_threads, log, queries=outside)
+        bridge = sfm_pairing.bridge_pairs(found, deep, cfg.retrieval_bridge, tried)
+        logger.info("sfm: retrieval: the verified pairs form %d groups (%s images); %d pairs to join them",
+                    len(found), ", ".join(str(len(g)) for g in found[:6]) + (", ..." if len(found) > 6 else ""),
+                    len(bridge))
+        if not bridge:
+            break
+        _match(ws, cfg, names, bridge, "bridge")
+        tried |= set(bridge)
+        added += len(bridge)
+        before = len(found)
+        found = sfm_pairing.groups(names, _verified_inliers(ws, tried))
+        if len(found) >= before:
+            break
+    if len(found) > 1:
+        logger.warning("sfm: retrieval: %d images are not linked to the largest group (%d of %d images) by "
+                       "verified pairs; they can only be registered in a separate model", len(names) - len(found[0]),
+                       len(found[0]), len(names))
+    elif added:
+        logger.info("sfm: retrieval: the bridge pairs joined every image into one group")
+    return added, found
 
 
 def _has_spaces(names: list[str]) -> bool:

@@ -11,9 +11,13 @@
   are matched and verified, :func:`expansion_pairs` adds neighbours of verified neighbours (pairs the
   retrieval missed inside a well-connected part), and when the names look numbered in capture order and
   the retrieval agrees with that order (:func:`sequence_support`), the next few images in name order.
+  When the verified pairs still fall into separate groups (:func:`groups`), the images outside the
+  largest group are queried again, deeper, and matched with their best images in other groups
+  (:func:`bridge_pairs`), a few rounds while that joins groups.
 
 Resume: the vocabulary file is written once (temp + rename); each query image's neighbours are appended
-to ``OUT/sfm/retrieval.jsonl`` as soon as they are known, so a killed run queries only the rest. Pairs
+to ``OUT/sfm/retrieval.jsonl`` (the deeper queries to ``retrieval_deep.jsonl``) as soon as they are
+known, so a killed run queries only the rest. Pairs
 are keyed by image name throughout; matching (``stages/sfm.py``) skips pairs already in the database.
 """
 
@@ -159,6 +163,56 @@ def expansion_pairs(verified: dict[Pair, int], per_image: int, tried: set[Pair],
     return sorted(out - tried)
 
 
+def groups(names: Iterable[str], verified: dict[Pair, int], min_inliers: int = 30) -> list[list[str]]:
+    """Connected groups of images in the verification graph (``verified``: inlier count by name pair;
+    links with fewer than ``min_inliers`` ignored), largest first, each sorted; an image without any
+    link is a group of its own. Images in different groups cannot end up in one model.
+
+    >>> groups("abcde", {("a", "b"): 90, ("b", "c"): 40, ("d", "e"): 10})
+    [['a', 'b', 'c'], ['d'], ['e']]
+    """
+    parent = {n: n for n in names}
+
+    def root(n: str) -> str:
+        while parent[n] != n:
+            parent[n] = parent[parent[n]]
+            n = parent[n]
+        return n
+
+    for (a, b), inliers in verified.items():
+        if inliers >= min_inliers and a in parent and b in parent:
+            ra, rb = root(a), root(b)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    found: dict[str, list[str]] = {}
+    for n in sorted(parent):
+        found.setdefault(root(n), []).append(n)
+    return sorted(found.values(), key=lambda g: (-len(g), g[0]))
+
+
+def bridge_pairs(found: list[list[str]], neighbours: dict[str, list[str]], per_image: int,
+                 tried: set[Pair]) -> list[Pair]:
+    """Pairs that may join the groups (:func:`groups`, largest first): for each image outside the
+    largest group, its first ``per_image`` untried retrieved images (``neighbours``, best first, from
+    a deeper retrieval) that lie in another group.
+
+    A walk past two different buildings is one case: every photo's most similar photos show the same
+    building, so the retrieval never pairs across the corner, but a deeper list reaches the photos on
+    the other side.
+
+    >>> bridge_pairs([["a", "b"], ["c"]], {"c": ["a", "b"], "a": ["c"]}, 1, set())
+    [('a', 'c')]
+    """
+    group_of = {n: i for i, g in enumerate(found) for n in g}
+    out: set[Pair] = set()
+    for g in found[1:]:
+        for a in g:
+            picked = [b for b in neighbours.get(a, []) if b in group_of and group_of[b] != group_of[a]
+                      and ordered(a, b) not in tried]
+            out |= {ordered(a, b) for b in picked[:per_image]}
+    return sorted(out)
+
+
 # --- retrieval with pycolmap -----------------------------------------------------------------------
 
 def vocabulary_size(total_descriptors: int, num_words: int) -> int:
@@ -231,21 +285,24 @@ def read_retrieval(path: Path) -> dict[str, list[str]]:
 
 def retrieve(database: Path, names: list[str], vocabulary: Path, log_path: Path, num_neighbors: int,
              max_features: int, num_threads: int,
-             log: Callable[[], AbstractContextManager] = nullcontext) -> dict[str, list[str]]:
-    """The ``num_neighbors`` most similar images of each image (best first), by name. Queries already
-    in ``log_path`` are not redone; new ones are appended there one by one."""
+             log: Callable[[], AbstractContextManager] = nullcontext,
+             queries: list[str] | None = None) -> dict[str, list[str]]:
+    """The ``num_neighbors`` most similar of ``names`` (best first) for each of ``queries`` (default:
+    every name), by name. Queries already in ``log_path`` are not redone; new ones are appended there
+    one by one."""
     import pycolmap
 
+    queries = names if queries is None else queries
     found = read_retrieval(log_path)
     if log_path.is_file() and not log_path.read_bytes().endswith(b"\n"):
         # a kill cut the last line: drop it so that new lines do not run on from it
         write_text_atomic(log_path, "".join(json.dumps({"query": q, "neighbours": v}) + "\n"
                                             for q, v in found.items()))
-    todo = [n for n in names if n not in found]
-    if found:
-        logger.info("sfm: retrieval of %d image(s) done before, %d to go", len(names) - len(todo), len(todo))
+    todo = [n for n in queries if n not in found]
+    if len(todo) < len(queries):
+        logger.info("sfm: retrieval of %d image(s) done before, %d to go", len(queries) - len(todo), len(todo))
     if not todo:
-        return {n: found[n] for n in names}
+        return {n: found[n] for n in queries}
     options = pycolmap.VocabTreePairingOptions()
     options.vocab_tree_path = vocabulary
     options.num_images = num_neighbors + 1  # the query itself comes back first
@@ -263,19 +320,19 @@ def retrieve(database: Path, names: list[str], vocabulary: Path, log_path: Path,
                     break
                 with log():
                     block = generator.next()
-                queries: dict[str, list[str]] = {}
+                answers: dict[str, list[str]] = {}
                 for a, b in block:
                     if a in by_id and b in by_id and a != b:
-                        queries.setdefault(by_id[a], []).append(by_id[b])
+                        answers.setdefault(by_id[a], []).append(by_id[b])
                     elif a in by_id:
-                        queries.setdefault(by_id[a], [])
-                for query, neighbours in queries.items():
+                        answers.setdefault(by_id[a], [])
+                for query, neighbours in answers.items():
                     out.write(json.dumps({"query": query, "neighbours": neighbours}) + "\n")
                     found[query] = neighbours
                 out.flush()
     finally:
         db.close()
-    missing = [n for n in names if n not in found]
+    missing = [n for n in queries if n not in found]
     if missing:
         logger.warning("sfm: retrieval returned nothing for %d image(s): %s", len(missing), ", ".join(missing[:5]))
-    return {n: found.get(n, []) for n in names}
+    return {n: found.get(n, []) for n in queries}
