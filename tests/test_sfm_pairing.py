@@ -206,6 +206,13 @@ def test_retrieval_sfm_on_shuffled_street(street, tmp_path, monkeypatch):
     asked.clear()
     assert sfm_pairing.retrieve(ws.database_path, names, ws.vocab_tree_path, ws.retrieval_path, 5, 4096, 1) == full
     assert asked == []  # everything known: nothing indexed or queried
+    # deeper queries of a few images only (as the bridge step asks): answers over all images, own log
+    monkeypatch.setattr(pycolmap, "VocabTreePairGenerator", real)
+    deep = sfm_pairing.retrieve(ws.database_path, names, ws.vocab_tree_path, tmp_path / "deep.jsonl", 20, 4096, 1,
+                                queries=names[:3])
+    assert list(deep) == names[:3] and all(len(v) == 20 and q not in v for q, v in deep.items())
+    assert all(set(full[q][:2]) <= set(v) for q, v in deep.items())  # the best ones stay in the deeper list
+    assert len((tmp_path / "deep.jsonl").read_text().splitlines()) == 3
 
 
 def _matched_pairs(database: Path) -> int:
