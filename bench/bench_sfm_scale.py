@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import tempfile
 import time
@@ -139,6 +140,7 @@ def run_one(photos: Path, truth: dict, out: Path, config: str, overrides: dict) 
     from mvs_pipeline.stages.sfm import SfmConfig
 
     cfg = from_dict(SfmConfig, {**to_dict(load_pipeline_config(config)["sfm"]), **overrides})
+    shutil.rmtree(out, ignore_errors=True)  # a fresh SfM each time: a kept workspace would be reused as done
     with open_workspace(out) as ws:
         t0 = time.perf_counter()
         summary = run_stage("sfm", ws, cfg, overwrite=True, photos=photos)
