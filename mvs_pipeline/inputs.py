@@ -167,11 +167,8 @@ def stage_photos(photos: PhotoSet, dest: Path, max_image_size: int) -> dict[str,
     """
 
     dest.mkdir(parents=True, exist_ok=True)
-    sizes: dict[str, tuple[int, int]] = {}
-    done = {name for name in photos.names if (dest / name).is_file()}
-    todo = [name for name in photos.names if name not in done]
-    for name in done:
-        sizes[name] = _image_size(dest / name)
+    sizes = {name: _image_size(dest / name) for name in photos.names if (dest / name).is_file()}
+    todo = [name for name in photos.names if name not in sizes]
     staged = _in_threads(lambda name: _stage_one(photos.folder / name, dest / name, max_image_size), todo)
     for name, size in progress(zip(todo, staged, strict=True), desc="sfm: stage photos", total=len(todo)):
         sizes[name] = size
