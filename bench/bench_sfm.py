@@ -4,8 +4,8 @@ For each dataset: run the sfm stage into a temporary (or given) workspace, align
 centres to the calibrated ones with a similarity (Umeyama), and print registered/total, the centre
 error as % of the camera ring radius (RMS and max) and the wall time.
 
-    python bench/bench_sfm.py                       # templeSparseRing and dtu_scan24
-    python bench/bench_sfm.py --datasets temple     # one of them
+    python bench/bench_sfm.py                       # templeSparseRing, dtu_scan24, strecha_herzjesu_p25
+    python bench/bench_sfm.py --datasets temple     # one of them (also: buddha, buddha_gray's given cameras)
     python bench/bench_sfm.py --config fast --keep out_dir
 
 Timings are only meaningful on a quiet machine.
@@ -44,6 +44,30 @@ def dtu_centers(npz_file: Path, names: list[str]) -> dict[str, np.ndarray]:
     return {name: -poses[i, :3, :3].T @ poses[i, :3, 3] for i, name in enumerate(sorted(names))}
 
 
+def strecha_centers(camera_dir: Path, names: list[str]) -> dict[str, np.ndarray]:
+    """Camera centres from Strecha ``NAME.camera`` files (K 3 lines, distortion 1, R 3, centre C 1, size 1)."""
+    centers = {}
+    for name in names:
+        path = camera_dir / f"{name}.camera"
+        if path.is_file():
+            rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
+            centers[name] = np.array([float(v) for v in rows[7]])
+    return centers
+
+
+def projection_centers(camera_dir: Path, names: list[str]) -> dict[str, np.ndarray]:
+    """Camera centres from 3x4 projection matrices P = K[R|t] in ``STEM_P.txt`` (buddha_gray's
+    ``00001_P.txt`` for ``00001._g.png``): the null vector of P."""
+    centers = {}
+    for name in names:
+        path = camera_dir / f"{name.split('.')[0]}_P.txt"
+        if path.is_file():
+            P = np.loadtxt(path).reshape(3, 4)
+            c = np.linalg.svd(P)[2][-1]
+            centers[name] = c[:3] / c[3]
+    return centers
+
+
 def center_errors(sparse_dir: Path, reference: dict[str, np.ndarray]) -> dict[str, float]:
     """Similarity-align SfM centres onto ``reference`` (by name); errors relative to the ring radius
     (mean distance of the reference centres from their centroid)."""
@@ -72,7 +96,8 @@ def run_dataset(name: str, photos: Path, reference_fn, config: str, out: Path) -
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--datasets", nargs="+", default=["temple", "dtu"], choices=["temple", "dtu"])
+    parser.add_argument("--datasets", nargs="+", default=["temple", "dtu", "herzjesu"],
+                        choices=["temple", "dtu", "herzjesu", "buddha"])
     parser.add_argument("--config", default="default", help="preset or YAML file (sfm section is used)")
     parser.add_argument("--keep", type=Path, help="keep workspaces under this folder")
     args = parser.parse_args(argv)
@@ -83,6 +108,9 @@ def main(argv: list[str] | None = None) -> int:
         "temple": ("middlebury_templeSparseRing",
                    lambda d: d, lambda d, names: middlebury_centers(d / "templeSR_par.txt")),
         "dtu": ("dtu_scan24", lambda d: d / "images", lambda d, names: dtu_centers(d / "cameras_sphere.npz", names)),
+        "herzjesu": ("strecha_herzjesu_p25", lambda d: d / "images",
+                     lambda d, names: strecha_centers(d / "cameras", names)),
+        "buddha": ("buddha_gray", lambda d: d / "images", lambda d, names: projection_centers(d / "cameras", names)),
     }
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -19,7 +19,7 @@ from mvs_pipeline.stages import sfm
 from mvs_pipeline.workspace import Workspace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
-from bench_sfm import center_errors, middlebury_centers  # noqa: E402
+from bench_sfm import center_errors, middlebury_centers, projection_centers, strecha_centers  # noqa: E402
 
 TEMPLE = "middlebury_templeSparseRing"
 # reduced config for the default test run: temple at 480 px
@@ -53,6 +53,22 @@ def test_temple_small_registers_and_aligns(temple_small):
     assert max(rec.cameras[1].width, rec.cameras[1].height) <= 480
     log = ws.colmap_log_path.read_text()
     assert "Feature extraction" in log and "incremental" in log.lower()
+
+
+def test_benchmark_camera_readers(tmp_path):
+    """bench_sfm's Strecha and projection-matrix readers give the centre the cameras were written with."""
+    rng = np.random.default_rng(3)
+    R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    R *= np.sign(np.linalg.det(R))
+    C = np.array([1.5, -2.0, 7.25])
+    K = np.array([[700.0, 0, 320], [0, 710, 240], [0, 0, 1]])
+    rows = [*K, np.zeros(3), *R, C]
+    (tmp_path / "0000.jpg.camera").write_text("".join(" ".join(map(str, r)) + "\n" for r in rows) + "640 480\n")
+    P = K @ np.hstack([R, (-R @ C)[:, None]])
+    np.savetxt(tmp_path / "00001_P.txt", 3.0 * P)  # any scale of P has the same centre
+    assert strecha_centers(tmp_path, ["0000.jpg", "missing.jpg"]).keys() == {"0000.jpg"}
+    np.testing.assert_allclose(strecha_centers(tmp_path, ["0000.jpg"])["0000.jpg"], C)
+    np.testing.assert_allclose(projection_centers(tmp_path, ["00001._g.png"])["00001._g.png"], C, atol=1e-9)
 
 
 def test_rerun_is_skipped(temple_small):
