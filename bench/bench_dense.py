@@ -16,7 +16,8 @@ PHOTOS is anything ``mvs-recon`` reads (a photo folder, an MVSNet folder with ca
 selection run once into OUT/base and every run starts from a copy of it. OpenMVS needs SfM's sparse
 points, which known cameras do not give: ``--sfm`` runs SfM on an MVSNet folder's images instead of
 using its cameras, and the clouds are mapped into the ground truth's frame by the similarity that best
-maps the SfM camera centres onto the given ones before they are compared with it. Timings are only meaningful on a
+maps the SfM cameras (centres and axes: a walk's centres alone leave the roll about their line free) onto
+the given ones before they are compared with it. Timings are only meaningful on a
 quiet machine: run nothing beside it.
 """
 
@@ -112,20 +113,26 @@ def mask_figures(points: np.ndarray, base: Path, mask_dir: Path, stride: int = 4
 
 def to_gt_frame(base: Path, source: Path):
     """The map of points from the SfM frame of workspace ``base`` into the frame of the MVSNet folder
-    ``source``'s cameras (a similarity fitted to the camera centres of the images both have)."""
+    ``source``'s cameras (a similarity fitted to the camera centres and axes of the images both have)."""
     model = read_sparse_model(base / "sfm" / "sparse", with_points=False)
-    pred, given = [], []
+    pred, given, rot_pred, rot_given = [], [], [], []
     for name, cam in model.cameras.items():
         path = source / "cams" / f"{Path(name).stem}_cam.txt"
         if path.is_file():
             c = read_cam_txt(path).cam_from_world
             pred.append(cam.center)
             given.append(-c[:3, :3].T @ c[:3, 3])
-    _, (s, R, t) = align_to_cameras(np.zeros((0, 3)), np.array(pred), np.array(given))
+            rot_pred.append(cam.cam_from_world[:3, :3])
+            rot_given.append(c[:3, :3])
+    # the rotations too: a walk's centres stand nearly on a line, which leaves the roll about it free
+    _, (s, R, t) = align_to_cameras(np.zeros((0, 3)), np.array(pred), np.array(given), np.array(rot_pred),
+                                    np.array(rot_given))
     err = np.linalg.norm(apply_similarity(s, R, t, np.array(pred)) - np.array(given), axis=1)
     spread = float(np.linalg.norm(np.array(given) - np.mean(given, 0), axis=1).mean())
+    turn = [np.degrees(np.arccos(np.clip((np.trace(g @ R @ p.T) - 1) / 2, -1, 1)))
+            for p, g in zip(rot_pred, rot_given, strict=True)]
     print(f"SfM aligned to the given cameras: {len(pred)} centres, error {100 * err.mean() / spread:.3f} % of "
-          "their spread (mean)", flush=True)
+          f"their spread (mean), orientation error {np.mean(turn):.2f} deg (mean)", flush=True)
     return lambda points: apply_similarity(s, R, t, points)
 
 

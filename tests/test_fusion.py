@@ -69,8 +69,9 @@ def test_gt_depth_fuses_to_f_above_098(table, gt_points, tmp_path):
     cloud = o3d.io.read_point_cloud(str(ws.fused_ply_path))
     assert len(cloud.points) == len(pts) and cloud.has_colors() and cloud.has_normals()
     ply = read_point_ply(ws.fused_ply_path)
-    # min_views 4 agreeing sources, or 2 within half the thresholds (tight_views): >= 3 views a point
-    assert {"confidence", "views"} <= set(ply) and ply["views"].min() >= 3
+    # min_views 4 agreeing sources, 2 within half the thresholds (tight_views) or 1 within a quarter
+    # (pair_factor): >= 2 views a point
+    assert {"confidence", "views"} <= set(ply) and ply["views"].min() >= 2
 
 
 def test_tight_agreement_keeps_surface_seen_by_few_views_and_no_outliers(table, gt_points, tmp_path):
@@ -78,7 +79,7 @@ def test_tight_agreement_keeps_surface_seen_by_few_views_and_no_outliers(table, 
     ws = write_workspace(table, tmp_path / "ws", depths=depths)
     results = {}
     for tight in (0, 2):
-        summary = run(ws, FuseConfig(tight_views=tight), overwrite=True)
+        summary = run(ws, FuseConfig(tight_views=tight, pair_factor=0.0), overwrite=True)
         views = read_point_ply(ws.fused_ply_path)["views"]
         kept = sum((cv2.imread(str(ws.filter_mask_path(n)), 0) > 0)[outliers[n]].sum() for n in table.names)
         results[tight] = (summary["points"], int(views.min()), kept / sum(o.sum() for o in outliers.values()),
@@ -88,6 +89,24 @@ def test_tight_agreement_keeps_surface_seen_by_few_views_and_no_outliers(table, 
     assert r2 > r0 and p2 > min(0.97, p0 - 0.01) and out0 < 0.05 and out2 < 0.05, results  # more surface, no outliers
     with pytest.raises(ValueError, match="tight_factor"):
         FuseConfig(tight_factor=0.0)
+
+
+def test_pair_agreement_keeps_surface_seen_by_two_views_and_no_outliers(table, tmp_path):
+    depths, outliers = _noisy(table, sigma=0.0005, outlier_frac=0.10)
+    ws = write_workspace(table, tmp_path / "ws", depths=depths)
+    seen_by_two = table.visible_surface_points(min_views=2)  # the surface two of the cameras see
+    results = {}
+    for factor in (0.0, 0.25):
+        summary = run(ws, FuseConfig(pair_factor=factor), overwrite=True)
+        views = read_point_ply(ws.fused_ply_path)["views"]
+        kept = sum((cv2.imread(str(ws.filter_mask_path(n)), 0) > 0)[outliers[n]].sum() for n in table.names)
+        results[factor] = (summary["points"], int(views.min()), kept / sum(o.sum() for o in outliers.values()),
+                           precision_recall(_cloud(ws), seen_by_two, 0.005 * table.scene_size))
+    (n0, v0, out0, (p0, r0, _)), (n1, v1, out1, (p1, r1, _)) = results[0.0], results[0.25]
+    assert v0 == 3 and v1 == 2 and n1 > n0, results  # one closely agreeing source is enough
+    assert r1 > r0 and p1 > p0 - 0.01 and out0 < 0.05 and out1 < 0.05, results  # more surface, outliers out
+    with pytest.raises(ValueError, match="pair_factor"):
+        FuseConfig(pair_factor=1.5)
 
 
 def test_normals_point_to_the_camera_and_match_the_surface(table, tmp_path):
@@ -184,7 +203,7 @@ def test_empty_result_names_the_threshold(table, tmp_path):
     depths, _ = _noisy(table, sigma=0.2, outlier_frac=0.0)
     ws = write_workspace(table, tmp_path / "ws2", depths=depths)
     with pytest.raises(StageError, match="geometric filter"):
-        run(ws, FuseConfig(max_reproj_px=0.01, max_rel_depth=1e-5))
+        run(ws, FuseConfig(max_reproj_px=0.01, max_rel_depth=1e-5, pair_factor=0.0))
     assert not ws.fused_ply_path.exists() and not ws.is_done("fuse")
 
 

@@ -79,3 +79,24 @@ def test_cli_fuse_then_mesh(obj, tmp_path, capsys):
     assert "triangles" in capsys.readouterr().out
     assert main(["mesh", str(ws.root), "--depth", "8", "--no-texture"]) != 0  # changed config, no --overwrite
     assert "different config" in capsys.readouterr().err
+
+
+def test_an_object_apart_from_a_large_ground_is_kept():
+    # a wide ground and a ball above it (not joined in the mesh): the ball is a few % of the ground's
+    # triangles, which the old 5 % floor removed from the bundled example
+    from mvs_pipeline.stages.mesh import poisson_mesh
+
+    rng = np.random.default_rng(0)
+    ground = np.c_[rng.uniform(-4, 4, (60000, 2)), np.zeros(60000)]
+    d = rng.normal(size=(8000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    centre = np.array([0.0, 0.0, 0.6])
+    ball = centre + 0.35 * d
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.r_[ground, ball]))
+    pcd.normals = o3d.utility.Vector3dVector(np.r_[np.tile([0.0, 0.0, 1.0], (60000, 1)), d])
+    mesh, info = poisson_mesh(pcd, MeshConfig(depth=7, texture=False))
+    v = np.asarray(mesh.vertices)
+    on_ball = np.abs(np.linalg.norm(v - centre, axis=1) - 0.35) < 0.05
+    ids, counts, _ = mesh.cluster_connected_triangles()
+    assert len(counts) >= 2 and on_ball.sum() > 100, (info, np.asarray(counts))  # ground and ball, apart
+    assert np.asarray(counts).min() < 0.05 * np.asarray(counts).max()  # the ball: under the old floor

@@ -53,6 +53,21 @@ def test_ncc_peaks_at_the_true_depth_and_is_minus_one_where_nothing_is_seen():
     assert (ncc_scores(images, K, T, behind, NCCConfig()) == -1).all()
 
 
+@pytest.mark.parametrize("impl", ["kernel", "tensor"])
+def test_a_source_that_sees_nothing_takes_no_part_in_the_mean(impl):
+    images, K, T, depth = _scene(V=3)
+    turned = T.clone()
+    turned[2, :3] = torch.diag(torch.tensor([-1.0, 1.0, -1.0])) @ T[2, :3]  # the scene behind source 2
+    hyp = _hypotheses(depth, 3)
+    score = ncc_scores if impl == "kernel" else ncc_scores_torch
+    both = score(images, K, turned, hyp, NCCConfig(top_k=2))
+    alone = score(images[:2], K[:2], turned[:2], hyp, NCCConfig(top_k=2))  # source 1 alone
+    assert (score(images[[0, 2]], K[[0, 2]], turned[[0, 2]], hyp, NCCConfig()) == -1).all()
+    seen = alone > -1
+    assert seen.float().mean() > 0.5 and (alone[1][seen[1]] > 0.5).float().mean() > 0.5
+    assert torch.equal(both, alone)  # not (score + -1) / 2
+
+
 def test_ncc_does_not_depend_on_the_thread_count():
     images, K, T, depth = _scene(240, 160)  # tall enough for several bands of rows per hypothesis
     hyp = _hypotheses(depth, 3)

@@ -60,6 +60,26 @@ def test_alignment_from_camera_centres():
     assert np.abs(aligned - gt).max() < 1e-9
 
 
+def test_alignment_of_cameras_on_a_line_needs_their_rotations():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(1)
+    gt = _plane(60)
+    n = 10  # a walk: centres on a line (up to 1e-4 of its length) looking sideways, each turned a little
+    centres_gt = np.stack([np.linspace(0, 10, n), 1e-3 * rng.normal(size=n), 1e-3 * rng.normal(size=n)], 1)
+    rot_gt = np.stack([Rotation.from_euler("xyz", [0.1 * rng.normal(), 1.5 + 0.1 * rng.normal(), 0]).as_matrix()
+                       for _ in range(n)])  # cam_from_world
+    R = Rotation.from_euler("xyz", [0.3, -0.2, 1.0]).as_matrix()
+    s, t = 0.37, np.array([1.0, -2.0, 0.5])
+    pred, centres_pred = apply_similarity(s, R, t, gt), apply_similarity(s, R, t, centres_gt)
+    rot_pred = rot_gt @ R.T  # x_cam = R_gt x_gt + ... = R_gt R^T x_sfm / s + ...
+    noise = 1e-3 * rng.normal(size=centres_pred.shape)  # SfM's centres are never exact
+    loose, _ = align_to_cameras(pred, centres_pred + noise, centres_gt)
+    fixed, (s_est, _, _) = align_to_cameras(pred, centres_pred + noise, centres_gt, rot_pred, rot_gt)
+    assert np.abs(loose - gt).max() > 0.05  # the roll about the line is a guess from the noise
+    assert np.abs(fixed - gt).max() < 0.02 and s_est == pytest.approx(1 / s, rel=1e-2)
+
+
 def test_reduce_points_spacing():
     pts = np.random.default_rng(0).uniform(0, 1, (20000, 3))
     red = reduce_points(pts, 0.2)

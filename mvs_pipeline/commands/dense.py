@@ -179,9 +179,10 @@ def eval_cloud(
     if (pred_cameras is None) != (gt_cameras is None):
         raise InputError("alignment needs both --pred-cameras and --gt-cameras")
     if pred_cameras is not None:
-        common, a, b = _camera_pairs(pred_cameras, gt_cameras)
-        points, (s, _, _) = pc.align_to_cameras(points, a, b)
-        info["alignment"] = {"cameras": len(common), "scale": s}
+        common, a, b, rotations = _camera_pairs(pred_cameras, gt_cameras)
+        points, (s, _, _) = pc.align_to_cameras(points, a, b, *rotations)
+        info["alignment"] = {"cameras": len(common), "scale": s,
+                             "fitted": "centres and rotations" if rotations[0] is not None else "centres"}
     if dtu:
         if scan is None:
             raise InputError("--dtu needs --scan N (the DTU scan number)")
@@ -204,14 +205,19 @@ def eval_cloud(
 
 
 def _camera_pairs(pred_cameras: Path, gt_cameras: Path):
+    """(common names, centres pred [C,3], centres GT [C,3], (rotations pred, GT) [C,3,3] or (None, None)):
+    rotations when both are COLMAP models (text files give centres only)."""
     import numpy as np
 
     from ..errors import InputError
     from ..io.colmap import read_sparse_model
 
+    def models(path: Path) -> dict:
+        return read_sparse_model(path, with_points=False).cameras if path.is_dir() else {}
+
     def centres(path: Path) -> dict[str, np.ndarray]:
         if path.is_dir():
-            return {n: c.center for n, c in read_sparse_model(path, with_points=False).cameras.items()}
+            return {n: c.center for n, c in models(path).items()}
         out = {}
         for line in path.read_text(encoding="utf-8").splitlines():
             parts = line.split()
@@ -227,7 +233,11 @@ def _camera_pairs(pred_cameras: Path, gt_cameras: Path):
     if len(common) < 3:
         raise InputError(f"only {len(common)} camera names in common between {pred_cameras} and {gt_cameras}; "
                          "alignment needs 3")
-    return common, np.stack([a[n] for n in common]), np.stack([b[n] for n in common])
+    rotations = (None, None)
+    if pred_cameras.is_dir() and gt_cameras.is_dir():  # cameras on a line leave the roll to the rotations
+        ma, mb = models(pred_cameras), models(gt_cameras)
+        rotations = tuple(np.stack([m[n].cam_from_world[:3, :3] for n in common]) for m in (ma, mb))
+    return common, np.stack([a[n] for n in common]), np.stack([b[n] for n in common]), rotations
 
 
 def _format_metrics(m) -> str:

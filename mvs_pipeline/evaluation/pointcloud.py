@@ -128,13 +128,28 @@ def load_points(path: Path | str, mesh_samples: int = 1_000_000, seed: int = 0) 
     return pts
 
 
-def align_to_cameras(points: np.ndarray, centers_pred: np.ndarray, centers_gt: np.ndarray
+def align_to_cameras(points: np.ndarray, centers_pred: np.ndarray, centers_gt: np.ndarray,
+                     rotations_pred: np.ndarray | None = None, rotations_gt: np.ndarray | None = None
                      ) -> tuple[np.ndarray, tuple[float, np.ndarray, np.ndarray]]:
     """Map points [N,3] of a reconstruction into the GT frame with the similarity (Umeyama) that best
-    maps its camera centres [C,3] onto the GT centres [C,3] (same order). Returns (points, (s, R, t))."""
+    maps its camera centres [C,3] onto the GT centres [C,3] (same order). Returns (points, (s, R, t)).
+
+    Centres alone leave the rotation about their line free when the cameras stand nearly on a line (a walk
+    along a street: on a rendered one the fit was 6 degrees off). With the cameras' rotations
+    (cam_from_world [C,3,3], both or neither), each camera also contributes the three points one centre
+    spread (RMS distance from the centres' mean, in each frame) along its own axes, which fixes it.
+    """
     if len(centers_pred) < 3:
         raise InputError(f"alignment needs at least 3 common cameras, got {len(centers_pred)}")
-    s, R, t = umeyama(centers_pred, centers_gt)
+    src, dst = np.asarray(centers_pred, np.float64), np.asarray(centers_gt, np.float64)
+    if rotations_pred is not None and rotations_gt is not None:
+        def with_axes(centers: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+            spread = float(np.sqrt(((centers - centers.mean(0)) ** 2).sum(1).mean()))
+            axes = centers[:, None, :] + spread * np.asarray(rotations, np.float64)  # rows: axes in world
+            return np.concatenate([centers, axes.reshape(-1, 3)])
+
+        src, dst = with_axes(src, rotations_pred), with_axes(dst, rotations_gt)
+    s, R, t = umeyama(src, dst)
     return apply_similarity(s, R, t, points), (s, R, t)
 
 

@@ -74,7 +74,7 @@ def _ncc_band(ref: np.ndarray, mu_r: np.ndarray, rs_r: np.ndarray, inv_n: np.nda
               out: np.ndarray) -> None:
     """Rows y_lo..y_hi-1 of the aggregated NCC out [H,W] at the per-pixel depths hyp [H,W]: per source s
     (src [S,H,W]) the pixel (x, y) at depth d lands at the homogeneous pixel M[s] (x, y, 1) d + b[s];
-    the mean of the k best sources per pixel."""
+    the mean of the k best sources per pixel among those that see its window (-1 where none does)."""
     H, W = ref.shape
     S = src.shape[0]
     win = 2 * half + 1
@@ -166,7 +166,7 @@ def _ncc_band(ref: np.ndarray, mu_r: np.ndarray, rs_r: np.ndarray, inv_n: np.nda
         if yo < y_lo:
             continue
         out_row = out[yo]
-        for x in range(W):  # the mean of the k best sources, summed best first
+        for x in range(W):  # the mean of the k best sources that see the window, summed best first
             for s in range(S):
                 v = scores[s, x]
                 i = s
@@ -175,9 +175,12 @@ def _ncc_band(ref: np.ndarray, mu_r: np.ndarray, rs_r: np.ndarray, inv_n: np.nda
                     i -= 1
                 best[i] = v
             acc = np.float32(0.0)
+            n = 0
             for i in range(k):
-                acc += best[i]
-            out_row[x] = acc / np.float32(k)
+                if best[i] > INVALID:
+                    acc += best[i]
+                    n += 1
+            out_row[x] = acc / np.float32(n) if n > 0 else np.float32(INVALID)
 
 
 @njit(parallel=True, cache=True)
@@ -185,7 +188,7 @@ def ncc_volume(ref: np.ndarray, mu_r: np.ndarray, rs_r: np.ndarray, inv_n: np.nd
                M: np.ndarray, b: np.ndarray, hyp: np.ndarray, half: int, k: int, bands: int,
                out: np.ndarray) -> None:
     """Aggregated NCC out [D,H,W] of hypotheses hyp [D,H,W] (depths in the reference camera): the mean
-    of the k best sources per pixel.
+    of the k best sources per pixel among those that see its window, -1 where none does.
 
     ref [H,W] reference gray, mu_r / rs_r / inv_n [H,W] its window statistics (:func:`window_stats`),
     src [S,H,W] source grays, M [S,3,3] (float64) / b [S,3] (float32): the reference pixel (x, y) at

@@ -3,7 +3,11 @@
 A reference pixel at a hypothesised depth is projected into each source and sampled there (bilinear);
 over a ``window`` x ``window`` window around each reference pixel the samples (each pixel at its own
 hypothesis) are compared with the reference by normalised cross-correlation, and the ``top_k`` best
-sources are averaged (occlusion robustness). A source that does not see the whole window scores -1.
+sources are averaged (occlusion robustness). A source that does not see the whole window (it falls
+outside the source's frame or behind it) takes no part: where fewer than ``top_k`` sources see it, the
+score is the mean of those that do, and -1 where none does. (Counting an unseen source as -1 in the
+mean, as before 2026-12-18, scored every surface that only one source frames at <= 0, so the borders of
+the frame and the far ground of an orbit were lost: docs/dense.md, "Sources that do not see a pixel".)
 
 Two implementations of the same scores: on the CPU a fused kernel (:mod:`._kernels`, one pass over
 the pixels per hypothesis and source, window sums in float64), elsewhere (CUDA) whole-image tensor
@@ -33,7 +37,8 @@ class NCCConfig:
     window: int = 7
     """Window side in pixels (odd)."""
     top_k: int = 2
-    """Average the best k sources per pixel and hypothesis (occlusion robustness)."""
+    """Average the best k sources per pixel and hypothesis (occlusion robustness); of fewer where fewer
+    see the window."""
     chunk: int = 16
     """Hypotheses scored at once (memory against speed)."""
 
@@ -151,7 +156,11 @@ def ncc_scores_torch(images: torch.Tensor, K: torch.Tensor, cam_from_world: torc
             per_src.append(torch.where(valid, ncc, torch.full_like(ncc, -1.0))[:, 0])
         stack = torch.stack(per_src, 0)  # [S,Dc,H,W]
         k = max(1, min(cfg.top_k, stack.shape[0]))
-        out[c0:c0 + cfg.chunk] = stack.topk(k, dim=0).values.mean(0)
+        best = stack.topk(k, dim=0).values
+        seen = best > -1.0
+        count = seen.sum(0)
+        mean = torch.where(seen, best, torch.zeros_like(best)).sum(0) / count.clamp(min=1)
+        out[c0:c0 + cfg.chunk] = torch.where(count > 0, mean, torch.full_like(mean, -1.0))
     return out
 
 

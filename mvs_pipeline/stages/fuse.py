@@ -70,6 +70,10 @@ class FuseConfig:
     tight, as a wrong depth rarely agrees that closely with two other views."""
     tight_factor: float = 0.5
     """Static mode: the share of max_reproj_px and max_rel_depth within which ``tight_views`` agree."""
+    pair_factor: float = 0.25
+    """Static mode: a pixel is also kept when one source agrees within this share of both thresholds
+    (0 = off): a surface only two photos see (the ground at the edge of the frames) is kept where the
+    two agree very closely."""
     dynamic_px_per_level: float = 0.25
     """Dynamic mode: level n accepts reprojection error < n * this (px)."""
     dynamic_rel_per_level: float = 1.0 / 1300.0
@@ -92,7 +96,7 @@ class FuseConfig:
     BOUNDS: ClassVar[dict[str, Bounds]] = {
         "min_confidence": Bounds(0, 1, hi_open=True), "max_reproj_px": Bounds(0, lo_open=True),
         "max_rel_depth": Bounds(0, 1, lo_open=True), "min_views": Bounds(1), "tight_views": Bounds(0),
-        "tight_factor": Bounds(0, 1, lo_open=True),
+        "tight_factor": Bounds(0, 1, lo_open=True), "pair_factor": Bounds(0, 1),
         "dynamic_px_per_level": Bounds(0, lo_open=True), "dynamic_rel_per_level": Bounds(0, 1, lo_open=True),
         "dynamic_max_level": Bounds(2), "max_sources": Bounds(0),
         "cache_maps": Bounds(2), "num_threads": Bounds(0, 1024),
@@ -209,6 +213,7 @@ def filter_reference(ref: _View, conf: np.ndarray, sources: list[_View], cfg: Fu
     depth_sum = d_ref.clone()
     agree = torch.zeros(len(idx), dtype=torch.int16)
     tight = torch.zeros(len(idx), dtype=torch.int16)
+    pair = torch.zeros(len(idx), dtype=torch.bool)
     if cfg.geometric == "dynamic":
         levels = torch.arange(2, max(2, min(cfg.dynamic_max_level, n_src)) + 1)
         level_counts = torch.zeros((len(levels), len(idx)), dtype=torch.int16)
@@ -226,6 +231,9 @@ def filter_reference(ref: _View, conf: np.ndarray, sources: list[_View], cfg: Fu
             if cfg.tight_views:
                 f = cfg.tight_factor
                 tight += static_agreement(rep, f * cfg.max_reproj_px, f * cfg.max_rel_depth)
+            if cfg.pair_factor:
+                f = cfg.pair_factor
+                pair |= static_agreement(rep, f * cfg.max_reproj_px, f * cfg.max_rel_depth)
         agree += ok
         depth_sum += torch.where(ok, rep.depth_back, torch.zeros_like(d_ref))
     if cfg.geometric == "dynamic":
@@ -236,6 +244,7 @@ def filter_reference(ref: _View, conf: np.ndarray, sources: list[_View], cfg: Fu
         keep = agree >= need
         if cfg.tight_views and cfg.tight_views < need:
             keep |= tight >= cfg.tight_views
+        keep |= pair
     if n_src == 0:
         keep = torch.zeros_like(keep)
     counts["after_geometric"] = int(keep.sum())

@@ -32,8 +32,10 @@ class MeshConfig:
     """Poisson octree depth (grid up to 2^depth per side); 8 coarse and fast, 10-11 fine and slow."""
     trim_quantile: float = 0.05
     """Remove vertices whose Poisson density is in the lowest this fraction (0 = keep all)."""
-    min_component_fraction: float = 0.05
-    """Remove connected pieces with fewer triangles than this fraction of the largest piece."""
+    min_component_fraction: float = 0.01
+    """Remove connected pieces with fewer triangles than this fraction of the largest piece. (It was 0.05:
+    once fusion kept more of the bundled example's ground, its two balls, 4.3 % of the ground's triangles
+    and not joined to it in the mesh, were removed; its floaters have < 0.4 %.)"""
     target_triangles: int = 0
     """Quadric decimation to about this many triangles (0 = no decimation)."""
     voxel_size: float = 0.0
