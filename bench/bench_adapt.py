@@ -48,11 +48,18 @@ def consistency(ws: Workspace, mask_dir: Path | None = None) -> float:
     return float(np.mean(shares))
 
 
-def gt_points(folder: Path, max_points: int = 400_000) -> np.ndarray | None:
-    """World points of an MVSNet folder's GT depth maps (None without depths/)."""
+def world_points(depth: np.ndarray, cam) -> np.ndarray:
+    """World points [H,W,3] of a depth map [H,W] (float32) with an MVSNet camera (``read_cam_txt``)."""
     import torch
 
     from mvs_pipeline.geometry import depth_to_world_points
+
+    return depth_to_world_points(torch.from_numpy(depth)[None], torch.from_numpy(cam.K).float()[None],
+                                 torch.from_numpy(cam.cam_from_world).float()[None])[0].numpy()
+
+
+def gt_points(folder: Path, max_points: int = 400_000) -> np.ndarray | None:
+    """World points of an MVSNet folder's GT depth maps (None without depths/)."""
     from mvs_pipeline.io.mvsnet import read_cam_txt
 
     if not (folder / "depths").is_dir():
@@ -60,9 +67,7 @@ def gt_points(folder: Path, max_points: int = 400_000) -> np.ndarray | None:
     pts = []
     for path in sorted((folder / "depths").glob("*.npy")):
         depth = np.load(path).astype(np.float32)
-        cam = read_cam_txt(folder / "cams" / f"{path.stem}_cam.txt")
-        world = depth_to_world_points(torch.from_numpy(depth)[None], torch.from_numpy(cam.K).float()[None],
-                                      torch.from_numpy(cam.cam_from_world).float()[None])[0].numpy()
+        world = world_points(depth, read_cam_txt(folder / "cams" / f"{path.stem}_cam.txt"))
         pts.append(world[depth > 0])
     pts = np.concatenate(pts)
     return pts[np.random.default_rng(0).permutation(len(pts))[:max_points]]

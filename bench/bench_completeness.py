@@ -21,13 +21,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 import yaml
-from bench_dense import to_gt_frame
+from bench_adapt import world_points
+from bench_dense import gt_similarity
 from scipy.spatial import cKDTree
 
 from mvs_pipeline.evaluation.pointcloud import load_points
-from mvs_pipeline.geometry import depth_to_world_points
+from mvs_pipeline.geometry.similarity import apply_similarity
 from mvs_pipeline.io.colmap import read_sparse_model
 from mvs_pipeline.io.mvsnet import read_cam_txt
 
@@ -42,12 +42,6 @@ STEPS = ("depth", "confidence", "fusion")
 def fail(message: str) -> None:
     print(f"bench_completeness: error: {message}", file=sys.stderr)
     raise SystemExit(2)
-
-
-def world_points(depth: np.ndarray, cam) -> np.ndarray:
-    """World points [H,W,3] of a depth map [H,W] with an MVSNet camera."""
-    return depth_to_world_points(torch.from_numpy(depth)[None], torch.from_numpy(cam.K).float()[None],
-                                 torch.from_numpy(cam.cam_from_world).float()[None])[0].numpy()
 
 
 def project(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -73,7 +67,7 @@ def main() -> None:
     depth_cfg = yaml.safe_load((ws / "depth" / "config.yaml").read_text())
     fuse_cfg = yaml.safe_load((ws / "fused" / "config.yaml").read_text())
     n_sources = int(depth_cfg.get("num_views", 5)) - 1
-    to_gt = to_gt_frame(ws, src)
+    s, R, t = gt_similarity(ws, src)
     model = read_sparse_model(ws / "sfm" / "sparse", with_points=False)
     by_stem = {Path(n).stem: n for n in model.cameras}
     pairs = json.loads((ws / "views" / "pairs.json").read_text())["images"]
@@ -83,11 +77,7 @@ def main() -> None:
     worlds = {k: world_points(gts[k], cams[k]) for k in stems}
     every = np.concatenate([worlds[k][gts[k] > 0] for k in stems])
     tau = 0.01 * float(np.linalg.norm(every.max(0) - every.min(0)))
-    tree = cKDTree(to_gt(load_points(ws / "fused" / "fused.ply")))
-    # the inverse map, GT -> SfM frame, from three points of the forward one
-    basis = to_gt(np.vstack([np.zeros(3), np.eye(3)]))
-    A = (basis[1:] - basis[0]).T  # s R
-    A_inv, o = np.linalg.inv(A), basis[0]
+    tree = cKDTree(apply_similarity(s, R, t, load_points(ws / "fused" / "fused.ply")))
     tally = {"all": {}, "missing": {}}
     lost = dict.fromkeys(STEPS, 0)
 
@@ -132,7 +122,7 @@ def main() -> None:
         conf = np.load(ws / "depth" / f"{k}.conf.npy")
         kept = cv2.imread(str(ws / "fused" / "masks" / f"{k}.png"), cv2.IMREAD_GRAYSCALE) > 0
         h, w_ = depth.shape
-        Y = (X[miss] - o) @ A_inv.T
+        Y = (X[miss] - t) @ R / s  # back into the SfM frame
         u, v, z = project(Y, sfm.K_at(h, w_), sfm.cam_from_world)
         ui, vi = np.clip(np.round(u).astype(int), 0, w_ - 1), np.clip(np.round(v).astype(int), 0, h - 1)
         d = depth[vi, ui]

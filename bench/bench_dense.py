@@ -111,9 +111,9 @@ def mask_figures(points: np.ndarray, base: Path, mask_dir: Path, stride: int = 4
             "mask_f": 2 * precision * recall / max(precision + recall, 1e-12)}
 
 
-def to_gt_frame(base: Path, source: Path):
-    """The map of points from the SfM frame of workspace ``base`` into the frame of the MVSNet folder
-    ``source``'s cameras (a similarity fitted to the camera centres and axes of the images both have)."""
+def gt_similarity(base: Path, source: Path) -> tuple[float, np.ndarray, np.ndarray]:
+    """(s, R, t) with x_gt = s R x_sfm + t from the SfM frame of workspace ``base`` into the frame of the
+    MVSNet folder ``source``'s cameras: fitted to the camera centres and axes of the images both have."""
     model = read_sparse_model(base / "sfm" / "sparse", with_points=False)
     pred, given, rot_pred, rot_given = [], [], [], []
     for name, cam in model.cameras.items():
@@ -133,6 +133,13 @@ def to_gt_frame(base: Path, source: Path):
             for p, g in zip(rot_pred, rot_given, strict=True)]
     print(f"SfM aligned to the given cameras: {len(pred)} centres, error {100 * err.mean() / spread:.3f} % of "
           f"their spread (mean), orientation error {np.mean(turn):.2f} deg (mean)", flush=True)
+    return s, R, t
+
+
+def to_gt_frame(base: Path, source: Path):
+    """The map of points from the SfM frame of workspace ``base`` into the frame of ``source``'s cameras
+    (:func:`gt_similarity`)."""
+    s, R, t = gt_similarity(base, source)
     return lambda points: apply_similarity(s, R, t, points)
 
 

@@ -212,12 +212,12 @@ def _camera_pairs(pred_cameras: Path, gt_cameras: Path):
     from ..errors import InputError
     from ..io.colmap import read_sparse_model
 
-    def models(path: Path) -> dict:
-        return read_sparse_model(path, with_points=False).cameras if path.is_dir() else {}
-
-    def centres(path: Path) -> dict[str, np.ndarray]:
+    def cameras(path: Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray] | None]:
+        """(centres, rotations or None) by image name, from a COLMAP model or 'name x y z' lines."""
         if path.is_dir():
-            return {n: c.center for n, c in models(path).items()}
+            model = read_sparse_model(path, with_points=False).cameras
+            return ({n: c.center for n, c in model.items()},
+                    {n: c.cam_from_world[:3, :3] for n, c in model.items()})
         out = {}
         for line in path.read_text(encoding="utf-8").splitlines():
             parts = line.split()
@@ -226,17 +226,16 @@ def _camera_pairs(pred_cameras: Path, gt_cameras: Path):
                     out[parts[0]] = np.array([float(v) for v in parts[1:4]])
                 except ValueError:
                     raise InputError(f"{path}: bad camera line '{line}' (expected 'name x y z')") from None
-        return out
+        return out, None
 
-    a, b = centres(pred_cameras), centres(gt_cameras)
+    (a, rot_a), (b, rot_b) = cameras(pred_cameras), cameras(gt_cameras)
     common = sorted(set(a) & set(b))
     if len(common) < 3:
         raise InputError(f"only {len(common)} camera names in common between {pred_cameras} and {gt_cameras}; "
                          "alignment needs 3")
     rotations = (None, None)
-    if pred_cameras.is_dir() and gt_cameras.is_dir():  # cameras on a line leave the roll to the rotations
-        ma, mb = models(pred_cameras), models(gt_cameras)
-        rotations = tuple(np.stack([m[n].cam_from_world[:3, :3] for n in common]) for m in (ma, mb))
+    if rot_a is not None and rot_b is not None:  # cameras on a line leave the roll to the rotations
+        rotations = (np.stack([rot_a[n] for n in common]), np.stack([rot_b[n] for n in common]))
     return common, np.stack([a[n] for n in common]), np.stack([b[n] for n in common]), rotations
 
 
