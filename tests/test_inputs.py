@@ -368,3 +368,17 @@ def test_undistortion_has_a_progress_bar(tmp_path, monkeypatch):
         worker.join()
     assert [d for d, _ in steps] == ["sfm: undistort"] * 4
     assert steps[0][1] - t0 < 0.4  # the first step shows while the work goes on, not at the end
+
+
+def test_matching_progress_counts_the_blocks_pycolmap_logs_after_the_call_starts(tmp_path):
+    log = tmp_path / "colmap.log"
+    log.write_bytes(b"I pairing.cc:938] Processing block [1/9]\n")  # an earlier call's block
+    blocks = sfm._blocks_started(log)
+    assert blocks() == 0
+    with open(log, "ab") as f:
+        f.write(b"I pairing.cc:938] Processing block [1/3]\nI matching: pair 1\nI pairing.cc:938] Processing bl")
+    assert blocks() == 1  # the cut line is not counted yet
+    with open(log, "ab") as f:
+        f.write(b"ock [2/3]\n")
+    assert blocks() == 2
+    assert sfm._blocks_started(tmp_path / "missing.log")() == 0

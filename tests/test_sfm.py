@@ -133,10 +133,15 @@ def test_resume_after_interruptions(temple_small, tmp_path, monkeypatch):
     matched: list[list[str]] = []
 
     def match_then_die(*args, pairing_options, **kwargs):
-        matched.append(Path(pairing_options.match_list_path).read_text().splitlines())
-        if len(matched) == 2:
-            raise Interrupt("killed while matching")
-        return real_match(*args, pairing_options=pairing_options, **kwargs)
+        # one call matches every pair, committing a block at a time: match the first block, then die
+        pairs = Path(pairing_options.match_list_path).read_text().splitlines()
+        assert len(pairs) == 16 * 15 // 2
+        part = tmp_path / "first_block.txt"
+        part.write_text("".join(f"{p}\n" for p in pairs[:pairing_options.block_size]))
+        matched.append(pairs[:pairing_options.block_size])
+        pairing_options.match_list_path = part
+        real_match(*args, pairing_options=pairing_options, **kwargs)
+        raise Interrupt("killed while matching")
 
     monkeypatch.setattr(pycolmap, "match_image_pairs", match_then_die)
     with pytest.raises(Interrupt):
@@ -148,7 +153,7 @@ def test_resume_after_interruptions(temple_small, tmp_path, monkeypatch):
         real_match(*a, pairing_options=pairing_options, **k))[1])
     summary = run_stage("sfm", ws, cfg, photos=data)
     matched_now = {p for c in matched for p in c}
-    assert matched_before and matched_now.isdisjoint(matched_before)  # matched pairs not redone
+    assert len(matched_before) == 64 and matched_now.isdisjoint(matched_before)  # matched pairs not redone
     assert len(matched_now | matched_before) == 16 * 15 // 2
     extracted_now = {n for c in calls for n in c}
     assert extracted_now.isdisjoint(extracted_before)  # finished features not recomputed

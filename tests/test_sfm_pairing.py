@@ -157,6 +157,22 @@ def test_mapper_options():
                                                      "mapping": {"mapper.init_min_tri_angle": 8}}))
 
 
+def test_global_adjustments_are_pruned_from_prune_min_images_photos():
+    def pruned(num_images: int, **over) -> bool:
+        opts = sfm.mapper_options(from_dict(sfm.SfmConfig, over), num_images)
+        return opts.mapper.ba_global_ignore_redundant_points3D
+
+    assert not pruned(99) and pruned(100) and pruned(300)  # auto, from 100 photos
+    assert pruned(10, prune_global_ba="always") and not pruned(300, prune_global_ba="never")
+    assert not pruned(10, prune_min_images=20) and pruned(20, prune_min_images=20)
+    # a pycolmap option given by name wins over the derived one
+    assert not pruned(300, mapping={"mapper.ba_global_ignore_redundant_points3D": False})
+    with pytest.raises(ConfigError, match="prune_global_ba"):
+        from_dict(sfm.SfmConfig, {"prune_global_ba": "sometimes"})
+    with pytest.raises(ConfigError, match="prune_min_images"):
+        from_dict(sfm.SfmConfig, {"prune_min_images": 1})
+
+
 @pytest.fixture(scope="module")
 def street(tmp_path_factory):
     """24 photos of a rendered street walk under shuffled names, and their true centres."""

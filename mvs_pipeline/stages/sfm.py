@@ -25,7 +25,7 @@ import shutil
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal
@@ -86,6 +86,15 @@ class SfmConfig:
     mapper: Literal["incremental", "global"] = "incremental"
     """Pose estimation: incremental (COLMAP: register images one by one, bundle adjustment as it grows)
     or global (GLOMAP: rotation averaging, global positioning, one bundle adjustment)."""
+    prune_global_ba: Literal["auto", "always", "never"] = "auto"
+    """Incremental mapper: each global bundle adjustment refines the cameras with only the 3D points
+    needed to cover every image well, not all of them (COLMAP's
+    ``mapper.ba_global_ignore_redundant_points3D``). Measured on 300 rendered photos: mapping 307 s
+    against 540 s, camera centres 0.21 % against 0.17 % of their spread; on DTU's 49 photos 11 s
+    against 13 s, 0.33 % against 0.31 %. auto: from prune_min_images photos, where the global
+    adjustments are most of the SfM time."""
+    prune_min_images: int = 100
+    """prune_global_ba=auto: the photo count from which global bundle adjustments are pruned."""
     guided_matching: Literal["auto", "always", "never"] = "auto"
     """Re-match each verified pair guided by its epipolar geometry: more matches on weakly textured or
     wide-baseline photos (needed to register all of Middlebury's templeSparseRing) but ~10x slower per
@@ -127,7 +136,7 @@ class SfmConfig:
     BOUNDS: ClassVar[dict[str, Bounds]] = {
         "max_image_size": Bounds(64, 16384, also=(-1,)), "feature_max_image_size": Bounds(64, 16384),
         "max_num_features": Bounds(100, 10_000_000), "exhaustive_max_images": Bounds(2),
-        "guided_max_features": Bounds(0), "sequential_overlap": Bounds(1),
+        "guided_max_features": Bounds(0), "prune_min_images": Bounds(2), "sequential_overlap": Bounds(1),
         "retrieval_neighbors": Bounds(1, 1000), "retrieval_expansion": Bounds(0, 1000),
         "retrieval_bridge": Bounds(0, 1000),
         "retrieval_sequence_overlap": Bounds(0, 1000), "retrieval_words": Bounds(16, 1 << 20),
@@ -305,7 +314,7 @@ def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], shared: bool, 
     import pycolmap
 
     staged = ws.sfm_input_dir
-    mapper_options(cfg)  # a bad sfm.mapping key fails now, not after the matching
+    mapper_options(cfg, len(names))  # a bad sfm.mapping key fails now, not after the matching
     _extract(ws, cfg, staged, names, shared)
     choice = sfm_pairing.choose_pairing(len(names), cfg.matcher, auto_matcher, cfg.exhaustive_max_images)
     logger.info("sfm: %s pairing of %d images (%s)", choice.method, len(names), choice.reason)
@@ -316,7 +325,7 @@ def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], shared: bool, 
 
     t0 = time.perf_counter()
 
-    rec = _map(ws, cfg, staged)
+    rec = _map(ws, cfg, staged, len(names))
     mapping_s = time.perf_counter() - t0
     registered = sorted(rec.image(i).name for i in rec.reg_image_ids())
     left_out = sorted(set(names) - set(registered))
@@ -553,7 +562,8 @@ def _matching_options(ws: Workspace, cfg: SfmConfig, names: list[str]):
 
 
 def _match(ws: Workspace, cfg: SfmConfig, names: list[str], pairs: list[tuple[str, str]], what: str) -> None:
-    """Match ``pairs`` in chunks (progress bar; pairs matched before an interruption are skipped)."""
+    """Match ``pairs`` (progress bar; pairs matched before an interruption are skipped, so a killed run
+    redoes at most one block of MATCH_BLOCK pairs)."""
     import pycolmap
 
     matching, mean_features, guided = _matching_options(ws, cfg, names)
@@ -580,22 +590,48 @@ def _match(ws: Workspace, cfg: SfmConfig, names: list[str], pairs: list[tuple[st
                 pycolmap.match_sequential(ws.database_path, matching_options=matching, pairing_options=seq,
                                           device=pycolmap.Device.cpu)
         return
-    chunk = 64
+    if not todo:
+        return
     list_path = ws.sfm_dir / "pairs.tmp.txt"
-    bar = progress(range(len(todo)), desc=f"sfm: matching ({what})", total=len(todo), unit="pair")
-    for start in range(0, len(todo), chunk):
-        part = todo[start:start + chunk]
-        list_path.write_text("".join(f"{a} {b}\n" for a, b in part), encoding="utf-8")
-        pairing = pycolmap.ImportedPairingOptions()
-        pairing.match_list_path = list_path
-        with colmap_log(ws.colmap_log_path):
-            pycolmap.match_image_pairs(ws.database_path, matching_options=matching, pairing_options=pairing,
-                                       device=pycolmap.Device.cpu)
-        for _ in part:
-            next(bar, None)
-    for _ in bar:
-        pass
+    write_text_atomic(list_path, "".join(f"{a} {b}\n" for a, b in todo))
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = list_path
+    # one call, committed to the database every MATCH_BLOCK pairs (a kill keeps the finished blocks):
+    # separate calls per block reload each image's features per call, 16 % slower on DTU's 354 pairs
+    pairing.block_size = MATCH_BLOCK
+    blocks = _blocks_started(ws.colmap_log_path)
+    with colmap_log(ws.colmap_log_path), watch_progress(
+            lambda: max(0, blocks() - 1) * MATCH_BLOCK, len(todo), f"sfm: matching ({what})"):
+        pycolmap.match_image_pairs(ws.database_path, matching_options=matching, pairing_options=pairing,
+                                   device=pycolmap.Device.cpu)
     list_path.unlink(missing_ok=True)
+
+
+MATCH_BLOCK = 64
+"""Pairs pycolmap matches and commits to the database at a time."""
+
+
+def _blocks_started(log_path: Path) -> Callable[[], int]:
+    """A counter of the blocks pycolmap's pair matcher has started since now, read from its log
+    (``Processing block [k/n]``). The progress comes from the log, not the database: a second SQLite
+    library in this process (Python's) must not open the database pycolmap is writing, since the two
+    do not see each other's locks."""
+    state = {"offset": log_path.stat().st_size if log_path.is_file() else 0, "blocks": 0, "rest": b""}
+
+    def count() -> int:
+        try:
+            with open(log_path, "rb") as f:
+                f.seek(state["offset"])
+                data = state["rest"] + f.read()
+        except OSError:
+            return state["blocks"]
+        state["offset"] += len(data) - len(state["rest"])
+        lines = data.split(b"\n")
+        state["rest"] = lines.pop()  # an unfinished last line is read again next time
+        state["blocks"] += sum(1 for line in lines if b"Processing block [" in line)
+        return state["blocks"]
+
+    return count
 
 
 def _match_vocabtree(ws: Workspace, cfg: SfmConfig, names: list[str]) -> None:
@@ -618,20 +654,29 @@ def _match_vocabtree(ws: Workspace, cfg: SfmConfig, names: list[str]) -> None:
                                  device=pycolmap.Device.cpu)
 
 
-def _map(ws: Workspace, cfg: SfmConfig, staged: Path):
-    """Incremental or global mapping; keeps the model with most registered images in OUT/sfm/model."""
+def _map(ws: Workspace, cfg: SfmConfig, staged: Path, num_images: int):
+    """Incremental or global mapping of ``num_images`` photos; keeps the model with most registered
+    images in OUT/sfm/model."""
     import pycolmap
 
     target = ws.sfm_model_dir
     if (target / "images.bin").is_file():
         logger.info("sfm: reusing the mapped model in %s", target)
         return pycolmap.Reconstruction(str(target))
-    options = mapper_options(cfg)
+    options = mapper_options(cfg, num_images)
     work = ws.sfm_dir / "models"
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
-    logger.info("sfm: %s mapping", cfg.mapper)
+    if cfg.mapper == "global":
+        logger.info("sfm: global mapping")
+    else:
+        pruned = options.mapper.ba_global_ignore_redundant_points3D
+        logger.info("sfm: incremental mapping; global bundle adjustments %s", (
+            "with the points needed to cover each image" if pruned else "with every point")
+            + (f" (sfm.prune_global_ba: auto, {num_images} photos {'>=' if pruned else '<'} "
+               f"prune_min_images {cfg.prune_min_images})" if cfg.prune_global_ba == "auto"
+               and "mapper.ba_global_ignore_redundant_points3D" not in cfg.mapping else ""))
     with colmap_log(ws.colmap_log_path):
         if cfg.mapper == "global":
             models = pycolmap.global_mapping(ws.database_path, staged, work, options)
@@ -654,8 +699,9 @@ def _map(ws: Workspace, cfg: SfmConfig, staged: Path):
     return rec
 
 
-def mapper_options(cfg: SfmConfig):
-    """pycolmap options of ``cfg.mapper`` (CPU only), with ``cfg.mapping`` applied and checked."""
+def mapper_options(cfg: SfmConfig, num_images: int = 0):
+    """pycolmap options of ``cfg.mapper`` (CPU only) for ``num_images`` photos, with ``cfg.mapping``
+    applied and checked (a key set there wins over the options this derives)."""
     import pycolmap
 
     if cfg.mapper == "global":
@@ -666,6 +712,8 @@ def mapper_options(cfg: SfmConfig):
         options.mapper.bundle_adjustment.ceres.use_gpu = False
     else:
         options = pycolmap.IncrementalPipelineOptions()
+        options.mapper.ba_global_ignore_redundant_points3D = cfg.prune_global_ba == "always" or (
+            cfg.prune_global_ba == "auto" and num_images >= cfg.prune_min_images)
     options.num_threads = cfg.num_threads
     options.random_seed = cfg.seed
     options.min_model_size = MIN_REGISTERED
@@ -749,10 +797,9 @@ def _option_names(obj: Any) -> str:
 
 
 @contextlib.contextmanager
-def count_files(folder: Path, total: int, desc: str, interval: float = 0.25) -> Iterator[None]:
-    """A progress bar for a call that writes ``total`` files into ``folder`` (or its subfolders) without
-    reporting progress itself (pycolmap's undistortion): the files are counted while it runs (it
-    releases the GIL)."""
+def watch_progress(count: Callable[[], int], total: int, desc: str, interval: float = 0.25) -> Iterator[None]:
+    """A progress bar for a call that does ``total`` items without reporting progress itself: ``count()``
+    (how many are done) is polled while it runs (pycolmap releases the GIL)."""
     stop = threading.Event()
 
     def watch() -> None:
@@ -760,11 +807,10 @@ def count_files(folder: Path, total: int, desc: str, interval: float = 0.25) -> 
         seen = 0
         while True:
             done = stop.wait(interval)
-            count = total if done else min(total, sum(1 for p in folder.rglob("*") if p.is_file())
-                                           if folder.is_dir() else 0)
-            for _ in range(count - seen):
+            current = total if done else min(total, count())
+            for _ in range(current - seen):
                 next(bar, None)
-            seen = max(seen, count)
+            seen = max(seen, current)
             if done:
                 for _ in bar:
                     pass
@@ -777,6 +823,13 @@ def count_files(folder: Path, total: int, desc: str, interval: float = 0.25) -> 
     finally:
         stop.set()
         thread.join()
+
+
+def count_files(folder: Path, total: int, desc: str, interval: float = 0.25) -> contextlib.AbstractContextManager:
+    """:func:`watch_progress` for a call that writes ``total`` files into ``folder`` (or its subfolders),
+    pycolmap's undistortion: the files are counted while it runs."""
+    return watch_progress(lambda: sum(1 for p in folder.rglob("*") if p.is_file()) if folder.is_dir() else 0,
+                          total, desc, interval)
 
 
 @contextlib.contextmanager
