@@ -285,3 +285,19 @@ def test_sigkill_during_matching_then_resume(street, tmp_path):
     assert "building a" not in rerun.stderr  # the vocabulary of the killed run is reused
     assert ws.retrieval_path.read_text().splitlines() == queried  # no image queried again
     assert ws.read_summary("sfm")["num_registered"] == 24
+
+
+def test_end_pairs_link_the_least_linked_photos_of_a_walk_split_in_two():
+    sp = sfm_pairing
+    # two chains a0-...-a5 and b0-...-b5 (each photo linked to the next two), a5 and b0 beside the break
+    def chain(prefix: str) -> dict:
+        return {sp.ordered(f"{prefix}{i}", f"{prefix}{j}"): 80 for i in range(6) for j in (i + 1, i + 2) if j < 6}
+
+    verified = {**chain("a"), **chain("b"), ("a2", "b3"): 12}  # below min_inliers: not a link
+    found = sp.groups([f"{p}{i}" for p in "ab" for i in range(6)], verified)
+    assert len(found) == 2
+    pairs = sp.end_pairs(found, verified, 2, tried=set())
+    # each chain's two ends have 2 links (the others 3-4): every end with every end of the other chain
+    assert pairs == sorted(sp.ordered(x, y) for x in ("a0", "a5") for y in ("b0", "b5"))
+    assert ("a5", "b0") not in sp.end_pairs(found, verified, 2, tried={("a5", "b0")})
+    assert sp.end_pairs(found + [["c"], ["d", "e"]], verified, 2, set()) == pairs  # groups of < 3 left out

@@ -71,8 +71,9 @@ class SfmConfig:
     retrieval_bridge: int = 3
     """Retrieval: when the verified pairs still form separate groups (a walk past two different
     buildings, two sets of photos that only a few views link), each photo outside the largest group is
-    queried again 4x deeper and matched with up to this many of its best images in other groups, a few
-    rounds while that joins groups (0: off)."""
+    queried again 4x deeper and matched with up to this many of its best images in other groups, and
+    the 2x this many least-linked photos of each group (a split chain's ends) with those of the other
+    groups, a few rounds while that joins groups (0: off)."""
     retrieval_sequence_overlap: int = 3
     """Retrieval: when file names are numbered and the retrieved neighbours agree with that order, each
     photo is also matched with this many next ones in name order (0: off)."""
@@ -487,7 +488,8 @@ def _bridge_groups(ws: Workspace, cfg: SfmConfig, names: list[str], tried: set[t
     """Join the groups of the verified pairs (:func:`.sfm_pairing.groups`) by deeper retrieval and
     matching of :func:`.sfm_pairing.bridge_pairs`; returns the pairs added and the groups at the end."""
     tried = set(tried)
-    found = sfm_pairing.groups(names, _verified_inliers(ws, tried))
+    verified = _verified_inliers(ws, tried)
+    found = sfm_pairing.groups(names, verified)
     added = 0
     for _ in range(BRIDGE_ROUNDS if cfg.retrieval_bridge > 0 else 0):
         if len(found) == 1:
@@ -496,17 +498,21 @@ def _bridge_groups(ws: Workspace, cfg: SfmConfig, names: list[str], tried: set[t
         deep = sfm_pairing.retrieve(ws.database_path, names, ws.vocab_tree_path, ws.retrieval_deep_path,
                                     min(len(names) - 1, 4 * cfg.retrieval_neighbors), cfg.retrieval_max_features,
                                     cfg.num_threads, log, queries=outside)
-        bridge = sfm_pairing.bridge_pairs(found, deep, cfg.retrieval_bridge, tried)
-        logger.info("sfm: retrieval: the verified pairs form %d groups (%s images); %d pairs to join them",
+        retrieved = sfm_pairing.bridge_pairs(found, deep, cfg.retrieval_bridge, tried)
+        ends = set(sfm_pairing.end_pairs(found, verified, 2 * cfg.retrieval_bridge, tried))
+        bridge = sorted(set(retrieved) | ends)
+        logger.info("sfm: retrieval: the verified pairs form %d groups (%s images); %d pairs to join them "
+                    "(%d from deeper retrieval, %d more between the least-linked photos of each group)",
                     len(found), ", ".join(str(len(g)) for g in found[:6]) + (", ..." if len(found) > 6 else ""),
-                    len(bridge))
+                    len(bridge), len(retrieved), len(ends - set(retrieved)))
         if not bridge:
             break
         _match(ws, cfg, names, bridge, "bridge")
         tried |= set(bridge)
         added += len(bridge)
         before = len(found)
-        found = sfm_pairing.groups(names, _verified_inliers(ws, tried))
+        verified = _verified_inliers(ws, tried)
+        found = sfm_pairing.groups(names, verified)
         if len(found) >= before:
             break
     if len(found) > 1:

@@ -213,6 +213,30 @@ def bridge_pairs(found: list[list[str]], neighbours: dict[str, list[str]], per_i
     return sorted(out)
 
 
+def end_pairs(found: list[list[str]], verified: dict[Pair, int], per_group: int, tried: set[Pair],
+              min_inliers: int = 30, max_groups: int = 8) -> list[Pair]:
+    """Pairs between the least-linked images of the groups (:func:`groups`, largest first; groups of
+    at least 3 images, the ``max_groups`` largest): the ``per_group`` images of each with the fewest
+    links of ``min_inliers`` or more in ``verified``, paired with those of every other group, untried.
+
+    A walk split in two where its view changes is the case: each photo's retrieved neighbours show its
+    own side, but the photos at the ends of a chain have about half the links of those in its middle,
+    so the two photos beside the break are among the least linked of their groups.
+
+    >>> end_pairs([["a", "b", "c"], ["x", "y", "z"]],
+    ...           {("a", "b"): 90, ("b", "c"): 90, ("x", "y"): 90, ("y", "z"): 90}, 1, set())
+    [('a', 'x')]
+    """
+    degree: dict[str, int] = {}
+    for (a, b), inliers in verified.items():
+        if inliers >= min_inliers:
+            degree[a] = degree.get(a, 0) + 1
+            degree[b] = degree.get(b, 0) + 1
+    ends = [sorted(g, key=lambda n: (degree.get(n, 0), n))[:per_group] for g in found if len(g) >= 3][:max_groups]
+    out = {ordered(a, b) for i, first in enumerate(ends) for second in ends[i + 1:] for a in first for b in second}
+    return sorted(out - tried)
+
+
 # --- retrieval with pycolmap -----------------------------------------------------------------------
 
 def vocabulary_size(total_descriptors: int, num_words: int) -> int:
