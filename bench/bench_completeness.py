@@ -30,6 +30,7 @@ from mvs_pipeline.evaluation.pointcloud import load_points
 from mvs_pipeline.geometry.similarity import apply_similarity
 from mvs_pipeline.io.colmap import read_sparse_model
 from mvs_pipeline.io.mvsnet import read_cam_txt
+from mvs_pipeline.texture import project
 
 VIS_BINS = (0, 1, 2, 3, 5, 8, 10_000)
 VIS_NAMES = ("0", "1", "2", "3-4", "5-7", ">=8")
@@ -42,14 +43,6 @@ STEPS = ("depth", "confidence", "fusion")
 def fail(message: str) -> None:
     print(f"bench_completeness: error: {message}", file=sys.stderr)
     raise SystemExit(2)
-
-
-def project(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray) -> tuple[np.ndarray, ...]:
-    """(u, v, z) [N] of world points [N,3] in a camera."""
-    X = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-    z = X[:, 2]
-    uv = X @ K.T
-    return uv[:, 0] / np.maximum(z, 1e-12), uv[:, 1] / np.maximum(z, 1e-12), z
 
 
 def main() -> None:
@@ -99,9 +92,11 @@ def main() -> None:
             if j == k:
                 continue
             H, W = gts[j].shape
-            u, v, z = project(X, cams[j].K, cams[j].cam_from_world)
+            uv, z = project(X, cams[j].K, cams[j].cam_from_world)
+            u, v = uv.T
             inside = (z > 0) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
-            g = gts[j][np.clip(np.round(v).astype(int), 0, H - 1), np.clip(np.round(u).astype(int), 0, W - 1)]
+            g = np.zeros(len(X), gts[j].dtype)
+            g[inside] = gts[j][np.round(v[inside]).astype(int), np.round(u[inside]).astype(int)]
             seen = inside & (g > 0) & (np.abs(g - z) < 0.01 * z)
             vis += seen
             if j in srcs:
@@ -123,7 +118,8 @@ def main() -> None:
         kept = cv2.imread(str(ws / "fused" / "masks" / f"{k}.png"), cv2.IMREAD_GRAYSCALE) > 0
         h, w_ = depth.shape
         Y = (X[miss] - t) @ R / s  # back into the SfM frame
-        u, v, z = project(Y, sfm.K_at(h, w_), sfm.cam_from_world)
+        uv, z = project(Y, sfm.K_at(h, w_), sfm.cam_from_world)
+        u, v = uv.T
         ui, vi = np.clip(np.round(u).astype(int), 0, w_ - 1), np.clip(np.round(v).astype(int), 0, h - 1)
         d = depth[vi, ui]
         bad = (d <= 0) | (np.abs(d - z) > 0.01 * z)

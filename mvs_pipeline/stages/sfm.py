@@ -677,12 +677,9 @@ def _map(ws: Workspace, cfg: SfmConfig, staged: Path, num_images: int):
     if cfg.mapper == "global":
         logger.info("sfm: global mapping")
     else:
-        pruned = options.mapper.ba_global_ignore_redundant_points3D
-        logger.info("sfm: incremental mapping; global bundle adjustments %s", (
-            "with the points needed to cover each image" if pruned else "with every point")
-            + (f" (sfm.prune_global_ba: auto, {num_images} photos {'>=' if pruned else '<'} "
-               f"prune_min_images {cfg.prune_min_images})" if cfg.prune_global_ba == "auto"
-               and "mapper.ba_global_ignore_redundant_points3D" not in cfg.mapping else ""))
+        pruned, why = prune_decision(cfg, num_images)
+        logger.info("sfm: incremental mapping; global bundle adjustments with %s (%s)",
+                    "the points needed to cover each image" if pruned else "every point", why)
     with colmap_log(ws.colmap_log_path):
         if cfg.mapper == "global":
             models = pycolmap.global_mapping(ws.database_path, staged, work, options)
@@ -705,6 +702,22 @@ def _map(ws: Workspace, cfg: SfmConfig, staged: Path, num_images: int):
     return rec
 
 
+PRUNE_KEY = "mapper.ba_global_ignore_redundant_points3D"
+
+
+def prune_decision(cfg: SfmConfig, num_images: int) -> tuple[bool, str]:
+    """Whether the incremental mapper's global bundle adjustments keep only the points needed to cover
+    each image, for ``num_images`` photos, and why (for the log): the pycolmap key in ``cfg.mapping``
+    when given, else ``cfg.prune_global_ba`` (auto: from ``cfg.prune_min_images`` photos)."""
+    if PRUNE_KEY in cfg.mapping:
+        return bool(cfg.mapping[PRUNE_KEY]), f"sfm.mapping {PRUNE_KEY}"
+    if cfg.prune_global_ba != "auto":
+        return cfg.prune_global_ba == "always", f"sfm.prune_global_ba: {cfg.prune_global_ba}"
+    pruned = num_images >= cfg.prune_min_images
+    return pruned, (f"sfm.prune_global_ba: auto, {num_images} photos {'>=' if pruned else '<'} "
+                    f"prune_min_images {cfg.prune_min_images}")
+
+
 def mapper_options(cfg: SfmConfig, num_images: int = 0):
     """pycolmap options of ``cfg.mapper`` (CPU only) for ``num_images`` photos, with ``cfg.mapping``
     applied and checked (a key set there wins over the options this derives)."""
@@ -718,8 +731,7 @@ def mapper_options(cfg: SfmConfig, num_images: int = 0):
         options.mapper.bundle_adjustment.ceres.use_gpu = False
     else:
         options = pycolmap.IncrementalPipelineOptions()
-        options.mapper.ba_global_ignore_redundant_points3D = cfg.prune_global_ba == "always" or (
-            cfg.prune_global_ba == "auto" and num_images >= cfg.prune_min_images)
+        options.mapper.ba_global_ignore_redundant_points3D = prune_decision(cfg, num_images)[0]
     options.num_threads = cfg.num_threads
     options.random_seed = cfg.seed
     options.min_model_size = MIN_REGISTERED
