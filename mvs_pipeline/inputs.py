@@ -81,7 +81,7 @@ def find_photos(folder: Path | str, min_images: int = MIN_IMAGES, check_decode: 
     skipped: dict[str, str] = {}
     names: list[str] = []
     stems: dict[str, str] = {}
-    reasons = _in_threads(_unreadable_reason, images) if check_decode else (None for _ in images)
+    reasons = in_threads(_unreadable_reason, images) if check_decode else (None for _ in images)
     for path, reason in zip(images, reasons, strict=True):
         name = rel[path]
         what = "unreadable"
@@ -141,10 +141,43 @@ def _unreadable_reason(path: Path) -> str | None:
         return "empty file"
     if path.suffix.lower() in (".jpg", ".jpeg") and b"\xff\xd9" not in data[-4096:]:
         return "truncated JPEG (no end-of-image marker)"
+    if path.suffix.lower() == ".png" and png_intact(data):
+        return None  # staging decodes it anyway; a full decode here was a third of DTU's staging time
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
     if image is None or image.size == 0:
         return "not a decodable image"
     return None
+
+
+def png_intact(data: bytes) -> bool:
+    """Whether ``data`` is a whole PNG: the signature, then chunks whose CRCs match, an IHDR first,
+    image data, and the IEND last (a truncated or corrupted file fails). Reads no pixels.
+
+    >>> import zlib
+    >>> chunk = lambda kind, body: (len(body).to_bytes(4, "big") + kind + body
+    ...                             + zlib.crc32(kind + body).to_bytes(4, "big"))
+    >>> png = b"\\x89PNG\\r\\n\\x1a\\n" + chunk(b"IHDR", bytes(13)) + chunk(b"IDAT", b"x") + chunk(b"IEND", b"")
+    >>> png_intact(png), png_intact(png[:-5]), png_intact(png.replace(b"IDATx", b"IDATy"))
+    (True, False, False)
+    """
+    import zlib
+
+    if not data.startswith(b"\x89PNG\r\n\x1a\n"):
+        return False
+    pos, kinds = 8, []
+    while pos + 12 <= len(data):
+        size = int.from_bytes(data[pos:pos + 4], "big")
+        end = pos + 12 + size
+        if end > len(data):
+            return False
+        kind = data[pos + 4:pos + 8]
+        if zlib.crc32(data[pos + 4:end - 4]) != int.from_bytes(data[end - 4:end], "big"):
+            return False
+        kinds.append(kind)
+        pos = end
+        if kind == b"IEND":
+            break
+    return bool(kinds) and kinds[0] == b"IHDR" and b"IDAT" in kinds and kinds[-1] == b"IEND"
 
 
 def exif_orientation(path: Path) -> int:
@@ -169,19 +202,20 @@ def stage_photos(photos: PhotoSet, dest: Path, max_image_size: int) -> dict[str,
     dest.mkdir(parents=True, exist_ok=True)
     sizes = {name: _image_size(dest / name) for name in photos.names if (dest / name).is_file()}
     todo = [name for name in photos.names if name not in sizes]
-    staged = _in_threads(lambda name: _stage_one(photos.folder / name, dest / name, max_image_size), todo)
+    staged = in_threads(lambda name: _stage_one(photos.folder / name, dest / name, max_image_size), todo)
     for name, size in progress(zip(todo, staged, strict=True), desc="sfm: stage photos", total=len(todo)):
         sizes[name] = size
         _after_stage_hook(name)
     return {name: sizes[name] for name in photos.names}
 
 
-def _in_threads(fn, items: list):
-    """``fn`` of each item, in order, on a few threads (decoding, resizing and encoding release the GIL).
-    Stops submitting when the consumer stops (an error, an interrupt); started items finish (atomic writes)."""
+def in_threads(fn, items: list, threads: int | None = None):
+    """``fn`` of each item, in order, on a few threads (``threads``, default one per core up to 8;
+    decoding, resizing and encoding release the GIL). Stops submitting when the consumer stops (an
+    error, an interrupt); started items finish (atomic writes)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    workers = max(1, min(8, os.cpu_count() or 1, len(items)))
+    workers = max(1, min(threads if threads and threads > 0 else min(8, os.cpu_count() or 1), len(items)))
     with ThreadPoolExecutor(workers) as pool:
         pending = [pool.submit(fn, item) for item in items[:2 * workers]]
         try:
@@ -202,13 +236,13 @@ def _after_stage_hook(name: str) -> None:
 def _stage_one(src: Path, target: Path, max_image_size: int) -> tuple[int, int]:
     import cv2
 
-    orientation = exif_orientation(src)
     image = cv2.imread(str(src), cv2.IMREAD_COLOR)  # applies EXIF orientation
     if image is None:
         raise InputError(f"cannot decode {src}; remove it from the photo folder")
     h, w = image.shape[:2]
     scale = min(1.0, max_image_size / max(h, w)) if max_image_size > 0 else 1.0
-    if orientation == 1 and scale == 1.0:
+    # the tag only matters for a byte copy (reading it from a PNG decodes the whole file again)
+    if scale == 1.0 and exif_orientation(src) == 1:
         with atomic_path(target) as tmp:
             shutil.copyfile(src, tmp)
         return w, h

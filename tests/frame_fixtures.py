@@ -20,14 +20,15 @@ def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
     return shared_look_at(center, target, up=np.array([0.0, 1.0, 0.0]))
 
 
-def ring_cameras(n: int = 8, radius: float = 4.0, step_deg: float = 20.0, prefix: str = "img") -> list[PinholeCamera]:
+def ring_cameras(n: int = 8, radius: float = 4.0, step_deg: float = 20.0, prefix: str = "img",
+                 ext: str = "png") -> list[PinholeCamera]:
     """``n`` cameras on an arc (``step_deg`` apart) of a circle in the xz plane, all looking at the origin."""
     K = np.array([[FOCAL, 0, WIDTH / 2], [0, FOCAL, HEIGHT / 2], [0, 0, 1.0]])
     cams = []
     for i in range(n):
         a = np.radians(i * step_deg)
         C = np.array([radius * np.sin(a), -0.5, -radius * np.cos(a)])
-        cams.append(PinholeCamera(f"{prefix}{i:03d}.png", K.copy(), look_at(C, np.zeros(3)), WIDTH, HEIGHT))
+        cams.append(PinholeCamera(f"{prefix}{i:03d}.{ext}", K.copy(), look_at(C, np.zeros(3)), WIDTH, HEIGHT))
     return cams
 
 

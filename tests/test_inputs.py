@@ -39,6 +39,27 @@ def test_non_images_and_corrupt_jpeg_are_skipped(tmp_path):
     assert "truncated" in photos.skipped["broken.jpg"]
 
 
+def test_truncated_or_corrupted_png_is_skipped_without_decoding_the_good_ones(tmp_path, monkeypatch):
+    import cv2
+
+    from mvs_pipeline import inputs
+
+    folder = tmp_path / "p"
+    write_images(folder, ["a.png", "b.png", "c.png"])
+    good = (folder / "a.png").read_bytes()
+    (folder / "cut.png").write_bytes(good[: len(good) - 100])
+    flipped = bytearray(good)
+    flipped[len(good) // 2] ^= 0xFF  # one byte of the image data
+    (folder / "flipped.png").write_bytes(bytes(flipped))
+    decoded = []
+    real = cv2.imdecode
+    monkeypatch.setattr(cv2, "imdecode", lambda buf, flags: decoded.append(len(buf)) or real(buf, flags))
+    photos = inputs.find_photos(folder)
+    assert photos.names == ["a.png", "b.png", "c.png"]
+    assert set(photos.skipped) == {"cut.png", "flipped.png"}
+    assert sorted(decoded) == sorted([len(good) - 100, len(good)])  # only the two damaged files
+
+
 def test_no_readable_images(tmp_path):
     folder = tmp_path / "p"
     folder.mkdir()
@@ -338,36 +359,6 @@ def test_sfm_model_made_from_sideways_photos_as_colmap_reads_them(tmp_path):
             assert im.getexif().get(0x0112, 1) == 1
         got = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)  # as the depth stage reads it
         assert got.shape == (160, 120, 3) and np.abs(got.astype(int) - stored[cam.name]).mean() < 3
-
-
-def test_undistortion_has_a_progress_bar(tmp_path, monkeypatch):
-    """pycolmap's undistortion reports nothing while it runs: its output files are counted instead."""
-    import threading
-    import time
-
-    steps = []
-
-    def fake_progress(items, desc, total=None, unit="img"):
-        for item in items:
-            steps.append((desc, time.perf_counter()))
-            yield item
-
-    monkeypatch.setattr(sfm, "progress", fake_progress)
-    folder = tmp_path / "images"
-
-    def write_slowly():
-        folder.mkdir()
-        for i in range(4):
-            (folder / f"{i}.jpg").write_bytes(b"x")
-            time.sleep(0.15)
-
-    t0 = time.perf_counter()
-    with sfm.count_files(folder, 4, "sfm: undistort", interval=0.05):
-        worker = threading.Thread(target=write_slowly)
-        worker.start()
-        worker.join()
-    assert [d for d, _ in steps] == ["sfm: undistort"] * 4
-    assert steps[0][1] - t0 < 0.4  # the first step shows while the work goes on, not at the end
 
 
 def test_matching_progress_counts_the_blocks_pycolmap_logs_after_the_call_starts(tmp_path):

@@ -216,7 +216,8 @@ def test_retrieval_sfm_on_shuffled_street(street, tmp_path, monkeypatch):
         return real(options, db, query_ids)
 
     monkeypatch.setattr(pycolmap, "VocabTreePairGenerator", recording)
-    again = sfm_pairing.retrieve(ws.database_path, names, ws.vocab_tree_path, ws.retrieval_path, 5, 4096, 1)
+    again = sfm_pairing.retrieve(ws.database_path, names, ws.vocab_tree_path, ws.retrieval_path, 5,
+                                 cfg.retrieval_max_features, 1)
     assert len(asked) == 1 and len(asked[0]) == 14
     assert again == full
     asked.clear()

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from .. import inputs, video
+from .. import inputs, undistort, video
 from ..config import Bounds, check_bounds, to_dict
 from ..errors import ConfigError, InputError, StageError
 from ..io.atomic import write_text_atomic
@@ -81,9 +81,15 @@ class SfmConfig:
     """Retrieval: visual words of the vocabulary built from the photos' own SIFT descriptors (fewer when
     the sample is small: at least 40 descriptors per word)."""
     retrieval_train_descriptors: int = 50_000
-    """Retrieval: SIFT descriptors sampled (evenly over the photos) to build the vocabulary."""
-    retrieval_max_features: int = 4096
-    """Retrieval: largest-scale features per image indexed and queried (-1: all)."""
+    """Retrieval: most SIFT descriptors sampled (evenly over the photos) to build the vocabulary."""
+    retrieval_train_per_image: int = 500
+    """Retrieval: descriptors sampled per photo, up to retrieval_train_descriptors. The k-means time
+    grows with the square of the sample (the words grow with it) and fewer photos need fewer words to
+    tell apart: DTU's 49 photos, 24,500 descriptors, 1.1 s against 3.7 s, the same pairs found."""
+    retrieval_max_features: int = 1024
+    """Retrieval: largest-scale features per image indexed and queried (-1: all). 1,024 of 3,885 found
+    as many verified pairs as 4,096 on 300 rendered street photos in 9 s against 43 s (DTU: 1.2 s
+    against 4.1 s)."""
     mapper: Literal["incremental", "global"] = "incremental"
     """Pose estimation: incremental (COLMAP: register images one by one, bundle adjustment as it grows)
     or global (GLOMAP: rotation averaging, global positioning, one bundle adjustment)."""
@@ -141,7 +147,8 @@ class SfmConfig:
         "retrieval_neighbors": Bounds(1, 1000), "retrieval_expansion": Bounds(0, 1000),
         "retrieval_bridge": Bounds(0, 1000),
         "retrieval_sequence_overlap": Bounds(0, 1000), "retrieval_words": Bounds(16, 1 << 20),
-        "retrieval_train_descriptors": Bounds(1000, 100_000_000), "retrieval_max_features": Bounds(16, also=(-1,)),
+        "retrieval_train_descriptors": Bounds(1000, 100_000_000),
+        "retrieval_train_per_image": Bounds(1, 1_000_000), "retrieval_max_features": Bounds(16, also=(-1,)),
         "num_threads": Bounds(1, 1024, also=(-1,)),
         "seed": Bounds(0), "max_frames": Bounds(3, 100_000), "frame_motion": Bounds(0, 1, lo_open=True),
         "blur_ratio": Bounds(0, 1, hi_open=True), "blur_window": Bounds(1, 1000),
@@ -443,7 +450,7 @@ def _pair_and_match(ws: Workspace, cfg: SfmConfig, names: list[str], choice: sfm
     t0 = time.perf_counter()
     log = functools.partial(colmap_log, ws.colmap_log_path)
     vocab = sfm_pairing.build_vocabulary(ws.database_path, names, ws.vocab_tree_path, cfg.retrieval_words,
-                                         cfg.retrieval_train_descriptors, cfg.seed, threads, log)
+                                         _train_descriptors(cfg, len(names)), cfg.seed, threads, log)
     neighbours = sfm_pairing.retrieve(ws.database_path, names, ws.vocab_tree_path, ws.retrieval_path,
                                       cfg.retrieval_neighbors, cfg.retrieval_max_features, threads, log)
     retrieval_s = time.perf_counter() - t0
@@ -522,6 +529,11 @@ def _bridge_groups(ws: Workspace, cfg: SfmConfig, names: list[str], tried: set[t
     elif added:
         logger.info("sfm: retrieval: the bridge pairs joined every image into one group")
     return added, found
+
+
+def _train_descriptors(cfg: SfmConfig, num_images: int) -> int:
+    """SIFT descriptors sampled to build the vocabulary of ``num_images`` photos."""
+    return min(cfg.retrieval_train_descriptors, cfg.retrieval_train_per_image * num_images)
 
 
 def _has_spaces(names: list[str]) -> bool:
@@ -646,8 +658,9 @@ def _match_vocabtree(ws: Workspace, cfg: SfmConfig, names: list[str]) -> None:
     import pycolmap
 
     vocab = ws.vocab_tree_path
-    sfm_pairing.build_vocabulary(ws.database_path, names, vocab, cfg.retrieval_words, cfg.retrieval_train_descriptors,
-                                 cfg.seed, cfg.num_threads, functools.partial(colmap_log, ws.colmap_log_path))
+    sfm_pairing.build_vocabulary(ws.database_path, names, vocab, cfg.retrieval_words,
+                                 _train_descriptors(cfg, len(names)), cfg.seed, cfg.num_threads,
+                                 functools.partial(colmap_log, ws.colmap_log_path))
     matching, _, _ = _matching_options(ws, cfg, names)
     pairing = pycolmap.VocabTreePairingOptions()
     pairing.vocab_tree_path = vocab
@@ -746,13 +759,10 @@ def _undistort(ws: Workspace, cfg: SfmConfig, model: Path, image_path: Path) -> 
     tmp = ws.sfm_dir / "undistorted.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
-    options = pycolmap.UndistortCameraOptions()
-    options.max_image_size = cfg.max_image_size
     total = pycolmap.Reconstruction(str(model)).num_reg_images()
     logger.info("sfm: undistorting %d images to PINHOLE (max image size %d)", total, cfg.max_image_size)
-    with colmap_log(ws.colmap_log_path), count_files(tmp / "images", total, "sfm: undistort"):
-        pycolmap.undistort_images(tmp, model, image_path, undistort_options=options,
-                                  num_threads=cfg.num_threads)
+    undistort.undistort_images(model, image_path, tmp, cfg.max_image_size,
+                               None if cfg.num_threads < 1 else cfg.num_threads)
     inputs.replace_dir(tmp / "images", ws.images_dir)
     inputs.replace_dir(tmp / "sparse", ws.sparse_dir)
     shutil.rmtree(tmp, ignore_errors=True)
@@ -841,13 +851,6 @@ def watch_progress(count: Callable[[], int], total: int, desc: str, interval: fl
     finally:
         stop.set()
         thread.join()
-
-
-def count_files(folder: Path, total: int, desc: str, interval: float = 0.25) -> contextlib.AbstractContextManager:
-    """:func:`watch_progress` for a call that writes ``total`` files into ``folder`` (or its subfolders),
-    pycolmap's undistortion: the files are counted while it runs."""
-    return watch_progress(lambda: sum(1 for p in folder.rglob("*") if p.is_file()) if folder.is_dir() else 0,
-                          total, desc, interval)
 
 
 @contextlib.contextmanager

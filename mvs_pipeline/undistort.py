@@ -1,0 +1,124 @@
+"""Undistortion of an SfM model and its photos to PINHOLE cameras, the input of the depth stages.
+
+pycolmap chooses each undistorted camera (COLMAP's ``UndistortCamera``: the largest view without
+blank borders, at most ``max_image_size``) and the model's 2D points move with it as in COLMAP's
+undistorter; the photos are warped here, with one remap table per camera, on a few threads, and
+written by OpenCV. pycolmap's ``undistort_images`` spent most of its time in its PNG encoder and in a
+camera-model call per pixel.
+
+Shapes: H, W the undistorted image's rows and columns.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .log import progress
+
+PREFILTER_SCALE = 1.5
+"""From this reduction (photo size / undistorted size) the photo is warped at its own size and then
+area-averaged; below it, one bilinear warp (as COLMAP's undistorter: the same pixels)."""
+
+
+def pinhole_params(width: int, height: int, fx: float, fy: float, cx: float, cy: float, scale: float
+                   ) -> tuple[int, int, np.ndarray]:
+    """A PINHOLE camera resampled by ``scale``: (width, height, params [4] fx fy cx cy), the same rays
+    through the same image edges (COLMAP's convention: the top-left pixel's centre is (0.5, 0.5)).
+
+    >>> pinhole_params(400, 300, 500.0, 500.0, 200.0, 150.0, 2.0)[:2]
+    (800, 600)
+    """
+    w, h = max(1, round(width * scale)), max(1, round(height * scale))
+    sx, sy = w / width, h / height
+    return w, h, np.array([fx * sx, fy * sy, cx * sx, cy * sy])
+
+
+def undistortion_maps(distorted, fx: float, fy: float, cx: float, cy: float, width: int, height: int
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Where each pixel of a PINHOLE image (``width`` x ``height``, fx fy cx cy) samples the image of
+    the pycolmap camera ``distorted``: ``(map_x, map_y)``, float32 [H, W] each, in cv2.remap's pixel
+    indices (COLMAP pixel coordinates minus 0.5)."""
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64) + 0.5, np.arange(height, dtype=np.float64) + 0.5)
+    rays = np.stack([(u.ravel() - cx) / fx, (v.ravel() - cy) / fy, np.ones(u.size)], axis=1)
+    src = np.asarray(distorted.img_from_cam(rays, check_cheirality=False), dtype=np.float64) - 0.5
+    return (src[:, 0].reshape(height, width).astype(np.float32),
+            src[:, 1].reshape(height, width).astype(np.float32))
+
+
+def undistort_model(rec, options) -> dict[int, tuple[object, object]]:
+    """Replace every camera of the pycolmap Reconstruction ``rec`` (in place) by its undistorted
+    PINHOLE camera for ``options`` (pycolmap.UndistortCameraOptions), moving each image's 2D points
+    with it. Returns ``{camera_id: (distorted camera, undistorted camera)}``."""
+    import pycolmap
+
+    cameras = {}
+    for camera_id, camera in rec.cameras.items():
+        distorted = pycolmap.Camera(camera.todict())
+        undistorted = pycolmap.undistort_camera(options, distorted)
+        undistorted.camera_id = camera_id
+        cameras[camera_id] = (distorted, undistorted)
+    for camera_id, (_, undistorted) in cameras.items():
+        rec.cameras[camera_id] = undistorted
+    for image_id in rec.images:
+        image = rec.images[image_id]
+        if image.num_points2D() == 0:
+            continue
+        distorted, undistorted = cameras[image.camera_id]
+        xy = np.array([p.xy for p in image.points2D], dtype=np.float64)
+        rays = np.asarray(distorted.cam_from_img(xy), dtype=np.float64)
+        moved = np.asarray(undistorted.img_from_cam(np.column_stack([rays, np.ones(len(rays))]),
+                                                    check_cheirality=False), dtype=np.float64)
+        for point, new_xy in zip(image.points2D, moved, strict=True):
+            point.xy = new_xy
+    return cameras
+
+
+def undistort_images(model: Path, image_dir: Path, out_dir: Path, max_image_size: int,
+                     threads: int | None = None) -> int:
+    """Undistort the COLMAP model in ``model`` and its registered images (read from ``image_dir``):
+    PINHOLE images into ``out_dir/images`` (same names, PNG stays PNG, JPEG at quality 100) and the
+    model into ``out_dir/sparse``. Returns the number of images written."""
+    import cv2
+    import pycolmap
+
+    from .inputs import in_threads
+
+    rec = pycolmap.Reconstruction(str(model))
+    options = pycolmap.UndistortCameraOptions()
+    options.max_image_size = max_image_size
+    cameras = undistort_model(rec, options)
+    maps: dict[int, tuple] = {}
+    for camera_id, (distorted, undistorted) in cameras.items():
+        fx, fy, cx, cy = (float(p) for p in undistorted.params)
+        w, h = int(undistorted.width), int(undistorted.height)
+        scale = min(distorted.width / w, distorted.height / h)
+        if scale >= PREFILTER_SCALE:  # warped at the photo's size, then area-averaged: no aliasing
+            w, h, (fx, fy, cx, cy) = pinhole_params(w, h, fx, fy, cx, cy, scale)
+        maps[camera_id] = (*undistortion_maps(distorted, fx, fy, cx, cy, w, h),
+                           (int(undistorted.width), int(undistorted.height)))
+    names = {rec.images[i].name: rec.images[i].camera_id for i in rec.reg_image_ids()}
+    (out_dir / "images").mkdir(parents=True, exist_ok=True)
+
+    def one(name: str) -> None:
+        image = cv2.imread(str(image_dir / name), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+        if image is None:
+            raise OSError(f"cannot read {image_dir / name}")
+        map_x, map_y, size = maps[names[name]]
+        out = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        if out.shape[1::-1] != size:
+            out = cv2.resize(out, size, interpolation=cv2.INTER_AREA)
+        target = out_dir / "images" / name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        # JPEG at quality 100 as COLMAP's undistorter wrote it: these images are read by every later stage
+        params = [cv2.IMWRITE_JPEG_QUALITY, 100] if target.suffix.lower() in (".jpg", ".jpeg") else []
+        if not cv2.imwrite(str(target), out, params):
+            raise OSError(f"cannot write {target}")
+
+    order = sorted(names)
+    for _ in progress(in_threads(one, order, threads), desc="sfm: undistort", total=len(order)):
+        pass
+    (out_dir / "sparse").mkdir(parents=True, exist_ok=True)
+    rec.write(str(out_dir / "sparse"))
+    return len(order)
