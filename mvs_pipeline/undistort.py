@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import StageError
 from .log import progress
 
 PREFILTER_SCALE = 1.5
@@ -104,7 +105,7 @@ def undistort_images(model: Path, image_dir: Path, out_dir: Path, max_image_size
     def one(name: str) -> None:
         image = cv2.imread(str(image_dir / name), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
         if image is None:
-            raise OSError(f"cannot read {image_dir / name}")
+            raise StageError(f"cannot read {image_dir / name} to undistort it; rerun the sfm stage with --overwrite")
         map_x, map_y, size = maps[names[name]]
         out = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         if out.shape[1::-1] != size:
@@ -114,7 +115,7 @@ def undistort_images(model: Path, image_dir: Path, out_dir: Path, max_image_size
         # JPEG at quality 100 as COLMAP's undistorter wrote it: these images are read by every later stage
         params = [cv2.IMWRITE_JPEG_QUALITY, 100] if target.suffix.lower() in (".jpg", ".jpeg") else []
         if not cv2.imwrite(str(target), out, params):
-            raise OSError(f"cannot write {target}")
+            raise StageError(f"cannot write {target} (disk full?)")
 
     order = sorted(names)
     for _ in progress(in_threads(one, order, threads), desc="sfm: undistort", total=len(order)):

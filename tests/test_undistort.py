@@ -9,6 +9,7 @@ import pytest
 from frame_fixtures import blob_points, ring_cameras, write_model
 
 from mvs_pipeline import undistort
+from mvs_pipeline.errors import StageError
 
 
 def distorted_model(tmp_path, model: str, params_of, size=(160, 120), n=3, ext="png"):
@@ -107,7 +108,7 @@ def test_undistortion_has_a_progress_bar(tmp_path, monkeypatch):
 def test_a_missing_photo_is_an_error(tmp_path):
     names = distorted_model(tmp_path, "SIMPLE_RADIAL", lambda f, cx, cy: [f, cx, cy, 0.05])
     (tmp_path / "photos" / names[1]).unlink()
-    with pytest.raises(OSError, match="cannot read"):
+    with pytest.raises(StageError, match="cannot read"):
         undistort.undistort_images(tmp_path / "model", tmp_path / "photos", tmp_path / "out", 160)
 
 
