@@ -302,3 +302,11 @@ def test_names_with_spaces_are_matched(tmp_path):
     summary = run_stage("sfm", ws, cfg, photos=photos)
     assert summary["num_registered"] >= 6
     assert all(name.startswith("my photo ") for name in read_sparse_model(ws.sparse_dir).cameras)
+
+
+def test_vocabulary_sample_grows_with_the_photos_up_to_its_cap():
+    cfg = sfm.SfmConfig()
+    assert sfm._train_descriptors(cfg, 49) == 49 * cfg.retrieval_train_per_image
+    assert sfm._train_descriptors(cfg, 300) == cfg.retrieval_train_descriptors
+    with pytest.raises(ConfigError, match="retrieval_train_per_image"):
+        from_dict(sfm.SfmConfig, {"retrieval_train_per_image": 0})
