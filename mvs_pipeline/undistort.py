@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import StageError
-from .log import progress
+from .log import logger, progress
 
 PREFILTER_SCALE = 1.5
 """From this reduction (photo size / undistorted size) the photo is warped at its own size and then
@@ -55,13 +55,12 @@ def undistort_model(rec, options) -> dict[int, tuple[object, object]]:
     import pycolmap
 
     cameras = {}
-    for camera_id, camera in rec.cameras.items():
-        distorted = pycolmap.Camera(camera.todict())
+    for camera_id in list(rec.cameras):
+        distorted = pycolmap.Camera(rec.cameras[camera_id].todict())  # a copy: the entry is replaced
         undistorted = pycolmap.undistort_camera(options, distorted)
         undistorted.camera_id = camera_id
-        cameras[camera_id] = (distorted, undistorted)
-    for camera_id, (_, undistorted) in cameras.items():
         rec.cameras[camera_id] = undistorted
+        cameras[camera_id] = (distorted, undistorted)
     for image_id in rec.images:
         image = rec.images[image_id]
         if image.num_points2D() == 0:
@@ -80,25 +79,26 @@ def undistort_images(model: Path, image_dir: Path, out_dir: Path, max_image_size
                      threads: int | None = None) -> int:
     """Undistort the COLMAP model in ``model`` and its registered images (read from ``image_dir``):
     PINHOLE images into ``out_dir/images`` (same names, PNG stays PNG, JPEG at quality 100) and the
-    model into ``out_dir/sparse``. Returns the number of images written."""
+    model into ``out_dir/sparse``, on ``threads`` threads (None or < 1: one per core, up to 8).
+    Returns the number of images written."""
     import cv2
     import pycolmap
 
     from .inputs import in_threads
 
     rec = pycolmap.Reconstruction(str(model))
+    logger.info("sfm: undistorting %d images to PINHOLE (max image size %d)", rec.num_reg_images(), max_image_size)
     options = pycolmap.UndistortCameraOptions()
     options.max_image_size = max_image_size
     cameras = undistort_model(rec, options)
     maps: dict[int, tuple] = {}
     for camera_id, (distorted, undistorted) in cameras.items():
         fx, fy, cx, cy = (float(p) for p in undistorted.params)
-        w, h = int(undistorted.width), int(undistorted.height)
+        size = w, h = int(undistorted.width), int(undistorted.height)
         scale = min(distorted.width / w, distorted.height / h)
         if scale >= PREFILTER_SCALE:  # warped at the photo's size, then area-averaged: no aliasing
             w, h, (fx, fy, cx, cy) = pinhole_params(w, h, fx, fy, cx, cy, scale)
-        maps[camera_id] = (*undistortion_maps(distorted, fx, fy, cx, cy, w, h),
-                           (int(undistorted.width), int(undistorted.height)))
+        maps[camera_id] = (*undistortion_maps(distorted, fx, fy, cx, cy, w, h), size)
     names = {rec.images[i].name: rec.images[i].camera_id for i in rec.reg_image_ids()}
     (out_dir / "images").mkdir(parents=True, exist_ok=True)
 

@@ -754,15 +754,10 @@ def mapper_options(cfg: SfmConfig, num_images: int = 0):
 
 def _undistort(ws: Workspace, cfg: SfmConfig, model: Path, image_path: Path) -> None:
     """PINHOLE images at the working resolution into OUT/images and their model into OUT/sfm/sparse."""
-    import pycolmap
-
     tmp = ws.sfm_dir / "undistorted.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
-    total = pycolmap.Reconstruction(str(model)).num_reg_images()
-    logger.info("sfm: undistorting %d images to PINHOLE (max image size %d)", total, cfg.max_image_size)
-    undistort.undistort_images(model, image_path, tmp, cfg.max_image_size,
-                               None if cfg.num_threads < 1 else cfg.num_threads)
+    undistort.undistort_images(model, image_path, tmp, cfg.max_image_size, cfg.num_threads)
     inputs.replace_dir(tmp / "images", ws.images_dir)
     inputs.replace_dir(tmp / "sparse", ws.sparse_dir)
     shutil.rmtree(tmp, ignore_errors=True)
