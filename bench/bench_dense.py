@@ -10,6 +10,7 @@ pixels consistent with >= 2 views; with ground truth (an MVSNet folder with ``de
 the masks of every view that sees them; coverage: share of mask pixels that points land on; their F).
 
     python bench/bench_dense.py PHOTOS [--config fast] [--out /tmp/bench_dense] [--runs default,network,openmvs]
+        [--weights W]
     python bench/bench_dense.py OUT    # an mvs-recon workspace whose sfm and views stages are done
 
 PHOTOS is anything ``mvs-recon`` reads (a photo folder, an MVSNet folder with cameras); SfM and view
@@ -227,11 +228,15 @@ def main() -> None:
                     help="config override of the shared SfM and views (repeatable), e.g. sfm.intrinsics=per_image")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="extra config override of the default run (repeatable), e.g. fuse.min_views=3")
+    ap.add_argument("--weights", type=Path, default=None,
+                    help="MVSTER checkpoint of both mvs-recon runs (default: the shipped weights)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     runs = [r for r in args.runs.split(",") if r]
     if not args.source.exists():
         fail(f"{args.source} does not exist")
+    if args.weights and not args.weights.is_file():
+        fail(f"--weights {args.weights} is not a file")
     if unknown := sorted(set(runs) - set(RUNS)):
         fail(f"unknown runs {unknown}; choose from {','.join(RUNS)}")
     bin_dir = openmvs_bin(args.openmvs) if "openmvs" in runs else None
@@ -242,6 +247,8 @@ def main() -> None:
     gt = gt_points(args.source)
     mask_dir = args.source / "masks" if (args.source / "masks").is_dir() else None
     common = {"fuse.mask_dir": str(mask_dir)} if mask_dir else {}
+    if args.weights:
+        common["depth.weights"] = str(args.weights.resolve())
     extra = parse_sets(args.set)
     results: dict = {"source": str(args.source), "sfm_views_s": round(prep_s, 1)}
     for key in runs:

@@ -10,7 +10,7 @@
    calibration (share of those confident pixels that are consistent).
 
     python bench/eval_weights.py --synth data/synth_test --dtu ../shared/datasets/dtu_scan24 \
-        [--weights mvs_pipeline/weights/mvster_synth_v8.pt] [--json out.json]
+        [--weights mvs_pipeline/weights/mvster_synth_v9.pt] [--json out.json]
 """
 
 from __future__ import annotations
