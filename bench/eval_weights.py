@@ -10,7 +10,10 @@
    calibration (share of those confident pixels that are consistent).
 
     python bench/eval_weights.py --synth data/synth_test --dtu ../shared/datasets/dtu_scan24 \
-        [--weights mvs_pipeline/weights/mvster_synth_v9.pt] [--json out.json]
+        [--weights mvs_pipeline/weights/mvster_synth_v10.pt] [--json out.json]
+
+``--interval-ratios 0.5,1.0,0.5`` runs the MVSTER rows with other range half-widths for stages 2-4 (a
+study of the cascade's ranges at inference; the weights are unchanged).
 """
 
 from __future__ import annotations
@@ -62,13 +65,16 @@ def refine_name(method: str) -> str:
     return f"NCC refine {opts['refine']:g} x{opts['refine_rounds']}{sweep}"
 
 
-def methods(weights: Path, ps_flat: int, which: tuple[str, ...] = METHODS) -> dict:
+def methods(weights: Path, ps_flat: int, which: tuple[str, ...] = METHODS, overrides: dict | None = None) -> dict:
+    """The evaluated methods by row name; ``overrides`` replace the checkpoint's inference settings
+    (e.g. ``depth_interval_ratios``) of the two MVSTER rows."""
+    overrides = overrides or {}
     out = {}
     if "trained" in which:
-        out["MVSTER shipped weights"] = load_checkpoint(weights)[0]
+        out["MVSTER shipped weights"] = load_checkpoint(weights, **overrides)[0]
     if "refined" in which:
         out[f"MVSTER shipped + {refine_name('mvster')}"] = \
-            Refined(load_checkpoint(weights)[0])
+            Refined(load_checkpoint(weights, **overrides)[0])
     if "random" in which:
         torch.manual_seed(0)
         out["MVSTER random init"] = MVSTER().eval()
@@ -83,12 +89,13 @@ def methods(weights: Path, ps_flat: int, which: tuple[str, ...] = METHODS) -> di
 
 
 @torch.no_grad()
-def eval_synthetic(root: Path, weights: Path, count: int, views: int, ps_flat: int, which: tuple[str, ...]) -> dict:
+def eval_synthetic(root: Path, weights: Path, count: int, views: int, ps_flat: int, which: tuple[str, ...],
+                   overrides: dict | None = None) -> dict:
     cfg = DataConfig(root=str(root), num_views=views, crop=[256, 320])
     ds = MVSDataset(find_scenes(cfg), cfg, train=False)
     idx = np.unique(np.linspace(0, len(ds) - 1, min(count, len(ds))).round().astype(int))
     rows, times = {}, {}
-    for name, m in methods(weights, ps_flat, which).items():
+    for name, m in methods(weights, ps_flat, which, overrides).items():
         metrics = DepthMetrics()
         t0 = time.perf_counter()
         for i in idx:
@@ -167,8 +174,8 @@ def consistency(depths: dict, Ks: dict, poses: dict, ref: int, others: list[int]
 
 
 @torch.no_grad()
-def eval_dtu(root: Path, weights: Path, refs: list[int], max_size: int, ps_flat: int, which: tuple[str, ...]
-             ) -> dict:
+def eval_dtu(root: Path, weights: Path, refs: list[int], max_size: int, ps_flat: int, which: tuple[str, ...],
+             overrides: dict | None = None) -> dict:
     Ks_full, poses_all = read_idr_cameras(root / "cameras_sphere.npz")
     dmin, dmax = 425.0, 935.0
     needed = sorted(set(refs))
@@ -180,7 +187,7 @@ def eval_dtu(root: Path, weights: Path, refs: list[int], max_size: int, ps_flat:
         return images[i]
 
     results = {}
-    for name, m in methods(weights, ps_flat, which).items():
+    for name, m in methods(weights, ps_flat, which, overrides).items():
         t0 = time.perf_counter()
         depths, confs, Ks = {}, {}, {}
         if isinstance(m, torch.nn.Module):
@@ -235,6 +242,9 @@ def main() -> None:
     ap.add_argument("--ps-flat", type=int, default=96, help="planes of the flat plane-sweep baseline")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--methods", default=",".join(METHODS), help=f"subset of {','.join(METHODS)}")
+    ap.add_argument("--interval-ratios", default=None, metavar="R1,R2,R3",
+                    help="MVSTER rows: half-widths of stages 2-4's ranges in steps of the stage before "
+                         "(inference only; default: the checkpoint's, 0.5,0.5,0.5 as the official code)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -243,11 +253,22 @@ def main() -> None:
     unknown = set(which) - set(METHODS)
     if unknown:
         ap.error(f"unknown methods {sorted(unknown)}; choose from {','.join(METHODS)}")
+    overrides = {}
+    if args.interval_ratios:
+        try:
+            ratios = [float(x) for x in args.interval_ratios.split(",")]
+        except ValueError:
+            ratios = []
+        if len(ratios) != 3 or min(ratios) <= 0:
+            ap.error(f"--interval-ratios needs three positive numbers, got {args.interval_ratios!r}")
+        overrides["depth_interval_ratios"] = (*ratios, 1.0)  # the 4th is unused (no stage after the last)
+        out["depth_interval_ratios"] = ratios
     if args.synth:
-        out["synthetic"] = eval_synthetic(args.synth, args.weights, args.synth_views, 5, args.ps_flat, which)
+        out["synthetic"] = eval_synthetic(args.synth, args.weights, args.synth_views, 5, args.ps_flat, which,
+                                            overrides)
     if args.dtu:
         out["dtu_scan24"] = eval_dtu(args.dtu, args.weights, [int(x) for x in args.dtu_refs.split(",")],
-                                     args.max_size, args.ps_flat, which)
+                                     args.max_size, args.ps_flat, which, overrides)
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
 

@@ -21,7 +21,7 @@ from typing import Any
 
 from ..errors import InputError
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "mvster_synth_v9.pt"
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "mvster_synth_v10.pt"
 """The MVSTER weights shipped in the package (used when no ``--weights`` is given)."""
 
 _LEGACY_MAGIC = 0x1950A86A20F9469CFC6C
