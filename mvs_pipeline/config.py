@@ -1,7 +1,9 @@
 """Typed stage configurations, named presets and strict merging.
 
 Each stage module defines a dataclass (fields documented with a docstring-style comment) with its
-defaults. A preset is a YAML file in ``configs/`` whose top-level keys are stage names
+defaults. A preset is a YAML file shipped in the package (``mvs_pipeline/presets/``, read through
+:mod:`importlib.resources`, so an installed wheel finds it as an editable install does) whose top-level
+keys are stage names
 (``sfm``, ``views``, ``depth``, ``fuse``, ``mesh``, ...) and whose values override that stage's defaults.
 Unknown keys are an error that lists the valid ones. Every numeric option has its range in the
 config class's ``BOUNDS`` table (:class:`Bounds`), checked by :func:`check_bounds` in ``__post_init__``,
@@ -11,8 +13,11 @@ so an out-of-range value is refused when the config is loaded, before any stage 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import types
 import typing
+from importlib import resources
+from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -22,7 +27,6 @@ from .errors import ConfigError
 
 T = TypeVar("T")
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,37 +77,84 @@ def check_bounds(cfg: Any) -> None:
                 raise ValueError(f"{name} must be {bounds.describe()}, got {value!r}")
 
 
+def preset_dir() -> Traversable:
+    """The folder of the shipped presets, wherever the package is installed."""
+    return resources.files("mvs_pipeline") / "presets"
+
+
 def preset_names() -> list[str]:
-    """Names of the presets shipped in ``configs/`` (file stems)."""
-    return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+    """Names of the shipped presets (file stems of ``mvs_pipeline/presets/*.yaml``)."""
+    return sorted(p.name[:-5] for p in preset_dir().iterdir() if p.name.endswith(".yaml"))
+
+
+def preset_file(name: str) -> Traversable | None:
+    """The shipped preset ``name`` (``fast`` or ``fast.yaml``), or None when there is none."""
+    stem = name[:-5] if name.endswith(".yaml") else name
+    if not stem or "/" in stem or "\\" in stem:
+        return None
+    path = preset_dir() / f"{stem}.yaml"
+    return path if path.is_file() else None
 
 
 def load_config_file(preset_or_path: str | Path | None) -> dict[str, Any]:
-    """Read a preset name (e.g. ``fast``) or a YAML path into a dict of sections."""
+    """Read a preset name (e.g. ``fast``) or a YAML path into a dict of sections.
+
+    A ``base:`` key names the file it extends: a path relative to the file, or a preset name (a
+    ``base: train_synthetic.yaml`` that is not beside the file is the shipped preset of that name)."""
+    data, _ = load_config_chain(preset_or_path)
+    return data
+
+
+def load_config_chain(preset_or_path: str | Path | None) -> tuple[dict[str, Any], list[tuple[str, dict]]]:
+    """:func:`load_config_file` plus where each layer came from: ``(merged, [(origin, data), ...])``,
+    base first, each origin ``preset NAME`` or ``file PATH``."""
     if preset_or_path is None:
         preset_or_path = "default"
+    source: Path | Traversable
     path = Path(preset_or_path)
     if not path.suffix and not path.exists():
-        path = CONFIG_DIR / f"{preset_or_path}.yaml"
-        if not path.exists():
+        found = preset_file(str(preset_or_path))
+        if found is None:
             raise ConfigError(
                 f"unknown config preset '{preset_or_path}'; presets: {', '.join(preset_names())}, "
                 "or give a path to a YAML file"
             )
-    if not path.is_file():
-        raise ConfigError(f"config file not found: {path}")
+        source, origin = found, f"preset {preset_or_path}"
+    else:
+        if not path.is_file():
+            raise ConfigError(f"config file not found: {path}")
+        source, origin = path, f"file {path}"
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        data = yaml.safe_load(source.read_text(encoding="utf-8")) or {}
     except yaml.YAMLError as exc:
         first = str(exc).splitlines()[0] if str(exc) else "parse error"
-        raise ConfigError(f"config file {path} is not valid YAML: {first}") from None
+        raise ConfigError(f"config file {source} is not valid YAML: {first}") from None
+    except OSError as exc:
+        raise ConfigError(f"config file {source} cannot be read: {exc.strerror or exc}") from None
     if not isinstance(data, dict):
-        raise ConfigError(f"config file {path} must be a mapping of stage names to options")
+        raise ConfigError(f"config file {source} must be a mapping of stage names to options")
+    layers: list[tuple[str, dict]] = []
     base = data.pop("base", None)
     if base is not None:
-        parent = load_config_file(base if Path(str(base)).suffix == "" else path.parent / str(base))
-        data = merge_sections(parent, data)
-    return data
+        parent, layers = load_config_chain(_base_source(str(base), source))
+        data_merged = merge_sections(parent, data)
+    else:
+        data_merged = data
+    return data_merged, [*layers, (origin, data)]
+
+
+def _base_source(base: str, child: Path | Traversable) -> str | Path:
+    """Where ``base:`` points: a preset name as it is; a file name relative to the child file when it is
+    there, else the shipped preset with that file name."""
+    if Path(base).suffix == "":
+        return base
+    candidate = Path(base) if Path(base).is_absolute() else (
+        Path(str(child)).parent / base if isinstance(child, Path) else None)
+    if candidate is not None and candidate.is_file():
+        return candidate
+    if preset_file(Path(base).name) is not None:
+        return Path(base).name[:-5] if base.endswith(".yaml") else Path(base).stem
+    return candidate if candidate is not None else base
 
 
 def merge_sections(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
@@ -121,8 +172,11 @@ def check_sections(data: dict[str, Any], valid: list[str], where: str = "config"
     """Raise if ``data`` has top-level keys outside ``valid``."""
     unknown = sorted(set(data) - set(valid))
     if unknown:
+        hint = nearest(unknown[0], valid)
         raise ConfigError(
-            f"unknown section(s) {', '.join(unknown)} in {where}; valid sections: {', '.join(valid)}"
+            f"unknown section(s) {', '.join(unknown)} in {where}"
+            + (f" (did you mean {hint}?)" if hint else "")
+            + f"; valid sections: {', '.join(valid)}"
         )
 
 
@@ -133,8 +187,11 @@ def from_dict(cls: type[T], data: dict[str, Any] | None, where: str = "") -> T:
     unknown = sorted(set(data) - set(fields))
     label = where or cls.__name__
     if unknown:
+        hint = nearest(unknown[0], list(fields))
         raise ConfigError(
-            f"unknown key(s) {', '.join(unknown)} in {label}; valid keys: {', '.join(sorted(fields))}"
+            f"unknown key(s) {', '.join(unknown)} in {label}"
+            + (f" (did you mean {label}.{hint}?)" if hint else "")
+            + f"; valid keys: {', '.join(sorted(fields))}"
         )
     hints = typing.get_type_hints(cls)
     kwargs = {name: _coerce(value, hints[name], f"{label}.{name}") for name, value in data.items()}
@@ -142,6 +199,41 @@ def from_dict(cls: type[T], data: dict[str, Any] | None, where: str = "") -> T:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"invalid {label}: {exc}") from None
+
+
+def nearest(name: str, choices: list[str]) -> str | None:
+    """The valid name closest to a mistyped one, or None when nothing is close.
+
+    >>> nearest("refien", ["refine", "refine_rounds", "method"])
+    'refine'
+    """
+    close = difflib.get_close_matches(name, choices, n=1, cutoff=0.6)
+    return close[0] if close else None
+
+
+def field_defaults(cls: type) -> dict[str, Any]:
+    """The default value of every field of config dataclass ``cls`` (as :func:`to_dict` writes them)."""
+    return to_dict(cls())
+
+
+def parse_value(cls: type, key: str, text: str, label: str) -> Any:
+    """The value of ``--set SECTION.KEY=TEXT`` for field ``key`` of ``cls``: TEXT read as a YAML scalar
+    or list (``3``, ``0.5``, ``false``, ``[1, 2]``, ``null``), or kept as the string when the field takes
+    a string and YAML would read it as something else (``depth.adapt=on`` stays ``'on'``)."""
+    hint = typing.get_type_hints(cls)[key]
+    try:
+        parsed = yaml.safe_load(text) if text.strip() else text
+    except yaml.YAMLError:
+        parsed = text
+    try:
+        return _coerce(parsed, hint, label)
+    except ConfigError as first:
+        if isinstance(parsed, str):
+            raise
+        try:
+            return _coerce(text, hint, label)
+        except ConfigError:
+            raise first from None
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:

@@ -197,6 +197,10 @@ def stage_photos(photos: PhotoSet, dest: Path, max_image_size: int) -> dict[str,
 
     A photo that needs neither rotation nor resizing is copied byte for byte (keeping its EXIF focal
     length for pycolmap). Already staged photos are skipped, so a killed run resumes.
+
+    A photo that passed :func:`find_photos`' cheap check but does not decode (a PNG whose chunks pass
+    their CRCs around damaged pixel data) is skipped and named: it leaves ``photos.names`` for
+    ``photos.skipped``, with its reason. Raises InputError when fewer than 3 photos are left.
     """
 
     dest.mkdir(parents=True, exist_ok=True)
@@ -204,8 +208,17 @@ def stage_photos(photos: PhotoSet, dest: Path, max_image_size: int) -> dict[str,
     todo = [name for name in photos.names if name not in sizes]
     staged = in_threads(lambda name: _stage_one(photos.folder / name, dest / name, max_image_size), todo)
     for name, size in progress(zip(todo, staged, strict=True), desc="sfm: stage photos", total=len(todo)):
+        if size is None:
+            photos.skipped[name] = "not a decodable image"
+            logger.warning("skipping unreadable image %s: not a decodable image", name)
+            continue
         sizes[name] = size
         _after_stage_hook(name)
+    photos.names[:] = [name for name in photos.names if name in sizes]
+    if len(photos.names) < MIN_IMAGES:
+        raise InputError(f"only {len(photos.names)} readable image(s) in {photos.folder} ({len(photos.skipped)} "
+                         f"unreadable: {', '.join(sorted(photos.skipped))}); need at least {MIN_IMAGES} "
+                         "overlapping photos of the object")
     return {name: sizes[name] for name in photos.names}
 
 
@@ -233,12 +246,13 @@ def _after_stage_hook(name: str) -> None:
     """Called after each staged photo (tests use it to simulate a kill mid-stage)."""
 
 
-def _stage_one(src: Path, target: Path, max_image_size: int) -> tuple[int, int]:
+def _stage_one(src: Path, target: Path, max_image_size: int) -> tuple[int, int] | None:
+    """Stage one photo; its staged (width, height), or None when it does not decode."""
     import cv2
 
     image = cv2.imread(str(src), cv2.IMREAD_COLOR)  # applies EXIF orientation
-    if image is None:
-        raise InputError(f"cannot decode {src}; remove it from the photo folder")
+    if image is None or image.size == 0:
+        return None
     h, w = image.shape[:2]
     scale = min(1.0, max_image_size / max(h, w)) if max_image_size > 0 else 1.0
     # the tag only matters for a byte copy (reading it from a PNG decodes the whole file again)

@@ -5,7 +5,9 @@ lifecycle of :func:`mvs_pipeline.stages.base.execute`.
 
 Helpers for command modules:
 
-- :func:`load_pipeline_config` (preset or YAML file + overrides -> one config per stage),
+- :func:`load_pipeline_config` (preset or YAML file + overrides + ``--set`` -> one config per stage),
+- :func:`parse_sets` (``--set SECTION.KEY=VALUE`` as overrides, checked against the stage configs),
+- :func:`config_origins` (where each merged value comes from, for ``mvs-recon config --show``),
 - :func:`option_overrides` (the command-line options, by name, as config overrides; one table for
   every command),
 - :func:`run_stage` (run one stage, invalidating later stages when it produced new output),
@@ -21,12 +23,21 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from .config import check_sections, from_dict, load_config_file, merge_sections
+from .config import (
+    check_sections,
+    field_defaults,
+    from_dict,
+    load_config_chain,
+    merge_sections,
+    nearest,
+    parse_value,
+    to_dict,
+)
 from .errors import ConfigError, InputError
 from .log import add_file_log, logger
 from .preflight import check_run
 from .stages import STAGES, execute, stage_inputs
-from .workspace import Workspace
+from .workspace import Workspace, config_changes
 
 # command-line option -> the config keys it sets
 OPTION_KEYS: dict[str, tuple[str, ...]] = {
@@ -74,26 +85,107 @@ def option_overrides(**options: Any) -> dict[str, Any]:
     return out
 
 
-def load_pipeline_config(config: str | Path | None = None, overrides: dict[str, Any] | None = None
-                         ) -> dict[str, Any]:
-    """Stage configs from a preset name or YAML path (default: ``default``) plus ``overrides``.
+def parse_sets(values: list[str] | tuple[str, ...] | None) -> dict[str, Any]:
+    """``--set SECTION.KEY=VALUE`` options as ``{"section.key": value}``, each value read as YAML and
+    checked against the stage config's type (:func:`~mvs_pipeline.config.parse_value`); an unknown
+    section or key is refused naming the nearest valid one.
 
-    ``overrides`` maps ``"section.key"`` (or a section name to a dict) to values, e.g.
+    >>> parse_sets(["depth.refine=false", "fuse.min_views=3"])
+    {'depth.refine': False, 'fuse.min_views': 3}
+    """
+    out: dict[str, Any] = {}
+    for item in values or ():
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        section, dot, option = key.partition(".")
+        if not sep or not dot or not section or not option:
+            raise ConfigError(f"--set {item!r}: expected SECTION.KEY=VALUE, e.g. --set fuse.min_views=3")
+        if section not in STAGES:
+            hint = nearest(section, list(STAGES))
+            raise ConfigError(f"--set {key}: unknown section '{section}'"
+                              + (f" (did you mean {hint}.{option}?)" if hint else "")
+                              + f"; sections: {', '.join(STAGES)}")
+        cls = STAGES[section].config
+        fields = list(field_defaults(cls))
+        if option not in fields:
+            hint = nearest(option, fields)
+            raise ConfigError(f"--set {key}: unknown key"
+                              + (f" (did you mean {section}.{hint}?)" if hint else "")
+                              + f"; `mvs-recon config --show` lists every key of {section}")
+        out[key] = parse_value(cls, option, text, f"--set {key}")
+    return out
+
+
+def load_pipeline_config(config: str | Path | None = None, overrides: dict[str, Any] | None = None,
+                         sets: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Stage configs from a preset name or YAML path (default: ``default``) plus ``overrides`` (the
+    dedicated command-line options) plus ``sets`` (``--set``, applied last).
+
+    Both map ``"section.key"`` (or a section name to a dict) to values, e.g.
     ``{"depth.device": "cpu", "depth.num_views": 3}``. Returns ``{stage: config dataclass}`` for every
     stage. Unknown sections or keys and bad values raise ConfigError naming the valid ones.
     """
     where = f"config '{config or 'default'}'"
-    data = load_config_file(config)
+    data, _ = load_config_chain(config)
     check_sections(data, list(STAGES), where)
     sections = {name: _section(data.get(name), f"{where}: {name}") for name in STAGES}
     sections = merge_sections(sections, _override_sections(overrides or {}))
+    sections = merge_sections(sections, _override_sections(sets or {}))
     out: dict[str, Any] = {}
     for name, stage in STAGES.items():
         try:
             out[name] = from_dict(stage.config, sections[name], where=name)
         except ConfigError as exc:
-            source = f"{where} or the command-line options" if overrides else where
+            source = f"{where} or the command-line options" if overrides or sets else where
             raise ConfigError(f"{exc} (in {source})") from None
+    return out
+
+
+def config_origins(config: str | Path | None = None, overrides: dict[str, Any] | None = None,
+                   sets: dict[str, Any] | None = None) -> dict[str, dict[str, str]]:
+    """Where each value of :func:`load_pipeline_config`'s result comes from:
+    ``{stage: {key: origin}}`` with origin ``default``, ``preset NAME``, ``file PATH`` (the last layer of
+    a ``base:`` chain that sets it), ``option`` (a dedicated command-line option) or ``--set``."""
+    _, layers = load_config_chain(config)
+    out = {name: dict.fromkeys(field_defaults(stage.config), "default") for name, stage in STAGES.items()}
+    for origin, data in layers:
+        for section, values in data.items():
+            if section in out and isinstance(values, dict):
+                out[section].update(dict.fromkeys((k for k in values if k in out[section]), origin))
+    for origin, extra in (("option", overrides or {}), ("--set", sets or {})):
+        for section, values in _override_sections(extra).items():
+            out[section].update(dict.fromkeys((k for k in values if k in out[section]), origin))
+    return out
+
+
+def config_drift(ws: Workspace, cfgs: dict[str, Any]) -> dict[str, dict[str, tuple[Any, Any]]]:
+    """Per stage recorded in ``ws``, the options a run with ``cfgs`` would change (``{key: (old, new)}``,
+    empty when the stage would be kept), with the lifecycle's rules (:func:`~mvs_pipeline.workspace.
+    config_changes`): what ``mvs-recon info OUT --config/--set`` reports."""
+    out: dict[str, dict[str, tuple[Any, Any]]] = {}
+    for name, stage in STAGES.items():
+        previous = ws.read_stage_config(name)
+        if previous is None:
+            continue
+        try:
+            resolved = stage.record(ws, cfgs[name], **stage_inputs(name, cfgs)) if stage.record \
+                else to_dict(cfgs[name])
+        except InputError:  # e.g. the recorded photo folder is gone: nothing to compare with
+            continue
+        out[name] = config_changes(previous, resolved, stage.volatile, field_defaults(stage.config))
+    return out
+
+
+def added_options(ws: Workspace) -> dict[str, list[str]]:
+    """Per stage recorded in ``ws``, the options of this version that its record lacks (the stage was
+    run by an earlier version; they are taken at their defaults when it resumes)."""
+    out: dict[str, list[str]] = {}
+    for name, stage in STAGES.items():
+        previous = ws.read_stage_config(name)
+        if previous is not None:
+            missing = sorted(set(field_defaults(stage.config)) - set(previous) - set(stage.volatile))
+            if missing:
+                out[name] = missing
     return out
 
 
@@ -191,15 +283,15 @@ def stage_range(from_stage: str | None, until_stage: str | None, mesh: bool = Tr
 
 
 def run_pipeline(photos: Path | str | None, out: Path | str, config: str | Path | None = None,
-                 overrides: dict[str, Any] | None = None, from_stage: str | None = None,
-                 until_stage: str | None = None, overwrite: bool = False, mesh: bool = True,
-                 sfm_model: Path | str | None = None) -> dict[str, dict]:
+                 overrides: dict[str, Any] | None = None, sets: dict[str, Any] | None = None,
+                 from_stage: str | None = None, until_stage: str | None = None, overwrite: bool = False,
+                 mesh: bool = True, sfm_model: Path | str | None = None) -> dict[str, dict]:
     """``mvs-recon PHOTOS OUT``: run the selected stages in order, skipping what is already done.
 
     Returns ``{stage: summary}`` of the stages that ran. Expected failures raise MVSError subclasses.
     """
     names = stage_range(from_stage, until_stage, mesh)
-    cfgs = load_pipeline_config(config, overrides)
+    cfgs = load_pipeline_config(config, overrides, sets)
     adapting = cfgs["depth"].adapt == "on"
     if not adapting:
         if names == ["adapt"]:
@@ -210,6 +302,8 @@ def run_pipeline(photos: Path | str | None, out: Path | str, config: str | Path 
     estimate = check_run(out, cfgs, names, photos=photos, sfm_model=sfm_model, overwrite=overwrite)
     with open_workspace(out) as ws:
         logger.info("mvs-recon: %s -> %s, stages %s", photos, ws.root, ", ".join(names))
+        if sets:
+            logger.info("settings from --set: %s", ", ".join(f"{k}={v!r}" for k, v in sets.items()))
         logger.info("preflight: options, inputs and weights checked; this run writes about %s, %.1f GB free",
                     estimate.describe(), estimate.free / 1e9)
         summaries: dict[str, dict] = {}

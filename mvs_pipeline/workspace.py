@@ -253,24 +253,33 @@ class Workspace:
         return yaml.safe_load(path.read_text(encoding="utf-8"))
 
     def check_stage_config(self, stage: str, resolved: dict[str, Any], overwrite: bool,
-                           ignore_keys: tuple[str, ...] = ()) -> bool:
+                           ignore_keys: tuple[str, ...] = (), defaults: dict[str, Any] | None = None) -> bool:
         """Whether ``stage`` must start from scratch with config ``resolved``: True when it has no
         recorded config or (with ``overwrite``) a different one; False when earlier partial or finished
         work may be reused. A different config without ``overwrite`` raises ConfigError naming the
-        changed keys. Keys in ``ignore_keys`` (threads, caches, previews) never count as a change."""
+        changed keys and the stages they invalidate. Keys in ``ignore_keys`` (threads, caches, previews)
+        never count as a change; nor, for a workspace of an earlier version, an option that version did
+        not have and that is at its default (``defaults``), or an option this version no longer has
+        (:func:`config_changes`)."""
         previous = self.read_stage_config(stage)
         if previous is None:
             return True
-        old, new = _without(previous, ignore_keys), _without(resolved, ignore_keys)
-        if _normalise(old) == _normalise(new):
+        changes = config_changes(previous, resolved, ignore_keys, defaults)
+        if not changes:
             return False
         if not overwrite:
-            diff = sorted(k for k in set(old) | set(new) if _normalise(old.get(k)) != _normalise(new.get(k)))
             raise ConfigError(
                 f"stage '{stage}' in {self.stage_dir(stage)} was run with a different config "
-                f"(changed: {', '.join(diff)}); rerun with --overwrite to redo it"
+                f"(changed: {describe_changes(changes)}); that invalidates {', '.join(self.stages_from(stage))}: "
+                "rerun with --overwrite to redo them"
             )
         return True
+
+    def stages_from(self, stage: str) -> list[str]:
+        """``stage`` and the stages after it that have started in this workspace (what a change of
+        ``stage``'s config invalidates)."""
+        later = STAGES[STAGES.index(stage) + 1:] if stage in STAGES else ()
+        return [stage, *(s for s in later if self.stage_config_path(s).is_file())]
 
     def record_stage_config(self, stage: str, resolved: dict[str, Any]) -> None:
         """Store the config a stage runs with beside its output."""
@@ -296,6 +305,45 @@ class Workspace:
             probe.unlink()
         except OSError as exc:
             raise InputError(f"output folder {self.root} is not writable: {exc.strerror or exc}") from None
+
+
+def config_changes(previous: dict[str, Any], resolved: dict[str, Any], ignore_keys: tuple[str, ...] = (),
+                   defaults: dict[str, Any] | None = None) -> dict[str, tuple[Any, Any]]:
+    """The keys whose value differs between a recorded config and a new one: ``{key: (old, new)}``.
+
+    A key missing from the recorded config (an option added since that workspace was made) counts only
+    when its new value is not its default in ``defaults``: a new option's default reproduces what the
+    earlier version did. A key the new config no longer has (an option removed) never counts.
+
+    >>> config_changes({"a": 1}, {"a": 1, "b": 0}, defaults={"b": 0})
+    {}
+    >>> config_changes({"a": 1, "gone": 2}, {"a": 2, "b": 5}, defaults={"b": 0})
+    {'a': (1, 2), 'b': (None, 5)}
+    """
+    defaults = defaults or {}
+    old, new = _without(previous, ignore_keys), _without(resolved, ignore_keys)
+    out: dict[str, tuple[Any, Any]] = {}
+    for key in sorted(new):
+        value = _normalise(new[key])
+        if key not in old:
+            if key in defaults and _normalise(defaults[key]) == value:
+                continue
+            out[key] = (None, new[key])
+        elif _normalise(old[key]) != value:
+            out[key] = (old[key], new[key])
+    return out
+
+
+def describe_changes(changes: dict[str, tuple[Any, Any]]) -> str:
+    """``key old -> new`` per changed key, one clause each (values shortened).
+
+    >>> describe_changes({"refine": (0.5, 0.0), "mask_dir": (None, "m")})
+    "refine 0.5 -> 0.0, mask_dir (not set) -> 'm'"
+    """
+    def short(v: Any) -> str:
+        text = "(not set)" if v is None else repr(v)
+        return text if len(text) <= 40 else text[:37] + "..."
+    return ", ".join(f"{k} {short(a)} -> {short(b)}" for k, (a, b) in changes.items())
 
 
 def stem(name: str) -> str:

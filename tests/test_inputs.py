@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from frame_fixtures import blob_points, ring_cameras, write_images, write_model, write_mvsnet_folder
@@ -373,3 +375,59 @@ def test_matching_progress_counts_the_blocks_pycolmap_logs_after_the_call_starts
         f.write(b"ock [2/3]\n")
     assert blocks() == 2
     assert sfm._blocks_started(tmp_path / "missing.log")() == 0
+
+
+def damaged_png(path: Path, seed: int = 0) -> None:
+    """A PNG whose chunk CRCs all pass but whose compressed pixel data does not inflate."""
+    import zlib
+
+    import cv2
+
+    image = np.random.default_rng(seed).integers(0, 255, (60, 80, 3), dtype=np.uint8)
+    data = bytearray(cv2.imencode(".png", image)[1].tobytes())
+    pos = 8
+    while pos < len(data):
+        size = int.from_bytes(data[pos:pos + 4], "big")
+        if bytes(data[pos + 4:pos + 8]) == b"IDAT":
+            body = pos + 8
+            for i in range(body, body + size, 7):
+                data[i] ^= 0x5A
+            data[body + size:body + size + 4] = zlib.crc32(bytes(data[pos + 4:body + size])).to_bytes(4, "big")
+        pos += 12 + size
+    path.write_bytes(bytes(data))
+
+
+def test_png_with_good_crcs_but_damaged_pixels_is_skipped_at_staging(tmp_path, caplog):
+    from mvs_pipeline.inputs import png_intact
+
+    folder = tmp_path / "p"
+    folder.mkdir()
+    from PIL import Image
+
+    for i in range(3):
+        Image.fromarray(np.random.default_rng(i).integers(0, 255, (30, 40, 3), dtype=np.uint8)).save(
+            folder / f"good{i}.png")
+    damaged_png(folder / "bad.png")
+    assert png_intact((folder / "bad.png").read_bytes())  # the cheap check lets it through
+    photos = find_photos(folder)
+    assert "bad.png" in photos.names
+    with caplog.at_level("WARNING", logger="mvs_pipeline"):
+        sizes = stage_photos(photos, tmp_path / "staged", max_image_size=64)
+    assert sorted(sizes) == ["good0.png", "good1.png", "good2.png"]
+    assert photos.names == ["good0.png", "good1.png", "good2.png"]
+    assert photos.skipped == {"bad.png": "not a decodable image"}
+    assert "bad.png" in caplog.text
+    assert not (tmp_path / "staged" / "bad.png").exists()
+
+
+def test_staging_that_leaves_fewer_than_three_photos_is_one_clear_error(tmp_path):
+    from PIL import Image
+
+    folder = tmp_path / "p"
+    folder.mkdir()
+    for i in range(2):
+        Image.fromarray(np.full((30, 40, 3), 40 * i, np.uint8)).save(folder / f"good{i}.png")
+    damaged_png(folder / "bad.png")
+    photos = find_photos(folder)
+    with pytest.raises(InputError, match="only 2 readable image.*bad.png"):
+        stage_photos(photos, tmp_path / "staged", max_image_size=64)

@@ -61,7 +61,8 @@ def test_an_unknown_config_key_is_refused_fast(photos, tmp_path):
     cfg = tmp_path / "c.yaml"
     cfg.write_text("depth:\n  num_view: 3\n")
     line, seconds = refused(photos, tmp_path / "out", "--config", cfg)
-    assert re.search(r"unknown key\(s\) num_view in depth; valid keys: .*num_views", line)
+    assert re.search(r"unknown key\(s\) num_view in depth \(did you mean depth\.num_views\?\); "
+                     r"valid keys: .*num_views", line)
     assert seconds < LIMIT_S, seconds
     assert not (tmp_path / "out").exists()
 

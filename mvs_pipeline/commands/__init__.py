@@ -13,13 +13,16 @@ ADAPT_HELP = ("Fine-tune MVSTER on these photos first (stage adapt); a self-chec
 EXECUTOR_HELP = "Where depth runs: local (this process) or ray (a Ray cluster; pip install 'mvs_pipeline[ray]')."
 RAY_ADDRESS_HELP = "With --executor ray: the cluster's head HOST:PORT, or auto (an existing cluster only)."
 
+SET_HELP = ("Any stage option: SECTION.KEY=VALUE, e.g. --set fuse.min_views=3 (repeatable; VALUE is YAML; "
+            "`mvs-recon config --show` lists every key).")
+
 eval_app = typer.Typer(help="Evaluate depth maps or point clouds against ground truth.", no_args_is_help=True)
 
 
 def register_all(app: typer.Typer) -> None:
     # recon: run, sfm, views, info | dense: depth, fuse, mesh, export, eval cloud |
-    # training: synth, train, eval depth | labels: pseudo-labels | report: report
-    from . import dense, labels, recon, report, training
+    # training: synth, train, eval depth | labels: pseudo-labels | report: report | settings: config
+    from . import dense, labels, recon, report, settings, training
 
-    for module in (recon, dense, training, labels, report):
+    for module in (recon, dense, training, labels, report, settings):
         module.register(app)

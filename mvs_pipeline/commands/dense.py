@@ -8,7 +8,7 @@ from typing import Any
 
 import typer
 
-from . import CONFIG_HELP, EXECUTOR_HELP, METHOD_HELP, RAY_ADDRESS_HELP, WEIGHTS_HELP, eval_app
+from . import CONFIG_HELP, EXECUTOR_HELP, METHOD_HELP, RAY_ADDRESS_HELP, SET_HELP, WEIGHTS_HELP, eval_app
 
 OUT_HELP = "Output folder (workspace) of an earlier run."
 
@@ -22,13 +22,15 @@ def register(app: typer.Typer) -> None:
     eval_app.command("cloud")(eval_cloud)
 
 
-def _run_stage(out: Path, config: str | None, stage: str, overwrite: bool, **options: Any):
+def _run_stage(out: Path, config: str | None, stage: str, overwrite: bool, sets: list[str] | None,
+               **options: Any):
     """Run one dense stage through the pipeline helpers (same config checks, log file and
-    invalidation of later stages as ``mvs-recon run``); ``options`` as pipeline.OPTION_KEYS names them."""
-    from ..pipeline import check_run, load_pipeline_config, open_workspace, option_overrides, run_stage
+    invalidation of later stages as ``mvs-recon run``); ``options`` as pipeline.OPTION_KEYS names them,
+    ``sets`` the ``--set`` values."""
+    from ..pipeline import check_run, load_pipeline_config, open_workspace, option_overrides, parse_sets, run_stage
 
     _check_workspace(out)
-    cfgs = load_pipeline_config(config, option_overrides(**options))
+    cfgs = load_pipeline_config(config, option_overrides(**options), parse_sets(sets))
     check_run(out, cfgs, [stage], overwrite=overwrite, earlier_done=False)
     with open_workspace(out) as ws:
         return ws, run_stage(stage, ws, cfgs[stage], overwrite)
@@ -56,12 +58,14 @@ def adapt(
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo the adaptation if the config changed."),
     device: str | None = typer.Option(None, "--device", help="auto, cpu or cuda."),
     weights: Path | None = typer.Option(None, "--weights", help="Weights the student starts from (default: shipped)."),
+    sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
 ) -> None:
     """Stage adapt: fine-tune MVSTER on this workspace's photos and pick the depth method (OUT/adapt/)."""
-    from ..pipeline import load_pipeline_config, open_workspace, option_overrides, run_stage
+    from ..pipeline import load_pipeline_config, open_workspace, option_overrides, parse_sets, run_stage
 
     _check_workspace(out)
-    cfgs = load_pipeline_config(config, {**option_overrides(device=device, weights=weights), "depth.adapt": "on"})
+    cfgs = load_pipeline_config(config, {**option_overrides(device=device, weights=weights), "depth.adapt": "on"},
+                                parse_sets(sets))
     with open_workspace(out) as ws:
         summary = run_stage("adapt", ws, cfgs["adapt"], overwrite, depth_cfg=cfgs["depth"])
     typer.echo(f"self-check winner: {summary['winner']} "
@@ -81,9 +85,10 @@ def depth(
     adapt: bool | None = typer.Option(None, "--adapt/--no-adapt", help="Use the adapt stage's choice of method."),
     executor: str | None = typer.Option(None, "--executor", help=EXECUTOR_HELP),
     ray_address: str | None = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
+    sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
 ) -> None:
     """Stage depth: a depth + confidence map per image (OUT/depth/)."""
-    _run_stage(out, config, "depth", overwrite, max_image_size=max_image_size, device=device, num_views=num_views,
+    _run_stage(out, config, "depth", overwrite, sets, max_image_size=max_image_size, device=device, num_views=num_views,
                weights=weights, depth_method=depth_method, adapt=adapt, executor=executor, ray_address=ray_address)
 
 
@@ -96,6 +101,7 @@ def fuse(
     geometric: str | None = typer.Option(None, "--geometric", help="static or dynamic consistency."),
     masks: Path | None = typer.Option(None, "--masks", help="Folder of per-image masks (non-zero = keep)."),
     bbox: str | None = typer.Option(None, "--bbox", help="xmin,ymin,zmin,xmax,ymax,zmax world crop."),
+    sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
 ) -> None:
     """Stage fuse: filter the depth maps and fuse them into OUT/fused/fused.ply."""
     from ..errors import ConfigError
@@ -106,7 +112,7 @@ def fuse(
             box = [float(v) for v in bbox.split(",")]
         except ValueError:
             raise ConfigError(f"--bbox must be six comma-separated numbers, got '{bbox}'") from None
-    ws, summary = _run_stage(out, config, "fuse", overwrite, min_confidence=min_confidence, min_views=min_views,
+    ws, summary = _run_stage(out, config, "fuse", overwrite, sets, min_confidence=min_confidence, min_views=min_views,
                              geometric=geometric, masks=masks, bbox=box)
     typer.echo(f"{summary.get('points', 0)} points -> {ws.fused_ply_path}")
 
@@ -119,10 +125,11 @@ def mesh(
     formats: list[str] | None = typer.Option(None, "--format", help="Extra format: obj or glb (repeatable)."),
     texture: bool | None = typer.Option(None, "--texture/--no-texture",
                                         help="Bake the textured mesh from the photos (mesh.texture)."),
+    sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
 ) -> None:
     """Stage mesh: screened Poisson mesh of the fused cloud (OUT/mesh/mesh.ply) and, by default, a
     textured copy (OUT/mesh/textured.obj/.mtl/.png, textured.glb)."""
-    ws, summary = _run_stage(out, config, "mesh", overwrite, mesh_depth=depth, mesh_formats=formats,
+    ws, summary = _run_stage(out, config, "mesh", overwrite, sets, mesh_depth=depth, mesh_formats=formats,
                              mesh_texture=texture)
     typer.echo(f"{summary.get('vertices', 0)} vertices, {summary.get('triangles', 0)} triangles -> "
                f"{ws.mesh_ply_path}")

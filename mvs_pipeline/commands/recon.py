@@ -9,7 +9,7 @@ import typer
 
 from ..log import setup_console
 from ..workspace import STAGES, Workspace
-from . import ADAPT_HELP, CONFIG_HELP, EXECUTOR_HELP, METHOD_HELP, RAY_ADDRESS_HELP, WEIGHTS_HELP
+from . import ADAPT_HELP, CONFIG_HELP, EXECUTOR_HELP, METHOD_HELP, RAY_ADDRESS_HELP, SET_HELP, WEIGHTS_HELP
 
 PHOTOS_HELP = "Folder of photos, a video (mp4, mov, ...), or an MVSNet folder with images/, cams/, pair.txt."
 RECURSIVE_HELP = "Also use the photos in subfolders (names keep the subfolder, as COLMAP's)."
@@ -44,9 +44,10 @@ def run(
     ray_address: str | None = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
     recursive: bool | None = typer.Option(None, "--recursive/--no-recursive", help=RECURSIVE_HELP),
     max_frames: int | None = typer.Option(None, "--max-frames", help=MAX_FRAMES_HELP),
+    sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
 ) -> None:
     """Photos (or a video) to point cloud (and mesh): sfm, views, (adapt,) depth, fuse, mesh."""
-    from ..pipeline import option_overrides, run_pipeline
+    from ..pipeline import option_overrides, parse_sets, run_pipeline
 
     setup_console()
     run_pipeline(photos, out, config=config,
@@ -54,7 +55,7 @@ def run(
                                             weights=weights, depth_method=depth_method, adapt=adapt,
                                             executor=executor, ray_address=ray_address, recursive=recursive,
                                             max_frames=max_frames),
-                 from_stage=from_stage, until_stage=until_stage, overwrite=overwrite, mesh=mesh,
+                 sets=parse_sets(sets), from_stage=from_stage, until_stage=until_stage, overwrite=overwrite, mesh=mesh,
                  sfm_model=sfm_model)
 
 
@@ -67,14 +68,15 @@ def sfm(
     sfm_model: Path | None = typer.Option(None, "--sfm-model", help="Existing COLMAP model: skip SfM."),
     recursive: bool | None = typer.Option(None, "--recursive/--no-recursive", help=RECURSIVE_HELP),
     max_frames: int | None = typer.Option(None, "--max-frames", help=MAX_FRAMES_HELP),
+    sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
 ) -> None:
     """Stage sfm: features, matching, mapping, undistortion (or import known cameras)."""
     from ..errors import InputError
-    from ..pipeline import check_run, load_pipeline_config, open_workspace, option_overrides, run_stage
+    from ..pipeline import check_run, load_pipeline_config, open_workspace, option_overrides, parse_sets, run_stage
 
     setup_console()
     cfgs = load_pipeline_config(config, option_overrides(max_image_size=max_image_size, recursive=recursive,
-                                                         max_frames=max_frames))
+                                                         max_frames=max_frames), parse_sets(sets))
     if not photos.exists():
         raise InputError(f"photo folder {photos} does not exist")
     check_run(out, cfgs, ["sfm"], photos=photos, sfm_model=sfm_model, overwrite=overwrite)
@@ -86,13 +88,14 @@ def views(
     out: Path = typer.Argument(..., help=OUT_HELP),
     config: str | None = typer.Option(None, "--config", "-c", help=CONFIG_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo the stage if its config changed."),
+    sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
 ) -> None:
     """Stage views: source views and depth range per image (OUT/views/pairs.json, pair.txt)."""
     from ..errors import InputError
-    from ..pipeline import check_run, load_pipeline_config, open_workspace, run_stage
+    from ..pipeline import check_run, load_pipeline_config, open_workspace, parse_sets, run_stage
 
     setup_console()
-    cfgs = load_pipeline_config(config)
+    cfgs = load_pipeline_config(config, sets=parse_sets(sets))
     if not Workspace(out).is_done("sfm"):
         raise InputError(f"no finished sfm stage in {out}; run `mvs-recon sfm PHOTOS {out}` first")
     check_run(out, cfgs, ["views"], overwrite=overwrite, earlier_done=False)
@@ -101,15 +104,43 @@ def views(
 
 
 def info(out: Path = typer.Argument(..., help=OUT_HELP),
-         images: bool = typer.Option(True, "--images/--no-images", help="List each image's range and views.")
+         images: bool = typer.Option(True, "--images/--no-images", help="List each image's range and views."),
+         config: str | None = typer.Option(None, "--config", "-c",
+                                           help="Also say what a run with this preset or file would redo."),
+         sets: list[str] | None = typer.Option(None, "--set", help="Also say what a run with these settings "
+                                                                    "would redo (SECTION.KEY=VALUE)."),
          ) -> None:
-    """What is done in OUT and what each stage decided."""
+    """What is done in OUT and what each stage decided (with --config / --set: what a run would redo)."""
     from ..errors import InputError
+    from ..pipeline import added_options, config_drift, load_pipeline_config, parse_sets
 
     ws = Workspace(out)
     if not ws.root.is_dir():
         raise InputError(f"{out} does not exist")
-    typer.echo(format_info(ws, images))
+    text = format_info(ws, images)
+    added = added_options(ws)
+    if added:
+        text += "\nrecorded by an earlier version; options added since, taken at their defaults: " + "; ".join(
+            f"{stage} {', '.join(keys)}" for stage, keys in added.items())
+    if config is not None or sets:
+        values = parse_sets(sets)
+        drift = config_drift(ws, load_pipeline_config(config, sets=values))
+        text += "\n" + format_drift(ws, drift, config, sets or [])
+    typer.echo(text)
+
+
+def format_drift(ws: Workspace, drift: dict, config: str | None, sets: list[str]) -> str:
+    """What a run with other options would keep and redo, from :func:`~mvs_pipeline.pipeline.config_drift`."""
+    from ..workspace import describe_changes
+
+    what = " ".join([f"--config {config or 'default'}", *(f"--set {s}" for s in sets)])
+    changed = [stage for stage, changes in drift.items() if changes]
+    if not changed:
+        return f"a run with {what} keeps every finished stage"
+    first = changed[0]
+    lines = [f"a run with {what} redoes {', '.join(ws.stages_from(first))}:"]
+    lines += [f"    {stage}: {describe_changes(drift[stage])}" for stage in changed]
+    return "\n".join(lines)
 
 
 def format_info(ws: Workspace, images: bool = True) -> str:

@@ -62,7 +62,8 @@ def register(app: typer.Typer) -> None:
     @app.command("train")
     def train(
         config: str = typer.Option("train_synthetic", "--config", "-c",
-                                   help="Training preset (configs/<name>.yaml) or YAML path."),
+                                   help="Training preset (train_synthetic, train_dtu, train_blendedmvs, "
+                                        "train_synthetic_stage12) or YAML path."),
         resume: bool = typer.Option(False, "--resume", help="Continue the run in train.out_dir exactly."),
         device: str = typer.Option(None, "--device", help="auto, cpu or cuda (overrides train.device)."),
         steps: int = typer.Option(None, "--steps", help="Override train.steps (the schedule scales with it)."),

@@ -52,7 +52,7 @@ class DataConfig:
     """Draw the sources at random from the listed ones (official --rt); else the best first."""
     max_source_rank: int = 5
     """Consider only the best N sources of pair.txt (inference uses the best 4; the official DTU
-    recipe draws from 10, see configs/train_dtu.yaml)."""
+    recipe draws from 10, see the train_dtu preset, mvs_pipeline/presets/train_dtu.yaml)."""
     scale_range: list[float] = field(default_factory=lambda: [0.8, 1.25])
     """Random scene scale (translation, depth, range; official --rt). [1, 1] disables."""
     range_margin: float = 0.15

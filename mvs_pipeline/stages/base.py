@@ -6,7 +6,8 @@ work. :func:`execute` wraps it the same way for every stage:
 1. ``record`` turns the config (and inputs such as the photo folder) into the dict stored in
    ``OUT/<stage>/config.yaml``;
 2. it is compared with the recorded one: a changed config is refused unless ``overwrite`` (keys in
-   ``volatile`` never count as a change);
+   ``volatile`` never count as a change, nor options a newer version added at their defaults or
+   removed, so a workspace of an earlier version resumes);
 3. a stage that is done with the same config and still has its ``outputs`` is skipped;
 4. ``prepare`` does what must succeed before anything is written (loading weights, checking the
    input folder), so a failed start never locks a stage to a config;
@@ -23,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..config import to_dict
+from ..config import field_defaults, to_dict
 from ..log import StageTimer, logger
 from ..workspace import Workspace
 
@@ -59,7 +60,8 @@ def execute(stage: Stage, ws: Workspace, cfg: Any, overwrite: bool = False, **in
             ) -> tuple[dict[str, Any], bool]:
     """Run ``stage`` through the lifecycle; returns (summary, whether it computed anything)."""
     resolved = stage.record(ws, cfg, **inputs) if stage.record else to_dict(cfg)
-    fresh = ws.check_stage_config(stage.name, resolved, overwrite, ignore_keys=stage.volatile)
+    fresh = ws.check_stage_config(stage.name, resolved, overwrite, ignore_keys=stage.volatile,
+                                  defaults=field_defaults(stage.config))
     if not fresh and ws.is_done(stage.name) and all(p.exists() for p in stage.outputs(ws)):
         logger.info("%s: already done with this config, skipping (%s)", stage.name,
                     ws.stage_summary_path(stage.name))

@@ -1,6 +1,6 @@
 """Training configuration: YAML sections ``data``, ``val``, ``model``, ``optim``, ``train``.
 
-``configs/train_synthetic.yaml`` and ``configs/train_dtu.yaml`` are the presets; ``data`` and
+``train_synthetic`` and ``train_dtu`` (``mvs_pipeline/presets/``) are the presets; ``data`` and
 ``val`` are :class:`~mvs_pipeline.data.datasets.DataConfig` (``val`` starts from ``data`` and
 overrides what it names).
 """

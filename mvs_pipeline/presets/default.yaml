@@ -1,5 +1,5 @@
 # Default preset: balanced quality and time on a laptop CPU.
-# Sections are stage names; each overrides that stage's defaults (see README "Configuration").
+# Sections are stage names; each overrides that stage's defaults (docs/configuration.md).
 sfm:
   max_image_size: 1600          # working resolution of OUT/images (longest side)
   feature_max_image_size: 1600
@@ -10,7 +10,7 @@ views:
   max_sources: 10               # ranked sources kept for fusion
 depth:
   num_views: 5          # reference + 4 ranked sources (paper)
-  max_image_size: 1152  # MVSTER's default test size; ~12 s per image on 2 CPU cores
+  max_image_size: 1152  # MVSTER's default test size
 fuse:
   min_confidence: 0.5   # paper's DTU setting
   geometric: static     # 1 px / 1 % with >= min_views agreeing sources; 'dynamic' for large outdoor scenes

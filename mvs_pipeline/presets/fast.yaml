@@ -11,7 +11,7 @@ fuse:
   min_views: 3
 mesh:
   depth: 8
-  texture: true           # costs a fraction of the depth stage (bundled example: see README "Mesh")
+  texture: true
   texture_size: 1024
   texture_photos: 12
   texture_max_triangles: 100000

@@ -1,0 +1,30 @@
+camera_model: SIMPLE_RADIAL
+exhaustive_max_images: 30
+extraction: {}
+feature_max_image_size: 800
+guided_matching: auto
+guided_max_features: 3000
+input:
+  kind: photos
+  photos: /tmp/resume_fixture/photos
+  sfm_model: null
+intrinsics: auto
+mapper: incremental
+mapping: {}
+matcher: auto
+matching: {}
+max_image_size: 192
+max_num_features: 4096
+num_threads: -1
+prune_global_ba: auto
+prune_min_images: 100
+retrieval_bridge: 3
+retrieval_expansion: 4
+retrieval_max_features: 1024
+retrieval_neighbors: 12
+retrieval_sequence_overlap: 3
+retrieval_train_descriptors: 50000
+retrieval_train_per_image: 500
+retrieval_words: 2048
+seed: 0
+sequential_overlap: 10

@@ -1,0 +1,11 @@
+fallback_neighbours: 4
+margin: 0.1
+max_depth_ratio: 100.0
+max_sources: 10
+min_points: 20
+min_score: 0.0
+percentile_high: 99.0
+percentile_low: 1.0
+sigma1: 1.0
+sigma2: 10.0
+theta0: 5.0
