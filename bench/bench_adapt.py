@@ -28,7 +28,7 @@ from mvs_pipeline.io.depthmap import load_map
 from mvs_pipeline.io.views import read_views
 from mvs_pipeline.log import setup_console
 from mvs_pipeline.pipeline import load_pipeline_config, open_workspace, run_pipeline, run_stage
-from mvs_pipeline.pseudo_labels import LabelConfig, label_maps
+from mvs_pipeline.stages.adapt.pseudo_labels import LabelConfig, label_maps
 from mvs_pipeline.stages.fuse import load_mask
 from mvs_pipeline.workspace import Workspace
 

@@ -30,7 +30,7 @@ from mvs_pipeline.evaluation.pointcloud import load_points
 from mvs_pipeline.geometry.similarity import apply_similarity
 from mvs_pipeline.io.colmap import read_sparse_model
 from mvs_pipeline.io.mvsnet import read_cam_txt
-from mvs_pipeline.texture import project
+from mvs_pipeline.stages.mesh.texture import project
 
 VIS_BINS = (0, 1, 2, 3, 5, 8, 10_000)
 VIS_NAMES = ("0", "1", "2", "3-4", "5-7", ">=8")

@@ -25,7 +25,8 @@ def _worker(size: str, views: int) -> None:
 
     sys.path.insert(0, str(REPO))
     from mvs_pipeline.geometry.plane_scene import render_plane_scene
-    from mvs_pipeline.models import MVSTER, DepthPredictor
+    from mvs_pipeline.models import MVSTER
+    from mvs_pipeline.stages.depth.mvster import DepthPredictor
 
     torch.set_num_threads(1)
     H, W = (int(x) for x in size.split("x"))

@@ -31,7 +31,7 @@ def _worker(args: argparse.Namespace) -> None:
 
     sys.path.insert(0, str(REPO))
     importlib.import_module("mvs_pipeline")  # first, so any process-level setting of the package applies
-    from mvs_pipeline.runtime import reuse_freed_memory
+    from mvs_pipeline.runtime.process import reuse_freed_memory
 
     # the fast path runs the way DepthPredictor runs it (freed memory kept for reuse); the straight port
     # the way the official code runs (default allocator), unless --malloc says otherwise
@@ -85,8 +85,9 @@ def main() -> None:
     ap.add_argument("--thp", choices=["inherit", "on", "off"], default="inherit",
                     help="THP_MEM_ALLOC_ENABLE for the workers (huge pages for big tensors; fewer page faults)")
     ap.add_argument("--malloc", choices=["auto", "reuse", "default"], default="auto",
-                    help="auto: the fast path keeps freed memory for reuse (mvs_pipeline.runtime, as DepthPredictor "
-                         "does), the straight port uses the default allocator (as the official code); reuse / "
+                    help="auto: the fast path keeps freed memory for reuse (mvs_pipeline.runtime.process, as "
+                         "DepthPredictor does), the straight port uses the default allocator (as the official "
+                         "code); reuse / "
                          "default: the same for both")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--size", help=argparse.SUPPRESS)

@@ -137,7 +137,7 @@ def centre_error_pct(sparse_dir: Path, truth: dict[str, np.ndarray]) -> tuple[fl
 
 def run_one(photos: Path, truth: dict, out: Path, config: str, overrides: dict) -> dict:
     from mvs_pipeline.config import from_dict, to_dict
-    from mvs_pipeline.stages.sfm import SfmConfig
+    from mvs_pipeline.stages.sfm.stage import SfmConfig
 
     cfg = from_dict(SfmConfig, {**to_dict(load_pipeline_config(config)["sfm"]), **overrides})
     shutil.rmtree(out, ignore_errors=True)  # a fresh SfM each time: a kept workspace would be reused as done

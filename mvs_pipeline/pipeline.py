@@ -9,7 +9,7 @@ Helpers for command modules:
 - :func:`option_overrides` (the command-line options, by name, as config overrides; one table for
   every command),
 - :func:`run_stage` (run one stage, invalidating later stages when it produced new output),
-- :func:`~mvs_pipeline.preflight.check_run` (the whole run checked before the first stage; re-exported),
+- :func:`~mvs_pipeline.stages.preflight.check_run` (the whole run checked before the first stage; re-exported),
 - :func:`open_workspace` (context manager: checked, writable workspace logging to OUT/mvs_pipeline.log).
 """
 
@@ -24,8 +24,8 @@ from typing import Any
 from .config import check_sections, from_dict, load_config_file, merge_sections
 from .errors import ConfigError, InputError
 from .log import add_file_log, logger
-from .preflight import check_run
 from .stages import STAGES, execute, stage_inputs
+from .stages.preflight import check_run
 from .workspace import Workspace
 
 # command-line option -> the config keys it sets

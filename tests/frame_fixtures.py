@@ -9,8 +9,8 @@ import numpy as np
 
 from mvs_pipeline.geometry.intrinsics import PinholeCamera
 from mvs_pipeline.geometry.lookat import look_at as shared_look_at
-from mvs_pipeline.inputs import write_pinhole_model
 from mvs_pipeline.io.mvsnet import MVSNetCam, write_cam_txt, write_pair_txt
+from mvs_pipeline.stages.sfm.inputs import write_pinhole_model
 
 WIDTH, HEIGHT, FOCAL = 160, 120, 150.0
 

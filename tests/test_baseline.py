@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from mvs_pipeline.planesweep.sweep import PlaneSweepConfig, inverse_depth_planes, plane_sweep
+from mvs_pipeline.photometric.sweep import PlaneSweepConfig, inverse_depth_planes, plane_sweep
 
 
 def _fronto_parallel_views(depth: float, H: int = 48, W: int = 64):
@@ -115,7 +115,7 @@ def test_propagation_fixes_what_the_local_search_cannot_reach():
 
 def test_a_coarse_sweep_start_finds_what_a_wrong_start_everywhere_hides():
     from mvs_pipeline.photometric.refinement import Refinement
-    from mvs_pipeline.planesweep.sweep import coarse_plane_sweep
+    from mvs_pipeline.photometric.sweep import coarse_plane_sweep
 
     images, K, poses = _fronto_parallel_views(500.0)
     cfg = PlaneSweepConfig(window=5)
@@ -140,7 +140,7 @@ def test_doctests_of_the_plane_sweep_and_the_refinement():
     import doctest
 
     from mvs_pipeline.photometric import refinement
-    from mvs_pipeline.planesweep import sweep as ps_module
+    from mvs_pipeline.photometric import sweep as ps_module
 
     for module in (ps_module, refinement):
         result = doctest.testmod(module)
@@ -148,7 +148,7 @@ def test_doctests_of_the_plane_sweep_and_the_refinement():
 
 
 def test_plane_sweep_predictor_refines_its_depth_when_asked():
-    from mvs_pipeline.planesweep.predictor import PlaneSweepPredictor
+    from mvs_pipeline.stages.depth.planesweep import PlaneSweepPredictor
 
     images, K, poses = _fronto_parallel_views(500.0)
     photos = images.permute(0, 2, 3, 1).numpy()  # [V,H,W,3] in [0,1]

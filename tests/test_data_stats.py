@@ -19,7 +19,7 @@ from mvs_pipeline.data.stats import (
     triangulation_angles,
 )
 from mvs_pipeline.geometry.lookat import look_at
-from mvs_pipeline.runtime import single_thread_blas
+from mvs_pipeline.runtime.process import single_thread_blas
 
 
 def test_local_std_known_values():

@@ -16,9 +16,9 @@ from mvs_pipeline.evaluation.pointcloud import precision_recall
 from mvs_pipeline.io.depthmap import load_map
 from mvs_pipeline.io.ply import read_point_ply
 from mvs_pipeline.models.mvster import MVSTER
-from mvs_pipeline.models.predictor import DepthPrediction, DepthPredictor, working_size
 from mvs_pipeline.pipeline import run_stage
-from mvs_pipeline.stages.depth import DepthConfig, check_memory
+from mvs_pipeline.stages.depth.mvster import DepthPrediction, DepthPredictor, working_size
+from mvs_pipeline.stages.depth.stage import DepthConfig, check_memory
 from mvs_pipeline.stages.fuse import FuseConfig
 
 run = partial(run_stage, "depth")
@@ -179,7 +179,7 @@ def test_auto_method_and_recorded_keys(scene, tmp_path, predictor):
     assert DepthConfig().chosen_method == "mvster"  # the shipped weights give the better cloud (README)
     assert DepthConfig(weights="mine.pt").chosen_method == "mvster"
     assert DepthConfig(method="mvster").chosen_method == "mvster"
-    from mvs_pipeline.stages.depth import record
+    from mvs_pipeline.stages.depth.stage import record
 
     ws = write_workspace(scene, tmp_path / "ws", with_depth=False)
     recorded = record(ws, DepthConfig(method="mvster"))

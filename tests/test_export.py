@@ -9,7 +9,7 @@ from scenes import render_scene, write_workspace
 
 from mvs_pipeline.errors import InputError
 from mvs_pipeline.evaluation.pointcloud import precision_recall
-from mvs_pipeline.export import export
+from mvs_pipeline.export.layouts import export
 from mvs_pipeline.io.colmap_dense import read_colmap_array, write_colmap_array
 from mvs_pipeline.io.depthmap import load_map
 from mvs_pipeline.io.mvsnet import read_cam_txt, read_pair_txt, read_pfm

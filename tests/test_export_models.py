@@ -17,11 +17,11 @@ import trimesh
 from scenes import render_scene, write_workspace
 
 from mvs_pipeline.errors import InputError
-from mvs_pipeline.export import describe_files, export
+from mvs_pipeline.export.layouts import describe_files, export
 from mvs_pipeline.io.ply import read_point_ply
 from mvs_pipeline.pipeline import run_stage
 from mvs_pipeline.stages.fuse import FuseConfig
-from mvs_pipeline.stages.mesh import MeshConfig
+from mvs_pipeline.stages.mesh.stage import MeshConfig
 from mvs_pipeline.workspace import Workspace
 
 fuse = partial(run_stage, "fuse")

@@ -7,11 +7,12 @@ import pytest
 from frame_fixtures import blob_points, ring_cameras, write_images, write_model, write_mvsnet_folder
 
 from mvs_pipeline.errors import InputError
-from mvs_pipeline.inputs import find_photos, stage_photos
 from mvs_pipeline.io.colmap import load_reconstruction, read_sparse_model
 from mvs_pipeline.io.views import read_views
 from mvs_pipeline.pipeline import run_stage
-from mvs_pipeline.stages import sfm, views
+from mvs_pipeline.stages import views
+from mvs_pipeline.stages.sfm import stage as sfm
+from mvs_pipeline.stages.sfm.inputs import find_photos, stage_photos
 from mvs_pipeline.workspace import Workspace
 
 
@@ -42,7 +43,7 @@ def test_non_images_and_corrupt_jpeg_are_skipped(tmp_path):
 def test_truncated_or_corrupted_png_is_skipped_without_decoding_the_good_ones(tmp_path, monkeypatch):
     import cv2
 
-    from mvs_pipeline import inputs
+    from mvs_pipeline.stages.sfm import inputs
 
     folder = tmp_path / "p"
     write_images(folder, ["a.png", "b.png", "c.png"])
@@ -285,7 +286,7 @@ def _save(path, pixels, orientation=1):
 
 
 def test_photo_for_camera_decides_from_the_sizes(tmp_path):
-    from mvs_pipeline.inputs import photo_for_camera
+    from mvs_pipeline.stages.sfm.inputs import photo_for_camera
 
     px = np.zeros((120, 160, 3), np.uint8)
     _save(tmp_path / "plain.jpg", px)

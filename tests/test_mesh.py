@@ -13,7 +13,7 @@ from scenes import render_scene, write_workspace
 from mvs_pipeline.errors import InputError
 from mvs_pipeline.pipeline import run_stage
 from mvs_pipeline.stages.fuse import FuseConfig
-from mvs_pipeline.stages.mesh import MeshConfig
+from mvs_pipeline.stages.mesh.stage import MeshConfig
 
 run = partial(run_stage, "mesh")
 fuse = partial(run_stage, "fuse")
@@ -84,7 +84,7 @@ def test_cli_fuse_then_mesh(obj, tmp_path, capsys):
 def test_an_object_apart_from_a_large_ground_is_kept():
     # a wide ground and a ball above it (not joined in the mesh): the ball is a few % of the ground's
     # triangles, which the old 5 % floor removed from the bundled example
-    from mvs_pipeline.stages.mesh import poisson_mesh
+    from mvs_pipeline.stages.mesh.stage import poisson_mesh
 
     rng = np.random.default_rng(0)
     ground = np.c_[rng.uniform(-4, 4, (60000, 2)), np.zeros(60000)]

@@ -9,7 +9,7 @@ from frame_fixtures import ring_cameras, write_mvsnet_folder
 from mvs_pipeline.errors import ConfigError, InputError
 from mvs_pipeline.pipeline import load_pipeline_config, option_overrides, run_pipeline, run_stage, stage_range
 from mvs_pipeline.stages import STAGES
-from mvs_pipeline.stages.sfm import SfmConfig
+from mvs_pipeline.stages.sfm.stage import SfmConfig
 from mvs_pipeline.stages.views import ViewsConfig
 from mvs_pipeline.workspace import Workspace
 

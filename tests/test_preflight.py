@@ -18,8 +18,8 @@ from frame_fixtures import ring_cameras, write_images, write_mvsnet_folder
 from mvs_pipeline.errors import ConfigError, InputError
 from mvs_pipeline.io.checkpoint import DEFAULT_WEIGHTS, check_checkpoint_file
 from mvs_pipeline.pipeline import load_pipeline_config, run_pipeline
-from mvs_pipeline.preflight import check_run, estimate_workspace
 from mvs_pipeline.stages import STAGES
+from mvs_pipeline.stages.preflight import check_run, estimate_workspace
 from mvs_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parent.parent
@@ -164,7 +164,7 @@ def test_preflight_does_not_import_torch(photos, tmp_path):
 
 
 def test_not_enough_disk_is_refused_with_the_estimate(photos, tmp_path, monkeypatch):
-    import mvs_pipeline.preflight as preflight
+    import mvs_pipeline.stages.preflight as preflight
 
     monkeypatch.setattr(preflight, "free_bytes", lambda path: 1000)
     with pytest.raises(InputError, match=r"not enough free disk.*writes about .*sfm .*depth .*only 0 MB are free"):
@@ -173,7 +173,7 @@ def test_not_enough_disk_is_refused_with_the_estimate(photos, tmp_path, monkeypa
 
 
 def test_the_estimate_scales_with_the_working_size(photos, tmp_path):
-    from mvs_pipeline.preflight import InputSummary
+    from mvs_pipeline.stages.preflight import InputSummary
 
     ws = Workspace(tmp_path / "out")
     big = InputSummary("photos", 100, (4000, 3000), 0.5)
@@ -222,7 +222,8 @@ def test_missing_inputs_and_masks_are_refused_up_front(finished, tmp_path):
 def test_doctests_of_the_ranges_and_the_working_size():
     import doctest
 
-    from mvs_pipeline import config, depth_method
+    from mvs_pipeline import config
+    from mvs_pipeline.stages.depth import method as depth_method
 
     for module in (config, depth_method):
         result = doctest.testmod(module)

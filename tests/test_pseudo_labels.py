@@ -11,7 +11,7 @@ from mvs_pipeline.cli import main
 from mvs_pipeline.data.datasets import DataConfig, MVSDataset, find_scenes
 from mvs_pipeline.io.colmap import read_sparse_model
 from mvs_pipeline.io.views import read_views
-from mvs_pipeline.pseudo_labels import LabelConfig, label_maps
+from mvs_pipeline.stages.adapt.pseudo_labels import LabelConfig, label_maps
 
 
 @pytest.fixture(scope="module")

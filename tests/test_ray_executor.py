@@ -18,11 +18,11 @@ from scenes import render_scene, write_workspace
 
 from mvs_pipeline.config import from_dict
 from mvs_pipeline.errors import ConfigError, StageError
-from mvs_pipeline.executors.ray_depth import plan_workers
 from mvs_pipeline.io.depthmap import load_map
 from mvs_pipeline.io.views import read_views
 from mvs_pipeline.pipeline import run_stage
-from mvs_pipeline.stages.depth import DepthConfig
+from mvs_pipeline.stages.depth.ray import plan_workers
+from mvs_pipeline.stages.depth.stage import DepthConfig
 
 try:
     import ray

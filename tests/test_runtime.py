@@ -4,7 +4,7 @@ import sys
 
 import pytest
 
-CODE = "from mvs_pipeline.runtime import reuse_freed_memory as r; print(r(), r())"
+CODE = "from mvs_pipeline.runtime.process import reuse_freed_memory as r; print(r(), r())"
 
 
 def _run(env_extra: dict) -> str:

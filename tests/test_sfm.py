@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from frame_fixtures import write_images
 
-from mvs_pipeline import inputs
 from mvs_pipeline.config import from_dict
 from mvs_pipeline.errors import ConfigError, StageError
 from mvs_pipeline.geometry.similarity import apply_similarity, umeyama
 from mvs_pipeline.io.colmap import load_reconstruction, read_sparse_model
 from mvs_pipeline.pipeline import run_stage
-from mvs_pipeline.stages import sfm
+from mvs_pipeline.stages.sfm import inputs
+from mvs_pipeline.stages.sfm import stage as sfm
 from mvs_pipeline.workspace import Workspace
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))

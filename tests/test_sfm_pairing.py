@@ -11,8 +11,9 @@ import pytest
 
 from mvs_pipeline.config import from_dict
 from mvs_pipeline.errors import ConfigError
-from mvs_pipeline.stages import sfm, sfm_pairing
-from mvs_pipeline.stages.sfm_pairing import (
+from mvs_pipeline.stages.sfm import pairing as sfm_pairing
+from mvs_pipeline.stages.sfm import stage as sfm
+from mvs_pipeline.stages.sfm.pairing import (
     choose_pairing,
     exhaustive_pairs,
     expansion_pairs,

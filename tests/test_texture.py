@@ -16,13 +16,13 @@ import pytest
 import trimesh
 from scenes import render_scene, write_workspace
 
-from mvs_pipeline import texture
 from mvs_pipeline.errors import InputError, StageError
 from mvs_pipeline.geometry.intrinsics import PinholeCamera
 from mvs_pipeline.pipeline import run_stage
 from mvs_pipeline.report.render import BACKGROUND, MeshRenderer
 from mvs_pipeline.stages.fuse import FuseConfig
-from mvs_pipeline.stages.mesh import MeshConfig
+from mvs_pipeline.stages.mesh import texture
+from mvs_pipeline.stages.mesh.stage import MeshConfig
 from mvs_pipeline.workspace import Workspace
 
 fuse = partial(run_stage, "fuse")
@@ -231,7 +231,7 @@ def test_doctests():
 
 def test_texture_size_is_lowered_to_fit_memory(fused, tmp_path, monkeypatch):
     ws = _copy(fused, tmp_path / "ws")
-    monkeypatch.setattr("mvs_pipeline.stages.depth.available_memory_bytes", lambda device: 50 * 2**20)
+    monkeypatch.setattr("mvs_pipeline.stages.depth.stage.available_memory_bytes", lambda device: 50 * 2**20)
     info = mesh_run(ws, MeshConfig(depth=6, texture_size=512, texture_photos=4, texture_max_triangles=3000))["texture"]
     assert info["texture_size"] == 256 and "lowered from 512 to 256" in info["notes"][0]
     tm = trimesh.load(str(ws.textured_glb_path), force="mesh")

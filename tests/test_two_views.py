@@ -18,7 +18,7 @@ from mvs_pipeline.io.depthmap import load_map
 from mvs_pipeline.io.mvsnet import MVSNetCam, write_cam_txt
 from mvs_pipeline.io.ply import read_point_ply
 from mvs_pipeline.pipeline import run_stage
-from mvs_pipeline.stages import sfm
+from mvs_pipeline.stages.sfm import stage as sfm
 from mvs_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parent.parent
@@ -119,7 +119,8 @@ def test_one_source_gives_the_same_depth_as_the_source_repeated():
     """Why the depth stage no longer repeats a lone source to fill num_views: MVSTER averages its
     sources with normalised weights, so the repeats change nothing but the time."""
     from mvs_pipeline.geometry.plane_scene import render_plane_scene
-    from mvs_pipeline.models import MVSTER, DepthPredictor
+    from mvs_pipeline.models import MVSTER
+    from mvs_pipeline.stages.depth.mvster import DepthPredictor
 
     s = render_plane_scene(64, 128, 2, seed=3)
     imgs = (s.images.permute(0, 2, 3, 1).numpy() * 255).astype(np.uint8)
@@ -135,8 +136,8 @@ def test_one_source_gives_the_same_depth_as_the_source_repeated():
 def test_image_sizes_off_the_multiple_keep_their_k(pair, tmp_path):
     """The depth stage reads each image at its own size when it fits max_image_size (no resize, K as
     given), and scales K by the exact factors when it does not."""
-    from mvs_pipeline.planesweep.predictor import PlaneSweepPredictor
-    from mvs_pipeline.stages.depth import load_image
+    from mvs_pipeline.stages.depth.planesweep import PlaneSweepPredictor
+    from mvs_pipeline.stages.depth.stage import load_image
 
     scan, truth = pair
     ws = Workspace(tmp_path / "out")

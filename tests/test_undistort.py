@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from frame_fixtures import blob_points, ring_cameras, write_model
 
-from mvs_pipeline import undistort
 from mvs_pipeline.errors import StageError
+from mvs_pipeline.stages.sfm import undistort
 
 
 def distorted_model(tmp_path, model: str, params_of, size=(160, 120), n=3, ext="png"):
@@ -115,7 +115,7 @@ def test_a_missing_photo_is_an_error(tmp_path):
 def test_doctests_of_the_undistortion_and_the_png_check():
     import doctest
 
-    from mvs_pipeline import inputs
+    from mvs_pipeline.stages.sfm import inputs
 
     for module in (undistort, inputs):
         result = doctest.testmod(module)

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from frame_fixtures import motion_blur, render_orbit, set_mp4_rotation, write_video
 
-from mvs_pipeline import video
 from mvs_pipeline.errors import InputError
 from mvs_pipeline.io.ply import read_point_ply
-from mvs_pipeline.video import FrameStats, select_frames
+from mvs_pipeline.stages.sfm import video
+from mvs_pipeline.stages.sfm.video import FrameStats, select_frames
 from mvs_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parent.parent
@@ -159,7 +159,7 @@ def test_video_reconstructed_end_to_end_with_blurred_frames_rejected(orbit_clip,
 def test_video_frames_resume_after_an_interruption(orbit_clip, tmp_path):
     """Frames extracted before a kill are kept; the choice in frames.json is reused, not remade."""
     from mvs_pipeline.pipeline import load_pipeline_config
-    from mvs_pipeline.stages import sfm
+    from mvs_pipeline.stages.sfm import stage as sfm
 
     cfg = load_pipeline_config("fast", {"sfm.max_image_size": 320, "sfm.frame_motion": 0.03})["sfm"]
     ws = Workspace(tmp_path / "out")

@@ -21,8 +21,8 @@ from test_report import write_fake_workspace
 from mvs_pipeline.report import build_report
 from mvs_pipeline.report import viewer as v
 from mvs_pipeline.report.render import scene_frame
-from mvs_pipeline.stages.mesh import MeshConfig
-from mvs_pipeline.texture import texture_mesh
+from mvs_pipeline.stages.mesh.stage import MeshConfig
+from mvs_pipeline.stages.mesh.texture import texture_mesh
 
 CHROMIUM = next((shutil.which(n) for n in ("chromium", "chromium-browser") if shutil.which(n)), None)
 needs_chromium = pytest.mark.skipif(

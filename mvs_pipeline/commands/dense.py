@@ -142,8 +142,8 @@ def export(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty destination."),
 ) -> None:
     """Export the cloud and meshes (ply, obj, glb) or the depth maps (colmap, mvsnet); lists what it wrote."""
-    from ..export import describe_files
-    from ..export import export as run_export
+    from ..export.layouts import describe_files
+    from ..export.layouts import export as run_export
 
     with _open(out) as ws:
         res = run_export(ws, fmt, to, min_confidence=min_confidence, filtered=filtered, overwrite=overwrite)

@@ -30,8 +30,8 @@ def pseudo_labels(
     from ..io.depthmap import load_map
     from ..io.views import read_views
     from ..log import setup_console
-    from ..pseudo_labels import LabelConfig, write_label_scene
-    from ..stages.depth import METHODS
+    from ..stages.adapt.pseudo_labels import LabelConfig, write_label_scene
+    from ..stages.depth.stage import METHODS
     from ..workspace import Workspace
 
     setup_console()

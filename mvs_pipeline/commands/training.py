@@ -73,7 +73,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Train MVSTER (synthetic scenes by default; DTU / BlendedMVS with their presets)."""
         from ..log import add_file_log
-        from ..models.predictor import resolve_device
+        from ..stages.depth.mvster import resolve_device
         from ..training import Trainer, export_weights, load_train_config
 
         setup_console()

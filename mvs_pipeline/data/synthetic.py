@@ -36,7 +36,7 @@ from ..geometry.lookat import look_at
 from ..io.atomic import atomic_path, save_npy_atomic, write_text_atomic
 from ..io.mvsnet import MVSNetCam, write_cam_txt, write_pair_txt
 from ..log import logger, progress
-from ..runtime import single_thread_blas
+from ..runtime.process import single_thread_blas
 from ..stages.views import ViewsConfig, depth_range
 from .photometric import auto_exposures, develop, median_luminance, sample_capture, sample_view
 from .render import Light, Renderer, Scene, render_view

@@ -31,7 +31,7 @@ from ..geometry import pixel_grid
 
 @dataclass(frozen=True)
 class NCCConfig:
-    """Options of the scores (:class:`~mvs_pipeline.planesweep.sweep.PlaneSweepConfig` carries the same
+    """Options of the scores (:class:`~mvs_pipeline.photometric.sweep.PlaneSweepConfig` carries the same
     fields, and either may be passed)."""
 
     window: int = 7

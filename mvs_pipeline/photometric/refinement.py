@@ -18,9 +18,9 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from ..planesweep.sweep import PlaneSweepConfig, coarse_plane_sweep
 from .ncc import ncc_bytes_per_pixel, ncc_scores
 from .search import refine_depth
+from .sweep import PlaneSweepConfig, coarse_plane_sweep
 
 SPREAD = 4
 """Propagation distance in pixels: each round offers a pixel the depths found SPREAD and 3 * SPREAD

@@ -35,7 +35,7 @@ from ..io.depthmap import load_map
 from ..io.ply import PointPlyWriter
 from ..io.views import read_views
 from ..log import logger, progress
-from ..lru import LRUCache
+from ..runtime.lru import LRUCache
 from ..workspace import Workspace
 from .base import Stage
 

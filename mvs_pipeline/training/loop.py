@@ -30,7 +30,7 @@ from ..evaluation.depth import DepthMetrics
 from ..io.atomic import write_bytes_atomic, write_text_atomic
 from ..log import logger
 from ..models import MVSTER, load_checkpoint, mvster_loss, save_checkpoint
-from ..runtime import reuse_freed_memory
+from ..runtime.process import reuse_freed_memory
 from .config import TrainConfig, train_config_dict
 from .schedule import learning_rate
 

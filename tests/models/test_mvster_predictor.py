@@ -5,10 +5,10 @@ from mvster_helpers import randomise_batchnorm
 
 from mvs_pipeline.errors import InputError, MVSError
 from mvs_pipeline.geometry.plane_scene import render_plane_scene
-from mvs_pipeline.models import DEFAULT_WEIGHTS, MVSTER, DepthPredictor, load_checkpoint, save_checkpoint
-from mvs_pipeline.models.predictor import working_size
+from mvs_pipeline.models import DEFAULT_WEIGHTS, MVSTER, load_checkpoint, save_checkpoint
 from mvs_pipeline.photometric.ncc import ncc_scores
-from mvs_pipeline.planesweep.sweep import PlaneSweepConfig
+from mvs_pipeline.photometric.sweep import PlaneSweepConfig
+from mvs_pipeline.stages.depth.mvster import DepthPredictor, working_size
 
 
 def _photos(H, W, V=3):
@@ -29,7 +29,7 @@ def test_working_size():
 
 
 def test_padded_size_and_pad_views():
-    from mvs_pipeline.depth_method import pad_views, padded_size
+    from mvs_pipeline.stages.depth.method import pad_views, padded_size
 
     assert padded_size(473, 630) == (512, 640) and padded_size(512, 640) == (512, 640)
     x = torch.rand(1, 2, 3, 100, 150)

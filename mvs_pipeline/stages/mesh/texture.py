@@ -38,15 +38,15 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
-from .errors import InputError, StageError
-from .geometry.intrinsics import PinholeCamera
-from .io.atomic import write_bytes_atomic, write_text_atomic
-from .io.colmap import read_sparse_model
-from .log import logger, progress
-from .workspace import Workspace
+from ...errors import InputError, StageError
+from ...geometry.intrinsics import PinholeCamera
+from ...io.atomic import write_bytes_atomic, write_text_atomic
+from ...io.colmap import read_sparse_model
+from ...log import logger, progress
+from ...workspace import Workspace
 
 if TYPE_CHECKING:
-    from .stages.mesh import MeshConfig
+    from .stage import MeshConfig
 
 SAMPLE_VERTICES = 20_000
 """Vertices sampled for photo selection and exposure gains (all vertices get colours)."""
@@ -480,7 +480,7 @@ def texture_mesh(ws: Workspace, mesh, cfg: MeshConfig) -> dict[str, Any]:
     # 6: atlas and texture on the decimated copy, at a size whose bake fits in memory
     import os
 
-    from .stages.depth import available_memory_bytes
+    from ..depth.stage import available_memory_bytes
 
     workers = min(os.cpu_count() or 1, len(photos))
     size = fit_texture_size(cfg.texture_size, workers, available_memory_bytes("cpu"))

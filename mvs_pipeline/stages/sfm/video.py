@@ -31,9 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError
-from .io.atomic import atomic_path
-from .log import logger, progress
+from ...errors import InputError
+from ...io.atomic import atomic_path
+from ...log import logger, progress
 
 ANALYSIS_FPS = 15.0
 """Frames a second analysed (and so candidates); higher frame rates are subsampled."""

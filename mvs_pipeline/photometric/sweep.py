@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, replace
 import torch
 import torch.nn.functional as F
 
-from ..photometric.ncc import NCCConfig, ncc_scores, subplane_offset
+from .ncc import NCCConfig, ncc_scores, subplane_offset
 
 
 @dataclass

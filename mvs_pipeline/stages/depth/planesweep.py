@@ -1,7 +1,7 @@
 """The NCC plane sweep as a depth method (``depth.method: planesweep``).
 
 A classical estimator for the depth stage: same inputs, working size and outputs as MVSTER's
-:class:`~mvs_pipeline.models.predictor.DepthPredictor`, no learned weights. Confidence is the best
+:class:`~mvs_pipeline.stages.depth.mvster.DepthPredictor`, no learned weights. Confidence is the best
 NCC score clamped to [0, 1], so the fuse stage's photometric threshold reads "NCC above c". With
 ``refine`` > 0 its depth is refined as MVSTER's is
 (:func:`~mvs_pipeline.photometric.refinement.photometric_refine`: a local search, then rounds of neighbour
@@ -13,15 +13,15 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..depth_method import DepthPrediction, check_views, prepare_views, resolve_device, working_size
-from ..photometric.ncc import ncc_bytes_per_pixel
-from ..photometric.refinement import Refinement
-from .sweep import PlaneSweepConfig, plane_sweep
+from ...photometric.ncc import ncc_bytes_per_pixel
+from ...photometric.refinement import Refinement
+from ...photometric.sweep import PlaneSweepConfig, plane_sweep
+from .method import DepthPrediction, check_views, prepare_views, resolve_device, working_size
 
 
 class PlaneSweepPredictor:
     """Winner-take-all NCC plane sweep over ``num_planes`` inverse-depth planes, optionally refined
-    (``refine``, ``refine_steps``, ``refine_rounds`` as :class:`~mvs_pipeline.models.predictor.DepthPredictor`'s)."""
+    (``refine``, ``refine_steps``, ``refine_rounds`` as :class:`~mvs_pipeline.stages.depth.mvster.DepthPredictor`'s)."""
 
     def __init__(self, cfg: PlaneSweepConfig | None = None, device: str | torch.device = "auto",
                  max_image_size: int = 1152, refine: float = 0.0, refine_steps: int = 13, refine_rounds: int = 2):

@@ -2,7 +2,7 @@
 ``<stem>.conf.npy`` (float32 at the method's working resolution, 0 = invalid), plus small
 colour-mapped previews ``<stem>.depth.png`` / ``<stem>.conf.png``.
 
-The estimator is a depth method (:class:`~mvs_pipeline.depth_method.DepthMethod`) chosen by
+The estimator is a depth method (:class:`~mvs_pipeline.stages.depth.method.DepthMethod`) chosen by
 ``depth.method`` from :data:`METHODS`: MVSTER with its weights, or the classical NCC plane sweep.
 Per reference image: its ranked source views and depth range from ``OUT/views/pairs.json``; the
 first ``num_views - 1`` sources are used, or as many as exist (a stereo pair has one): both methods
@@ -12,7 +12,7 @@ finished images are skipped on a rerun (resume). A working size whose estimated 
 fit is refused up front with a suggested ``--max-image-size``.
 
 The per-image work is :func:`compute_image`; ``depth.executor`` decides where it runs: in this process
-(``local``, in order) or on the actors of a Ray cluster (``ray``, :mod:`mvs_pipeline.executors.ray_depth`),
+(``local``, in order) or on the actors of a Ray cluster (``ray``, :mod:`mvs_pipeline.stages.depth.ray`),
 which call the same function on a workspace they see through a shared filesystem.
 """
 
@@ -26,21 +26,21 @@ from typing import TYPE_CHECKING, Any, ClassVar, Literal
 import cv2
 import numpy as np
 
-from ..config import Bounds, check_bounds, to_dict
-from ..depth_method import DepthMethod
-from ..errors import InputError, MVSError, StageError
-from ..geometry.intrinsics import PinholeCamera
-from ..io.atomic import write_bytes_atomic
-from ..io.colmap import read_sparse_model
-from ..io.depthmap import save_map
-from ..io.views import read_views
-from ..log import logger, progress
-from ..lru import LRUCache
-from ..workspace import Workspace
-from .base import Stage
+from ...config import Bounds, check_bounds, to_dict
+from ...errors import InputError, MVSError, StageError
+from ...geometry.intrinsics import PinholeCamera
+from ...io.atomic import write_bytes_atomic
+from ...io.colmap import read_sparse_model
+from ...io.depthmap import save_map
+from ...io.views import read_views
+from ...log import logger, progress
+from ...runtime.lru import LRUCache
+from ...workspace import Workspace
+from ..base import Stage
+from .method import DepthMethod
 
 if TYPE_CHECKING:
-    from ..photometric.refinement import Refinement
+    from ...photometric.refinement import Refinement
 
 REFINE_KEYS = ("refine", "refine_steps", "refine_rounds")
 """DepthConfig keys of the photometric refinement (both methods)."""
@@ -144,7 +144,7 @@ class DepthConfig:
     def refinement(self, method: str) -> Refinement:
         """``method``'s refinement as :class:`~mvs_pipeline.photometric.refinement.Refinement` (its cost, its
         info)."""
-        from ..photometric.refinement import Refinement
+        from ...photometric.refinement import Refinement
 
         opts = self.refine_options(method)
         return Refinement(opts["refine"], opts["refine_steps"], opts["refine_rounds"], opts.get("refine_sweep", 0))
@@ -167,15 +167,15 @@ class MethodSpec:
 
 
 def _build_mvster(cfg: DepthConfig) -> DepthMethod:
-    from ..models.predictor import DepthPredictor
+    from .mvster import DepthPredictor
 
     return DepthPredictor.from_weights(cfg.weights, device=cfg.device, max_image_size=cfg.max_image_size,
                                        **cfg.refine_options("mvster"))
 
 
 def _build_planesweep(cfg: DepthConfig) -> DepthMethod:
-    from ..planesweep.predictor import PlaneSweepPredictor
-    from ..planesweep.sweep import PlaneSweepConfig
+    from ...photometric.sweep import PlaneSweepConfig
+    from .planesweep import PlaneSweepPredictor
 
     return PlaneSweepPredictor(PlaneSweepConfig(num_planes=cfg.planes), device=cfg.device,
                                max_image_size=cfg.max_image_size, **cfg.refine_options("planesweep"))
@@ -299,7 +299,7 @@ def prepare(ws: Workspace, cfg: DepthConfig, method: DepthMethod | None = None) 
     the stage to a config that never produced anything. ``method`` replaces the one built from
     ``cfg`` (tests inject a randomly initialised network this way)."""
     if cfg.executor == "ray":
-        from ..executors.ray_depth import import_ray
+        from .ray import import_ray
 
         import_ray()  # without Ray: one clear error, before the config is recorded
     if cfg.adapt == "on":
@@ -407,7 +407,7 @@ def run(ws: Workspace, cfg: DepthConfig, method: DepthMethod) -> dict[str, Any]:
     cluster = None
     if todo:
         if cfg.executor == "ray":
-            from ..executors.ray_depth import RayDepthExecutor
+            from .ray import RayDepthExecutor
 
             cluster = RayDepthExecutor.connect(ws, cfg)
             device = cluster.device

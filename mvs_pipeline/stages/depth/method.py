@@ -2,7 +2,7 @@
 method shares (working size, input checks, images resized to the working size with K scaled).
 
 A new method (a network, a classical matcher) is one class with the four members of
-:class:`DepthMethod` plus an entry in ``mvs_pipeline.stages.depth.METHODS``.
+:class:`DepthMethod` plus an entry in ``mvs_pipeline.stages.depth.stage.METHODS``.
 
 Shape key: V views (reference first), H, W photo size, h, w working size.
 """
@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from .errors import InputError, MVSError
-from .geometry.intrinsics import scale_intrinsics
+from ...errors import InputError, MVSError
+from ...geometry.intrinsics import scale_intrinsics
 
 if TYPE_CHECKING:
     import torch

@@ -1,5 +1,5 @@
 """Exporters of a workspace for other tools: the depth maps here, the cloud and meshes in
-:mod:`mvs_pipeline.export_models` (``ply``, ``obj``, ``glb``); :func:`export` picks by format.
+:mod:`mvs_pipeline.export.models` (``ply``, ``obj``, ``glb``); :func:`export` picks by format.
 
 * :func:`export_colmap`: a COLMAP dense workspace (``images/``, ``sparse/``,
   ``stereo/depth_maps/<name>.geometric.bin``, ``stereo/normal_maps/<name>.geometric.bin``,
@@ -19,16 +19,16 @@ import cv2
 import numpy as np
 import torch
 
-from .errors import InputError
-from .geometry.normals import normals_from_depth
-from .io.atomic import write_text_atomic
-from .io.colmap import read_sparse_model
-from .io.colmap_dense import write_colmap_array
-from .io.depthmap import load_map
-from .io.mvsnet import MVSNetCam, write_cam_txt, write_pair_txt, write_pfm
-from .io.views import read_views
-from .log import logger, progress
-from .workspace import Workspace
+from ..errors import InputError
+from ..geometry.normals import normals_from_depth
+from ..io.atomic import write_text_atomic
+from ..io.colmap import read_sparse_model
+from ..io.colmap_dense import write_colmap_array
+from ..io.depthmap import load_map
+from ..io.mvsnet import MVSNetCam, write_cam_txt, write_pair_txt, write_pfm
+from ..io.views import read_views
+from ..log import logger, progress
+from ..workspace import Workspace
 
 DEPTH_FORMATS = ("colmap", "mvsnet")
 FORMATS = ("ply", "obj", "glb", *DEPTH_FORMATS)
@@ -177,7 +177,7 @@ def _size(n: int) -> str:
 def export(ws: Workspace, fmt: str, dest: Path | str | None = None, overwrite: bool = False, **kwargs) -> dict:
     """Export ``ws`` as ``fmt`` to ``dest`` (default OUT/export/<fmt>); returns {"path", "files", ...}.
 
-    'ply', 'obj', 'glb': the cloud and meshes (:mod:`mvs_pipeline.export_models`); 'colmap',
+    'ply', 'obj', 'glb': the cloud and meshes (:mod:`mvs_pipeline.export.models`); 'colmap',
     'mvsnet': the depth maps (``min_confidence``, ``filtered`` apply to these only).
     """
     if fmt not in FORMATS:
@@ -186,7 +186,7 @@ def export(ws: Workspace, fmt: str, dest: Path | str | None = None, overwrite: b
     if fmt in DEPTH_FORMATS:
         res = (export_colmap if fmt == "colmap" else export_mvsnet)(ws, dest, overwrite=overwrite, **kwargs)
     else:
-        from .export_models import export_model
+        from .models import export_model
 
         if kwargs.get("min_confidence") or kwargs.get("filtered"):
             raise InputError(f"--min-confidence and --filtered apply to the depth-map exports "

@@ -34,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.atomic import write_text_atomic
-from ..log import logger, progress
+from ...io.atomic import write_text_atomic
+from ...log import logger, progress
 
 Pair = tuple[str, str]
 

@@ -5,7 +5,7 @@ The contract between this process (the driver) and the workers is the workspace 
 every node sees at the same path, as for the local run: a worker builds the depth method once from the
 DepthConfig (``stages.depth.METHODS``), reads the sparse model, the views and the images from the
 workspace, and writes each image's maps there with the same atomic writes
-(:func:`mvs_pipeline.stages.depth.compute_image`); only image names and the small per-image summary
+(:func:`mvs_pipeline.stages.depth.stage.compute_image`); only image names and the small per-image summary
 entries travel through Ray.
 
 Resume is the local executor's: the driver gives out only the images without both maps, and a map is
@@ -26,11 +26,12 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from .. import __version__
-from ..config import from_dict, to_dict
-from ..errors import ConfigError, InputError, MVSError, StageError
-from ..log import logger
-from ..stages.depth import (
+from ... import __version__
+from ...config import from_dict, to_dict
+from ...errors import ConfigError, InputError, MVSError, StageError
+from ...log import logger
+from ...workspace import Workspace
+from .stage import (
     METHODS,
     DepthConfig,
     available_memory_bytes,
@@ -39,7 +40,6 @@ from ..stages.depth import (
     load_image,
     remove_partial_files,
 )
-from ..workspace import Workspace
 
 INSTALL_HINT = "pip install 'mvs_pipeline[ray]'"
 WAIT_S = 5.0
@@ -114,9 +114,9 @@ class DepthWorker:
         worker is: {"worker": "host:pid", "device", "version"}."""
         import torch
 
-        from ..io.colmap import read_sparse_model
-        from ..io.views import read_views
-        from ..lru import LRUCache
+        from ...io.colmap import read_sparse_model
+        from ...io.views import read_views
+        from ...runtime.lru import LRUCache
 
         torch.set_num_threads(threads)
         self.id = f"{socket.gethostname()}:{os.getpid()}"

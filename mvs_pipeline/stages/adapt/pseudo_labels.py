@@ -29,12 +29,12 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .errors import InputError
-from .geometry.intrinsics import PinholeCamera
-from .io.atomic import atomic_path, save_npy_atomic, write_text_atomic
-from .io.mvsnet import MVSNetCam, write_cam_txt, write_pair_txt
-from .io.views import ViewInfo
-from .log import logger, progress
+from ...errors import InputError
+from ...geometry.intrinsics import PinholeCamera
+from ...io.atomic import atomic_path, save_npy_atomic, write_text_atomic
+from ...io.mvsnet import MVSNetCam, write_cam_txt, write_pair_txt
+from ...io.views import ViewInfo
+from ...log import logger, progress
 
 DEPTH_NUM = 192
 
@@ -70,8 +70,8 @@ def label_maps(names: list[str], views: dict[str, ViewInfo], cameras: dict[str, 
 
     A reference with fewer than ``min_views`` sources that have maps gets an empty mask.
     """
-    from .lru import LRUCache
-    from .stages.fuse import FuseConfig, _View, filter_reference, view_of
+    from ...runtime.lru import LRUCache
+    from ..fuse import FuseConfig, _View, filter_reference, view_of
 
     fuse_cfg = FuseConfig(min_confidence=cfg.min_confidence, min_views=cfg.min_views,
                           max_reproj_px=cfg.max_reproj_px, max_rel_depth=cfg.max_rel_depth,

@@ -28,10 +28,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .config import to_dict
-from .errors import ConfigError, InputError
-from .log import logger
-from .workspace import Workspace
+from ..config import to_dict
+from ..errors import ConfigError, InputError
+from ..log import logger
+from ..workspace import Workspace
 
 # bytes per pixel of what the stages write: JPEG frames at quality 95, depth + confidence float32,
 # fused points (PLY: xyz, normal, colour, confidence, views = 32 B) for about half the pixels
@@ -83,7 +83,7 @@ def check_run(out: Path | str, cfgs: dict[str, Any], names: list[str], photos: P
     command run on a workspace laid out by hand checks its own inputs). Returns the disk estimate.
     Writes nothing.
     """
-    from .stages import STAGES, stage_inputs
+    from . import STAGES, stage_inputs
 
     check_output_folder(out)
     ws = Workspace(Path(out))
@@ -151,7 +151,7 @@ def free_bytes(path: Path) -> int:
 
 def check_depth_method(cfg: Any) -> None:
     """The weights MVSTER would load are a readable MVSTER checkpoint; --weights unused is said."""
-    from .io.checkpoint import DEFAULT_WEIGHTS, check_checkpoint_file
+    from ..io.checkpoint import DEFAULT_WEIGHTS, check_checkpoint_file
 
     if cfg.chosen_method != "mvster":
         if cfg.weights:
@@ -167,7 +167,7 @@ def check_depth_method(cfg: Any) -> None:
 
 def describe_input(ws: Workspace, cfgs: dict[str, Any], source: dict) -> InputSummary:
     """Count and size the images of the sfm input (headers only; photos are not decoded here)."""
-    from . import inputs, video
+    from .sfm import inputs, video
 
     folder = Path(source["photos"])
     kind = source["kind"]
@@ -212,7 +212,7 @@ def _quiet() -> Iterator[None]:
 def _workspace_images(ws: Workspace) -> InputSummary:
     if not ws.images_dir.is_dir():
         return InputSummary("workspace", 0, (0, 0))
-    from .inputs import IMAGE_EXTENSIONS
+    from .sfm.inputs import IMAGE_EXTENSIONS
 
     names = sorted(p.relative_to(ws.images_dir).as_posix() for p in ws.images_dir.rglob("*")
                    if p.suffix.lower() in IMAGE_EXTENSIONS)
@@ -221,7 +221,7 @@ def _workspace_images(ws: Workspace) -> InputSummary:
 
 def _summarise(kind: str, folder: Path, names: list[str]) -> InputSummary:
     """Count, the largest size and the bytes per pixel of a sample of the images (headers only)."""
-    from .inputs import _image_size
+    from .sfm.inputs import _image_size
 
     step = max(1, len(names) // _SAMPLE)
     sample = names[::step][:_SAMPLE]

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .io.atomic import write_bytes_atomic
-from .log import logger
-from .workspace import Workspace
+from ..errors import InputError
+from ..io.atomic import write_bytes_atomic
+from ..log import logger
+from ..workspace import Workspace
 
 FORMATS = ("ply", "obj", "glb")
 
@@ -78,7 +78,7 @@ def export_glb(ws: Workspace, dest: Path) -> dict:
     """textured.glb (or mesh.glb with vertex colours) and cloud.glb (glTF points)."""
     import trimesh
 
-    from .io.ply import read_point_ply
+    from ..io.ply import read_point_ply
 
     files: list[str] = []
     if ws.textured_glb_path.is_file():

@@ -1,4 +1,4 @@
-"""DepthPredictor: MVSTER as a depth method (mvs_pipeline.depth_method.DepthMethod) on photos of any
+"""DepthPredictor: MVSTER as a depth method (mvs_pipeline.stages.depth.method.DepthMethod) on photos of any
 size: downscaled to the working size (longest side <= max_image_size, K rescaled), zero-padded at the
 bottom and right to multiples of 64 for the network (K unchanged) and the maps cropped back.
 
@@ -22,7 +22,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..depth_method import (
+from ...errors import MVSError
+from ...models.mvster import MVSTER, SIZE_MULTIPLE
+from ...photometric.refinement import Refinement
+from ...runtime.process import reuse_freed_memory
+from .method import (
     DepthPrediction,
     check_views,
     pad_views,
@@ -31,10 +35,6 @@ from ..depth_method import (
     resolve_device,
     working_size,
 )
-from ..errors import MVSError
-from ..photometric.refinement import Refinement
-from ..runtime import reuse_freed_memory
-from .mvster import MVSTER, SIZE_MULTIPLE
 
 __all__ = ["DepthPrediction", "DepthPredictor", "resolve_device", "working_size"]
 
@@ -67,7 +67,7 @@ class DepthPredictor:
                      refine_steps: int = 13, refine_rounds: int = 2, refine_sweep: int = 0,
                      **overrides) -> DepthPredictor:
         """Predictor from a checkpoint; ``None`` = the weights shipped in the package."""
-        from .checkpoint import DEFAULT_WEIGHTS, load_checkpoint
+        from ...models.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
 
         if path is None:
             if not DEFAULT_WEIGHTS.is_file():

@@ -7,7 +7,7 @@ image), SIFT extraction (per image; pycolmap skips images already in the databas
 matching (pairs already matched are skipped), incremental or global mapping keeping the largest model
 (``OUT/sfm/model``), undistortion. pycolmap's own log goes to ``OUT/sfm/colmap.log``.
 
-A video as PHOTOS: its sharp frames, spaced by image motion (:mod:`mvs_pipeline.video`), are extracted
+A video as PHOTOS: its sharp frames, spaced by image motion (:mod:`mvs_pipeline.stages.sfm.video`), are extracted
 into ``OUT/sfm/input`` (the choice in ``OUT/sfm/frames.json``) and matched sequentially in time order.
 
 Known cameras skip SfM: an MVSNet folder as PHOTOS, or ``sfm_model=`` an existing COLMAP model
@@ -30,16 +30,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
-from .. import inputs, undistort, video
-from ..config import Bounds, check_bounds, to_dict
-from ..errors import ConfigError, InputError, StageError
-from ..io.atomic import write_text_atomic
-from ..io.colmap import load_reconstruction
-from ..io.views import write_views
-from ..log import logger, progress
-from ..workspace import Workspace
-from . import sfm_pairing
-from .base import Stage
+from ...config import Bounds, check_bounds, to_dict
+from ...errors import ConfigError, InputError, StageError
+from ...io.atomic import write_text_atomic
+from ...io.colmap import load_reconstruction
+from ...io.views import write_views
+from ...log import logger, progress
+from ...workspace import Workspace
+from ..base import Stage
+from . import inputs, undistort, video
+from . import pairing as sfm_pairing
 
 MIN_REGISTERED = 3
 VIDEO_KEYS = ("max_frames", "frame_motion", "blur_ratio", "blur_window")

@@ -4,7 +4,7 @@ a self-check decides which depth method the depth stage then uses.
 1. **Teacher**: the NCC plane sweep (no training needed) with the depth stage's photometric refinement
    (``depth.refine``) on every image at ``resolution`` (``OUT/adapt/teacher/``).
 2. **Labels**: teacher depth kept where >= ``min_views`` other views agree (1 px / 1 %), written as a
-   training scene (``OUT/adapt/labels/scene``, :mod:`mvs_pipeline.pseudo_labels`). ``holdout`` images
+   training scene (``OUT/adapt/labels/scene``, :mod:`mvs_pipeline.stages.adapt.pseudo_labels`). ``holdout`` images
    are withheld (sources only, no labels) for step 4.
 3. **Student**: MVSTER from the depth stage's weights, BatchNorm statistics re-estimated on the scene
    (AdaBN), then fine-tuned on the labels (masked loss) for ``steps`` steps or until the time
@@ -32,15 +32,15 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..config import Bounds, check_bounds
-from ..errors import InputError, StageError
-from ..io.colmap import read_sparse_model
-from ..io.depthmap import load_map, save_map
-from ..io.views import ViewInfo, read_views
-from ..log import logger, progress
-from ..lru import LRUCache
-from ..workspace import Workspace, stem
-from .base import Stage
+from ...config import Bounds, check_bounds
+from ...errors import InputError, StageError
+from ...io.colmap import read_sparse_model
+from ...io.depthmap import load_map, save_map
+from ...io.views import ViewInfo, read_views
+from ...log import logger, progress
+from ...runtime.lru import LRUCache
+from ...workspace import Workspace, stem
+from ..base import Stage
 
 CANDIDATES = ("teacher", "unadapted", "adapted")
 NETWORK_PLANES = 13
@@ -98,7 +98,7 @@ def _maps_path(folder: Path, name: str, kind: str) -> Path:
 def compute_maps(ws: Workspace, method, names: list[str], views: dict[str, ViewInfo], cameras: dict,
                  folder: Path, num_views: int, desc: str) -> None:
     """Depth + confidence of ``names`` with ``method`` into ``folder`` (finished maps are kept)."""
-    from .depth import load_image, predict_image
+    from ..depth.stage import load_image, predict_image
 
     folder.mkdir(parents=True, exist_ok=True)
     todo = [n for n in names if not _maps_path(folder, n, "depth").is_file()]
@@ -121,7 +121,7 @@ def _loader(folder: Path):
 def consistency(names: list[str], views: dict[str, ViewInfo], cameras: dict, folder: Path,
                 min_sources: int = 2) -> dict[str, float]:
     """Per reference: the share of its pixels that >= ``min_sources`` sources agree with (1 px / 1 %)."""
-    from ..pseudo_labels import LabelConfig, label_maps
+    from .pseudo_labels import LabelConfig, label_maps
 
     load = _loader(folder)
     return {name: float(mask.mean())
@@ -143,9 +143,9 @@ def _holdout(names: list[str], views: dict[str, ViewInfo], count: int) -> list[s
 def _train_config(ws: Workspace, cfg: AdaptConfig, init: str, steps: int, crop: list[int], time_limit: float):
     import torch
 
-    from ..data.augment import AugmentConfig
-    from ..data.datasets import DataConfig
-    from ..training.config import ModelConfig, OptimConfig, TrainConfig, TrainLoopConfig
+    from ...data.augment import AugmentConfig
+    from ...data.datasets import DataConfig
+    from ...training.config import ModelConfig, OptimConfig, TrainConfig, TrainLoopConfig
 
     data = DataConfig(root=str(ws.adapt_labels_dir), num_views=cfg.train_views, crop=crop,
                       max_source_rank=4, min_valid=0.005, scale_range=[1.0, 1.0], range_margin=0.0,
@@ -162,7 +162,7 @@ def _adabn(trainer, samples: int) -> None:
     """Re-estimate BatchNorm running statistics on the scene (cumulative average, no gradients)."""
     import torch
 
-    from ..data.datasets import collate
+    from ...data.datasets import collate
 
     bns = [m for m in trainer.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
     if not bns or samples <= 0:
@@ -185,7 +185,7 @@ def _adabn(trainer, samples: int) -> None:
 def _labels(ws: Workspace, cfg: AdaptConfig, names: list[str], views: dict[str, ViewInfo], cameras: dict,
             held: list[str]) -> dict[str, Any]:
     """The pseudo-label scene of the teacher maps (reused once its scene.json exists)."""
-    from ..pseudo_labels import LabelConfig, write_label_scene
+    from .pseudo_labels import LabelConfig, write_label_scene
 
     scene_dir = ws.adapt_labels_dir / "scene"
     if (scene_dir / "scene.json").is_file():
@@ -204,8 +204,8 @@ def _finetune(ws: Workspace, cfg: AdaptConfig, init: str, crop: list[int], secon
               ) -> tuple[dict[str, Any], Path]:
     """AdaBN, then fine-tuning on the labels for at most ``seconds`` (resumes a cut-short run);
     returns the training summary and its log CSV. The result is exported to ws.adapt_weights_path."""
-    from ..depth_method import resolve_device
-    from ..training import Trainer, export_weights
+    from ...training import Trainer, export_weights
+    from ..depth.method import resolve_device
 
     trainer = Trainer(_train_config(ws, cfg, init, cfg.steps, crop, max(0.0, seconds)), resolve_device(device))
     resume = trainer.paths.state.is_file()
@@ -228,7 +228,7 @@ def _check_reserve(teacher_s: float, teacher_images: int, check_images: int, cfg
     """Seconds the self-check will take, scaled from the teacher's measured time per image and pixel
     and hypothesis: the plane sweep at the depth stage's size with its planes, and the two networks
     (NETWORK_PLANES each), all with their refinement's hypotheses."""
-    from ..depth_method import working_size
+    from ..depth.method import working_size
 
     refine = depth_cfg.refinement("planesweep").hypotheses
     check_px = np.prod(working_size(*size, depth_cfg.max_image_size))
@@ -254,11 +254,11 @@ def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
     """Teacher, labels, fine-tuning and self-check (see the module docstring); returns the summary."""
     import torch
 
-    from ..models.checkpoint import DEFAULT_WEIGHTS
-    from ..models.predictor import DepthPredictor
-    from ..planesweep.predictor import PlaneSweepPredictor
-    from ..planesweep.sweep import PlaneSweepConfig
-    from .depth import DepthConfig
+    from ...models.checkpoint import DEFAULT_WEIGHTS
+    from ...photometric.sweep import PlaneSweepConfig
+    from ..depth.mvster import DepthPredictor
+    from ..depth.planesweep import PlaneSweepPredictor
+    from ..depth.stage import DepthConfig
 
     depth_cfg = depth_cfg or DepthConfig()
     t_start = time.perf_counter()
@@ -330,7 +330,7 @@ def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
 
 def prepare(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
     """The weights the student starts from must load before anything is recorded."""
-    from ..models.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
+    from ...models.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
 
     init = (depth_cfg.weights if depth_cfg is not None else None) or DEFAULT_WEIGHTS
     load_checkpoint(init)
@@ -338,8 +338,8 @@ def prepare(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
 
 
 def record(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
-    from ..config import to_dict
-    from .depth import DepthConfig
+    from ...config import to_dict
+    from ..depth.stage import DepthConfig
 
     depth_cfg = depth_cfg or DepthConfig()
     # the depth options the self-check runs the candidates with belong to the adapt config too

@@ -14,7 +14,7 @@ import ctypes
 import os
 import sys
 
-from .log import logger
+from ..log import logger
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4

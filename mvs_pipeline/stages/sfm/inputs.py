@@ -20,13 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .geometry.intrinsics import PinholeCamera, scale_intrinsics
-from .io.atomic import atomic_path
-from .io.mvsnet import read_cam_txt, read_pair_txt
-from .io.views import ViewInfo
-from .log import logger, progress
-from .workspace import stem
+from ...errors import InputError
+from ...geometry.intrinsics import PinholeCamera, scale_intrinsics
+from ...io.atomic import atomic_path
+from ...io.mvsnet import read_cam_txt, read_pair_txt
+from ...io.views import ViewInfo
+from ...log import logger, progress
+from ...workspace import stem
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
 MIN_IMAGES = 3
@@ -435,7 +435,7 @@ def filter_model_to_photos(model_dir: Path | str, photo_folder: Path, out_dir: P
     file is in ``photo_folder`` (keyed by name) and can be brought to the model's image size
     (:func:`photo_for_camera`). Returns (kept count, names left out, {kept name: how its photo is read}).
     """
-    from .io.colmap import load_reconstruction
+    from ...io.colmap import load_reconstruction
 
     rec = load_reconstruction(model_dir)
     missing, mismatched = [], []

@@ -4,7 +4,7 @@ Steps: optional voxel thinning of the cloud, Open3D screened Poisson (octree ``d
 vertices whose Poisson density is below the ``trim_quantile`` (the surface Poisson invents far from
 any point), removal of connected pieces smaller than ``min_component_fraction`` of the largest,
 optional quadric decimation. Vertex colours are interpolated by Poisson from the point colours.
-With ``texture`` on (the default), :mod:`mvs_pipeline.texture` then bakes a textured copy
+With ``texture`` on (the default), :mod:`mvs_pipeline.stages.mesh.texture` then bakes a textured copy
 (``textured.obj``/``.mtl``/``.png``, ``textured.glb``) from the registered photos and recolours the
 vertices from them. OBJ and GLB copies of the plain mesh are written through trimesh on request.
 """
@@ -16,12 +16,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..config import Bounds, check_bounds
-from ..errors import ConfigError, InputError, StageError
-from ..io.atomic import atomic_path
-from ..log import logger
-from ..workspace import Workspace
-from .base import Stage
+from ...config import Bounds, check_bounds
+from ...errors import ConfigError, InputError, StageError
+from ...io.atomic import atomic_path
+from ...log import logger
+from ...workspace import Workspace
+from ..base import Stage
 
 EXPORT_FORMATS = ("obj", "glb")
 
@@ -153,7 +153,7 @@ def run(ws: Workspace, cfg: MeshConfig) -> dict[str, Any]:
     if len(mesh.triangles) == 0:
         raise StageError("the Poisson mesh is empty after trimming; lower mesh.trim_quantile")
     if cfg.texture:
-        from ..texture import texture_mesh
+        from .texture import texture_mesh
 
         info["texture"] = texture_mesh(ws, mesh, cfg)  # also recolours the vertices from the photos
     write_mesh(ws.mesh_ply_path, mesh)

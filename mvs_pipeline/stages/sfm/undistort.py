@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import StageError
-from .log import logger, progress
+from ...errors import StageError
+from ...log import logger, progress
 
 PREFILTER_SCALE = 1.5
 """From this reduction (photo size / undistorted size) the photo is warped at its own size and then
