@@ -29,7 +29,8 @@ sys.path.insert(0, str(REPO / "tests"))
 
 
 def start_cluster(cpus: int) -> float:
-    """A Ray cluster of ``cpus`` CPUs on 127.0.0.1 only (see tests/test_ray_executor.py); its start time."""
+    """A Ray cluster of ``cpus`` CPUs on 127.0.0.1 only (see tests/stages/depth/test_ray_executor.py); its start
+    time."""
     import ray
     from ray._private import ray_constants
 

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Test-only dependencies, each idempotent and optional (the tests that need one skip with a reason):
 # 1. the Khronos glTF validator (npm package gltf-validator, pinned) in .test_deps/ for
-#    tests/test_export_models.py, when node and npm are on PATH;
-# 2. headless Chromium for tests/test_report_screenshot.py and tests/test_viewer.py (Debian package
+#    tests/export/test_export_models.py, when node and npm are on PATH;
+# 2. headless Chromium for tests/report/test_report_screenshot.py and tests/report/test_viewer.py (Debian package
 #    `chromium`); nothing is done when a chromium binary is already on PATH.
 set -u
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"

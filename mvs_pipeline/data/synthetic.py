@@ -38,7 +38,7 @@ from ..io.mvsnet import MVSNetCam, write_cam_txt, write_pair_txt
 from ..log import logger, progress
 from ..runtime.process import single_thread_blas
 from ..stages.views import ViewsConfig, depth_range
-from .photometric import auto_exposures, develop, median_luminance, sample_capture, sample_view
+from .camera_sim import auto_exposures, develop, median_luminance, sample_capture, sample_view
 from .render import Light, Renderer, Scene, render_view
 from .textures import Material, make_noise_table, random_material
 

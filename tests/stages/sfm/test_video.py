@@ -20,7 +20,7 @@ from mvs_pipeline.stages.sfm import video
 from mvs_pipeline.stages.sfm.video import FrameStats, select_frames
 from mvs_pipeline.workspace import Workspace
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[3]
 BLURRED = (7, 8, 20)
 
 

@@ -258,7 +258,7 @@ def test_nested_photos_end_to_end_until_depth(tmp_path):
     out = photos / "out"  # inside the photo folder: must not be searched on the rerun
     cmd = [sys.executable, "-m", "mvs_pipeline", str(photos), str(out), "--recursive", "--config", str(cfg),
            "--until", "depth", "--depth-method", "planesweep"]
-    repo = __import__("pathlib").Path(__file__).resolve().parent.parent
+    repo = __import__("pathlib").Path(__file__).resolve().parents[3]
     proc = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     ws = Workspace(out)

@@ -21,7 +21,7 @@ from mvs_pipeline.pipeline import run_stage
 from mvs_pipeline.stages.sfm import stage as sfm
 from mvs_pipeline.workspace import Workspace
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[3]
 W, H = 300, 200  # not multiples of 64: the depth maps must keep this size
 
 

@@ -93,7 +93,7 @@ def test_export_refuses_non_empty_destination_and_unknown_format(scene, tmp_path
         export(ws, "mvsnet")
     export(ws, "mvsnet", overwrite=True)
     with pytest.raises(InputError, match="unknown export format"):
-        export(ws, "stl")  # ply, obj, glb: tests/test_export_models.py
+        export(ws, "stl")  # ply, obj, glb: tests/export/test_export_models.py
 
 
 def test_export_cli_without_depth_maps(scene, tmp_path, capsys):

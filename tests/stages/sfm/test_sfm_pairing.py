@@ -23,7 +23,7 @@ from mvs_pipeline.stages.sfm.pairing import (
     sequential_pairs,
 )
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[3] / "bench"))
 
 
 def ring_neighbours(names: list[str], k: int) -> dict[str, list[str]]:
@@ -260,7 +260,7 @@ def test_sigkill_during_matching_then_resume(street, tmp_path):
     config.write_text("sfm:\n  max_num_features: 2000\n  exhaustive_max_images: 10\n  num_threads: 1\n"
                       "  retrieval_neighbors: 8\n  retrieval_expansion: 2\n")  # > 64 pairs: two chunks
     cmd = [sys.executable, "-m", "mvs_pipeline", "sfm", str(photos), str(out), "--config", str(config)]
-    repo = Path(__file__).resolve().parent.parent
+    repo = Path(__file__).resolve().parents[3]
     ws = Workspace(out)
     proc = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:

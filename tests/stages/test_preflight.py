@@ -22,7 +22,7 @@ from mvs_pipeline.stages import STAGES
 from mvs_pipeline.stages.preflight import check_run, estimate_workspace
 from mvs_pipeline.workspace import Workspace
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 LIMIT_S = 2.0
 
 

@@ -27,7 +27,7 @@ from mvs_pipeline.workspace import Workspace
 fuse = partial(run_stage, "fuse")
 mesh_run = partial(run_stage, "mesh")
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 NODE_MODULES = REPO / ".test_deps" / "node_modules"
 
 

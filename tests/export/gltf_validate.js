@@ -1,5 +1,5 @@
 // Validate one .glb/.gltf with the Khronos glTF-Validator (npm package gltf-validator) and print its
-// report as JSON on stdout; used by tests/test_export_models.py. Usage: node gltf_validate.js FILE
+// report as JSON on stdout; used by tests/export/test_export_models.py. Usage: node gltf_validate.js FILE
 const fs = require("fs");
 const path = require("path");
 const validator = require("gltf-validator");

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from mvs_pipeline.data.photometric import (
+from mvs_pipeline.data.camera_sim import (
     CaptureLook,
     ViewLook,
     auto_exposures,

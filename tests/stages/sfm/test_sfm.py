@@ -18,7 +18,7 @@ from mvs_pipeline.stages.sfm import inputs
 from mvs_pipeline.stages.sfm import stage as sfm
 from mvs_pipeline.workspace import Workspace
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "bench"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[3] / "bench"))
 from bench_sfm import center_errors, middlebury_centers, projection_centers, strecha_centers  # noqa: E402
 
 TEMPLE = "middlebury_templeSparseRing"
@@ -244,7 +244,7 @@ def test_sigkill_mid_sfm_then_resume(dataset, tmp_path):
     data = dataset(TEMPLE)
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "mvs_pipeline", "sfm", str(data), str(out)]
-    repo = Path(__file__).resolve().parent.parent
+    repo = Path(__file__).resolve().parents[3]
     proc = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ws = Workspace(out)
     deadline = time.time() + 120
@@ -292,7 +292,7 @@ def test_rendered_orbit_sfm_and_depth_ranges(tmp_path):
 
 def test_names_with_spaces_are_matched(tmp_path):
     """COLMAP's pair-list file splits on whitespace: such names go through pycolmap's own pairing."""
-    example = Path(__file__).resolve().parent.parent / "examples" / "toy_orbit" / "images"
+    example = Path(__file__).resolve().parents[3] / "examples" / "toy_orbit" / "images"
     photos = tmp_path / "photos"
     photos.mkdir()
     for src in sorted(example.glob("*.jpg"))[:8]:

@@ -30,7 +30,7 @@ except ImportError:
     ray = None
 needs_ray = pytest.mark.skipif(ray is None, reason="Ray is not installed (pip install 'mvs_pipeline[ray]')")
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[3]
 run = partial(run_stage, "depth")
 # small and fast: 8 images at 192x128, 32 planes, one torch thread (tests/scenes.py sets it for the local run)
 DEPTH = {"num_views": 3, "max_image_size": 192, "method": "planesweep", "planes": 32, "device": "cpu"}
