@@ -62,7 +62,7 @@ def main() -> int:
     from scenes import render_scene, write_workspace
 
     from mvs_pipeline.pipeline import run_stage
-    from mvs_pipeline.stages.depth.stage import DepthConfig
+    from mvs_pipeline.stages.depth.config import DepthConfig
 
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_ray_"))
     scene = render_scene("table", num_cams=args.images, width=args.width, height=args.height)

@@ -35,9 +35,9 @@ from mvs_pipeline.geometry import backproject_depth, invert_pose, project_points
 from mvs_pipeline.io.idr import read_idr_cameras
 from mvs_pipeline.models import DEFAULT_WEIGHTS, MVSTER, load_checkpoint
 from mvs_pipeline.photometric.sweep import PlaneSweepConfig, plane_sweep
+from mvs_pipeline.stages.depth.config import DepthConfig
 from mvs_pipeline.stages.depth.mvster import DepthPredictor
 from mvs_pipeline.stages.depth.planesweep import PlaneSweepPredictor
-from mvs_pipeline.stages.depth.stage import DepthConfig
 
 METHODS = ("trained", "refined", "random", "ps_cascade", "ps_flat", "ps_refined")
 REFINEMENT = {m: DepthConfig().refinement(m) for m in ("mvster", "planesweep")}  # the depth stage's defaults

@@ -31,7 +31,7 @@ def pseudo_labels(
     from ..io.views import read_views
     from ..log import setup_console
     from ..stages.adapt.pseudo_labels import LabelConfig, write_label_scene
-    from ..stages.depth.stage import METHODS
+    from ..stages.depth.config import METHODS
     from ..workspace import Workspace
 
     setup_console()

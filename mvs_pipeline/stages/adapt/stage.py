@@ -98,7 +98,7 @@ def _maps_path(folder: Path, name: str, kind: str) -> Path:
 def compute_maps(ws: Workspace, method, names: list[str], views: dict[str, ViewInfo], cameras: dict,
                  folder: Path, num_views: int, desc: str) -> None:
     """Depth + confidence of ``names`` with ``method`` into ``folder`` (finished maps are kept)."""
-    from ..depth.stage import load_image, predict_image
+    from ..depth.compute import load_image, predict_image
 
     folder.mkdir(parents=True, exist_ok=True)
     todo = [n for n in names if not _maps_path(folder, n, "depth").is_file()]
@@ -256,9 +256,9 @@ def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
 
     from ...models.checkpoint import DEFAULT_WEIGHTS
     from ...photometric.sweep import PlaneSweepConfig
+    from ..depth.config import DepthConfig
     from ..depth.mvster import DepthPredictor
     from ..depth.planesweep import PlaneSweepPredictor
-    from ..depth.stage import DepthConfig
 
     depth_cfg = depth_cfg or DepthConfig()
     t_start = time.perf_counter()
@@ -339,7 +339,7 @@ def prepare(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
 
 def record(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
     from ...config import to_dict
-    from ..depth.stage import DepthConfig
+    from ..depth.config import DepthConfig
 
     depth_cfg = depth_cfg or DepthConfig()
     # the depth options the self-check runs the candidates with belong to the adapt config too

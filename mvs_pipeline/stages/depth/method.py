@@ -2,7 +2,7 @@
 method shares (working size, input checks, images resized to the working size with K scaled).
 
 A new method (a network, a classical matcher) is one class with the four members of
-:class:`DepthMethod` plus an entry in ``mvs_pipeline.stages.depth.stage.METHODS``.
+:class:`DepthMethod` plus an entry in ``mvs_pipeline.stages.depth.config.METHODS``.
 
 Shape key: V views (reference first), H, W photo size, h, w working size.
 """

@@ -3,9 +3,9 @@ depth workers (Ray actors) spread over the cluster's nodes.
 
 The contract between this process (the driver) and the workers is the workspace on a filesystem that
 every node sees at the same path, as for the local run: a worker builds the depth method once from the
-DepthConfig (``stages.depth.METHODS``), reads the sparse model, the views and the images from the
+DepthConfig (``stages.depth.config.METHODS``), reads the sparse model, the views and the images from the
 workspace, and writes each image's maps there with the same atomic writes
-(:func:`mvs_pipeline.stages.depth.stage.compute_image`); only image names and the small per-image summary
+(:func:`mvs_pipeline.stages.depth.compute.compute_image`); only image names and the small per-image summary
 entries travel through Ray.
 
 Resume is the local executor's: the driver gives out only the images without both maps, and a map is
@@ -30,16 +30,10 @@ from ... import __version__
 from ...config import from_dict, to_dict
 from ...errors import ConfigError, InputError, MVSError, StageError
 from ...log import logger
+from ...runtime.resources import available_memory_bytes
 from ...workspace import Workspace
-from .stage import (
-    METHODS,
-    DepthConfig,
-    available_memory_bytes,
-    check_memory,
-    compute_image,
-    load_image,
-    remove_partial_files,
-)
+from .compute import check_memory, compute_image, load_image, remove_partial_files
+from .config import METHODS, DepthConfig
 
 INSTALL_HINT = "pip install 'mvs_pipeline[ray]'"
 WAIT_S = 5.0

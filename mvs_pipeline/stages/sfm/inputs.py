@@ -26,6 +26,7 @@ from ...io.atomic import atomic_path
 from ...io.mvsnet import read_cam_txt, read_pair_txt
 from ...io.views import ViewInfo
 from ...log import logger, progress
+from ...runtime.resources import in_threads
 from ...workspace import stem
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
@@ -207,26 +208,6 @@ def stage_photos(photos: PhotoSet, dest: Path, max_image_size: int) -> dict[str,
         sizes[name] = size
         _after_stage_hook(name)
     return {name: sizes[name] for name in photos.names}
-
-
-def in_threads(fn, items: list, threads: int | None = None):
-    """``fn`` of each item, in order, on a few threads (``threads``, default one per core up to 8;
-    decoding, resizing and encoding release the GIL). Stops submitting when the consumer stops (an
-    error, an interrupt); started items finish (atomic writes)."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    workers = max(1, min(threads if threads and threads > 0 else min(8, os.cpu_count() or 1), len(items)))
-    with ThreadPoolExecutor(workers) as pool:
-        pending = [pool.submit(fn, item) for item in items[:2 * workers]]
-        try:
-            for i in range(len(items)):
-                result = pending[i].result()
-                if i + 2 * workers < len(items):
-                    pending.append(pool.submit(fn, items[i + 2 * workers]))
-                yield result
-        finally:
-            for future in pending:
-                future.cancel()
 
 
 def _after_stage_hook(name: str) -> None:

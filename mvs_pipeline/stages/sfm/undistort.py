@@ -84,7 +84,7 @@ def undistort_images(model: Path, image_dir: Path, out_dir: Path, max_image_size
     import cv2
     import pycolmap
 
-    from .inputs import in_threads
+    from ...runtime.resources import in_threads
 
     rec = pycolmap.Reconstruction(str(model))
     logger.info("sfm: undistorting %d images to PINHOLE (max image size %d)", rec.num_reg_images(), max_image_size)

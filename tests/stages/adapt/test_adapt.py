@@ -14,7 +14,7 @@ from mvs_pipeline.errors import ConfigError, InputError
 from mvs_pipeline.io.depthmap import load_map
 from mvs_pipeline.pipeline import load_pipeline_config, run_stage
 from mvs_pipeline.stages.adapt.stage import CANDIDATES, NETWORK_PLANES, AdaptConfig, _check_reserve
-from mvs_pipeline.stages.depth.stage import DepthConfig
+from mvs_pipeline.stages.depth.config import DepthConfig
 
 TINY = {"budget_s": 300.0, "steps": 6, "resolution": 320, "teacher_planes": 48, "holdout": 2, "adabn_samples": 2}
 

@@ -17,8 +17,9 @@ from mvs_pipeline.io.depthmap import load_map
 from mvs_pipeline.io.ply import read_point_ply
 from mvs_pipeline.models.mvster import MVSTER
 from mvs_pipeline.pipeline import run_stage
+from mvs_pipeline.stages.depth.compute import check_memory
+from mvs_pipeline.stages.depth.config import DepthConfig
 from mvs_pipeline.stages.depth.mvster import DepthPrediction, DepthPredictor, working_size
-from mvs_pipeline.stages.depth.stage import DepthConfig, check_memory
 from mvs_pipeline.stages.fuse import FuseConfig
 
 run = partial(run_stage, "depth")

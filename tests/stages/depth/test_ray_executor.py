@@ -21,8 +21,8 @@ from mvs_pipeline.errors import ConfigError, StageError
 from mvs_pipeline.io.depthmap import load_map
 from mvs_pipeline.io.views import read_views
 from mvs_pipeline.pipeline import run_stage
+from mvs_pipeline.stages.depth.config import DepthConfig
 from mvs_pipeline.stages.depth.ray import plan_workers
-from mvs_pipeline.stages.depth.stage import DepthConfig
 
 try:
     import ray

@@ -136,8 +136,8 @@ def test_one_source_gives_the_same_depth_as_the_source_repeated():
 def test_image_sizes_off_the_multiple_keep_their_k(pair, tmp_path):
     """The depth stage reads each image at its own size when it fits max_image_size (no resize, K as
     given), and scales K by the exact factors when it does not."""
+    from mvs_pipeline.stages.depth.compute import load_image
     from mvs_pipeline.stages.depth.planesweep import PlaneSweepPredictor
-    from mvs_pipeline.stages.depth.stage import load_image
 
     scan, truth = pair
     ws = Workspace(tmp_path / "out")
