@@ -73,6 +73,14 @@ class MeshConfig:
         if bad:
             raise ValueError(f"unknown mesh export format(s) {bad}; choose from {list(EXPORT_FORMATS)}")
 
+    def texture_options(self) -> dict[str, Any]:
+        """The keyword arguments of :func:`~mvs_pipeline.stages.mesh.texture.texture_mesh`: the texture keys
+        and ``num_threads``, as plain values (the texture code never sees this class)."""
+        return {k: getattr(self, k) for k in TEXTURE_KEYS}
+
+
+TEXTURE_KEYS = ("texture_size", "texture_photos", "texture_max_triangles", "texture_exposure", "num_threads")
+
 
 def _auto_voxel(points: np.ndarray, max_points: int) -> float:
     extent = points.max(0) - points.min(0)
@@ -155,7 +163,7 @@ def run(ws: Workspace, cfg: MeshConfig) -> dict[str, Any]:
     if cfg.texture:
         from .texture import texture_mesh
 
-        info["texture"] = texture_mesh(ws, mesh, cfg)  # also recolours the vertices from the photos
+        info["texture"] = texture_mesh(ws, mesh, **cfg.texture_options())  # also recolours the vertices from the photos
     write_mesh(ws.mesh_ply_path, mesh)
     exports = {}
     for fmt in cfg.exports:

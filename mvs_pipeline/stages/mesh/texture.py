@@ -33,7 +33,7 @@ from __future__ import annotations
 import io
 import re
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import cv2
 import numpy as np
@@ -43,10 +43,8 @@ from ...geometry.intrinsics import PinholeCamera
 from ...io.atomic import write_bytes_atomic, write_text_atomic
 from ...io.colmap import read_sparse_model
 from ...log import logger, progress
+from ...runtime.resources import available_memory_bytes
 from ...workspace import Workspace
-
-if TYPE_CHECKING:
-    from .stage import MeshConfig
 
 SAMPLE_VERTICES = 20_000
 """Vertices sampled for photo selection and exposure gains (all vertices get colours)."""
@@ -425,9 +423,12 @@ def write_textured(ws: Workspace, tm) -> dict[str, str]:
             "png": str(ws.texture_png_path), "glb": str(ws.textured_glb_path)}
 
 
-def texture_mesh(ws: Workspace, mesh, cfg: MeshConfig) -> dict[str, Any]:
+def texture_mesh(ws: Workspace, mesh, *, texture_size: int, texture_photos: int, texture_max_triangles: int,
+                 texture_exposure: bool, num_threads: int) -> dict[str, Any]:
     """Bake the textured mesh of the Open3D legacy ``mesh`` (with vertex normals) into OUT/mesh and
-    replace its vertex colours by colours from the photos; returns what was done (for the summary)."""
+    replace its vertex colours by colours from the photos; returns what was done (for the summary).
+
+    The options are the mesh stage's keys of the same names (``MeshConfig.texture_options()``)."""
     import open3d as o3d
 
     t_start = time.perf_counter()
@@ -448,7 +449,7 @@ def texture_mesh(ws: Workspace, mesh, cfg: MeshConfig) -> dict[str, Any]:
     if not (qualities > 0).any():
         raise StageError("cannot texture the mesh: none of the registered photos sees it "
                          "(the mesh and OUT/sfm/sparse do not belong together?)")
-    count = cfg.texture_photos if cfg.texture_photos > 0 else len(photos)
+    count = texture_photos if texture_photos > 0 else len(photos)
     chosen = select_views(qualities, count)
     photos = [photos[i] for i in chosen]
     logger.info("mesh: texturing from %d of %d registered photos (%s)", len(photos), len(qualities),
@@ -466,7 +467,7 @@ def texture_mesh(ws: Workspace, mesh, cfg: MeshConfig) -> dict[str, Any]:
         sample_w.append(w)
         sample_c.append(sample_colors(img, uv))
     gains = np.ones((len(photos), 3))
-    if cfg.texture_exposure and len(photos) > 1:
+    if texture_exposure and len(photos) > 1:
         gains = exposure_gains(np.stack(sample_c), np.stack(sample_w) > 0)
         images = [np.clip(img * g.astype(np.float32)[None, None, :], 0, 1)
                   for img, g in zip(images, gains, strict=True)]
@@ -480,24 +481,22 @@ def texture_mesh(ws: Workspace, mesh, cfg: MeshConfig) -> dict[str, Any]:
     # 6: atlas and texture on the decimated copy, at a size whose bake fits in memory
     import os
 
-    from ..depth.stage import available_memory_bytes
-
     workers = min(os.cpu_count() or 1, len(photos))
-    size = fit_texture_size(cfg.texture_size, workers, available_memory_bytes("cpu"))
+    size = fit_texture_size(texture_size, workers, available_memory_bytes("cpu"))
     notes = []
-    if size < cfg.texture_size:
-        notes.append(f"texture_size lowered from {cfg.texture_size} to {size}: baking {cfg.texture_size}^2 with "
-                     f"{workers} threads needs ~{bake_memory_bytes(cfg.texture_size, workers) / 2**30:.1f} GB, "
+    if size < texture_size:
+        notes.append(f"texture_size lowered from {texture_size} to {size}: baking {texture_size}^2 with "
+                     f"{workers} threads needs ~{bake_memory_bytes(texture_size, workers) / 2**30:.1f} GB, "
                      "more than 80% of the memory available")
         logger.warning("mesh: %s", notes[-1])
-    tex_legacy = _texture_mesh_copy(mesh, cfg.texture_max_triangles)
+    tex_legacy = _texture_mesh_copy(mesh, texture_max_triangles)
     tmesh = o3d.t.geometry.TriangleMesh.from_legacy(tex_legacy)
     # one partition is often 10-20x slower than a few (isochart's global stage), even on 10k triangles
     partitions = max(4, len(tex_legacy.triangles) // 20_000)
     try:
         stretch, charts, _ = tmesh.compute_uvatlas(size=size, gutter=2.0, max_stretch=1 / 6,
                                                    parallel_partitions=partitions,
-                                                   nthreads=cfg.num_threads or 0)
+                                                   nthreads=num_threads or 0)
     except RuntimeError as exc:
         raise StageError(f"the UV atlas of the mesh failed ({str(exc).splitlines()[0]}); "
                          "set mesh.texture: false to keep the untextured mesh") from None

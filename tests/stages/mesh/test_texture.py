@@ -196,7 +196,7 @@ def test_mesh_no_photo_sees_is_refused(fused, tmp_path):
     far = o3d.geometry.TriangleMesh.create_sphere(0.5).translate((100.0, 0, 0))
     far.compute_vertex_normals()
     with pytest.raises(StageError, match="none of the registered photos sees it"):
-        texture.texture_mesh(ws, far, MeshConfig(**TEX))
+        texture.texture_mesh(ws, far, **MeshConfig(**TEX).texture_options())
 
 
 def test_texture_off_keeps_the_plain_mesh(fused, tmp_path):
@@ -231,7 +231,7 @@ def test_doctests():
 
 def test_texture_size_is_lowered_to_fit_memory(fused, tmp_path, monkeypatch):
     ws = _copy(fused, tmp_path / "ws")
-    monkeypatch.setattr("mvs_pipeline.stages.depth.stage.available_memory_bytes", lambda device: 50 * 2**20)
+    monkeypatch.setattr("mvs_pipeline.stages.mesh.texture.available_memory_bytes", lambda device: 50 * 2**20)
     info = mesh_run(ws, MeshConfig(depth=6, texture_size=512, texture_photos=4, texture_max_triangles=3000))["texture"]
     assert info["texture_size"] == 256 and "lowered from 512 to 256" in info["notes"][0]
     tm = trimesh.load(str(ws.textured_glb_path), force="mesh")
