@@ -110,8 +110,9 @@ class FuseConfig:
 
 
 @dataclass
-class _View:
-    """A depth map with its camera scaled to the map's resolution."""
+class DepthView:
+    """A depth map with its camera scaled to the map's resolution, as the consistency filter takes it
+    (fusion and the pseudo-labels of the adapt stage)."""
 
     depth: torch.Tensor          # [h,w]
     K: torch.Tensor              # [3,3] at (h,w)
@@ -125,18 +126,18 @@ class _View:
             self.prepared = prepare_depth(self.depth)
 
 
-def view_of(cam: PinholeCamera, depth: np.ndarray) -> _View:
+def view_of(cam: PinholeCamera, depth: np.ndarray) -> DepthView:
     """A depth map [h,w] (non-finite or <= 0 = none) with ``cam`` scaled to the map's size; a map whose
     aspect cannot belong to the camera's image is refused."""
     import torch
 
     cam.check_map_size(depth.shape)
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
-    return _View(torch.from_numpy(depth), torch.from_numpy(cam.K_at(*depth.shape)),
-                 torch.from_numpy(cam.cam_from_world))
+    return DepthView(torch.from_numpy(depth), torch.from_numpy(cam.K_at(*depth.shape)),
+                     torch.from_numpy(cam.cam_from_world))
 
 
-def load_view(ws: Workspace, cameras: dict[str, PinholeCamera], name: str) -> _View | None:
+def load_view(ws: Workspace, cameras: dict[str, PinholeCamera], name: str) -> DepthView | None:
     """The depth map of ``name`` with its camera at the map's size; None without map or camera."""
     path = ws.depth_path(name)
     if not path.is_file() or name not in cameras:
@@ -185,8 +186,8 @@ class FusedView:
     min_views: int        # views required after capping (static) or lowest level (dynamic)
 
 
-def filter_reference(ref: _View, conf: np.ndarray, sources: list[_View], cfg: FuseConfig,
-                     colors: np.ndarray | None = None, mask: np.ndarray | None = None) -> FusedView:
+def filter_reference(ref: DepthView, conf: np.ndarray, sources: list[DepthView], cfg: FuseConfig,
+                      colors: np.ndarray | None = None, mask: np.ndarray | None = None) -> FusedView:
     """Filter and fuse one reference depth map against its source maps (see module docstring)."""
     import torch
 

@@ -71,13 +71,13 @@ def label_maps(names: list[str], views: dict[str, ViewInfo], cameras: dict[str, 
     A reference with fewer than ``min_views`` sources that have maps gets an empty mask.
     """
     from ...runtime.lru import LRUCache
-    from ..fuse import FuseConfig, _View, filter_reference, view_of
+    from ..fuse import DepthView, FuseConfig, filter_reference, view_of
 
     fuse_cfg = FuseConfig(min_confidence=cfg.min_confidence, min_views=cfg.min_views,
                           max_reproj_px=cfg.max_reproj_px, max_rel_depth=cfg.max_rel_depth,
                           max_sources=max_sources, write_masks=False)
 
-    def view(name: str) -> tuple[_View, np.ndarray] | None:
+    def view(name: str) -> tuple[DepthView, np.ndarray] | None:
         maps = load(name)
         if maps is None or name not in cameras:
             return None
