@@ -2,6 +2,7 @@
 (:mod:`.method`), its two methods' adapters (:mod:`.mvster`, :mod:`.planesweep`) and the Ray executor
 (:mod:`.ray`)."""
 
-from .stage import STAGE, DepthConfig, run
+from .config import DepthConfig
+from .stage import STAGE, run
 
 __all__ = ["STAGE", "DepthConfig", "run"]

@@ -17,27 +17,40 @@
 
 Resume: the vocabulary file is written once (temp + rename); each query image's neighbours are appended
 to ``OUT/sfm/retrieval.jsonl`` (the deeper queries to ``retrieval_deep.jsonl``) as soon as they are
-known, so a killed run queries only the rest. Pairs
-are keyed by image name throughout; matching (``stages/sfm.py``) skips pairs already in the database.
+known, so a killed run queries only the rest. Pairs are keyed by image name throughout.
+
+:func:`pair_and_match` is the whole pairing: which pairs, in which rounds, for every method. Matching
+and verification are not done here: it is handed them as two callables (:mod:`.matching` gives
+them), and matching skips pairs already in the database.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
 import re
+import time
 from collections.abc import Callable, Iterable
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ...io.atomic import write_text_atomic
 from ...log import logger, progress
+from ...workspace import Workspace
+from .colmap import colmap_log
+from .config import SfmConfig
 
 Pair = tuple[str, str]
+MatchPairs = Callable[[list[Pair], str], None]
+"""match(pairs, what): match and verify ``pairs`` (``what`` names them in the log)."""
+VerifiedPairs = Callable[[set[Pair]], dict[Pair, int]]
+"""verified(pairs) -> {pair: inlier count}, 0 where verification rejected the pair."""
 
 _NUMBERED = re.compile(r"^(.*?)(\d+)(\D*)$")
 
@@ -360,3 +373,111 @@ def retrieve(database: Path, names: list[str], vocabulary: Path, log_path: Path,
     if missing:
         logger.warning("sfm: retrieval returned nothing for %d image(s): %s", len(missing), ", ".join(missing[:5]))
     return {n: found.get(n, []) for n in queries}
+
+
+def pair_and_match(ws: Workspace, cfg: SfmConfig, names: list[str], choice: PairingChoice, match: MatchPairs,
+                   verified: VerifiedPairs) -> dict:
+    """Choose the pairs of ``choice.method`` and have ``match`` match them (for retrieval, in rounds that
+    read back what ``verified`` says verification kept); the counts for the summary.
+
+    match(pairs, what) matches and verifies ``pairs`` (``what`` names them in the log), skipping pairs
+    matched before; verified(pairs) gives each pair's inlier count (0: rejected or not matched). Names
+    with spaces and retrieval are the caller's (pycolmap's own vocab-tree matching, see
+    :func:`~mvs_pipeline.stages.sfm.matching.match_vocabtree`)."""
+    record: dict[str, Any] = {"method": choice.method, "reason": choice.reason}
+    if choice.method != "retrieval":
+        pairs = image_pairs(names, choice.method, cfg.sequential_overlap)
+        match(pairs, choice.method)
+        return {**record, "pairs": len(pairs)}
+    threads = cfg.num_threads
+    t0 = time.perf_counter()
+    log = functools.partial(colmap_log, ws.colmap_log_path)
+    vocab = build_vocabulary(ws.database_path, names, ws.vocab_tree_path, cfg.retrieval_words,
+                             train_descriptors(cfg, len(names)), cfg.seed, threads, log)
+    neighbours = retrieve(ws.database_path, names, ws.vocab_tree_path, ws.retrieval_path,
+                          cfg.retrieval_neighbors, cfg.retrieval_max_features, threads, log)
+    retrieval_s = time.perf_counter() - t0
+    retrieved = set(retrieval_pairs(neighbours, cfg.retrieval_neighbors))
+    pairs = set(retrieved)
+    order = sequence_order(names)
+    follows, support = follows_sequence(order, neighbours) if order else (False, 0.0)
+    sequence: set = set()
+    if follows and cfg.retrieval_sequence_overlap > 0:
+        sequence = set(sequential_pairs(order, cfg.retrieval_sequence_overlap, quadratic=False)) - pairs
+        pairs |= sequence
+    logger.info("sfm: retrieval: %d pairs from %d neighbours per image (vocabulary of %d words); names %s%s",
+                len(retrieved), cfg.retrieval_neighbors, vocab["words"],
+                "not numbered" if not order else f"numbered, the best match of {100 * support:.0f}% of images is "
+                f"within 2 in name order ({'a sequence' if follows else 'not a sequence'})",
+                f" -> {len(sequence)} sequential pairs added" if sequence else "")
+    match(sorted(pairs), "retrieval")
+    expansion: list = []
+    if cfg.retrieval_expansion > 0:
+        verified_pairs = verified(pairs)
+        expansion = expansion_pairs(verified_pairs, cfg.retrieval_expansion, pairs)
+        logger.info("sfm: retrieval: %d of %d pairs verified; %d neighbour-of-neighbour pairs to add",
+                    sum(1 for v in verified_pairs.values() if v > 0), len(pairs), len(expansion))
+        match(expansion, "expansion")
+    tried = pairs | set(expansion)
+    bridged, found = bridge_groups(ws, cfg, names, tried, log, match, verified)
+    total = len(tried) + bridged
+    logger.info("sfm: retrieval matched %d pairs (%.1f per image; exhaustive would be %d)", total,
+                2 * total / max(1, len(names)), len(names) * (len(names) - 1) // 2)
+    return {**record, "pairs": total, "retrieved": len(retrieved), "sequential": len(sequence),
+            "expansion": len(expansion), "bridge": bridged, "groups": [len(g) for g in found],
+            "vocabulary_words": vocab["words"], "sequence_support": round(support, 3),
+            "retrieval_s": round(retrieval_s, 1)}
+
+
+BRIDGE_ROUNDS = 3
+"""Rounds of :func:`bridge_groups` at most (each one queries and matches only while groups join)."""
+
+
+def bridge_groups(ws: Workspace, cfg: SfmConfig, names: list[str], tried: set[Pair], log, match: MatchPairs,
+                  verified: VerifiedPairs) -> tuple[int, list[list[str]]]:
+    """Join the groups of the verified pairs (:func:`groups`) by deeper retrieval and matching of
+    :func:`bridge_pairs`; returns the pairs added and the groups at the end."""
+    tried = set(tried)
+    verified_pairs = verified(tried)
+    found = groups(names, verified_pairs)
+    added = 0
+    for _ in range(BRIDGE_ROUNDS if cfg.retrieval_bridge > 0 else 0):
+        if len(found) == 1:
+            break
+        outside = sorted(n for g in found[1:] for n in g)
+        deep = retrieve(ws.database_path, names, ws.vocab_tree_path, ws.retrieval_deep_path,
+                        min(len(names) - 1, 4 * cfg.retrieval_neighbors), cfg.retrieval_max_features,
+                        cfg.num_threads, log, queries=outside)
+        retrieved = bridge_pairs(found, deep, cfg.retrieval_bridge, tried)
+        ends = set(end_pairs(found, verified_pairs, 2 * cfg.retrieval_bridge, tried))
+        bridge = sorted(set(retrieved) | ends)
+        logger.info("sfm: retrieval: the verified pairs form %d groups (%s images); %d pairs to join them "
+                    "(%d from deeper retrieval, %d more between the least-linked photos of each group)",
+                    len(found), ", ".join(str(len(g)) for g in found[:6]) + (", ..." if len(found) > 6 else ""),
+                    len(bridge), len(retrieved), len(ends - set(retrieved)))
+        if not bridge:
+            break
+        match(bridge, "bridge")
+        tried |= set(bridge)
+        added += len(bridge)
+        before = len(found)
+        verified_pairs = verified(tried)
+        found = groups(names, verified_pairs)
+        if len(found) >= before:
+            break
+    if len(found) > 1:
+        logger.warning("sfm: retrieval: %d images are not linked to the largest group (%d of %d images) by "
+                       "verified pairs; they can only be registered in a separate model", len(names) - len(found[0]),
+                       len(found[0]), len(names))
+    elif added:
+        logger.info("sfm: retrieval: the bridge pairs joined every image into one group")
+    return added, found
+
+
+def train_descriptors(cfg: SfmConfig, num_images: int) -> int:
+    """SIFT descriptors sampled to build the vocabulary of ``num_images`` photos."""
+    return min(cfg.retrieval_train_descriptors, cfg.retrieval_train_per_image * num_images)
+
+
+def has_spaces(names: list[str]) -> bool:
+    return any(any(c.isspace() for c in n) for n in names)

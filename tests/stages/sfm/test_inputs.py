@@ -11,6 +11,7 @@ from mvs_pipeline.io.colmap import load_reconstruction, read_sparse_model
 from mvs_pipeline.io.views import read_views
 from mvs_pipeline.pipeline import run_stage
 from mvs_pipeline.stages import views
+from mvs_pipeline.stages.sfm import matching
 from mvs_pipeline.stages.sfm import stage as sfm
 from mvs_pipeline.stages.sfm.inputs import find_photos, stage_photos
 from mvs_pipeline.workspace import Workspace
@@ -365,7 +366,7 @@ def test_sfm_model_made_from_sideways_photos_as_colmap_reads_them(tmp_path):
 def test_matching_progress_counts_the_blocks_pycolmap_logs_after_the_call_starts(tmp_path):
     log = tmp_path / "colmap.log"
     log.write_bytes(b"I pairing.cc:938] Processing block [1/9]\n")  # an earlier call's block
-    blocks = sfm._blocks_started(log)
+    blocks = matching._blocks_started(log)
     assert blocks() == 0
     with open(log, "ab") as f:
         f.write(b"I pairing.cc:938] Processing block [1/3]\nI matching: pair 1\nI pairing.cc:938] Processing bl")
@@ -373,4 +374,4 @@ def test_matching_progress_counts_the_blocks_pycolmap_logs_after_the_call_starts
     with open(log, "ab") as f:
         f.write(b"ock [2/3]\n")
     assert blocks() == 2
-    assert sfm._blocks_started(tmp_path / "missing.log")() == 0
+    assert matching._blocks_started(tmp_path / "missing.log")() == 0

@@ -14,7 +14,7 @@ from mvs_pipeline.errors import ConfigError, StageError
 from mvs_pipeline.geometry.similarity import apply_similarity, umeyama
 from mvs_pipeline.io.colmap import load_reconstruction, read_sparse_model
 from mvs_pipeline.pipeline import run_stage
-from mvs_pipeline.stages.sfm import inputs
+from mvs_pipeline.stages.sfm import colmap, inputs, pairing
 from mvs_pipeline.stages.sfm import stage as sfm
 from mvs_pipeline.workspace import Workspace
 
@@ -188,12 +188,12 @@ def test_pycolmap_option_passthrough_is_checked():
     import pycolmap
 
     opts = pycolmap.FeatureExtractionOptions()
-    sfm.set_options(opts, {"sift.peak_threshold": 0.004, "max_image_size": 640}, "sfm.extraction")
+    colmap.set_options(opts, {"sift.peak_threshold": 0.004, "max_image_size": 640}, "sfm.extraction")
     assert opts.sift.peak_threshold == pytest.approx(0.004) and opts.max_image_size == 640
     with pytest.raises(ConfigError, match="unknown pycolmap option 'sift.peak'.*peak_threshold"):
-        sfm.set_options(opts, {"sift.peak": 1}, "sfm.extraction")
+        colmap.set_options(opts, {"sift.peak": 1}, "sfm.extraction")
     with pytest.raises(ConfigError, match="bad value"):
-        sfm.set_options(opts, {"max_image_size": "big"}, "sfm.extraction")
+        colmap.set_options(opts, {"max_image_size": "big"}, "sfm.extraction")
 
 
 def test_sfm_config_validation():
@@ -306,7 +306,7 @@ def test_names_with_spaces_are_matched(tmp_path):
 
 def test_vocabulary_sample_grows_with_the_photos_up_to_its_cap():
     cfg = sfm.SfmConfig()
-    assert sfm._train_descriptors(cfg, 49) == 49 * cfg.retrieval_train_per_image
-    assert sfm._train_descriptors(cfg, 300) == cfg.retrieval_train_descriptors
+    assert pairing.train_descriptors(cfg, 49) == 49 * cfg.retrieval_train_per_image
+    assert pairing.train_descriptors(cfg, 300) == cfg.retrieval_train_descriptors
     with pytest.raises(ConfigError, match="retrieval_train_per_image"):
         from_dict(sfm.SfmConfig, {"retrieval_train_per_image": 0})

@@ -11,6 +11,7 @@ import pytest
 
 from mvs_pipeline.config import from_dict
 from mvs_pipeline.errors import ConfigError
+from mvs_pipeline.stages.sfm import mapping
 from mvs_pipeline.stages.sfm import pairing as sfm_pairing
 from mvs_pipeline.stages.sfm import stage as sfm
 from mvs_pipeline.stages.sfm.pairing import (
@@ -42,7 +43,7 @@ def test_exhaustive_and_sequential_counts():
     assert len(pairs) == 66 and len(set(pairs)) == 66 and all(a < b for a, b in pairs)
     seq = sequential_pairs(names, 2, quadratic=False)
     assert len(seq) == 11 + 10
-    assert sfm.image_pairs(names, "sequential", 3) == sequential_pairs(sorted(names), 3)
+    assert sfm_pairing.image_pairs(names, "sequential", 3) == sequential_pairs(sorted(names), 3)
 
 
 def test_retrieval_pairs_grow_linearly():
@@ -146,21 +147,21 @@ def test_pairing_options_are_validated():
 def test_mapper_options():
     import pycolmap
 
-    opts = sfm.mapper_options(from_dict(sfm.SfmConfig, {"mapper": "global", "num_threads": 1, "seed": 3,
+    opts = mapping.mapper_options(from_dict(sfm.SfmConfig, {"mapper": "global", "num_threads": 1, "seed": 3,
                                                         "mapping": {"mapper.ba_num_iterations": 2}}))
     assert isinstance(opts, pycolmap.GlobalPipelineOptions)
     assert opts.mapper.ba_num_iterations == 2 and opts.num_threads == 1 and opts.random_seed == 3
     assert not opts.mapper.global_positioning.use_gpu
-    assert isinstance(sfm.mapper_options(sfm.SfmConfig()), pycolmap.IncrementalPipelineOptions)
+    assert isinstance(mapping.mapper_options(sfm.SfmConfig()), pycolmap.IncrementalPipelineOptions)
     with pytest.raises(ConfigError, match="unknown pycolmap option 'mapper.init_min_tri_angle'"):
         # an incremental-only option under the global mapper
-        sfm.mapper_options(from_dict(sfm.SfmConfig, {"mapper": "global",
+        mapping.mapper_options(from_dict(sfm.SfmConfig, {"mapper": "global",
                                                      "mapping": {"mapper.init_min_tri_angle": 8}}))
 
 
 def test_global_adjustments_are_pruned_from_prune_min_images_photos():
     def pruned(num_images: int, **over) -> bool:
-        opts = sfm.mapper_options(from_dict(sfm.SfmConfig, over), num_images)
+        opts = mapping.mapper_options(from_dict(sfm.SfmConfig, over), num_images)
         return opts.mapper.ba_global_ignore_redundant_points3D
 
     assert not pruned(99) and pruned(100) and pruned(300)  # auto, from 100 photos
