@@ -193,9 +193,10 @@ def eval_dtu(root: Path, weights: Path, refs: list[int], max_size: int, ps_flat:
         if isinstance(m, torch.nn.Module):
             pred = DepthPredictor(m, device="cpu", max_image_size=max_size)
         elif isinstance(m, Refined) and isinstance(m.base, torch.nn.Module):
-            pred = DepthPredictor(m.base, device="cpu", max_image_size=max_size, **REFINE["mvster"])
+            pred = DepthPredictor(m.base, device="cpu", max_image_size=max_size, refinement=REFINEMENT["mvster"])
         elif isinstance(m, Refined):
-            pred = PlaneSweepPredictor(m.base, device="cpu", max_image_size=max_size, **REFINE["planesweep"])
+            pred = PlaneSweepPredictor(m.base, device="cpu", max_image_size=max_size,
+                                       refinement=REFINEMENT["planesweep"])
         else:
             pred = PlaneSweepPredictor(m, device="cpu", max_image_size=max_size)
         conf_thr = 0.5

@@ -31,8 +31,8 @@ from ..geometry import pixel_grid
 
 @dataclass(frozen=True)
 class NCCConfig:
-    """Options of the scores (:class:`~mvs_pipeline.photometric.sweep.PlaneSweepConfig` carries the same
-    fields, and either may be passed)."""
+    """Options of the scores: the plane sweep (``PlaneSweepConfig.ncc``), the local search and the
+    refinement (``Refinement.ncc``) all take one of these."""
 
     window: int = 7
     """Window side in pixels (odd)."""

@@ -13,23 +13,27 @@ Shape key: V views (reference first), N candidates, H, W.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import ClassVar
 
 import torch
 import torch.nn.functional as F
 
-from .ncc import ncc_bytes_per_pixel, ncc_scores
+from ..config import Bounds, check_bounds
+from .bounds import REFINEMENT_BOUNDS
+from .ncc import NCCConfig, ncc_bytes_per_pixel, ncc_scores
 from .search import refine_depth
-from .sweep import PlaneSweepConfig, coarse_plane_sweep
+from .sweep import coarse_plane_sweep
 
 SPREAD = 4
 """Propagation distance in pixels: each round offers a pixel the depths found SPREAD and 3 * SPREAD
 pixels away in the four axis and the four diagonal directions."""
 
 DIRECTIONS = ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (-1, -1), (1, -1), (-1, 1))
-"""(dy, dx) unit steps of propagation. The diagonals (16 candidates a round, not 8) lift DTU scan24's
-consistency after two rounds from 89.7 to 91.0 % (MVSTER v5) and 90.1 to 91.1 % (plane sweep), more
-than a third round along the axes does (90.6, 90.4 %) for the same time (docs/dense.md)."""
+"""(dy, dx) unit steps of propagation. The diagonals (16 candidates a round, not 8) lifted DTU scan24's
+consistency after two rounds from 89.7 to 91.0 % (with the v5 weights shipped when this was measured)
+and 90.1 to 91.1 % (plane sweep, no weights), more than a third round along the axes did (90.6, 90.4 %)
+for the same time (docs/dense.md)."""
 
 
 def propagation_offsets(spread: int = SPREAD) -> list[tuple[int, int]]:
@@ -44,14 +48,16 @@ def propagation_offsets(spread: int = SPREAD) -> list[tuple[int, int]]:
 
 SWEEP_FACTOR = 2
 """Size reduction of the coarse plane sweep that gives :class:`Refinement` its second start (``sweep``):
-a plane there costs a quarter of a full-size one. On DTU scan24 (MVSTER v5, 64 planes) factor 2 gives
-91.9 % consistency, factor 4 91.6 %, no second start 91.0 % (docs/dense.md)."""
+a plane there costs a quarter of a full-size one. On DTU scan24 (64 planes, measured with the v5 weights
+of the time) factor 2 gave 91.9 % consistency, factor 4 91.6 %, no second start 91.0 %; with the shipped
+v10 weights no second start still loses 2.6 points on DTU-30 (docs/dense.md)."""
 
 SWEEP_MIN_NCC = 0.6
 """The second start replaces the first only where its NCC is also at least this: where the first
 start's NCC is low because the truth is hard to match (occluded in a source, a highlight), the coarse
-sweep finds a wrong depth that matches better. Held-out synthetic `>3%` (MVSTER v5): no second start
-6.9 %, ungated 9.9 %, gate 0.5 7.0 %, 0.6 6.4 %; DTU scan24 91.9 % ungated, 92.0 % at 0.5 and 0.6."""
+sweep finds a wrong depth that matches better. Held-out synthetic `>3%` (measured with the v5 weights of
+the time): no second start 6.9 %, ungated 9.9 %, gate 0.5 7.0 %, 0.6 6.4 %; DTU scan24 91.9 % ungated,
+92.0 % at 0.5 and 0.6 (docs/dense.md; not measured again since)."""
 
 
 def round_steps(steps: int) -> int:
@@ -74,7 +80,7 @@ def shifted_depths(depth: torch.Tensor, offsets: list[tuple[int, int]]) -> torch
 
 
 def propagate_depth(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth: torch.Tensor,
-                    score: torch.Tensor, spread: int = SPREAD, cfg: PlaneSweepConfig | None = None
+                    score: torch.Tensor, spread: int = SPREAD, cfg: NCCConfig | None = None
                     ) -> tuple[torch.Tensor, torch.Tensor]:
     """One propagation round: (depth [H,W], score [H,W]) where each pixel keeps its depth or takes the
     neighbour depth (``spread`` and 3 x ``spread`` pixels away, eight directions) with the higher NCC.
@@ -86,7 +92,7 @@ def propagate_depth(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch
         raise ValueError(f"propagation spread must be >= 1 pixel, got {spread}")
     cands = shifted_depths(depth, propagation_offsets(spread))
     cands = torch.where(cands > 0, cands, depth[None])  # an invalid neighbour offers nothing new
-    scores = ncc_scores(images.float(), K.float(), cam_from_world.float(), cands, cfg or PlaneSweepConfig())
+    scores = ncc_scores(images.float(), K.float(), cam_from_world.float(), cands, cfg or NCCConfig())
     best, idx = scores.to(depth.device).max(0)
     take = (best > score) & (depth > 0)
     return (torch.where(take, cands.gather(0, idx[None])[0], depth),
@@ -94,7 +100,7 @@ def propagate_depth(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch
 
 
 def photometric_refine(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth: torch.Tensor,
-                       rel_range: float, steps: int, rounds: int, cfg: PlaneSweepConfig | None = None,
+                       rel_range: float, steps: int, rounds: int, cfg: NCCConfig | None = None,
                        second: torch.Tensor | None = None, second_min_score: float = -1.0
                        ) -> tuple[torch.Tensor, torch.Tensor]:
     """Refined (depth [H,W], NCC [H,W]): a local search of ``steps`` hypotheses within +-``rel_range``
@@ -128,8 +134,10 @@ def refine_hypotheses(steps: int, rounds: int, sweep: int = 0) -> int:
 
 @dataclass(frozen=True)
 class Refinement:
-    """The refinement as a depth method runs it (the depth stage's ``refine``, ``refine_steps``,
-    ``refine_rounds`` and, for MVSTER, ``refine_sweep``); false when off (``rel_range`` 0).
+    """The refinement as a depth method runs it, from the depth stage's config (``refine``,
+    ``refine_steps``, ``refine_rounds`` and, for MVSTER, ``refine_sweep``: ``DepthConfig.refinement``)
+    through the predictor to the NCC kernel, scoring with ``ncc``; false when off (``rel_range`` 0).
+    Its ranges are :data:`~.bounds.REFINEMENT_BOUNDS`, the config's too.
 
     ``sweep`` > 0: a plane sweep of that many planes at 1 / :data:`SWEEP_FACTOR` of the size gives a second
     start (:func:`photometric_refine`'s ``second``), so a large region that the first depth got wrong
@@ -142,14 +150,20 @@ class Refinement:
     """
 
     rel_range: float = 0.0
+    """Half-width of the first local search, relative, in inverse depth (0 = off)."""
     steps: int = 13
+    """Hypotheses of the first local search."""
     rounds: int = 2
+    """Rounds of neighbour propagation, each followed by a narrower search."""
     sweep: int = 0
+    """Planes of the coarse plane sweep that gives a second start (0 = none)."""
+    ncc: NCCConfig = field(default_factory=NCCConfig)
+    """How every hypothesis is scored (the coarse sweep's too)."""
+
+    BOUNDS: ClassVar[dict[str, Bounds]] = REFINEMENT_BOUNDS
 
     def __post_init__(self) -> None:
-        if not 0 <= self.rel_range < 1 or (self.rel_range > 0 and self.steps < 3) or self.rounds < 0 or self.sweep < 0:
-            raise ValueError(f"refine must be in [0, 1), refine_steps >= 3, refine_rounds >= 0 and refine_sweep >= 0, "
-                             f"got {self.rel_range}, {self.steps}, {self.rounds}, {self.sweep}")
+        check_bounds(self)
 
     def __bool__(self) -> bool:
         return self.rel_range > 0
@@ -164,9 +178,9 @@ class Refinement:
         first local search, a propagation round's candidates or the coarse sweep (per full-size pixel),
         whichever needs the most."""
         largest = max(self.steps, len(propagation_offsets()))
-        peak = ncc_bytes_per_pixel(num_views, largest, min(PlaneSweepConfig.chunk, largest))
+        peak = ncc_bytes_per_pixel(num_views, largest, min(self.ncc.chunk, largest))
         if self.sweep:
-            coarse = ncc_bytes_per_pixel(num_views, self.sweep, min(PlaneSweepConfig.chunk, self.sweep))
+            coarse = ncc_bytes_per_pixel(num_views, self.sweep, min(self.ncc.chunk, self.sweep))
             peak = max(peak, -(-coarse // SWEEP_FACTOR ** 2))
         return peak
 
@@ -180,8 +194,7 @@ class Refinement:
         return {"refine": float(self.rel_range), **on}
 
     def __call__(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth: torch.Tensor,
-                 cfg: PlaneSweepConfig | None = None, depth_range: tuple[float, float] | None = None
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
+                 depth_range: tuple[float, float] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """:func:`photometric_refine` with these settings (call only when on); ``depth_range`` (min, max)
         is needed when ``sweep`` > 0."""
         second = None
@@ -189,6 +202,6 @@ class Refinement:
             if depth_range is None:
                 raise ValueError("a refinement with a coarse sweep needs the depth range")
             second = coarse_plane_sweep(images, K, cam_from_world, float(depth_range[0]), float(depth_range[1]),
-                                        self.sweep, SWEEP_FACTOR, cfg)
-        return photometric_refine(images, K, cam_from_world, depth, self.rel_range, self.steps, self.rounds, cfg,
-                                  second, SWEEP_MIN_NCC)
+                                        self.sweep, SWEEP_FACTOR, self.ncc)
+        return photometric_refine(images, K, cam_from_world, depth, self.rel_range, self.steps, self.rounds,
+                                  self.ncc, second, SWEEP_MIN_NCC)

@@ -14,7 +14,7 @@ Shape key: V views, D hypotheses, H, W. Vectorised torch; planes are processed i
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -32,12 +32,8 @@ class PlaneSweepConfig:
     """Planes of the flat schedule."""
     stage_planes: list[int] = field(default_factory=lambda: [8, 8, 4, 4])
     """Hypotheses per stage of the cascade schedule."""
-    window: int = NCCConfig.window
-    """NCC window side (odd)."""
-    top_k: int = NCCConfig.top_k
-    """Average the best k source views per pixel and hypothesis (occlusion robustness)."""
-    chunk: int = NCCConfig.chunk
-    """Hypotheses scored at once (memory vs speed)."""
+    ncc: NCCConfig = field(default_factory=NCCConfig)
+    """How each hypothesis is scored (window, best k sources, chunk)."""
     subplane: bool = True
     """Flat schedule: refine the winning plane by a parabola through its NCC and its two neighbours'
     (in inverse depth), so depth is not quantised to the plane spacing (which is several percent of the
@@ -64,7 +60,7 @@ def plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Ten
     if cfg.schedule == "flat":
         planes = inverse_depth_planes(depth_min, depth_max, cfg.num_planes)
         hyp = planes[:, None, None].expand(-1, H, W)
-        scores = ncc_scores(images, K, cam_from_world, hyp, cfg)
+        scores = ncc_scores(images, K, cam_from_world, hyp, cfg.ncc)
         best, idx = scores.max(0)
         if not cfg.subplane or cfg.num_planes < 3:
             return {"depth": planes[idx], "confidence": best, "hypotheses_total": cfg.num_planes}
@@ -78,7 +74,7 @@ def plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Ten
     for n in cfg.stage_planes:
         steps = torch.linspace(0, 1, n, dtype=torch.float64)[:, None, None]
         inv = inv_lo[None] + (inv_hi - inv_lo)[None] * steps  # far to near
-        scores = ncc_scores(images, K, cam_from_world, (1.0 / inv).float(), cfg)
+        scores = ncc_scores(images, K, cam_from_world, (1.0 / inv).float(), cfg.ncc)
         best, idx = scores.max(0)
         inv_best = inv.gather(0, idx[None])[0]
         itv = (inv_hi - inv_lo) / max(n - 1, 1)
@@ -110,7 +106,7 @@ def downscale_views(images: torch.Tensor, K: torch.Tensor, factor: int) -> tuple
 
 @torch.no_grad()
 def coarse_plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth_min: float,
-                       depth_max: float, num_planes: int, factor: int = 2, cfg: PlaneSweepConfig | None = None
+                       depth_max: float, num_planes: int, factor: int = 2, ncc: NCCConfig | None = None
                        ) -> torch.Tensor:
     """Depth [H,W] of a flat plane sweep of ``num_planes`` planes run at 1/``factor`` of the size of
     images [V,3,H,W] (K [V,3,3], cam_from_world [V,4,4]), its inverse depth upsampled bilinearly; the
@@ -120,12 +116,12 @@ def coarse_plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: to
     the surface, so it finds the right depth over a large surface that another start got wrong
     (:func:`~.refinement.photometric_refine`'s second start), though not its detail.
     """
-    cfg = cfg or PlaneSweepConfig()
+    ncc = ncc or NCCConfig()
     H, W = images.shape[-2:]
-    if H // factor < cfg.window or W // factor < cfg.window:
-        factor = max(1, min(H, W) // cfg.window)
+    if H // factor < ncc.window or W // factor < ncc.window:
+        factor = max(1, min(H, W) // ncc.window)
     small, Ks = downscale_views(images.float(), K.float(), factor)
-    sweep = replace(cfg, schedule="flat", num_planes=num_planes, subplane=True)
+    sweep = PlaneSweepConfig(schedule="flat", num_planes=num_planes, subplane=True, ncc=ncc)
     depth = plane_sweep(small, Ks, cam_from_world, depth_min, depth_max, sweep)["depth"]
     inv = F.interpolate((1.0 / depth)[None, None], size=(H, W), mode="bilinear", align_corners=False)[0, 0]
     return 1.0 / inv

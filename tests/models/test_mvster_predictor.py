@@ -6,8 +6,8 @@ from mvster_helpers import randomise_batchnorm
 from mvs_pipeline.errors import InputError, MVSError
 from mvs_pipeline.geometry.plane_scene import render_plane_scene
 from mvs_pipeline.models import DEFAULT_WEIGHTS, MVSTER, load_checkpoint, save_checkpoint
-from mvs_pipeline.photometric.ncc import ncc_scores
-from mvs_pipeline.photometric.sweep import PlaneSweepConfig
+from mvs_pipeline.photometric.ncc import NCCConfig, ncc_scores
+from mvs_pipeline.photometric.refinement import Refinement
 from mvs_pipeline.stages.depth.mvster import DepthPredictor, working_size
 
 
@@ -176,7 +176,7 @@ def test_refine_pulls_the_network_depth_onto_the_surface_with_an_ncc_confidence(
     gt = s.depth[0]
     net = _OffNetwork(gt)
     raw = DepthPredictor(net, device="cpu").predict(imgs, K, T, s.depth_min, s.depth_max)
-    pred = DepthPredictor(net, device="cpu", refine=0.03, refine_steps=13)
+    pred = DepthPredictor(net, device="cpu", refinement=Refinement(0.03, steps=13))
     res = pred.predict(imgs, K, T, s.depth_min, s.depth_max)
     ok = gt.numpy() > 0
     err_raw = np.abs(raw.depth - gt.numpy())[ok] / gt.numpy()[ok]
@@ -186,8 +186,8 @@ def test_refine_pulls_the_network_depth_onto_the_surface_with_an_ncc_confidence(
     # the confidence is the NCC at (about) the refined depth, clamped to [0, 1]
     x = torch.from_numpy(imgs).permute(0, 3, 1, 2).float() / 255
     ncc = ncc_scores(x, torch.from_numpy(K).float(), torch.from_numpy(T).float(),
-                     torch.from_numpy(res.depth)[None], PlaneSweepConfig())[0].clamp(0, 1).numpy()
+                     torch.from_numpy(res.depth)[None], NCCConfig())[0].clamp(0, 1).numpy()
     assert np.median(np.abs(res.confidence - ncc)) < 0.02
     assert res.confidence.min() >= 0 and res.confidence.max() <= 1
-    with pytest.raises(ValueError, match="refine"):
-        DepthPredictor(net, device="cpu", refine=1.5)
+    with pytest.raises(ValueError, match="rel_range"):
+        DepthPredictor(net, device="cpu", refinement=Refinement(1.5))

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 import torch
 
+from mvs_pipeline.photometric.ncc import NCCConfig
 from mvs_pipeline.photometric.sweep import PlaneSweepConfig, inverse_depth_planes, plane_sweep
 
 
@@ -30,7 +31,8 @@ def _fronto_parallel_views(depth: float, H: int = 48, W: int = 64):
 @pytest.mark.parametrize("schedule", ["flat", "cascade"])
 def test_plane_sweep_recovers_a_fronto_parallel_plane(schedule):
     images, K, poses = _fronto_parallel_views(500.0)
-    res = plane_sweep(images, K, poses, 300.0, 900.0, PlaneSweepConfig(schedule=schedule, num_planes=64, window=5))
+    res = plane_sweep(images, K, poses, 300.0, 900.0, PlaneSweepConfig(schedule=schedule, num_planes=64,
+                                                                ncc=NCCConfig(window=5)))
     d = res["depth"][4:-4, 23:-23]  # columns seen by both sources (disparity 20 px)
     assert (torch.abs(d - 500.0) < 0.02 * 500).float().mean() > 0.9
     assert res["confidence"].shape == (48, 64)
@@ -49,7 +51,8 @@ def test_subplane_refinement_beats_the_plane_spacing():
     images, K, poses = _fronto_parallel_views(true)
     errs = {}
     for sub in (False, True):
-        res = plane_sweep(images, K, poses, 300.0, 900.0, PlaneSweepConfig(num_planes=20, window=5, subplane=sub))
+        res = plane_sweep(images, K, poses, 300.0, 900.0, PlaneSweepConfig(num_planes=20, subplane=sub,
+                                                                             ncc=NCCConfig(window=5)))
         d = res["depth"][4:-4, 23:-23]
         errs[sub] = float(torch.median(torch.abs(d - true) / true))
     assert errs[False] > 0.01 and errs[True] < 0.5 * errs[False], errs
@@ -74,7 +77,7 @@ def test_refine_depth_pulls_a_noisy_depth_onto_the_plane():
     field = rng.choice([-1.0, 1.0], (4, 4)) * rng.uniform(0.012, 0.025, (4, 4))
     noisy = torch.from_numpy(500.0 * (1 + np.kron(field, np.ones((12, 16))))).float()
     noisy[:2] = 0.0  # invalid pixels stay invalid
-    cfg = PlaneSweepConfig(window=5)
+    cfg = NCCConfig(window=5)
     depth, score = refine_depth(images, K, poses, noisy, 0.03, 13, cfg)
     inner = (slice(4, -4), slice(23, -23))
     before = torch.abs(noisy[inner] - 500.0) / 500.0
@@ -99,7 +102,7 @@ def test_propagation_fixes_what_the_local_search_cannot_reach():
     start = torch.full((48, 64), 500.0)
     start[18:30, 24:40] = 540.0
     start[:2] = 0.0
-    cfg = PlaneSweepConfig(window=5)
+    cfg = NCCConfig(window=5)
     block = (slice(20, 28), slice(26, 38))
     local, _ = photometric_refine(images, K, poses, start, 0.03, 13, rounds=0, cfg=cfg)
     assert float((torch.abs(local[block] - 500.0) / 500.0).median()) > 0.04
@@ -118,22 +121,24 @@ def test_a_coarse_sweep_start_finds_what_a_wrong_start_everywhere_hides():
     from mvs_pipeline.photometric.sweep import coarse_plane_sweep
 
     images, K, poses = _fronto_parallel_views(500.0)
-    cfg = PlaneSweepConfig(window=5)
+    ncc = NCCConfig(window=5)
     start = torch.full((48, 64), 700.0)  # 40 % off everywhere: no neighbour has a better depth to offer
     start[:2] = 0.0
     inner = (slice(8, 40), slice(12, 40))  # seen by all three views
-    coarse = coarse_plane_sweep(images, K, poses, 300.0, 900.0, 32, 2, cfg)
+    coarse = coarse_plane_sweep(images, K, poses, 300.0, 900.0, 32, 2, ncc)
     assert coarse.shape == (48, 64)
     assert float((torch.abs(coarse[inner] - 500.0) / 500.0).median()) < 0.03
-    plain, _ = Refinement(0.03)(images, K, poses, start, cfg)
+    plain, _ = Refinement(0.03, ncc=ncc)(images, K, poses, start)
     assert float((torch.abs(plain[inner] - 500.0) / 500.0).median()) > 0.2
-    depth, score = Refinement(0.03, sweep=32)(images, K, poses, start, cfg, depth_range=(300.0, 900.0))
+    depth, score = Refinement(0.03, sweep=32, ncc=ncc)(images, K, poses, start, depth_range=(300.0, 900.0))
     assert (torch.abs(depth[inner] - 500.0) / 500.0 < 0.005).float().mean() > 0.9
     assert (depth[:2] == 0).all() and (score[:2] == -1).all()  # invalid stays invalid
     with pytest.raises(ValueError, match="needs the depth range"):
-        Refinement(0.03, sweep=32)(images, K, poses, start, cfg)
-    with pytest.raises(ValueError, match="refine_sweep"):
+        Refinement(0.03, sweep=32, ncc=ncc)(images, K, poses, start)
+    with pytest.raises(ValueError, match=r"sweep must be in \[0, 1024\]"):
         Refinement(0.03, sweep=-1)
+    with pytest.raises(ValueError, match=r"rel_range must be in \[0, 0.5\]"):  # the config's range, the only one
+        Refinement(0.6)
 
 
 def test_doctests_of_the_plane_sweep_and_the_refinement():
@@ -148,14 +153,15 @@ def test_doctests_of_the_plane_sweep_and_the_refinement():
 
 
 def test_plane_sweep_predictor_refines_its_depth_when_asked():
+    from mvs_pipeline.photometric.refinement import Refinement
     from mvs_pipeline.stages.depth.planesweep import PlaneSweepPredictor
 
     images, K, poses = _fronto_parallel_views(500.0)
     photos = images.permute(0, 2, 3, 1).numpy()  # [V,H,W,3] in [0,1]
     errs, infos = {}, {}
     for refine in (0.0, 0.03):
-        pred = PlaneSweepPredictor(PlaneSweepConfig(num_planes=12, window=5), device="cpu", max_image_size=64,
-                                   refine=refine)
+        pred = PlaneSweepPredictor(PlaneSweepConfig(num_planes=12, ncc=NCCConfig(window=5)), device="cpu",
+                                   max_image_size=64, refinement=Refinement(refine))
         r = pred.predict(photos, K.numpy(), poses.numpy(), 300.0, 900.0)
         errs[refine] = float(np.median(np.abs(r.depth[4:-4, 23:-23] - 500.0) / 500.0))
         infos[refine] = pred.info
@@ -163,5 +169,6 @@ def test_plane_sweep_predictor_refines_its_depth_when_asked():
     assert errs[0.03] < 0.5 * errs[0.0], errs
     assert infos[0.0]["refine"] == 0.0 and "refine_rounds" not in infos[0.0]
     assert infos[0.03]["refine_rounds"] == 2
-    with pytest.raises(ValueError, match="refine_rounds >= 0"):
-        PlaneSweepPredictor(refine=0.03, refine_rounds=-1)
+    assert pred.refinement.ncc == NCCConfig(window=5)  # the refinement scores as the sweep does
+    with pytest.raises(ValueError, match="rounds must be"):
+        PlaneSweepPredictor(refinement=Refinement(0.03, rounds=-1))

@@ -275,7 +275,7 @@ def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     teacher = PlaneSweepPredictor(PlaneSweepConfig(num_planes=cfg.teacher_planes), device=depth_cfg.device,
-                                  max_image_size=cfg.resolution, **depth_cfg.refine_options("planesweep"))
+                                  max_image_size=cfg.resolution, refinement=depth_cfg.refinement("planesweep"))
     compute_maps(ws, teacher, names, views, cameras, ws.adapt_teacher_dir, depth_cfg.num_views, "adapt teacher")
     times["teacher_s"] = round(time.perf_counter() - t0, 1)
 
@@ -304,7 +304,7 @@ def run(ws: Workspace, cfg: AdaptConfig, depth_cfg=None) -> dict[str, Any]:
     # teacher's are fewer, for speed), the photometric refinement
     check_size = depth_cfg.max_image_size
     as_run = {"device": depth_cfg.device, "max_image_size": check_size}
-    ps_run, mv_run = ({**as_run, **depth_cfg.refine_options(m)} for m in ("planesweep", "mvster"))
+    ps_run, mv_run = ({**as_run, "refinement": depth_cfg.refinement(m)} for m in ("planesweep", "mvster"))
     candidates = {"teacher": PlaneSweepPredictor(PlaneSweepConfig(num_planes=depth_cfg.planes), **ps_run),
                   "unadapted": DepthPredictor.from_weights(init, **mv_run),
                   "adapted": DepthPredictor.from_weights(ws.adapt_weights_path, **mv_run)}

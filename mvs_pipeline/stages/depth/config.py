@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar, Literal
 
 from ...config import Bounds, check_bounds
+from ...photometric.bounds import REFINEMENT_BOUNDS
 from .method import DepthMethod
 
 if TYPE_CHECKING:
@@ -21,9 +22,9 @@ starts from a full sweep already)."""
 
 AUTO_METHOD = "mvster"
 """What ``method: auto`` runs without explicit weights: the method that gives the better cloud, MVSTER
-with its photometric refinement and second start since the shipped v5 weights do (DTU scan24, the
-rendered orbit and the demo, in about half the plane sweep's time; docs/dense.md). It was the plane
-sweep while the weights were worse."""
+with its photometric refinement and second start. With the shipped v10 weights, DTU scan24 five views:
+92.2 % consistent and synthetic `>3%` 5.94 %, against the plane sweep's 91.5 % and 6.36 % (docs/dense.md,
+README "Weights"). It was the plane sweep while the weights were worse."""
 
 
 @dataclass
@@ -46,7 +47,7 @@ class DepthConfig:
     num_threads: int = 0
     """torch threads on CPU (0 = leave torch's setting)."""
     method: Literal["auto", "mvster", "planesweep"] = "auto"
-    """'mvster' (the network), 'planesweep' (the classical NCC plane sweep of mvs_pipeline.baseline: no
+    """'mvster' (the network), 'planesweep' (the classical NCC plane sweep, mvs_pipeline.photometric.sweep: no
     weights, about twice as slow, no learned prior) or 'auto': the one that gives the better cloud, which
     is MVSTER with the shipped weights (README "Weights") and always when ``weights`` names a checkpoint."""
     weights: str | None = None
@@ -55,8 +56,9 @@ class DepthConfig:
     """Photometric refinement of either method's depth: search +-refine (relative, in inverse depth)
     around it by the plane sweep's NCC, keep the best (sub-step) depth, then ``refine_rounds`` rounds of
     neighbour propagation; the final NCC is the confidence (docs/dense.md, "Photometric refinement").
-    0 = off (MVSTER: the network's own depth and stage-4 probability). On by default: on DTU scan24 it
-    lifts MVSTER v5's consistency 37.4 -> 91.0 % and the plane sweep's 78.5 -> 91.1 %."""
+    0 = off (MVSTER: the network's own depth and stage-4 probability). On by default: on DTU scan24 five
+    views it takes the shipped v10 network's consistency from 45.0 % alone to 92.2 % (with the second
+    start) and the plane sweep's from 78.5 to 91.5 % (docs/dense.md)."""
     refine_steps: int = 13
     """refine > 0: hypotheses of the first local search (each later round searches +-refine / 2 with
     half as many)."""
@@ -70,7 +72,8 @@ class DepthConfig:
     start of the first search (a pixel takes it where its NCC is higher and at least 0.6), so that a
     region the network got wrong by more than the search and the propagation reach is found again; 0 =
     off. It costs about 29 more NCC hypotheses per pixel (59 -> 88, still fewer than the plane sweep's
-    96 + 59) and lifts MVSTER v5's DTU scan24 consistency 91.0 -> 92.0 % (docs/dense.md)."""
+    96 + 59); with the shipped v10 weights, DTU-30 through the pipeline, 0 saves 8 s of 69 s but loses
+    consistency 89.32 -> 86.71 % and 3 % of the points (docs/training.md, phase 12)."""
     planes: int = 96
     """method planesweep: inverse-depth planes."""
     adapt: Literal["off", "on"] = "off"
@@ -99,8 +102,9 @@ class DepthConfig:
     BOUNDS: ClassVar[dict[str, Bounds]] = {
         "num_views": Bounds(2, 64), "max_image_size": Bounds(64, 16384), "memory_limit_gb": Bounds(0),
         "preview_size": Bounds(16, 4096), "image_cache": Bounds(2), "num_threads": Bounds(0, 1024),
-        "planes": Bounds(2, 1024), "refine": Bounds(0, 0.5), "refine_steps": Bounds(3, 256),
-        "refine_rounds": Bounds(0, 16), "refine_sweep": Bounds(0, 1024),
+        "planes": Bounds(2, 1024), "refine": REFINEMENT_BOUNDS["rel_range"],
+        "refine_steps": REFINEMENT_BOUNDS["steps"], "refine_rounds": REFINEMENT_BOUNDS["rounds"],
+        "refine_sweep": REFINEMENT_BOUNDS["sweep"],
         "ray_workers": Bounds(0, 100000), "ray_threads": Bounds(1, 1024),
         "ray_gpus": Bounds(0, 64), "ray_retries": Bounds(0, 100),
     }
@@ -109,12 +113,12 @@ class DepthConfig:
         check_bounds(self)
 
     def refine_options(self, method: str) -> dict[str, float | int]:
-        """The refinement keyword arguments of ``method``'s predictor ('mvster' or 'planesweep')."""
+        """The refinement keys of ``method`` ('mvster' or 'planesweep') and their values, as recorded."""
         return {k: getattr(self, k) for k in METHOD_REFINE_KEYS[method]}
 
     def refinement(self, method: str) -> Refinement:
-        """``method``'s refinement as :class:`~mvs_pipeline.photometric.refinement.Refinement` (its cost, its
-        info)."""
+        """``method``'s refinement as :class:`~mvs_pipeline.photometric.refinement.Refinement`, the one object
+        its predictor gets and runs."""
         from ...photometric.refinement import Refinement
 
         opts = self.refine_options(method)
@@ -141,7 +145,7 @@ def _build_mvster(cfg: DepthConfig) -> DepthMethod:
     from .mvster import DepthPredictor
 
     return DepthPredictor.from_weights(cfg.weights, device=cfg.device, max_image_size=cfg.max_image_size,
-                                       **cfg.refine_options("mvster"))
+                                       refinement=cfg.refinement("mvster"))
 
 
 def _build_planesweep(cfg: DepthConfig) -> DepthMethod:
@@ -149,7 +153,7 @@ def _build_planesweep(cfg: DepthConfig) -> DepthMethod:
     from .planesweep import PlaneSweepPredictor
 
     return PlaneSweepPredictor(PlaneSweepConfig(num_planes=cfg.planes), device=cfg.device,
-                               max_image_size=cfg.max_image_size, **cfg.refine_options("planesweep"))
+                               max_image_size=cfg.max_image_size, refinement=cfg.refinement("planesweep"))
 
 
 METHODS: dict[str, MethodSpec] = {

@@ -50,9 +50,8 @@ class DepthPredictor:
     """Runs an MVSTER on one reference view plus sources; resizing, device and precision handled here."""
 
     def __init__(self, model: MVSTER, device: str | torch.device = "auto", max_image_size: int = 1152,
-                 autocast: bool = False, refine: float = 0.0, refine_steps: int = 13, refine_rounds: int = 2,
-                 refine_sweep: int = 0):
-        self.refinement = Refinement(refine, refine_steps, refine_rounds, refine_sweep)
+                 autocast: bool = False, refinement: Refinement | None = None):
+        self.refinement = refinement if refinement is not None else Refinement()
         self.device = resolve_device(device)
         if self.device.type == "cpu":
             reuse_freed_memory()
@@ -63,8 +62,7 @@ class DepthPredictor:
 
     @classmethod
     def from_weights(cls, path: Path | str | None = None, device: str | torch.device = "auto",
-                     max_image_size: int = 1152, autocast: bool = False, refine: float = 0.0,
-                     refine_steps: int = 13, refine_rounds: int = 2, refine_sweep: int = 0,
+                     max_image_size: int = 1152, autocast: bool = False, refinement: Refinement | None = None,
                      **overrides) -> DepthPredictor:
         """Predictor from a checkpoint; ``None`` = the weights shipped in the package."""
         from ...models.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
@@ -76,8 +74,7 @@ class DepthPredictor:
                                "`mvs-recon train` first")
             path = DEFAULT_WEIGHTS
         model, info = load_checkpoint(path, **overrides)
-        pred = cls(model, device=device, max_image_size=max_image_size, autocast=autocast, refine=refine,
-                   refine_steps=refine_steps, refine_rounds=refine_rounds, refine_sweep=refine_sweep)
+        pred = cls(model, device=device, max_image_size=max_image_size, autocast=autocast, refinement=refinement)
         pred.info = {"method": "mvster", **info, **pred.refinement.info}
         return pred
 

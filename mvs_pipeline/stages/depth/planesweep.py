@@ -10,6 +10,8 @@ propagation), and the confidence is the NCC after it.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import torch
 
@@ -21,15 +23,16 @@ from .method import DepthPrediction, check_views, prepare_views, resolve_device,
 
 class PlaneSweepPredictor:
     """Winner-take-all NCC plane sweep over ``num_planes`` inverse-depth planes, optionally refined
-    (``refine``, ``refine_steps``, ``refine_rounds`` as :class:`~mvs_pipeline.stages.depth.mvster.DepthPredictor`'s)."""
+    (``refinement``, as :class:`~mvs_pipeline.stages.depth.mvster.DepthPredictor`'s), the refinement
+    scoring with the sweep's own NCC options."""
 
     def __init__(self, cfg: PlaneSweepConfig | None = None, device: str | torch.device = "auto",
-                 max_image_size: int = 1152, refine: float = 0.0, refine_steps: int = 13, refine_rounds: int = 2):
-        self.refinement = Refinement(refine, refine_steps, refine_rounds)
+                 max_image_size: int = 1152, refinement: Refinement | None = None):
         self.cfg = cfg or PlaneSweepConfig()
+        self.refinement = replace(refinement if refinement is not None else Refinement(), ncc=self.cfg.ncc)
         self.device = resolve_device(device)
         self.max_image_size = int(max_image_size)
-        self.info = {"method": "planesweep", "num_planes": self.cfg.num_planes, "window": self.cfg.window,
+        self.info = {"method": "planesweep", "num_planes": self.cfg.num_planes, "window": self.cfg.ncc.window,
                      **self.refinement.info}
 
     def working_size(self, height: int, width: int) -> tuple[int, int]:
@@ -38,7 +41,7 @@ class PlaneSweepPredictor:
     def estimate_memory(self, height: int, width: int, num_views: int) -> int:
         """Peak bytes: warped chunk of sources plus their windowed statistics (float32), and the score volume."""
         h, w = self.working_size(height, width)
-        return int(300e6 + h * w * ncc_bytes_per_pixel(num_views, self.cfg.num_planes, self.cfg.chunk))
+        return int(300e6 + h * w * ncc_bytes_per_pixel(num_views, self.cfg.num_planes, self.cfg.ncc.chunk))
 
     def predict(self, images, K, cam_from_world, depth_min: float, depth_max: float) -> DepthPrediction:
         """Depth and NCC confidence of view 0 (arguments as DepthMethod.predict)."""
@@ -52,7 +55,7 @@ class PlaneSweepPredictor:
             out = plane_sweep(imgs[0], K_t, T_t, float(depth_min), float(depth_max), self.cfg)
             depth, conf = out["depth"], out["confidence"]
             if self.refinement:
-                depth, conf = self.refinement(imgs[0], K_t, T_t, depth, self.cfg)
+                depth, conf = self.refinement(imgs[0], K_t, T_t, depth)
         depth = depth.float().cpu().numpy().astype(np.float32)
         conf = conf.float().clamp(0, 1).cpu().numpy().astype(np.float32)
         return DepthPrediction(depth=depth, confidence=conf, K=Ks[0], size=size, photo_size=(H, W))
