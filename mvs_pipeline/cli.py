@@ -10,7 +10,8 @@ import sys
 
 import typer
 
-from .commands import eval_app, register_all
+from .commands import eval_app
+from .commands.registry import register_all
 from .errors import MVSError
 
 app = typer.Typer(

@@ -1,5 +1,6 @@
-"""CLI command modules. Each defines ``register(app)`` adding its commands to the typer app;
-``eval_app`` is the shared ``mvs-recon eval ...`` group."""
+"""CLI command modules. Each defines ``register(app)`` adding its commands to the typer app
+(:func:`~.registry.register_all` calls them all); here the help texts they share and ``eval_app``,
+the shared ``mvs-recon eval ...`` group."""
 
 from __future__ import annotations
 
@@ -14,12 +15,3 @@ EXECUTOR_HELP = "Where depth runs: local (this process) or ray (a Ray cluster; p
 RAY_ADDRESS_HELP = "With --executor ray: the cluster's head HOST:PORT, or auto (an existing cluster only)."
 
 eval_app = typer.Typer(help="Evaluate depth maps or point clouds against ground truth.", no_args_is_help=True)
-
-
-def register_all(app: typer.Typer) -> None:
-    # recon: run, sfm, views, info | dense: depth, fuse, mesh, export, eval cloud |
-    # training: synth, train, eval depth | labels: pseudo-labels | report: report
-    from . import dense, labels, recon, report, training
-
-    for module in (recon, dense, training, labels, report):
-        module.register(app)

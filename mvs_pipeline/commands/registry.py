@@ -1,0 +1,15 @@
+"""Every command module's commands added to the typer app, in help order (apart from the package's
+``__init__``, which the command modules import for their shared help texts)."""
+
+from __future__ import annotations
+
+import typer
+
+
+def register_all(app: typer.Typer) -> None:
+    # recon: run, sfm, views, info | dense: depth, fuse, mesh, export, eval cloud |
+    # training: synth, train, eval depth | labels: pseudo-labels | report: report
+    from . import dense, labels, recon, report, training
+
+    for module in (recon, dense, training, labels, report):
+        module.register(app)
