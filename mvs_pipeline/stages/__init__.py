@@ -5,12 +5,12 @@ own work, and a :class:`~mvs_pipeline.stages.base.Stage` record ``STAGE`` naming
 around ``run`` (config recording and checks, skip when done, timing, summary) is
 :func:`~mvs_pipeline.stages.base.execute`, the same for every stage.
 
-    sfm    photos -> OUT/images, OUT/sfm/sparse          (stages/sfm.py)
+    sfm    photos -> OUT/images, OUT/sfm/sparse          (stages/sfm/)
     views  sparse model -> OUT/views/pairs.json          (stages/views.py)
-    adapt  images + views -> OUT/adapt/weights.pt        (stages/adapt.py, with depth.adapt: on)
-    depth  images + views -> OUT/depth/*.npy             (stages/depth.py)
+    adapt  images + views -> OUT/adapt/weights.pt        (stages/adapt/, with depth.adapt: on)
+    depth  images + views -> OUT/depth/*.npy             (stages/depth/)
     fuse   depth maps -> OUT/fused/fused.ply             (stages/fuse.py)
-    mesh   fused cloud -> OUT/mesh/mesh.ply              (stages/mesh.py)
+    mesh   fused cloud -> OUT/mesh/mesh.ply              (stages/mesh/)
 """
 
 from __future__ import annotations

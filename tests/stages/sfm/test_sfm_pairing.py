@@ -1,4 +1,4 @@
-"""Pair selection of the sfm stage (stages/sfm_pairing.py): counts, expansion, sequence detection, options,
+"""Pair selection of the sfm stage (stages/sfm/pairing.py): counts, expansion, sequence detection, options,
 and retrieval SfM end to end on a rendered street with shuffled names."""
 
 from __future__ import annotations
