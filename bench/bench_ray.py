@@ -29,7 +29,8 @@ sys.path.insert(0, str(REPO / "tests"))
 
 
 def start_cluster(cpus: int) -> float:
-    """A Ray cluster of ``cpus`` CPUs on 127.0.0.1 only (see tests/test_ray_executor.py); its start time."""
+    """A Ray cluster of ``cpus`` CPUs on 127.0.0.1 only (see tests/stages/depth/test_ray_executor.py); its start
+    time."""
     import ray
     from ray._private import ray_constants
 
@@ -61,7 +62,7 @@ def main() -> int:
     from scenes import render_scene, write_workspace
 
     from mvs_pipeline.pipeline import run_stage
-    from mvs_pipeline.stages.depth import DepthConfig
+    from mvs_pipeline.stages.depth.config import DepthConfig
 
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_ray_"))
     scene = render_scene("table", num_cams=args.images, width=args.width, height=args.height)

@@ -19,8 +19,8 @@ from mvs_pipeline.workspace import Workspace, config_changes
 
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLE = REPO / "examples" / "toy_orbit" / "images"
-# sfm, views and depth of five bundled photos at 192 px, made by landed main 2d50a14 (tests/data/README.md)
-OLD_WORKSPACE = REPO / "tests" / "data" / "workspace_2d50a14"
+# sfm, views and depth of five bundled photos at 192 px, made by landed main 2d50a14 (tests/fixtures/README.md)
+OLD_WORKSPACE = REPO / "tests" / "fixtures" / "workspace_2d50a14"
 OLD_PHOTOS = "/tmp/resume_fixture/photos"
 
 
