@@ -67,15 +67,44 @@ def watch_progress(count: Callable[[], int], total: int, desc: str, interval: fl
 
 @contextlib.contextmanager
 def colmap_log(path: Path) -> Iterator[None]:
-    """Send everything pycolmap (glog) writes to stderr into ``path`` while the block runs."""
+    """Send everything pycolmap (glog) writes to stderr into ``path`` while the block runs.
+
+    Only the file descriptor is redirected: for the block, ``sys.stderr`` is a copy of the terminal's
+    descriptor, so this package's log lines and progress bars (created inside the block, as the matching
+    bar is) still reach the terminal instead of the log file."""
     path.parent.mkdir(parents=True, exist_ok=True)
     sys.stderr.flush()
     saved = os.dup(2)
+    encoding = getattr(sys.stderr, "encoding", None) or "utf-8"
+    terminal = os.fdopen(os.dup(saved), "w", buffering=1, encoding=encoding, errors="replace")
+    previous = sys.stderr
     with open(path, "ab") as log:
         os.dup2(log.fileno(), 2)
+        sys.stderr = terminal
         try:
             yield
         finally:
-            sys.stderr.flush()
+            terminal.flush()
+            sys.stderr = previous
             os.dup2(saved, 2)
             os.close(saved)
+            terminal.close()
+
+
+class CallbackProgress:
+    """A progress bar advanced by a callback that pycolmap calls once per item (e.g. the incremental
+    mapper's ``next_image_callback``, once per registered image); ``total`` caps it."""
+
+    def __init__(self, total: int, desc: str) -> None:
+        self.total = total
+        self._bar = progress(range(total), desc=desc, total=total)
+        self.count = 0
+
+    def __call__(self) -> None:
+        if self.count < self.total:
+            self.count += 1
+            next(self._bar, None)
+
+    def close(self) -> None:
+        for _ in self._bar:
+            pass

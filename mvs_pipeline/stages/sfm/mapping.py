@@ -10,7 +10,7 @@ from ...errors import StageError
 from ...log import logger
 from ...workspace import Workspace
 from . import inputs
-from .colmap import colmap_log, set_options
+from .colmap import CallbackProgress, colmap_log, set_options
 from .config import MIN_REGISTERED, SfmConfig
 
 
@@ -38,7 +38,13 @@ def map_images(ws: Workspace, cfg: SfmConfig, staged: Path, num_images: int):
         if cfg.mapper == "global":
             models = pycolmap.global_mapping(ws.database_path, staged, work, options)
         else:
-            models = pycolmap.incremental_mapping(ws.database_path, staged, work, options)
+            bar = CallbackProgress(num_images, "sfm: mapping (registered)")
+            try:
+                models = pycolmap.incremental_mapping(ws.database_path, staged, work, options,
+                                                      initial_image_pair_callback=lambda: (bar(), bar()),
+                                                      next_image_callback=bar)
+            finally:
+                bar.close()
     if not models:
         shutil.rmtree(work, ignore_errors=True)
         raise StageError(
