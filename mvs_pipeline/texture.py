@@ -337,25 +337,42 @@ def photo_vertex_colors(vis: Visibility, vertices: np.ndarray, normals: np.ndarr
     return acc / np.where(seen, total, 1)[:, None], seen
 
 
-def _texture_mesh_copy(mesh, max_triangles: int):
-    """Legacy Open3D copy of ``mesh`` decimated to ``max_triangles``, cleaned of what the UV atlas
-    (which needs a manifold) refuses."""
+def _texture_mesh_copy(mesh, max_triangles: int) -> tuple[Any, dict[str, int]]:
+    """Legacy Open3D copy of ``mesh`` decimated to ``max_triangles`` and made manifold for the UV atlas
+    (which refuses edges of three or more triangles and bow-tie vertices) by splitting its vertices
+    per fan (:func:`~mvs_pipeline.geometry.manifold.split_non_manifold`): the cut keeps every
+    triangle but degenerate and duplicated ones. Returns the copy and what the split did."""
     import open3d as o3d
+
+    from .geometry.manifold import split_non_manifold
 
     out = o3d.geometry.TriangleMesh(mesh)
     if max_triangles > 0 and len(out.triangles) > max_triangles:
         out = out.simplify_quadric_decimation(max_triangles)
-    for _ in range(3):
-        out.remove_degenerate_triangles()
-        out.remove_duplicated_triangles()
-        out.remove_non_manifold_edges()
-        bad = np.asarray(out.get_non_manifold_vertices())
-        if len(bad) == 0:
-            break
-        out.remove_vertices_by_index(bad.tolist())
-    out.remove_unreferenced_vertices()
-    out.compute_vertex_normals()
-    return out
+    v = np.asarray(out.vertices, np.float64)
+    scale = float(np.linalg.norm(v.max(0) - v.min(0))) if len(v) else 1.0
+    # slivers below a 1e-7 relative side are degenerate to the atlas' float32 arithmetic
+    split = split_non_manifold(v, np.asarray(out.triangles), min_area=(1e-7 * scale) ** 2)
+    if len(split.faces) == 0:
+        raise StageError(f"the mesh has no triangle the UV atlas can take ({len(out.triangles)} before cleaning)")
+    clean = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(split.vertices),
+                                      o3d.utility.Vector3iVector(split.faces.astype(np.int32)))
+    if out.has_vertex_colors():
+        clean.vertex_colors = o3d.utility.Vector3dVector(np.asarray(out.vertex_colors)[split.source])
+    clean.compute_vertex_normals()
+    return clean, split.as_dict()
+
+
+def atlas_partitions(num_triangles: int) -> int:
+    """Partitions of ``compute_uvatlas``: one is often 10-20x slower than a few (isochart's global
+    stage), even on 10k triangles; a tiny mesh gets one (a partition must hold a triangle).
+
+    >>> atlas_partitions(1), atlas_partitions(500), atlas_partitions(150_000)
+    (1, 4, 7)
+    """
+    if num_triangles < 64:
+        return 1
+    return max(4, num_triangles // 20_000)
 
 
 def bake_atlas(tmesh, images: list[np.ndarray], Ks: list[np.ndarray], photos: list[PinholeCamera], size: int,
@@ -490,17 +507,17 @@ def texture_mesh(ws: Workspace, mesh, cfg: MeshConfig) -> dict[str, Any]:
                      f"{workers} threads needs ~{bake_memory_bytes(cfg.texture_size, workers) / 2**30:.1f} GB, "
                      "more than 80% of the memory available")
         logger.warning("mesh: %s", notes[-1])
-    tex_legacy = _texture_mesh_copy(mesh, cfg.texture_max_triangles)
+    tex_legacy, cleaning = _texture_mesh_copy(mesh, cfg.texture_max_triangles)
+    if any(cleaning.values()):
+        logger.info("mesh: texture copy made manifold: %s", ", ".join(f"{k} {v}" for k, v in cleaning.items()))
     tmesh = o3d.t.geometry.TriangleMesh.from_legacy(tex_legacy)
-    # one partition is often 10-20x slower than a few (isochart's global stage), even on 10k triangles
-    partitions = max(4, len(tex_legacy.triangles) // 20_000)
+    partitions = atlas_partitions(len(tex_legacy.triangles))
     try:
         stretch, charts, _ = tmesh.compute_uvatlas(size=size, gutter=2.0, max_stretch=1 / 6,
                                                    parallel_partitions=partitions,
                                                    nthreads=cfg.num_threads or 0)
     except RuntimeError as exc:
-        raise StageError(f"the UV atlas of the mesh failed ({str(exc).splitlines()[0]}); "
-                         "set mesh.texture: false to keep the untextured mesh") from None
+        raise StageError(f"the UV atlas of the mesh failed ({str(exc).splitlines()[0]})") from None
     t_atlas = time.perf_counter()
     fill = np.clip(colors[seen].mean(0) if seen.any() else np.full(3, 0.5), 0, 1).astype(np.float32)
     texture, bake_info = bake_atlas(tmesh, images, Ks, photos, size, fill)
@@ -515,6 +532,7 @@ def texture_mesh(ws: Workspace, mesh, cfg: MeshConfig) -> dict[str, Any]:
         "photos": [p.name for p in photos], "registered_photos": len(qualities),
         "texture_size": size, "triangles": len(tex_legacy.triangles),
         "vertices": len(tm.vertices), "charts": int(charts), "max_stretch": round(float(stretch), 4),
+        "manifold_cleaning": cleaning,
         "vertex_colour_fraction": round(float(seen.mean()), 4),
         "gains": {p.name: [round(float(v), 3) for v in g] for p, g in zip(photos, gains, strict=True)},
         **bake_info, "files": files, "notes": notes,

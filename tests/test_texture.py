@@ -336,5 +336,7 @@ def test_texture_mesh_copy_is_manifold():
     bowtie = a + b
     bowtie.merge_close_vertices(1e-9)
     assert not bowtie.is_vertex_manifold()
-    out = texture._texture_mesh_copy(bowtie, 0)
-    assert out.is_vertex_manifold() and out.is_edge_manifold() and len(out.triangles) > 0
+    out, cleaning = texture._texture_mesh_copy(bowtie, 0)
+    assert out.is_vertex_manifold() and out.is_edge_manifold()
+    # cut at the shared vertex, not deleted around it: both tetrahedra keep all their faces
+    assert len(out.triangles) == 8 and cleaning["split_vertices"] == 1, cleaning
