@@ -15,6 +15,7 @@ Layout (documented in README.md)::
     OUT/depth/<stem>.depth.npy, <stem>.conf.npy   float32 HxW, 0 = invalid
     OUT/fused/fused.ply                       fused coloured point cloud
     OUT/mesh/mesh.ply                         Poisson mesh (vertex colours)
+    OUT/mesh/mesh.json                        what made mesh.ply (written after it; a resume reuses the mesh)
     OUT/mesh/textured.obj, .mtl, .png, .glb   textured mesh (UV atlas + texture baked from the photos)
     OUT/report.html, OUT/report/              run report and its images
     OUT/<stage>/config.yaml, summary.json     resolved config of a stage; what it decided (marks it done)
@@ -210,6 +211,12 @@ class Workspace:
     @property
     def mesh_ply_path(self) -> Path:
         return self.mesh_dir / "mesh.ply"
+
+    @property
+    def mesh_info_path(self) -> Path:
+        """Written after mesh.ply: the config and cloud it was made from, so a run killed while
+        texturing resumes with the same mesh and redoes only the texture."""
+        return self.mesh_dir / "mesh.json"
 
     @property
     def textured_obj_path(self) -> Path:

@@ -126,8 +126,10 @@ def mesh(
                              mesh_texture=texture)
     typer.echo(f"{summary.get('vertices', 0)} vertices, {summary.get('triangles', 0)} triangles -> "
                f"{ws.mesh_ply_path}")
-    if summary.get("texture"):
-        tex = summary["texture"]
+    tex = summary.get("texture")
+    if isinstance(tex, dict) and "failed" in tex:
+        typer.echo(f"texturing failed ({tex['failed']}); {ws.mesh_ply_path} is the untextured mesh")
+    elif tex:
         typer.echo(f"textured: {tex['triangles']} triangles, {tex['texture_size']}x{tex['texture_size']} texture "
                    f"from {len(tex['photos'])} photos -> {ws.textured_obj_path}, {ws.textured_glb_path}")
 

@@ -65,6 +65,9 @@ def overview(d: RunData) -> Html:
         outputs = stage_outputs(d.ws, stage)
         if summary is not None:
             status = badge("done", "ok")
+            tex = summary.get("texture") if stage == "mesh" else None
+            if isinstance(tex, dict) and tex.get("failed"):
+                status += " " + badge("texture failed", "warn")
         elif outputs:
             status = badge("partial", "warn")
         elif stage == "adapt":
@@ -435,9 +438,12 @@ def mesh(d: RunData) -> Html:
 def _textured_mesh(d: RunData) -> Html:
     """The texture atlas and renders of the textured mesh (textured.glb), when the stage baked one."""
     t = d.textured
+    info = (d.summaries.get("mesh") or {}).get("texture") or {}
+    if isinstance(info, dict) and info.get("failed"):
+        return (tag("h3", "Textured mesh") + note(f"Texturing failed: {info['failed']}. mesh/mesh.ply above is the "
+                                                  "untextured mesh (its vertex colours come from the cloud).", "warn"))
     if t is None:
         return note(d.textured_error) if d.textured_error else ""
-    info = (d.summaries.get("mesh") or {}).get("texture") or {}
     atlas = plots.encode_png(t.texture if max(t.texture.shape[:2]) <= 1024 else t.texture[::2, ::2])
     secs = (info.get("seconds") or {}).get("total")
     cap = (f"{t.texture.shape[1]}x{t.texture.shape[0]} atlas, {len(t.faces):,} triangles"

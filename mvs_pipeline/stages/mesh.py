@@ -7,23 +7,33 @@ optional quadric decimation. Vertex colours are interpolated by Poisson from the
 With ``texture`` on (the default), :mod:`mvs_pipeline.texture` then bakes a textured copy
 (``textured.obj``/``.mtl``/``.png``, ``textured.glb``) from the registered photos and recolours the
 vertices from them. OBJ and GLB copies of the plain mesh are written through trimesh on request.
+
+mesh.ply is written (atomically, with ``mesh.json`` after it) before texturing starts: a run killed
+while texturing resumes from it and redoes only the texture, and a texturing failure is a warning
+that keeps the untextured mesh (the summary's ``texture.failed`` and the report say why).
 """
 
 from __future__ import annotations
 
+import json
+import re
+import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 
-from ..config import Bounds, check_bounds
-from ..errors import ConfigError, InputError, StageError
-from ..io.atomic import atomic_path
+from ..config import Bounds, check_bounds, to_dict
+from ..errors import ConfigError, InputError, MVSError, StageError
+from ..io.atomic import atomic_path, write_text_atomic
 from ..log import logger
 from ..workspace import Workspace
 from .base import Stage
 
 EXPORT_FORMATS = ("obj", "glb")
+STAGE_VOLATILE = ("num_threads",)
+"""Config keys that do not change the mesh (never a reason to refuse a rerun or to redo Poisson)."""
 
 
 @dataclass
@@ -140,23 +150,129 @@ def export_trimesh(ply_path, fmt: str):
     return out
 
 
+def _fused_identity(ws: Workspace) -> dict[str, int]:
+    """Size and modification time of the fused cloud: which cloud a mesh.ply was made from."""
+    st = ws.fused_ply_path.stat()
+    return {"bytes": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def _mesh_record(ws: Workspace, cfg: MeshConfig) -> dict[str, Any]:
+    return {"config": {k: v for k, v in to_dict(cfg).items() if k not in STAGE_VOLATILE},
+            "fused": _fused_identity(ws)}
+
+
+def _reusable_mesh(ws: Workspace, cfg: MeshConfig) -> tuple[Any, dict[str, Any]] | None:
+    """The mesh.ply of an interrupted run of this config on this cloud (e.g. killed while texturing),
+    with its summary so far; None when there is none or it does not match (then Poisson runs)."""
+    import open3d as o3d
+
+    if not (ws.mesh_ply_path.is_file() and ws.mesh_info_path.is_file()):
+        return None
+    try:
+        stored = json.loads(ws.mesh_info_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if {k: stored.get(k) for k in ("config", "fused")} != json.loads(json.dumps(_mesh_record(ws, cfg))):
+        return None
+    mesh = o3d.io.read_triangle_mesh(str(ws.mesh_ply_path))
+    info = stored.get("info") or {}
+    if len(mesh.triangles) == 0 or len(mesh.triangles) != info.get("triangles"):
+        return None
+    if not mesh.has_vertex_normals():
+        mesh.compute_vertex_normals()
+    return mesh, info
+
+
+def _clear(ws: Workspace) -> None:
+    """A fresh start (first run, changed config, new cloud): nothing of an earlier mesh is reused."""
+    for path in (ws.mesh_ply_path, ws.mesh_info_path, *_textured_paths(ws),
+                 *(ws.mesh_ply_path.with_suffix(f".{fmt}") for fmt in EXPORT_FORMATS)):
+        path.unlink(missing_ok=True)
+
+
+def _textured_paths(ws: Workspace) -> list[Path]:
+    return [ws.textured_obj_path, ws.textured_mtl_path, ws.texture_png_path, ws.textured_glb_path]
+
+
+def _outputs(ws: Workspace) -> list[Path]:
+    """What a finished run must still have to be skipped: mesh.ply, and the textured GLB unless the
+    texture was off or failed (a failed texture is not retried on every run: the warning said why)."""
+    summary = ws.read_summary("mesh") or {}
+    tex = summary.get("texture")
+    return [ws.mesh_ply_path] + ([ws.textured_glb_path] if isinstance(tex, dict) and "failed" not in tex else [])
+
+
+def _failure_reason(exc: BaseException) -> str:
+    """One line for the log and the summary: our own errors as they read, others with their type."""
+    lines = [ln for ln in str(exc).splitlines() if ln.strip()]
+    text = re.sub(r"\x1b\[[0-9;]*m", "", lines[0] if lines else repr(exc)).strip()  # Open3D colours its errors
+    return (text if isinstance(exc, MVSError) else f"{type(exc).__name__}: {text}")[:500]
+
+
+def prepare(ws: Workspace, cfg: MeshConfig) -> dict[str, Any]:
+    """Before anything is written: the fused cloud exists and, with ``texture``, the photos to
+    texture from do (so a missing photo stops the run before Poisson, not after)."""
+    if not ws.fused_ply_path.is_file():
+        raise InputError(f"no fused cloud at {ws.fused_ply_path}; run the fuse stage first (mvs-recon fuse OUT)")
+    if cfg.texture:
+        from ..texture import registered_photos
+
+        registered_photos(ws)
+    return {}
+
+
 def run(ws: Workspace, cfg: MeshConfig) -> dict[str, Any]:
-    """Mesh ``ws.fused_ply_path`` into ``ws.mesh_ply_path`` (+ requested exports); returns the summary."""
+    """Mesh ``ws.fused_ply_path`` into ``ws.mesh_ply_path`` (+ requested exports) and, with ``texture``,
+    bake the textured copy; returns the summary.
+
+    mesh.ply (and mesh.json beside it) is written before texturing starts, so a run killed while
+    texturing resumes from it and redoes only the texture. A texturing failure (the UV atlas, the
+    projection, memory, ...) is a warning: the untextured mesh stays, the summary's ``texture`` says
+    ``failed`` and why, and the stage finishes. Bad input (missing or unreadable photos) stays an error.
+    """
     import open3d as o3d
 
     if not ws.fused_ply_path.is_file():
         raise InputError(f"no fused cloud at {ws.fused_ply_path}; run the fuse stage first (mvs-recon fuse OUT)")
-    pcd = o3d.io.read_point_cloud(str(ws.fused_ply_path))
-    if len(pcd.points) < 100:
-        raise StageError(f"the fused cloud has only {len(pcd.points)} points; too few for a Poisson mesh")
-    mesh, info = poisson_mesh(pcd, cfg)
-    if len(mesh.triangles) == 0:
-        raise StageError("the Poisson mesh is empty after trimming; lower mesh.trim_quantile")
+    notes: list[str] = []
+    reused = _reusable_mesh(ws, cfg)
+    if reused is not None:
+        mesh, info = reused
+        info = {**info, "reused_mesh": True}
+        logger.info("mesh: reusing %s of the interrupted run (same config and cloud); only texturing is redone",
+                    ws.mesh_ply_path)
+    else:
+        pcd = o3d.io.read_point_cloud(str(ws.fused_ply_path))
+        if len(pcd.points) < 100:
+            raise StageError(f"the fused cloud has only {len(pcd.points)} points; too few for a Poisson mesh")
+        t0 = time.perf_counter()
+        mesh, info = poisson_mesh(pcd, cfg)
+        info["poisson_s"] = round(time.perf_counter() - t0, 2)
+        if len(mesh.triangles) == 0:
+            raise StageError("the Poisson mesh is empty after trimming; lower mesh.trim_quantile")
+        # the untextured mesh first: whatever happens while texturing, it is on disk
+        write_mesh(ws.mesh_ply_path, mesh)
+        write_text_atomic(ws.mesh_info_path, json.dumps({**_mesh_record(ws, cfg), "info": info}, indent=1))
     if cfg.texture:
         from ..texture import texture_mesh
 
-        info["texture"] = texture_mesh(ws, mesh, cfg)  # also recolours the vertices from the photos
-    write_mesh(ws.mesh_ply_path, mesh)
+        before = np.asarray(mesh.vertex_colors).copy() if mesh.has_vertex_colors() else None
+        try:
+            info["texture"] = texture_mesh(ws, mesh, cfg)  # also recolours the vertices from the photos
+        except (InputError, ConfigError):
+            raise
+        except Exception as exc:  # noqa: BLE001  (any failure of the atlas or the bake keeps the mesh)
+            reason = _failure_reason(exc)
+            for path in _textured_paths(ws):  # no half-written texture of this attempt beside mesh.ply
+                path.unlink(missing_ok=True)
+            info["texture"] = {"failed": reason}
+            notes.append(f"texturing failed ({reason}); mesh/mesh.ply is the untextured mesh")
+            logger.warning("mesh: texturing failed (%s); kept the untextured mesh %s (rerun with "
+                           "--overwrite and other mesh.texture_* settings, or set mesh.texture: false)",
+                           reason, ws.mesh_ply_path)
+        after = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None
+        if after is not None and (before is None or not np.array_equal(before, after)):
+            write_mesh(ws.mesh_ply_path, mesh)  # the photos' colours (computed before the atlas)
     exports = {}
     for fmt in cfg.exports:
         try:
@@ -164,8 +280,8 @@ def run(ws: Workspace, cfg: MeshConfig) -> dict[str, Any]:
         except (ValueError, ImportError) as exc:
             raise ConfigError(f"could not export the mesh as {fmt}: {exc}") from None
     logger.info("mesh: %d vertices, %d triangles -> %s", info["vertices"], info["triangles"], ws.mesh_ply_path)
-    return {**info, "ply": str(ws.mesh_ply_path), "exports": exports}
+    return {**info, "ply": str(ws.mesh_ply_path), "exports": exports, **({"notes": notes} if notes else {})}
 
 
 STAGE = Stage("mesh", MeshConfig, run, summary="vertices, triangles, trimming, texture and exports",
-              outputs=lambda ws: [ws.mesh_ply_path], volatile=("num_threads",))
+              prepare=prepare, outputs=_outputs, clear=_clear, volatile=STAGE_VOLATILE)
