@@ -20,6 +20,7 @@ def register(app: typer.Typer) -> None:
     app.command("mesh")(mesh)
     app.command("export")(export)
     eval_app.command("cloud")(eval_cloud)
+    eval_app.command("mesh")(eval_mesh)
 
 
 def _run_stage(out: Path, config: str | None, stage: str, overwrite: bool, **options: Any):
@@ -204,6 +205,71 @@ def eval_cloud(
         from ..io.atomic import write_text_atomic
 
         write_text_atomic(json_out, json.dumps(result, indent=2))
+
+
+def eval_mesh(
+    pred: Path = typer.Argument(..., help="Predicted mesh, e.g. OUT/mesh/mesh.ply or OUT/mesh/textured.obj."),
+    gt: Path = typer.Argument(..., help="Ground truth: a mesh (sampled like the prediction) or a point cloud."),
+    threshold: float | None = typer.Option(None, "--threshold", "-t",
+                                           help="Distance threshold (default: 1% of the GT bounding-box diagonal)."),
+    gt_mesh: Path | None = typer.Option(None, "--gt-mesh",
+                                        help="With a GT cloud of the seen surface: the whole true mesh, for coverage."),
+    spacing: float | None = typer.Option(None, "--spacing", help="Surface sample spacing (default: threshold / 4)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the surface samples."),
+    pred_cameras: Path | None = typer.Option(None, "--pred-cameras",
+                                             help="COLMAP model of the prediction (e.g. OUT/sfm/sparse)."),
+    gt_cameras: Path | None = typer.Option(None, "--gt-cameras",
+                                           help="GT camera centres: COLMAP model or text 'name x y z' lines."),
+    json_out: Path | None = typer.Option(None, "--json", help="Also write the metrics to this JSON file."),
+) -> None:
+    """Mesh precision / recall / F-score (surface sampled uniformly), normal consistency and coverage."""
+    import numpy as np
+
+    from ..errors import InputError
+    from ..evaluation import mesh as em
+    from ..evaluation import pointcloud as pc
+    from ..log import setup_console
+
+    setup_console()
+    vertices, faces = em.load_mesh(pred)
+    info: dict[str, Any] = {"pred": str(pred), "gt": str(gt)}
+    if (pred_cameras is None) != (gt_cameras is None):
+        raise InputError("alignment needs both --pred-cameras and --gt-cameras")
+    if pred_cameras is not None:
+        common, a, b, rotations = _camera_pairs(pred_cameras, gt_cameras)
+        vertices, (s, _, _) = pc.align_to_cameras(vertices, a, b, *rotations)
+        info["alignment"] = {"cameras": len(common), "scale": s}
+    truth = None
+    if not gt.is_file():
+        raise InputError(f"ground truth not found: {gt}")
+    try:
+        truth = em.load_mesh(gt)
+    except InputError:
+        truth = None  # a point cloud
+    if truth is not None:
+        ext = truth[0].max(0) - truth[0].min(0)
+    else:
+        import open3d as o3d
+
+        cloud = o3d.io.read_point_cloud(str(gt))
+        if len(cloud.points) == 0:
+            raise InputError(f"{gt} has no points (or is not a point cloud / mesh Open3D can read)")
+        gt_points = np.asarray(cloud.points)
+        gt_normals = np.asarray(cloud.normals) if cloud.has_normals() else None
+        ext = gt_points.max(0) - gt_points.min(0)
+    if threshold is None:
+        threshold = round(float(0.01 * np.linalg.norm(ext)), 6)
+        info["threshold_note"] = "default threshold = 1% of the GT bounding-box diagonal"
+    if truth is not None:
+        gt_points, gt_normals, _ = em.sample_surface(*truth, spacing or threshold / 4, seed + 1)
+    whole = em.load_mesh(gt_mesh) if gt_mesh is not None else truth
+    metrics = em.mesh_metrics(vertices, faces, gt_points, threshold, gt_normals=gt_normals, gt_mesh=whole,
+                              spacing=spacing, seed=seed)
+    typer.echo(em.format_metrics(metrics))
+    if json_out is not None:
+        from ..io.atomic import write_text_atomic
+
+        write_text_atomic(json_out, json.dumps({**info, **metrics.as_dict()}, indent=2))
 
 
 def _camera_pairs(pred_cameras: Path, gt_cameras: Path):
