@@ -54,7 +54,8 @@ def report(tmp_path_factory):
     ws = write_fake_workspace(tmp_path_factory.mktemp("run"), width=160, height=120, num_cams=6)
     mesh = o3d.io.read_triangle_mesh(str(ws.mesh_ply_path))
     mesh.compute_vertex_normals()
-    texture_mesh(ws, mesh, MeshConfig(texture_size=256, texture_photos=6, texture_max_triangles=4000))
+    options = MeshConfig(texture_size=256, texture_photos=6, texture_max_triangles=4000).texture_options()
+    texture_mesh(ws, mesh, **options)
     return ws, build_report(ws)
 
 

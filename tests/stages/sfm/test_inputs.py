@@ -433,3 +433,27 @@ def test_staging_that_leaves_fewer_than_three_photos_is_one_clear_error(tmp_path
     photos = find_photos(folder)
     with pytest.raises(InputError, match="only 2 readable image.*bad.png"):
         stage_photos(photos, tmp_path / "staged", max_image_size=64)
+
+
+def test_a_damaged_png_among_good_photos_is_skipped_and_named_and_the_run_finishes(tmp_path):
+    """`mvs-recon PHOTOS OUT --until views` with a PNG whose CRCs pass but whose pixels do not decode."""
+    import subprocess
+    import sys
+
+    from frame_fixtures import render_orbit
+
+    render_orbit(tmp_path / "photos", n=5)
+    damaged_png(tmp_path / "photos" / "r99.png")
+    out = tmp_path / "out"
+    repo = Path(__file__).resolve().parents[3]
+    proc = subprocess.run([sys.executable, "-m", "mvs_pipeline", str(tmp_path / "photos"), str(out), "--config",
+                           "fast", "--until", "views"], cwd=repo, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "skipping unreadable image r99.png" in proc.stderr
+    summary = Workspace(out).read_summary("sfm")
+    assert summary["unreadable"] == ["r99.png"]
+    assert summary["unreadable_reasons"] == {"r99.png": "not a decodable image"}
+    assert "r99.png" not in summary["registered"] and len(summary["registered"]) == 5
+    info = subprocess.run([sys.executable, "-m", "mvs_pipeline", "info", str(out)], cwd=repo, capture_output=True,
+                          text=True, timeout=60)
+    assert "unreadable: r99.png" in info.stdout
