@@ -49,6 +49,33 @@ def progress(items: Iterable[T], desc: str, total: int | None = None, unit: str 
                     leave=False, disable=None)
 
 
+class Steps:
+    """A progress bar over the named steps of one long call sequence (e.g. the mesh stage: Poisson, then
+    texturing), in the style of :func:`progress`: ``steps = Steps("mesh", ["poisson", "texture"])``, then
+    ``steps.start("poisson")`` before each step and ``steps.close()`` at the end. The bar shows the step
+    running and how many are done; hidden when stderr is not a terminal."""
+
+    def __init__(self, desc: str, names: list[str]) -> None:
+        self.desc = desc
+        self.names = list(names)
+        self._bar = tqdm(total=len(self.names), desc=desc, unit="step", file=sys.stderr, dynamic_ncols=True,
+                         leave=False, disable=None)
+        self.done = 0
+        self.current: str | None = None
+
+    def start(self, name: str) -> None:
+        if self.current is not None:
+            self.done += 1
+            self._bar.update(1)
+        self.current = name
+        self._bar.set_description(f"{self.desc}: {name}")
+
+    def close(self) -> None:
+        self._bar.update(len(self.names) - self.done)
+        self.done, self.current = len(self.names), None
+        self._bar.close()
+
+
 class _TqdmHandler(logging.Handler):
     def emit(self, record: logging.LogRecord) -> None:
         try:

@@ -27,7 +27,7 @@ import numpy as np
 from ...config import Bounds, check_bounds, to_dict
 from ...errors import ConfigError, InputError, MVSError, StageError
 from ...io.atomic import atomic_path, write_text_atomic
-from ...log import logger
+from ...log import Steps, logger
 from ...workspace import Workspace
 from ..base import Stage
 
@@ -238,11 +238,20 @@ def run(ws: Workspace, cfg: MeshConfig) -> dict[str, Any]:
     projection, memory, ...) is a warning: the untextured mesh stays, the summary's ``texture`` says
     ``failed`` and why, and the stage finishes. Bad input (missing or unreadable photos) stays an error.
     """
-    import open3d as o3d
-
     if not ws.fused_ply_path.is_file():
         raise InputError(f"no fused cloud at {ws.fused_ply_path}; run the fuse stage first (mvs-recon fuse OUT)")
     notes: list[str] = []
+    steps = Steps("mesh", ["poisson", *(["texture"] if cfg.texture else []), *(["exports"] if cfg.exports else [])])
+    try:
+        return _run(ws, cfg, steps, notes)
+    finally:
+        steps.close()
+
+
+def _run(ws: Workspace, cfg: MeshConfig, steps: Steps, notes: list[str]) -> dict[str, Any]:
+    import open3d as o3d
+
+    steps.start("poisson")
     reused = _reusable_mesh(ws, cfg)
     if reused is not None:
         mesh, info = reused
@@ -264,6 +273,7 @@ def run(ws: Workspace, cfg: MeshConfig) -> dict[str, Any]:
     if cfg.texture:
         from .texture import texture_mesh
 
+        steps.start("texture")
         before = np.asarray(mesh.vertex_colors).copy() if mesh.has_vertex_colors() else None
         try:
             # also recolours the vertices from the photos
@@ -283,6 +293,8 @@ def run(ws: Workspace, cfg: MeshConfig) -> dict[str, Any]:
         if after is not None and (before is None or not np.array_equal(before, after)):
             write_mesh(ws.mesh_ply_path, mesh)  # the photos' colours (computed before the atlas)
     exports = {}
+    if cfg.exports:
+        steps.start("exports")
     for fmt in cfg.exports:
         try:
             exports[fmt] = str(export_trimesh(ws.mesh_ply_path, fmt))
