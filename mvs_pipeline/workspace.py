@@ -1,6 +1,6 @@
 """The on-disk contract between stages: every path of an output folder, declared once.
 
-Layout (documented in README.md)::
+Layout (documented in docs/usage.md)::
 
     OUT/mvs_pipeline.log                      log of every run
     OUT/sfm/input/                            photos or video frames staged for SfM: upright, working resolution

@@ -21,10 +21,9 @@ METHOD_REFINE_KEYS = {"mvster": (*REFINE_KEYS, "refine_sweep"), "planesweep": RE
 starts from a full sweep already)."""
 
 AUTO_METHOD = "mvster"
-"""What ``method: auto`` runs without explicit weights: the method that gives the better cloud, MVSTER
-with its photometric refinement and second start. With the shipped v10 weights, DTU scan24 five views:
-92.2 % consistent and synthetic `>3%` 5.94 %, against the plane sweep's 91.5 % and 6.36 % (docs/dense.md,
-README "Weights"). It was the plane sweep while the weights were worse."""
+"""What ``method: auto`` runs without explicit weights: MVSTER with its photometric refinement and second
+start (docs/weights.md says how it was chosen; ``bench/eval_weights.py --methods refined,ps_refined``
+measures both on held-out scenes). It was the plane sweep while the weights were worse."""
 
 
 @dataclass
@@ -49,7 +48,7 @@ class DepthConfig:
     method: Literal["auto", "mvster", "planesweep"] = "auto"
     """'mvster' (the network), 'planesweep' (the classical NCC plane sweep, mvs_pipeline.photometric.sweep: no
     weights, about twice as slow, no learned prior) or 'auto': the one that gives the better cloud, which
-    is MVSTER with the shipped weights (README "Weights") and always when ``weights`` names a checkpoint."""
+    is MVSTER with the shipped weights (docs/weights.md) and always when ``weights`` names a checkpoint."""
     weights: str | None = None
     """method mvster: checkpoint (official or mvs_pipeline format); None = the weights shipped in the package."""
     refine: float = 0.03
@@ -81,7 +80,7 @@ class DepthConfig:
     (plane sweep, MVSTER or the adapted MVSTER) that this stage runs; ``method`` is then not used."""
     executor: Literal["local", "ray"] = "local"
     """Where the per-image work runs: 'local' (this process, one image after the other) or 'ray' (actors
-    of a Ray cluster, README "Depth on a cluster"; needs ``pip install mvs_pipeline[ray]`` and the
+    of a Ray cluster, docs/cluster.md; needs ``pip install mvs_pipeline[ray]`` and the
     workspace on a filesystem that every node sees at the same path). The maps are the same."""
     ray_address: str | None = None
     """executor ray: the cluster. None = the one in RAY_ADDRESS or started by ``ray start`` on this

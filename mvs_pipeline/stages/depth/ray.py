@@ -166,7 +166,7 @@ class RayDepthExecutor:
             except Exception as exc:  # noqa: BLE001 - Ray raises ConnectionError, RuntimeError, ValueError
                 where = cfg.ray_address or "the default address"
                 raise ConfigError(f"cannot connect to the Ray cluster at {where}: {failure_reason(exc)}; start "
-                                  f"one with `ray start --head` (README 'Depth on a cluster') or leave "
+                                  f"one with `ray start --head` (docs/cluster.md) or leave "
                                   f"--ray-address unset to run on this machine") from None
         elif cfg.ray_address:
             logger.info("depth: ray: this process is connected to a Ray cluster already; ray_address %s is not used",

@@ -81,8 +81,8 @@ def prepare(ws: Workspace, cfg: DepthConfig, method: DepthMethod | None = None) 
                     f" with {cfg.weights}" if cfg.weights else "")
     elif cfg.method == "auto":
         why = "weights were given" if cfg.weights else \
-            "the shipped MVSTER weights with the photometric refinement give the better cloud, in about " \
-            "half the plane sweep's time (README \"Weights\"); --depth-method planesweep runs the classical one"
+            "the shipped MVSTER weights with the photometric refinement are the default (docs/weights.md); " \
+            "--depth-method planesweep runs the classical one"
         logger.info("depth: method auto -> %s (%s)", cfg.chosen_method, why)
     return {"method": method if method is not None else METHODS[cfg.chosen_method].build(cfg)}
 
