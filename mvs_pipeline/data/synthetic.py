@@ -455,20 +455,16 @@ def scene_seed(seed: int, index: int, stream: int = 0) -> np.random.SeedSequence
     return np.random.SeedSequence([int(seed), int(index)] + ([int(stream)] if stream else []))
 
 
-def render_scene(index: int, seed: int, cfg: SynthConfig) -> dict:
-    """Render scene ``index`` of the set ``seed`` in memory: images, depths, K, poses, pairs, ranges, info."""
-    rng = np.random.default_rng(scene_seed(seed, index))
-    layout = cfg.layout if cfg.layout != "any" else str(rng.choice(LAYOUTS, p=[0.45, 0.35, 0.2]))
-    Ks, poses = sample_cameras(rng, layout, cfg.views, cfg.height, cfg.width, cfg.orbit_span,
-                               cfg.orbit_elevation)
-    centres = np.stack([-p[:3, :3].T @ p[:3, 3] for p in poses])
-    scene, info = build_scene(rng, layout, cfg.richness, centres)
+def photograph(scene: Scene, Ks: np.ndarray, poses: np.ndarray, look, photo_rng: np.random.Generator,
+               rng: np.random.Generator, height: int, width: int, supersample: int, num_sources: int) -> dict:
+    """Render the views K [V,3,3], cam_from_world [V,4,4] of ``scene`` and develop them with the capture's
+    camera ``look`` (``photo_rng`` draws the per-view settings, ``rng`` the covisibility samples):
+    ``images`` (uint8 [H,W,3] each), ``depths`` [V,H,W], ``jpeg_quality`` [V], ``pairs`` (MVSNet scores
+    from GT covisibility) and ``ranges`` [(depth_min, depth_max, source)] as the views stage would find."""
     renderer = Renderer(scene)
-    photo_rng = np.random.default_rng(scene_seed(seed, index, 1))
-    look = sample_capture(photo_rng, cfg.photometric, cfg.jpeg_quality)
     linears, depths = [], []
     for K, pose in zip(Ks, poses, strict=True):
-        r = render_view(renderer, K, pose, cfg.height, cfg.width, cfg.supersample)
+        r = render_view(renderer, K, pose, height, width, supersample)
         linears.append(r.linear)
         depths.append(r.depth)
     exposures = auto_exposures([median_luminance(x) for x in linears], look)
@@ -479,8 +475,26 @@ def render_scene(index: int, seed: int, cfg: SynthConfig) -> dict:
         qualities.append(view.jpeg_quality)
     depths_arr = np.stack(depths)
     covis = covisibility(Ks, poses, depths_arr, seed=int(rng.integers(1 << 31)))
-    pairs = pairs_from_covisibility(covis, cfg.num_sources)
+    pairs = pairs_from_covisibility(covis, num_sources)
     ranges = [sparse_depth_range(c, d) for c, d in zip(covis, depths_arr, strict=True)]
+    return {"images": images, "depths": depths_arr, "jpeg_quality": qualities, "pairs": pairs, "ranges": ranges}
+
+
+def render_scene(index: int, seed: int, cfg: SynthConfig) -> dict:
+    """Render scene ``index`` of the set ``seed`` in memory: images, depths, K, poses, pairs, ranges, info."""
+    rng = np.random.default_rng(scene_seed(seed, index))
+    layout = cfg.layout if cfg.layout != "any" else str(rng.choice(LAYOUTS, p=[0.45, 0.35, 0.2]))
+    Ks, poses = sample_cameras(rng, layout, cfg.views, cfg.height, cfg.width, cfg.orbit_span,
+                               cfg.orbit_elevation)
+    centres = np.stack([-p[:3, :3].T @ p[:3, 3] for p in poses])
+    scene, info = build_scene(rng, layout, cfg.richness, centres)
+    photo_rng = np.random.default_rng(scene_seed(seed, index, 1))
+    look = sample_capture(photo_rng, cfg.photometric, cfg.jpeg_quality)
+    shot = photograph(scene, Ks, poses, look, photo_rng, rng, cfg.height, cfg.width, cfg.supersample,
+                      cfg.num_sources)
+    images, depths_arr, qualities, pairs, ranges = (shot[k] for k in ("images", "depths", "jpeg_quality",
+                                                                         "pairs", "ranges"))
+    depths = list(depths_arr)
     info.update(seed=int(seed), index=int(index), views=cfg.views, height=cfg.height, width=cfg.width,
                 valid_fraction=[float((d > 0).mean()) for d in depths],
                 range_source=[src for _, _, src in ranges], jpeg_quality=qualities)
