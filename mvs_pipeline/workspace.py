@@ -106,6 +106,12 @@ class Workspace:
         return self.sfm_dir / "retrieval_deep.jsonl"
 
     @property
+    def models_json_path(self) -> Path:
+        """The photos of every model the mapper found (the kept one first), and why it stopped early
+        when it did."""
+        return self.sfm_dir / "models.json"
+
+    @property
     def sfm_model_dir(self) -> Path:
         """The largest SfM model before undistortion (or the known model, filtered to the photos)."""
         return self.sfm_dir / "model"

@@ -177,7 +177,18 @@ def _describe(stage: str, summary: dict) -> list[str]:
             out.append(f"matcher {summary.get('matcher')}, {summary.get('intrinsics')} intrinsics, mean reprojection "
                        f"error {summary.get('mean_reprojection_error')} px, track length "
                        f"{summary.get('mean_track_length')}")
-        if summary.get("left_out"):
+        models = summary.get("models") or []
+        if len(models) > 1 or summary.get("left_out_reasons"):
+            stopped = summary.get("mapping_stopped")
+            out.append(f"models found: {', '.join(map(str, models))} photos; kept the largest "
+                       f"({models[0] if models else 0})" + (f"; mapping stopped early: {stopped}" if stopped else ""))
+        reasons = summary.get("left_out_reasons") or {}
+        if reasons:
+            out.append(f"left out ({len(reasons)}):")
+            out += [f"  {name}: {r['reason']}" for name, r in sorted(reasons.items())[:20]]
+            if len(reasons) > 20:
+                out.append(f"  ... and {len(reasons) - 20} more (OUT/sfm/summary.json)")
+        elif summary.get("left_out"):
             out.append(f"left out: {', '.join(summary['left_out'])}")
         if summary.get("unreadable"):
             out.append(f"unreadable: {', '.join(summary['unreadable'])}")

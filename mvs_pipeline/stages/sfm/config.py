@@ -60,6 +60,18 @@ class SfmConfig:
     mapper: Literal["incremental", "global"] = "incremental"
     """Pose estimation: incremental (COLMAP: register images one by one, bundle adjustment as it grows)
     or global (GLOMAP: rotation averaging, global positioning, one bundle adjustment)."""
+    mapping_time_per_image: float = 20.0
+    """Incremental mapper: the whole mapping stops after 60 s plus this many seconds per photo (the
+    largest model found by then is kept, with a warning). Measured mapping took 0.3 s per photo on DTU's
+    49 and 1.8 s per photo on 300 rendered photos, so only a mapper that keeps retrying reaches it."""
+    mapping_retry_time: float = 1.0
+    """Incremental mapper, once its first model is kept and photos are left outside it: its further
+    attempts (new models from the photos outside, COLMAP's relaxed initialisations) stop when they have
+    run this many times as long as the first model took, or 2 s per photo left out when that is longer
+    (0: no further attempt). Bounds a split set of photos to about 2x the time of its larger group."""
+    mapping_retry_attempts: int = -1
+    """Incremental mapper: most initial pairs tried after the first model is kept (each may build a model
+    and discard it); -1: one per 3 photos left outside the first model (a model needs 3), at least 3."""
     prune_global_ba: Literal["auto", "always", "never"] = "auto"
     """Incremental mapper: each global bundle adjustment refines the cameras with only the 3D points
     needed to cover every image well, not all of them (COLMAP's
@@ -112,7 +124,8 @@ class SfmConfig:
         "max_num_features": Bounds(100, 10_000_000), "exhaustive_max_images": Bounds(2),
         "guided_max_features": Bounds(0), "prune_min_images": Bounds(2), "sequential_overlap": Bounds(1),
         "retrieval_neighbors": Bounds(1, 1000), "retrieval_expansion": Bounds(0, 1000),
-        "retrieval_bridge": Bounds(0, 1000),
+        "retrieval_bridge": Bounds(0, 1000), "mapping_time_per_image": Bounds(0, lo_open=True),
+        "mapping_retry_time": Bounds(0), "mapping_retry_attempts": Bounds(0, also=(-1,)),
         "retrieval_sequence_overlap": Bounds(0, 1000), "retrieval_words": Bounds(16, 1 << 20),
         "retrieval_train_descriptors": Bounds(1000, 100_000_000),
         "retrieval_train_per_image": Bounds(1, 1_000_000), "retrieval_max_features": Bounds(16, also=(-1,)),

@@ -17,20 +17,25 @@ from .pairing import build_vocabulary, has_spaces, ordered, train_descriptors
 
 def verified_inliers(ws: Workspace, pairs: set[tuple[str, str]]) -> dict[tuple[str, str], int]:
     """Inlier count of each of ``pairs`` in the database (0 when verification rejected it)."""
+    found = matched_pairs(ws.database_path)
+    return {pair: found.get(pair, 0) for pair in pairs}
+
+
+def matched_pairs(database: Path) -> dict[tuple[str, str], int]:
+    """Every pair matched in the database (name-ordered) with its verified inlier count (0: rejected).
+    Opened with pycolmap's own SQLite, never while pycolmap writes it."""
     import pycolmap
 
-    db = pycolmap.Database.open(str(ws.database_path))
+    db = pycolmap.Database.open(str(database))
     try:
         names = {im.image_id: im.name for im in db.read_all_images()}
         pair_ids, counts = db.read_two_view_geometry_num_inliers()
     finally:
         db.close()
-    out = dict.fromkeys(pairs, 0)
+    out = {}
     for pair_id, count in zip(pair_ids, counts, strict=True):
         a, b = pycolmap.pair_id_to_image_pair(pair_id)
-        key = ordered(names[a], names[b])
-        if key in out:
-            out[key] = int(count)
+        out[ordered(names[a], names[b])] = int(count)
     return out
 
 

@@ -474,6 +474,36 @@ def bridge_groups(ws: Workspace, cfg: SfmConfig, names: list[str], tried: set[Pa
     return added, found
 
 
+def bridge_models(ws: Workspace, cfg: SfmConfig, names: list[str], models: list[list[str]], tried: set[Pair],
+                  match: MatchPairs, verified: VerifiedPairs, min_inliers: int = 30) -> dict:
+    """After mapping left photos outside the kept model (``models``: the photos of each model, the kept
+    one first): one deeper round of pairs between the models (and the photos in none), as
+    :func:`bridge_groups` makes them between groups of verified pairs, matched now. Returns the pairs
+    matched and ``links``: how many of them now link the kept model to a photo outside it with at least
+    ``min_inliers`` inliers where they did not before (worth mapping again)."""
+    in_model = {n for photos in models for n in photos}
+    found = [list(m) for m in models] + [[n] for n in sorted(names) if n not in in_model]
+    log = functools.partial(colmap_log, ws.colmap_log_path)
+    outside = sorted(n for g in found[1:] for n in g)
+    deep = retrieve(ws.database_path, names, ws.vocab_tree_path, ws.retrieval_deep_path,
+                    min(len(names) - 1, 4 * cfg.retrieval_neighbors), cfg.retrieval_max_features,
+                    cfg.num_threads, log, queries=outside)
+    before_all = verified(set(tried))
+    pairs = sorted(set(bridge_pairs(found, deep, cfg.retrieval_bridge, tried))
+                   | set(end_pairs(found, before_all, 2 * cfg.retrieval_bridge, tried)))
+    logger.info("sfm: mapping left %d photos outside the kept model; %d deeper pairs to join them", len(outside),
+                len(pairs))
+    if not pairs:
+        return {"pairs": 0, "links": 0}
+    kept = set(models[0])
+    across = [(a, b) for a, b in pairs if (a in kept) != (b in kept)]
+    before = verified(set(across))
+    match(pairs, "bridge")
+    after = verified(set(across))
+    links = sum(1 for pair in across if after[pair] >= min_inliers > before[pair])
+    return {"pairs": len(pairs), "links": links}
+
+
 def train_descriptors(cfg: SfmConfig, num_images: int) -> int:
     """SIFT descriptors sampled to build the vocabulary of ``num_images`` photos."""
     return min(cfg.retrieval_train_descriptors, cfg.retrieval_train_per_image * num_images)

@@ -132,7 +132,8 @@ def _clear_outputs(ws: Workspace) -> None:
         if path.exists():
             shutil.rmtree(path)
     for path in (ws.database_path, ws.known_views_path, ws.frames_json_path, ws.vocab_tree_path,
-                 ws.vocab_tree_path.with_suffix(".json"), ws.retrieval_path, ws.retrieval_deep_path):
+                 ws.vocab_tree_path.with_suffix(".json"), ws.retrieval_path, ws.retrieval_deep_path,
+                 ws.models_json_path):
         path.unlink(missing_ok=True)
 
 
@@ -219,14 +220,31 @@ def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], shared: bool, 
 
     t0 = time.perf_counter()
 
-    rec = mapping.map_images(ws, cfg, staged, len(names))
+    mapped = mapping.map_images(ws, cfg, staged, len(names))
+    rejoin = _rejoin(ws, cfg, names, choice.method, mapped)
+    if rejoin.get("links"):
+        logger.info("sfm: the deeper pairs link %d photo pair(s) across the models; mapping again", rejoin["links"])
+        shutil.rmtree(ws.sfm_model_dir, ignore_errors=True)
+        mapped = mapping.map_images(ws, cfg, staged, len(names))
+    rec = mapped.rec
     mapping_s = time.perf_counter() - t0
     registered = sorted(rec.image(i).name for i in rec.reg_image_ids())
     left_out = sorted(set(names) - set(registered))
     logger.info("sfm: registered %d/%d images, %d points, mean reprojection error %.2f px",
                 len(registered), len(names), rec.num_points3D(), rec.compute_mean_reprojection_error())
+    outside = mapping.describe_models(names, mapped.models, matching.matched_pairs(ws.database_path)) \
+        if left_out else {}
     if left_out:
-        logger.warning("sfm: %d image(s) not registered: %s", len(left_out), ", ".join(left_out))
+        others = [len(m) for m in mapped.models[1:]]
+        logger.warning("sfm: only %d of %d photos are in the kept model (the largest of %d%s); the run goes on "
+                       "with it, the %d others are left out (`mvs-recon info %s` lists them with the reason):",
+                       len(registered), len(names), len(mapped.models),
+                       f", the others of {', '.join(map(str, others))} photos" if others else "",
+                       len(left_out), ws.root)
+        for name in left_out[:10]:
+            logger.warning("sfm:   %s: %s", name, outside[name]["reason"])
+        if len(left_out) > 10:
+            logger.warning("sfm:   ... and %d more (OUT/sfm/summary.json)", len(left_out) - 10)
     if len(registered) < MIN_REGISTERED:
         raise StageError(
             f"SfM registered only {len(registered)} of {len(names)} images (need {MIN_REGISTERED}); "
@@ -243,12 +261,36 @@ def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], shared: bool, 
         "pairing": pairing,
         "mapper": cfg.mapper,
         "mapping_s": round(mapping_s, 1),
+        "models": [len(m) for m in mapped.models],
+        "model_photos": mapped.models,
+        "left_out_reasons": outside,
+        "mapping_stopped": mapped.stopped,
+        "mapping_limits": mapped.limits,
+        "rejoin": rejoin,
         "intrinsics": "shared" if shared else "per_image",
         "num_points": int(rec.num_points3D()),
         "mean_reprojection_error": round(float(rec.compute_mean_reprojection_error()), 4),
         "mean_track_length": round(float(rec.compute_mean_track_length()), 3),
         "pycolmap": pycolmap.__version__,
     }
+
+
+def _rejoin(ws: Workspace, cfg: SfmConfig, names: list[str], method: str, mapped: mapping.MappingResult) -> dict:
+    """When mapping left photos out and the pairing has a deeper round (retrieval), match its pairs
+    between the models; ``links`` > 0 means mapping again may join them."""
+    kept = set(mapped.models[0]) if mapped.models else set()
+    if len(kept) == len(names):
+        return {}
+    if method != "retrieval" or cfg.retrieval_bridge == 0 or sfm_pairing.has_spaces(names):
+        why = ("every pair was matched" if method == "exhaustive" else
+               "sfm.retrieval_bridge is 0" if method == "retrieval" and cfg.retrieval_bridge == 0 else
+               f"{method} pairing has no deeper round")
+        logger.info("sfm: %d photos outside the kept model; no more pairs to try (%s)", len(names) - len(kept), why)
+        return {"pairs": 0, "links": 0, "why": why}
+    tried = set(matching.matched_pairs(ws.database_path))
+    return sfm_pairing.bridge_models(ws, cfg, names, mapped.models, tried,
+                                     functools.partial(matching.match, ws, cfg, names),
+                                     functools.partial(matching.verified_inliers, ws))
 
 
 def _undistort(ws: Workspace, cfg: SfmConfig, model: Path, image_path: Path) -> None:
