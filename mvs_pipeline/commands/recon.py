@@ -177,6 +177,12 @@ def _describe(stage: str, summary: dict) -> list[str]:
             out.append(f"matcher {summary.get('matcher')}, {summary.get('intrinsics')} intrinsics, mean reprojection "
                        f"error {summary.get('mean_reprojection_error')} px, track length "
                        f"{summary.get('mean_track_length')}")
+        cams = summary.get("cameras")
+        if isinstance(cams, list) and len(cams) > 1:
+            out.append(f"{len(cams)} cameras: " + "; ".join(
+                f"{c.get('device') or 'unknown device'} {c['size'][0]}x{c['size'][1]}"
+                + (f" f {c['focal_px']:.0f} px (EXIF)" if c.get("focal_px") else "") + f": {c['photos']} photos"
+                for c in cams[:6]) + (" ..." if len(cams) > 6 else ""))
         models = summary.get("models") or []
         if len(models) > 1 or summary.get("left_out_reasons"):
             stopped = summary.get("mapping_stopped")

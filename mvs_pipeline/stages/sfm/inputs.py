@@ -24,12 +24,13 @@ from ...errors import InputError
 from ...geometry.intrinsics import PinholeCamera, scale_intrinsics
 from ...io.atomic import atomic_path
 from ...io.mvsnet import read_cam_txt, read_pair_txt
+from ...io.photos import HEIF_EXTENSIONS, heif_size, read_photo, to_uint8
 from ...io.views import ViewInfo
 from ...log import logger, progress
 from ...runtime.resources import in_threads
 from ...workspace import stem
 
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp")
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp", *HEIF_EXTENSIONS)
 MIN_IMAGES = 3
 """Photos SfM needs (a pair has no redundancy to register a third view against)."""
 MIN_KNOWN_VIEWS = 2
@@ -140,6 +141,8 @@ def _unreadable_reason(path: Path) -> str | None:
         return f"cannot read file ({exc.strerror or exc})"
     if not data:
         return "empty file"
+    if path.suffix.lower() in HEIF_EXTENSIONS:
+        return None if heif_size(path) else "not a decodable HEIC/HEIF image"
     if path.suffix.lower() in (".jpg", ".jpeg") and b"\xff\xd9" not in data[-4096:]:
         return "truncated JPEG (no end-of-image marker)"
     if path.suffix.lower() == ".png" and png_intact(data):
@@ -192,12 +195,22 @@ def exif_orientation(path: Path) -> int:
         return 1
 
 
-def stage_photos(photos: PhotoSet, dest: Path, max_image_size: int) -> dict[str, tuple[int, int]]:
-    """Write every photo upright (EXIF orientation applied) with its longest side at most
-    ``max_image_size`` into ``dest``, under the same name. Returns ``{name: (width, height)}``.
+def staged_name(name: str) -> str:
+    """The name a photo is staged (and known in SfM and every later stage) under: its own, but HEIC/HEIF
+    as JPEG (``IMG_0001.HEIC`` -> ``IMG_0001.jpg``), which pycolmap reads."""
+    path = Path(name)
+    return path.with_suffix(".jpg").as_posix() if path.suffix.lower() in HEIF_EXTENSIONS else name
 
-    A photo that needs neither rotation nor resizing is copied byte for byte (keeping its EXIF focal
-    length for pycolmap). Already staged photos are skipped, so a killed run resumes.
+
+def stage_photos(photos: PhotoSet, dest: Path, max_image_size: int) -> dict[str, tuple[int, int]]:
+    """Write every photo upright (EXIF orientation applied), as 8-bit, with its longest side at most
+    ``max_image_size`` into ``dest``, under :func:`staged_name`. Returns ``{staged name: (width, height)}``.
+
+    A photo that needs neither rotation, resizing nor a change of depth or format is copied byte for
+    byte (keeping its EXIF focal length for pycolmap; the others get it as a camera prior, see
+    :mod:`.cameras`). 16-bit photos are scaled by the bits they use, never clipped
+    (:func:`~mvs_pipeline.io.photos.to_uint8`); HEIC/HEIF are staged as JPEG. Already staged photos are
+    skipped, so a killed run resumes.
 
     A photo that passed :func:`find_photos`' cheap check but does not decode (a PNG whose chunks pass
     their CRCs around damaged pixel data) is skipped and named: it leaves ``photos.names`` for
@@ -205,55 +218,83 @@ def stage_photos(photos: PhotoSet, dest: Path, max_image_size: int) -> dict[str,
     """
 
     dest.mkdir(parents=True, exist_ok=True)
-    sizes = {name: _image_size(dest / name) for name in photos.names if (dest / name).is_file()}
+    sizes = {name: _image_size(dest / staged_name(name)) for name in photos.names
+             if (dest / staged_name(name)).is_file()}
     todo = [name for name in photos.names if name not in sizes]
-    staged = in_threads(lambda name: _stage_one(photos.folder / name, dest / name, max_image_size), todo)
-    for name, size in progress(zip(todo, staged, strict=True), desc="sfm: stage photos", total=len(todo)):
-        if size is None:
+    staged = in_threads(lambda name: _stage_one(photos.folder / name, dest / staged_name(name), max_image_size),
+                        todo)
+    converted: dict[str, str] = {}
+    for name, result in progress(zip(todo, staged, strict=True), desc="sfm: stage photos", total=len(todo)):
+        if result is None:
             photos.skipped[name] = "not a decodable image"
             logger.warning("skipping unreadable image %s: not a decodable image", name)
             continue
-        sizes[name] = size
+        sizes[name], how = result
+        if how:
+            converted[name] = how
         _after_stage_hook(name)
+    for how in sorted(set(converted.values())):
+        which = sorted(n for n, h in converted.items() if h == how)
+        logger.info("sfm: %d photo(s) %s (%s)", len(which), how, ", ".join(which[:5]) + (" ..." if len(which) > 5
+                                                                                        else ""))
     photos.names[:] = [name for name in photos.names if name in sizes]
     if len(photos.names) < MIN_IMAGES:
         raise InputError(f"only {len(photos.names)} readable image(s) in {photos.folder} ({len(photos.skipped)} "
                          f"unreadable: {', '.join(sorted(photos.skipped))}); need at least {MIN_IMAGES} "
                          "overlapping photos of the object")
-    return {name: sizes[name] for name in photos.names}
+    return {staged_name(name): sizes[name] for name in photos.names}
 
 
 def _after_stage_hook(name: str) -> None:
     """Called after each staged photo (tests use it to simulate a kill mid-stage)."""
 
 
-def _stage_one(src: Path, target: Path, max_image_size: int) -> tuple[int, int] | None:
-    """Stage one photo; its staged (width, height), or None when it does not decode."""
+def _stage_one(src: Path, target: Path, max_image_size: int) -> tuple[tuple[int, int], str] | None:
+    """Stage one photo; its staged (width, height) and how its pixels were converted ('' when they
+    were not), or None when it does not decode."""
     import cv2
 
-    image = cv2.imread(str(src), cv2.IMREAD_COLOR)  # applies EXIF orientation
+    heif = src.suffix.lower() in HEIF_EXTENSIONS
+    if heif:
+        image = read_photo(src)
+        how = "decoded from HEIC/HEIF, staged as JPEG"
+    else:
+        image = cv2.imread(str(src), cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)  # applies EXIF orientation
+        how = ""
+        if image is not None and image.dtype != np.uint8:
+            top = int(image.max(initial=0)) if image.dtype == np.uint16 else None
+            how = (f"of {image.dtype} pixels scaled to 8 bits" if top is None else
+                   f"of 16-bit pixels scaled to 8 bits by the bits they use (largest value {top})")
+            image = to_uint8(image)
     if image is None or image.size == 0:
         return None
     h, w = image.shape[:2]
     scale = min(1.0, max_image_size / max(h, w)) if max_image_size > 0 else 1.0
     # the tag only matters for a byte copy (reading it from a PNG decodes the whole file again)
-    if scale == 1.0 and exif_orientation(src) == 1:
+    if scale == 1.0 and not heif and not how and exif_orientation(src) == 1:
         with atomic_path(target) as tmp:
             shutil.copyfile(src, tmp)
-        return w, h
+        return (w, h), how
     if scale < 1.0:
         size = (max(1, round(w * scale)), max(1, round(h * scale)))
         image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
         logger.debug("staged %s at %dx%d (from %dx%d)", src.name, size[0], size[1], w, h)
+    target.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(target, suffix=target.suffix) as tmp:
         params = [cv2.IMWRITE_JPEG_QUALITY, 95] if target.suffix.lower() in (".jpg", ".jpeg") else []
         if not cv2.imwrite(str(tmp), image, params):
             raise InputError(f"cannot write staged image {target}")
-    return image.shape[1], image.shape[0]
+    return (image.shape[1], image.shape[0]), how
 
 
 def _image_size(path: Path, oriented: bool = False) -> tuple[int, int]:
-    """(width, height) of the stored pixels (``oriented``: after the EXIF orientation), from the header."""
+    """(width, height) of the stored pixels (``oriented``: after the EXIF orientation), from the header
+    (a HEIC/HEIF: as decoded, upright)."""
+    if path.suffix.lower() in HEIF_EXTENSIONS:
+        size = heif_size(path)
+        if size is None:
+            raise InputError(f"cannot read the HEIC/HEIF image {path}")
+        return size
     try:
         from PIL import Image
 

@@ -31,11 +31,13 @@ from ...config import to_dict
 from ...errors import InputError, StageError
 from ...io.atomic import write_text_atomic
 from ...io.colmap import load_reconstruction
+from ...io.photos import read_exif
 from ...io.views import write_views
 from ...log import logger
+from ...runtime.resources import in_threads
 from ...workspace import Workspace
 from ..base import Stage
-from . import features, inputs, mapping, matching, undistort, video
+from . import cameras, features, inputs, mapping, matching, undistort, video
 from . import pairing as sfm_pairing
 from .colmap import colmap_log
 from .config import MIN_REGISTERED, VIDEO_KEYS, SfmConfig
@@ -140,12 +142,22 @@ def _clear_outputs(ws: Workspace) -> None:
 def _run_sfm(ws: Workspace, cfg: SfmConfig, photo_folder: Path) -> dict:
     photos = inputs.find_photos(photo_folder, recursive=cfg.recursive, exclude=(ws.root,))
     sizes = inputs.stage_photos(photos, ws.sfm_input_dir, cfg.max_image_size)
-    shared = cfg.intrinsics == "shared" or (cfg.intrinsics == "auto" and len(set(sizes.values())) == 1)
-    logger.info("sfm: %d photos (%d skipped as unreadable), %s intrinsics, camera model %s", len(photos.names),
-                len(photos.skipped), "shared" if shared else "per-image", cfg.camera_model)
-    summary = _reconstruct(ws, cfg, photos.names, shared, "photos")
+    names = [inputs.staged_name(n) for n in photos.names]
+    exifs = dict(zip(names, in_threads(lambda n: read_exif(photo_folder / n), photos.names), strict=True))
+    groups = cameras.camera_groups(names, sizes, exifs, cfg.intrinsics)
+    label = cameras.intrinsics_label(groups, len(names))
+    logger.info("sfm: %d photos (%d skipped as unreadable), %s intrinsics (%d camera%s), camera model %s",
+                len(names), len(photos.skipped), label.replace("_", "-"), len(groups), "s" * (len(groups) > 1),
+                cfg.camera_model)
+    if label == "per_device":
+        for g in groups:
+            if len(g.names) > 1:
+                logger.info("sfm: one camera for the %d photos of %s at %dx%d%s", len(g.names), g.device or
+                            "an unknown device", *g.size, f", {g.focal_mm:g} mm" if g.focal_mm else "")
+    summary = _reconstruct(ws, cfg, names, groups, "photos")
+    renamed = {inputs.staged_name(n): n for n in photos.names if inputs.staged_name(n) != n}
     return {"method": "sfm", "photos": str(photo_folder), **summary, "unreadable": sorted(photos.skipped),
-            "unreadable_reasons": photos.skipped}
+            "unreadable_reasons": photos.skipped, **({"renamed": renamed} if renamed else {})}
 
 
 def _run_video(ws: Workspace, cfg: SfmConfig, clip: Path) -> dict:
@@ -157,7 +169,10 @@ def _run_video(ws: Workspace, cfg: SfmConfig, clip: Path) -> dict:
     shared = cfg.intrinsics != "per_image"  # one camera filmed every frame
     logger.info("sfm: %d frames of %s, %s intrinsics, camera model %s", len(names), clip.name,
                 "shared" if shared else "per-image", cfg.camera_model)
-    summary = _reconstruct(ws, cfg, names, shared, "sequential")
+    size = inputs._image_size(ws.sfm_input_dir / names[0])
+    groups = [cameras.CameraGroup(names if shared else [n], "", size, None, None)
+              for n in (names[:1] if shared else names)]
+    summary = _reconstruct(ws, cfg, names, groups, "sequential")
     return {"method": "video", "photos": str(clip), **summary, "frames_kept": len(names),
             "frames_analysed": record["analysed"], "frames_rejected": {str(r["index"]): r["reason"]
                                                                        for r in record["rejected"]},
@@ -198,14 +213,15 @@ def _choose_frames(ws: Workspace, cfg: SfmConfig, clip: Path) -> dict:
     return record
 
 
-def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], shared: bool, auto_matcher: str) -> dict:
+def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], groups: list[cameras.CameraGroup],
+                 auto_matcher: str) -> dict:
     """Features, matching, mapping and undistortion of the images ``names`` staged in OUT/sfm/input
     (``auto_matcher``: 'sequential' for video frames, 'photos' to choose by count)."""
     import pycolmap
 
     staged = ws.sfm_input_dir
     mapping.mapper_options(cfg, len(names))  # a bad sfm.mapping key fails now, not after the matching
-    features.extract(ws, cfg, staged, names, shared)
+    features.extract(ws, cfg, staged, names, groups)
     choice = sfm_pairing.choose_pairing(len(names), cfg.matcher, auto_matcher, cfg.exhaustive_max_images)
     logger.info("sfm: %s pairing of %d images (%s)", choice.method, len(names), choice.reason)
     t0 = time.perf_counter()
@@ -267,7 +283,8 @@ def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], shared: bool, 
         "mapping_stopped": mapped.stopped,
         "mapping_limits": mapped.limits,
         "rejoin": rejoin,
-        "intrinsics": "shared" if shared else "per_image",
+        "intrinsics": cameras.intrinsics_label(groups, len(names)),
+        "cameras": [g.record() for g in groups] if len(groups) < len(names) or len(names) <= 1 else len(groups),
         "num_points": int(rec.num_points3D()),
         "mean_reprojection_error": round(float(rec.compute_mean_reprojection_error()), 4),
         "mean_track_length": round(float(rec.compute_mean_track_length()), 3),

@@ -400,7 +400,7 @@ def damaged_png(path: Path, seed: int = 0) -> None:
 
 
 def test_png_with_good_crcs_but_damaged_pixels_is_skipped_at_staging(tmp_path, caplog):
-    from mvs_pipeline.inputs import png_intact
+    from mvs_pipeline.stages.sfm.inputs import png_intact
 
     folder = tmp_path / "p"
     folder.mkdir()
