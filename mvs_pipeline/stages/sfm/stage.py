@@ -31,11 +31,13 @@ from ...config import to_dict
 from ...errors import InputError, StageError
 from ...io.atomic import write_text_atomic
 from ...io.colmap import load_reconstruction
+from ...io.photos import read_exif
 from ...io.views import write_views
 from ...log import logger
+from ...runtime.resources import in_threads
 from ...workspace import Workspace
 from ..base import Stage
-from . import features, inputs, mapping, matching, undistort, video
+from . import cameras, features, inputs, mapping, matching, undistort, video
 from . import pairing as sfm_pairing
 from .colmap import colmap_log
 from .config import MIN_REGISTERED, VIDEO_KEYS, SfmConfig
@@ -132,19 +134,30 @@ def _clear_outputs(ws: Workspace) -> None:
         if path.exists():
             shutil.rmtree(path)
     for path in (ws.database_path, ws.known_views_path, ws.frames_json_path, ws.vocab_tree_path,
-                 ws.vocab_tree_path.with_suffix(".json"), ws.retrieval_path, ws.retrieval_deep_path):
+                 ws.vocab_tree_path.with_suffix(".json"), ws.retrieval_path, ws.retrieval_deep_path,
+                 ws.models_json_path):
         path.unlink(missing_ok=True)
 
 
 def _run_sfm(ws: Workspace, cfg: SfmConfig, photo_folder: Path) -> dict:
     photos = inputs.find_photos(photo_folder, recursive=cfg.recursive, exclude=(ws.root,))
     sizes = inputs.stage_photos(photos, ws.sfm_input_dir, cfg.max_image_size)
-    shared = cfg.intrinsics == "shared" or (cfg.intrinsics == "auto" and len(set(sizes.values())) == 1)
-    logger.info("sfm: %d photos (%d skipped as unreadable), %s intrinsics, camera model %s", len(photos.names),
-                len(photos.skipped), "shared" if shared else "per-image", cfg.camera_model)
-    summary = _reconstruct(ws, cfg, photos.names, shared, "photos")
+    names = [inputs.staged_name(n) for n in photos.names]
+    exifs = dict(zip(names, in_threads(lambda n: read_exif(photo_folder / n), photos.names), strict=True))
+    groups = cameras.camera_groups(names, sizes, exifs, cfg.intrinsics)
+    label = cameras.intrinsics_label(groups, len(names))
+    logger.info("sfm: %d photos (%d skipped as unreadable), %s intrinsics (%d camera%s), camera model %s",
+                len(names), len(photos.skipped), label.replace("_", "-"), len(groups), "s" * (len(groups) > 1),
+                cfg.camera_model)
+    if label == "per_device":
+        for g in groups:
+            if len(g.names) > 1:
+                logger.info("sfm: one camera for the %d photos of %s at %dx%d%s", len(g.names), g.device or
+                            "an unknown device", *g.size, f", {g.focal_mm:g} mm" if g.focal_mm else "")
+    summary = _reconstruct(ws, cfg, names, groups, "photos")
+    renamed = {inputs.staged_name(n): n for n in photos.names if inputs.staged_name(n) != n}
     return {"method": "sfm", "photos": str(photo_folder), **summary, "unreadable": sorted(photos.skipped),
-            "unreadable_reasons": photos.skipped}
+            "unreadable_reasons": photos.skipped, **({"renamed": renamed} if renamed else {})}
 
 
 def _run_video(ws: Workspace, cfg: SfmConfig, clip: Path) -> dict:
@@ -156,7 +169,10 @@ def _run_video(ws: Workspace, cfg: SfmConfig, clip: Path) -> dict:
     shared = cfg.intrinsics != "per_image"  # one camera filmed every frame
     logger.info("sfm: %d frames of %s, %s intrinsics, camera model %s", len(names), clip.name,
                 "shared" if shared else "per-image", cfg.camera_model)
-    summary = _reconstruct(ws, cfg, names, shared, "sequential")
+    size = inputs._image_size(ws.sfm_input_dir / names[0])
+    groups = [cameras.CameraGroup(names if shared else [n], "", size, None, None)
+              for n in (names[:1] if shared else names)]
+    summary = _reconstruct(ws, cfg, names, groups, "sequential")
     return {"method": "video", "photos": str(clip), **summary, "frames_kept": len(names),
             "frames_analysed": record["analysed"], "frames_rejected": {str(r["index"]): r["reason"]
                                                                        for r in record["rejected"]},
@@ -197,14 +213,15 @@ def _choose_frames(ws: Workspace, cfg: SfmConfig, clip: Path) -> dict:
     return record
 
 
-def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], shared: bool, auto_matcher: str) -> dict:
+def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], groups: list[cameras.CameraGroup],
+                 auto_matcher: str) -> dict:
     """Features, matching, mapping and undistortion of the images ``names`` staged in OUT/sfm/input
     (``auto_matcher``: 'sequential' for video frames, 'photos' to choose by count)."""
     import pycolmap
 
     staged = ws.sfm_input_dir
     mapping.mapper_options(cfg, len(names))  # a bad sfm.mapping key fails now, not after the matching
-    features.extract(ws, cfg, staged, names, shared)
+    features.extract(ws, cfg, staged, names, groups)
     choice = sfm_pairing.choose_pairing(len(names), cfg.matcher, auto_matcher, cfg.exhaustive_max_images)
     logger.info("sfm: %s pairing of %d images (%s)", choice.method, len(names), choice.reason)
     t0 = time.perf_counter()
@@ -219,14 +236,31 @@ def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], shared: bool, 
 
     t0 = time.perf_counter()
 
-    rec = mapping.map_images(ws, cfg, staged, len(names))
+    mapped = mapping.map_images(ws, cfg, staged, len(names))
+    rejoin = _rejoin(ws, cfg, names, choice.method, mapped)
+    if rejoin.get("links"):
+        logger.info("sfm: the deeper pairs link %d photo pair(s) across the models; mapping again", rejoin["links"])
+        shutil.rmtree(ws.sfm_model_dir, ignore_errors=True)
+        mapped = mapping.map_images(ws, cfg, staged, len(names))
+    rec = mapped.rec
     mapping_s = time.perf_counter() - t0
     registered = sorted(rec.image(i).name for i in rec.reg_image_ids())
     left_out = sorted(set(names) - set(registered))
     logger.info("sfm: registered %d/%d images, %d points, mean reprojection error %.2f px",
                 len(registered), len(names), rec.num_points3D(), rec.compute_mean_reprojection_error())
+    outside = mapping.describe_models(names, mapped.models, matching.matched_pairs(ws.database_path)) \
+        if left_out else {}
     if left_out:
-        logger.warning("sfm: %d image(s) not registered: %s", len(left_out), ", ".join(left_out))
+        others = [len(m) for m in mapped.models[1:]]
+        logger.warning("sfm: only %d of %d photos are in the kept model (the largest of %d%s); the run goes on "
+                       "with it, the %d others are left out (`mvs-recon info %s` lists them with the reason):",
+                       len(registered), len(names), len(mapped.models),
+                       f", the others of {', '.join(map(str, others))} photos" if others else "",
+                       len(left_out), ws.root)
+        for name in left_out[:10]:
+            logger.warning("sfm:   %s: %s", name, outside[name]["reason"])
+        if len(left_out) > 10:
+            logger.warning("sfm:   ... and %d more (OUT/sfm/summary.json)", len(left_out) - 10)
     if len(registered) < MIN_REGISTERED:
         raise StageError(
             f"SfM registered only {len(registered)} of {len(names)} images (need {MIN_REGISTERED}); "
@@ -243,12 +277,37 @@ def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], shared: bool, 
         "pairing": pairing,
         "mapper": cfg.mapper,
         "mapping_s": round(mapping_s, 1),
-        "intrinsics": "shared" if shared else "per_image",
+        "models": [len(m) for m in mapped.models],
+        "model_photos": mapped.models,
+        "left_out_reasons": outside,
+        "mapping_stopped": mapped.stopped,
+        "mapping_limits": mapped.limits,
+        "rejoin": rejoin,
+        "intrinsics": cameras.intrinsics_label(groups, len(names)),
+        "cameras": [g.record() for g in groups] if len(groups) < len(names) or len(names) <= 1 else len(groups),
         "num_points": int(rec.num_points3D()),
         "mean_reprojection_error": round(float(rec.compute_mean_reprojection_error()), 4),
         "mean_track_length": round(float(rec.compute_mean_track_length()), 3),
         "pycolmap": pycolmap.__version__,
     }
+
+
+def _rejoin(ws: Workspace, cfg: SfmConfig, names: list[str], method: str, mapped: mapping.MappingResult) -> dict:
+    """When mapping left photos out and the pairing has a deeper round (retrieval), match its pairs
+    between the models; ``links`` > 0 means mapping again may join them."""
+    kept = set(mapped.models[0]) if mapped.models else set()
+    if len(kept) == len(names):
+        return {}
+    if method != "retrieval" or cfg.retrieval_bridge == 0 or sfm_pairing.has_spaces(names):
+        why = ("every pair was matched" if method == "exhaustive" else
+               "sfm.retrieval_bridge is 0" if method == "retrieval" and cfg.retrieval_bridge == 0 else
+               f"{method} pairing has no deeper round")
+        logger.info("sfm: %d photos outside the kept model; no more pairs to try (%s)", len(names) - len(kept), why)
+        return {"pairs": 0, "links": 0, "why": why}
+    tried = set(matching.matched_pairs(ws.database_path))
+    return sfm_pairing.bridge_models(ws, cfg, names, mapped.models, tried,
+                                     functools.partial(matching.match, ws, cfg, names),
+                                     functools.partial(matching.verified_inliers, ws))
 
 
 def _undistort(ws: Workspace, cfg: SfmConfig, model: Path, image_path: Path) -> None:
