@@ -118,7 +118,8 @@ def score_cloud(points: np.ndarray, normals: np.ndarray | None, truth: Truth) ->
                np.abs(np.sum(truth.normals[d_comp < tau] * n[i_comp[d_comp < tau]], 1)).mean()]
         out["normal_consistency"] = float(np.mean(cos))
     gt_samples, _, _ = sample_surface(truth.vertices, truth.faces, tau / 4, 1)
-    out["coverage"] = float((tree.query(gt_samples, workers=2)[0] < tau).mean())
+    # bounded: a GT sample far from every point would otherwise search much of the tree
+    out["coverage"] = float((tree.query(gt_samples, distance_upper_bound=tau, workers=2)[0] < tau).mean())
     out["precision_exact"] = pe = float((truth.distance(points) < tau).mean())
     out["fscore_exact"] = 2 * pe * r / max(pe + r, 1e-12)
     out["points"] = int(len(points))

@@ -145,7 +145,10 @@ def mesh_metrics(vertices: np.ndarray, faces: np.ndarray, gt_points: np.ndarray,
     if gt_mesh is not None:
         gt_samples, _, _ = sample_surface(gt_mesh[0], gt_mesh[1], used, seed + 1)
         if len(gt_samples):
-            coverage = float((tree.query(gt_samples, k=1, workers=workers)[0] < threshold).mean())
+            # bounded: the unseen parts of the true surface lie far from every sample, and an unbounded
+            # nearest-neighbour search for them visits much of the tree (minutes on a room)
+            near = tree.query(gt_samples, k=1, distance_upper_bound=threshold, workers=workers)[0]
+            coverage = float((near < threshold).mean())
     return MeshMetrics(threshold, precision, recall, f, float(d_acc.mean()), float(np.median(d_acc)),
                        float(d_comp.mean()), float(np.median(d_comp)), nc, coverage, used, area,
                        len(points), len(gt_points))
