@@ -48,6 +48,7 @@ import numpy as np
 from bench_adapt import gt_points
 from bench_dense import OPENMVS, fail, gt_similarity, openmvs_bin
 from scipy.spatial import cKDTree
+from suite import surface_distance
 
 from mvs_pipeline.evaluation.mesh import load_mesh, mesh_metrics, sample_surface
 from mvs_pipeline.geometry.similarity import apply_similarity
@@ -78,14 +79,8 @@ class Truth:
         closest = self.raycast.compute_closest_points(o3d.core.Tensor(self.points.astype(np.float32)))
         self.normals = closest["primitive_normals"].numpy().astype(np.float64)
 
-    def distance(self, points: np.ndarray, chunk: int = 1_000_000) -> np.ndarray:
-        import open3d as o3d
-
-        out = np.empty(len(points), np.float32)
-        for i in range(0, len(points), chunk):
-            q = o3d.core.Tensor(np.ascontiguousarray(points[i:i + chunk], np.float32))
-            out[i:i + chunk] = self.raycast.compute_distance(q).numpy()
-        return out
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        return surface_distance(self.raycast, points)
 
 
 def _rounded(d: dict) -> dict:

@@ -65,6 +65,17 @@ SEEDS = (0, 1)
 BASE_CONFIG = "default"  # the SfM and view selection every run shares
 
 
+def surface_distance(raycast, points: np.ndarray, chunk: int = 1_000_000) -> np.ndarray:
+    """Exact distance [N] of points [N,3] to the triangles of an Open3D ``RaycastingScene``, in chunks."""
+    import open3d as o3d
+
+    out = np.empty(len(points), np.float32)
+    for i in range(0, len(points), chunk):
+        q = o3d.core.Tensor(np.ascontiguousarray(points[i:i + chunk], np.float32))
+        out[i:i + chunk] = raycast.compute_distance(q).numpy()
+    return out
+
+
 class Truth:
     """The ground truth of a rendered scene: its exact surface (``gt_mesh.ply``), its visible points
     (every GT depth pixel, sampled), tau (1 % of their box's diagonal) and the parts' triangle ranges."""
@@ -80,15 +91,9 @@ class Truth:
         self.tau = 0.01 * float(np.linalg.norm(self.points.max(0) - self.points.min(0)))
         self.parts = json.loads((scene_dir / "gt_parts.json").read_text())
 
-    def distance(self, points: np.ndarray, chunk: int = 1_000_000) -> np.ndarray:
+    def distance(self, points: np.ndarray) -> np.ndarray:
         """Exact distance [N] of points [N,3] (GT frame) to the true surface."""
-        import open3d as o3d
-
-        out = np.empty(len(points), np.float32)
-        for i in range(0, len(points), chunk):
-            q = o3d.core.Tensor(np.ascontiguousarray(points[i:i + chunk], np.float32))
-            out[i:i + chunk] = self.raycast.compute_distance(q).numpy()
-        return out
+        return surface_distance(self.raycast, points)
 
     def closest_triangles(self, points: np.ndarray) -> np.ndarray:
         """Triangle id [N] of the closest point of the true surface to each point [N,3]."""

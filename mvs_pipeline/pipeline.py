@@ -31,7 +31,6 @@ from .config import (
     merge_sections,
     nearest,
     parse_value,
-    to_dict,
 )
 from .errors import ConfigError, InputError
 from .log import add_file_log, logger
@@ -147,7 +146,7 @@ def config_origins(config: str | Path | None = None, overrides: dict[str, Any] |
     ``{stage: {key: origin}}`` with origin ``default``, ``preset NAME``, ``file PATH`` (the last layer of
     a ``base:`` chain that sets it), ``option`` (a dedicated command-line option) or ``--set``."""
     _, layers = load_config_chain(config)
-    out = {name: dict.fromkeys(field_defaults(stage.config), "default") for name, stage in STAGES.items()}
+    out = {name: dict.fromkeys(stage.defaults(), "default") for name, stage in STAGES.items()}
     for origin, data in layers:
         for section, values in data.items():
             if section in out and isinstance(values, dict):
@@ -168,11 +167,10 @@ def config_drift(ws: Workspace, cfgs: dict[str, Any]) -> dict[str, dict[str, tup
         if previous is None:
             continue
         try:
-            resolved = stage.record(ws, cfgs[name], **stage_inputs(name, cfgs)) if stage.record \
-                else to_dict(cfgs[name])
+            resolved = stage.recorded(ws, cfgs[name], **stage_inputs(name, cfgs))
         except InputError:  # e.g. the recorded photo folder is gone: nothing to compare with
             continue
-        out[name] = config_changes(previous, resolved, stage.volatile, field_defaults(stage.config))
+        out[name] = config_changes(previous, resolved, stage.volatile, stage.defaults())
     return out
 
 
@@ -183,7 +181,7 @@ def added_options(ws: Workspace) -> dict[str, list[str]]:
     for name, stage in STAGES.items():
         previous = ws.read_stage_config(name)
         if previous is not None:
-            missing = sorted(set(field_defaults(stage.config)) - set(previous) - set(stage.volatile))
+            missing = sorted(set(stage.defaults()) - set(previous) - set(stage.volatile))
             if missing:
                 out[name] = missing
     return out

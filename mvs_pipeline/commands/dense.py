@@ -186,13 +186,9 @@ def eval_cloud(
     setup_console()
     points = pc.load_points(pred)
     info: dict[str, Any] = {"pred": str(pred), "gt": str(gt)}
-    if (pred_cameras is None) != (gt_cameras is None):
-        raise InputError("alignment needs both --pred-cameras and --gt-cameras")
-    if pred_cameras is not None:
-        common, a, b, rotations = _camera_pairs(pred_cameras, gt_cameras)
-        points, (s, _, _) = pc.align_to_cameras(points, a, b, *rotations)
-        info["alignment"] = {"cameras": len(common), "scale": s,
-                             "fitted": "centres and rotations" if rotations[0] is not None else "centres"}
+    points, alignment = _align(points, pred_cameras, gt_cameras)
+    if alignment is not None:
+        info["alignment"] = alignment
     if dtu:
         if scan is None:
             raise InputError("--dtu needs --scan N (the DTU scan number)")
@@ -234,18 +230,14 @@ def eval_mesh(
 
     from ..errors import InputError
     from ..evaluation import mesh as em
-    from ..evaluation import pointcloud as pc
     from ..log import setup_console
 
     setup_console()
     vertices, faces = em.load_mesh(pred)
     info: dict[str, Any] = {"pred": str(pred), "gt": str(gt)}
-    if (pred_cameras is None) != (gt_cameras is None):
-        raise InputError("alignment needs both --pred-cameras and --gt-cameras")
-    if pred_cameras is not None:
-        common, a, b, rotations = _camera_pairs(pred_cameras, gt_cameras)
-        vertices, (s, _, _) = pc.align_to_cameras(vertices, a, b, *rotations)
-        info["alignment"] = {"cameras": len(common), "scale": s}
+    vertices, alignment = _align(vertices, pred_cameras, gt_cameras)
+    if alignment is not None:
+        info["alignment"] = {k: alignment[k] for k in ("cameras", "scale")}
     truth = None
     if not gt.is_file():
         raise InputError(f"ground truth not found: {gt}")
@@ -277,6 +269,22 @@ def eval_mesh(
         from ..io.atomic import write_text_atomic
 
         write_text_atomic(json_out, json.dumps({**info, **metrics.as_dict()}, indent=2))
+
+
+def _align(points, pred_cameras: Path | None, gt_cameras: Path | None):
+    """``points`` [N,3] mapped into the GT frame by the similarity of the two camera sets (centres, and
+    rotations where both have them) and what was fitted, or unchanged and None without cameras."""
+    from ..errors import InputError
+    from ..evaluation import pointcloud as pc
+
+    if (pred_cameras is None) != (gt_cameras is None):
+        raise InputError("alignment needs both --pred-cameras and --gt-cameras")
+    if pred_cameras is None:
+        return points, None
+    common, a, b, rotations = _camera_pairs(pred_cameras, gt_cameras)
+    points, (s, _, _) = pc.align_to_cameras(points, a, b, *rotations)
+    return points, {"cameras": len(common), "scale": s,
+                    "fitted": "centres and rotations" if rotations[0] is not None else "centres"}
 
 
 def _camera_pairs(pred_cameras: Path, gt_cameras: Path):

@@ -55,13 +55,21 @@ class Stage:
     clear: Callable[[Workspace], None] | None = None
     volatile: tuple[str, ...] = ()
 
+    def recorded(self, ws: Workspace, cfg: Any, **inputs: Any) -> dict[str, Any]:
+        """The config as stored in ``OUT/<stage>/config.yaml`` and compared on a rerun."""
+        return self.record(ws, cfg, **inputs) if self.record else to_dict(cfg)
+
+    def defaults(self) -> dict[str, Any]:
+        """Every option's default (an option missing from an older record counts at this value)."""
+        return field_defaults(self.config)
+
 
 def execute(stage: Stage, ws: Workspace, cfg: Any, overwrite: bool = False, **inputs: Any
             ) -> tuple[dict[str, Any], bool]:
     """Run ``stage`` through the lifecycle; returns (summary, whether it computed anything)."""
-    resolved = stage.record(ws, cfg, **inputs) if stage.record else to_dict(cfg)
+    resolved = stage.recorded(ws, cfg, **inputs)
     fresh = ws.check_stage_config(stage.name, resolved, overwrite, ignore_keys=stage.volatile,
-                                  defaults=field_defaults(stage.config))
+                                  defaults=stage.defaults())
     if not fresh and ws.is_done(stage.name) and all(p.exists() for p in stage.outputs(ws)):
         logger.info("%s: already done with this config, skipping (%s)", stage.name,
                     ws.stage_summary_path(stage.name))

@@ -28,7 +28,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..config import field_defaults, to_dict
 from ..errors import ConfigError, InputError
 from ..log import logger
 from ..workspace import Workspace
@@ -102,11 +101,11 @@ def check_run(out: Path | str, cfgs: dict[str, Any], names: list[str], photos: P
             writes.append(name)
             continue
         inputs = stage_inputs(name, cfgs, photos, sfm_model)
-        resolved = stage.record(ws, cfgs[name], **inputs) if stage.record else to_dict(cfgs[name])
+        resolved = stage.recorded(ws, cfgs[name], **inputs)
         if name == "sfm":
             source = resolved["input"]
         fresh = ws.check_stage_config(name, resolved, overwrite, ignore_keys=stage.volatile,
-                                      defaults=field_defaults(stage.config))
+                                      defaults=stage.defaults())
         if fresh or not ws.is_done(name) or not all(p.exists() for p in stage.outputs(ws)):
             writes.append(name)
     if "depth" in names:
