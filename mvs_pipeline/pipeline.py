@@ -43,6 +43,7 @@ OPTION_KEYS: dict[str, tuple[str, ...]] = {
     "max_image_size": ("sfm.max_image_size", "depth.max_image_size"),
     "recursive": ("sfm.recursive",),
     "max_frames": ("sfm.max_frames",),
+    "scale_distance": ("sfm.scale_distance",),
     "device": ("depth.device",),
     "num_views": ("depth.num_views",),
     "weights": ("depth.weights",),

@@ -6,7 +6,8 @@ Layout (documented in docs/usage.md)::
     OUT/sfm/input/                            photos or video frames staged for SfM: upright, working resolution
     OUT/sfm/frames.json                       (video only) frames kept for SfM and frames rejected, with reasons
     OUT/sfm/database.db, colmap.log           COLMAP database and pycolmap's log
-    OUT/sfm/model/                            largest SfM model before undistortion
+    OUT/sfm/model/                            largest SfM model before undistortion (the mapper's frame)
+    OUT/sfm/aligned/, frame.json              the model turned z up, in metres when known; the frame's record
     OUT/sfm/sparse/{cameras,images,points3D}.bin   COLMAP model of the undistorted PINHOLE images
     OUT/sfm/known_views.json                  (known cameras only) depth ranges / pairs given with them
     OUT/images/                               undistorted images used downstream
@@ -116,6 +117,18 @@ class Workspace:
     def sfm_model_dir(self) -> Path:
         """The largest SfM model before undistortion (or the known model, filtered to the photos)."""
         return self.sfm_dir / "model"
+
+    @property
+    def sfm_aligned_dir(self) -> Path:
+        """The SfM model in the output frame (z up, metres when known: ``frame.json``), before
+        undistortion."""
+        return self.sfm_dir / "aligned"
+
+    @property
+    def frame_json_path(self) -> Path:
+        """The output frame: unit, up, the scale's source and uncertainty, the similarity from
+        ``OUT/sfm/model`` (:mod:`mvs_pipeline.io.frame`)."""
+        return self.sfm_dir / "frame.json"
 
     @property
     def sparse_dir(self) -> Path:

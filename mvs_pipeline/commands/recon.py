@@ -15,6 +15,8 @@ PHOTOS_HELP = "Folder of photos, a video (mp4, mov, ...), or an MVSNet folder wi
 RECURSIVE_HELP = "Also use the photos in subfolders (names keep the subfolder, as COLMAP's)."
 MAX_FRAMES_HELP = "Video input: most frames kept for SfM (sfm.max_frames)."
 OUT_HELP = "Output folder (workspace); rerunning the same command resumes it."
+SCALE_DISTANCE_HELP = ("Scale the model to metres: the camera positions of photos IMG_A and IMG_B are METRES apart "
+                       "(sfm.scale_distance; else EXIF GPS scales it when photos carry it).")
 
 
 def register(app: typer.Typer) -> None:
@@ -44,6 +46,9 @@ def run(
     ray_address: str | None = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
     recursive: bool | None = typer.Option(None, "--recursive/--no-recursive", help=RECURSIVE_HELP),
     max_frames: int | None = typer.Option(None, "--max-frames", help=MAX_FRAMES_HELP),
+    scale_distance: tuple[str, str, float] | None = typer.Option(None, "--scale-distance",
+                                                                 metavar="IMG_A IMG_B METRES",
+                                                                 help=SCALE_DISTANCE_HELP),
     sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
 ) -> None:
     """Photos (or a video) to point cloud (and mesh): sfm, views, (adapt,) depth, fuse, mesh."""
@@ -54,7 +59,7 @@ def run(
                  overrides=option_overrides(max_image_size=max_image_size, device=device, num_views=num_views,
                                             weights=weights, depth_method=depth_method, adapt=adapt,
                                             executor=executor, ray_address=ray_address, recursive=recursive,
-                                            max_frames=max_frames),
+                                            max_frames=max_frames, scale_distance=scale_distance),
                  sets=parse_sets(sets), from_stage=from_stage, until_stage=until_stage, overwrite=overwrite, mesh=mesh,
                  sfm_model=sfm_model)
 
@@ -68,6 +73,9 @@ def sfm(
     sfm_model: Path | None = typer.Option(None, "--sfm-model", help="Existing COLMAP model: skip SfM."),
     recursive: bool | None = typer.Option(None, "--recursive/--no-recursive", help=RECURSIVE_HELP),
     max_frames: int | None = typer.Option(None, "--max-frames", help=MAX_FRAMES_HELP),
+    scale_distance: tuple[str, str, float] | None = typer.Option(None, "--scale-distance",
+                                                                 metavar="IMG_A IMG_B METRES",
+                                                                 help=SCALE_DISTANCE_HELP),
     sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
 ) -> None:
     """Stage sfm: features, matching, mapping, undistortion (or import known cameras)."""
@@ -76,7 +84,8 @@ def sfm(
 
     setup_console()
     cfgs = load_pipeline_config(config, option_overrides(max_image_size=max_image_size, recursive=recursive,
-                                                         max_frames=max_frames), parse_sets(sets))
+                                                         max_frames=max_frames, scale_distance=scale_distance),
+                                parse_sets(sets))
     if not photos.exists():
         raise InputError(f"photo folder {photos} does not exist")
     check_run(out, cfgs, ["sfm"], photos=photos, sfm_model=sfm_model, overwrite=overwrite)
@@ -157,10 +166,23 @@ def format_info(ws: Workspace, images: bool = True) -> str:
         lines.append(f"{stage:6s} done in {timing.get('wall_s', float('nan')):.1f} s, "
                      f"peak {timing.get('peak_rss_mb', float('nan')):.0f} MiB")
         lines += ["    " + s for s in _describe(stage, summary)]
+        if stage == "sfm":
+            lines += ["    " + s for s in _frame_lines(ws)]
         if stage == "views" and images and ws.pairs_json_path.is_file():
             depth_cfg = ws.read_stage_config("depth") or {}
             lines += ["    " + s for s in _views_table(ws, depth_cfg.get("num_views"))]
     return "\n".join(lines)
+
+
+def _frame_lines(ws: Workspace) -> list[str]:
+    """The output frame (OUT/sfm/frame.json): unit, the scale's source and uncertainty, up, warnings."""
+    from ..io.frame import describe_frame, read_frame
+
+    if not ws.frame_json_path.is_file():
+        return ["frame: unit unknown, up unknown (no OUT/sfm/frame.json: known cameras, or a run of an earlier "
+                "version)"]
+    frame = read_frame(ws.frame_json_path)
+    return [f"frame: {describe_frame(frame)}"] + [f"  warning: {w}" for w in frame.get("warnings") or []]
 
 
 def _describe(stage: str, summary: dict) -> list[str]:

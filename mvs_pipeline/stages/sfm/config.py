@@ -107,6 +107,20 @@ class SfmConfig:
     or with mapper=global GlobalPipelineOptions, e.g. {"mapper.ba_num_iterations": 5}."""
     recursive: bool = False
     """Also search the subfolders of PHOTOS; image names keep the subfolder (``a/b.jpg``), as COLMAP's."""
+    frame: Literal["auto", "sfm"] = "auto"
+    """Frame of every output: auto turns the model so that z points up (from the cameras held level and,
+    with GPS, the fixes) and scales it to metres from scale_distance or the photos' EXIF GPS when one
+    of them can (OUT/sfm/frame.json says which, and how well); sfm keeps the mapper's arbitrary frame."""
+    gps: bool = True
+    """frame=auto: scale and orient by the photos' EXIF GPS when at least 3 registered photos carry a fix
+    and a robust fit of the camera centres to them (outliers rejected) pins the scale within
+    gps_max_scale_error; otherwise a warning and no scale."""
+    gps_max_scale_error: float = 0.05
+    """frame=auto: the largest estimated relative error of a GPS scale that is used (fixes 2-5 m off
+    over a few metres of walking give no usable scale)."""
+    scale_distance: list[Any] | None = None
+    """frame=auto: [IMG_A, IMG_B, METRES], the distance between two photos' camera positions (e.g.
+    measured with a tape); sets the scale, before GPS. ``--scale-distance IMG_A IMG_B METRES``."""
     max_frames: int = 120
     """Video input: most frames kept for SfM (the spacing between kept frames grows to fit)."""
     frame_motion: float = 0.05
@@ -132,7 +146,14 @@ class SfmConfig:
         "num_threads": Bounds(1, 1024, also=(-1,)),
         "seed": Bounds(0), "max_frames": Bounds(3, 100_000), "frame_motion": Bounds(0, 1, lo_open=True),
         "blur_ratio": Bounds(0, 1, hi_open=True), "blur_window": Bounds(1, 1000),
+        "gps_max_scale_error": Bounds(0, 1, lo_open=True),
     }
 
     def __post_init__(self) -> None:
         check_bounds(self)
+        d = self.scale_distance
+        if d is not None and (len(d) != 3 or not all(isinstance(v, str) and v for v in d[:2])
+                              or isinstance(d[2], bool) or not isinstance(d[2], (int, float)) or not d[2] > 0
+                              or d[0] == d[1]):
+            raise ValueError(f"scale_distance must be [IMG_A, IMG_B, METRES] with two different photo names and "
+                             f"a distance > 0, got {d}")

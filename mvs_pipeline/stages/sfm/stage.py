@@ -38,6 +38,7 @@ from ...runtime.resources import in_threads
 from ...workspace import Workspace
 from ..base import Stage
 from . import cameras, features, inputs, mapping, matching, undistort, video
+from . import frame as sfm_frame
 from . import pairing as sfm_pairing
 from .colmap import colmap_log
 from .config import MIN_REGISTERED, VIDEO_KEYS, SfmConfig
@@ -129,18 +130,19 @@ def _check_separate(ws: Workspace, photos: Path, has_previous: bool) -> None:
 def _clear_outputs(ws: Workspace) -> None:
     """A fresh start: drop earlier SfM products of this workspace (only reached with --overwrite or
     on the very first run, where nothing exists)."""
-    for path in (ws.sfm_input_dir, ws.sfm_model_dir, ws.sparse_dir, ws.images_dir, ws.sfm_dir / "models",
+    for path in (ws.sfm_input_dir, ws.sfm_model_dir, ws.sfm_aligned_dir, ws.sparse_dir, ws.images_dir, ws.sfm_dir / "models",
                  ws.sfm_dir / "undistorted.tmp"):
         if path.exists():
             shutil.rmtree(path)
     for path in (ws.database_path, ws.known_views_path, ws.frames_json_path, ws.vocab_tree_path,
                  ws.vocab_tree_path.with_suffix(".json"), ws.retrieval_path, ws.retrieval_deep_path,
-                 ws.models_json_path):
+                 ws.models_json_path, ws.frame_json_path):
         path.unlink(missing_ok=True)
 
 
 def _run_sfm(ws: Workspace, cfg: SfmConfig, photo_folder: Path) -> dict:
     photos = inputs.find_photos(photo_folder, recursive=cfg.recursive, exclude=(ws.root,))
+    sfm_frame.check_scale_distance(cfg.scale_distance, photos.names)
     sizes = inputs.stage_photos(photos, ws.sfm_input_dir, cfg.max_image_size)
     names = [inputs.staged_name(n) for n in photos.names]
     exifs = dict(zip(names, in_threads(lambda n: read_exif(photo_folder / n), photos.names), strict=True))
@@ -154,7 +156,7 @@ def _run_sfm(ws: Workspace, cfg: SfmConfig, photo_folder: Path) -> dict:
             if len(g.names) > 1:
                 logger.info("sfm: one camera for the %d photos of %s at %dx%d%s", len(g.names), g.device or
                             "an unknown device", *g.size, f", {g.focal_mm:g} mm" if g.focal_mm else "")
-    summary = _reconstruct(ws, cfg, names, groups, "photos")
+    summary = _reconstruct(ws, cfg, names, groups, "photos", exifs)
     renamed = {inputs.staged_name(n): n for n in photos.names if inputs.staged_name(n) != n}
     return {"method": "sfm", "photos": str(photo_folder), **summary, "unreadable": sorted(photos.skipped),
             "unreadable_reasons": photos.skipped, **({"renamed": renamed} if renamed else {})}
@@ -172,6 +174,7 @@ def _run_video(ws: Workspace, cfg: SfmConfig, clip: Path) -> dict:
     size = inputs._image_size(ws.sfm_input_dir / names[0])
     groups = [cameras.CameraGroup(names if shared else [n], "", size, None, None)
               for n in (names[:1] if shared else names)]
+    sfm_frame.check_scale_distance(cfg.scale_distance, names)
     summary = _reconstruct(ws, cfg, names, groups, "sequential")
     return {"method": "video", "photos": str(clip), **summary, "frames_kept": len(names),
             "frames_analysed": record["analysed"], "frames_rejected": {str(r["index"]): r["reason"]
@@ -214,9 +217,10 @@ def _choose_frames(ws: Workspace, cfg: SfmConfig, clip: Path) -> dict:
 
 
 def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], groups: list[cameras.CameraGroup],
-                 auto_matcher: str) -> dict:
-    """Features, matching, mapping and undistortion of the images ``names`` staged in OUT/sfm/input
-    (``auto_matcher``: 'sequential' for video frames, 'photos' to choose by count)."""
+                 auto_matcher: str, exifs: dict | None = None) -> dict:
+    """Features, matching, mapping, the output frame and undistortion of the images ``names`` staged in
+    OUT/sfm/input (``auto_matcher``: 'sequential' for video frames, 'photos' to choose by count;
+    ``exifs``: the photos' EXIF by name, for GPS)."""
     import pycolmap
 
     staged = ws.sfm_input_dir
@@ -267,8 +271,10 @@ def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], groups: list[c
             "take more overlapping photos (60-80% overlap, textured surfaces), try --config high, "
             "or sfm.intrinsics: shared if all photos come from one camera"
         )
-    _undistort(ws, cfg, ws.sfm_model_dir, staged)
+    frame = sfm_frame.align(ws, cfg, rec, exifs)
+    _undistort(ws, cfg, ws.sfm_aligned_dir, staged)
     return {
+        "frame": {k: frame[k] for k in ("unit", "up", "scale_source", "scale_uncertainty", "up_source")},
         "num_images": len(names),
         "num_registered": len(registered),
         "registered": registered,
