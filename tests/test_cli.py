@@ -138,6 +138,7 @@ def test_info_and_log(finished):
     assert "sfm    done" in proc.stdout and "registered 5/5" in proc.stdout
     assert "views  done" in proc.stdout and "00000002.png: depth [2, 6] (cams" in proc.stdout
     assert "depth  not run" in proc.stdout
+    assert "frame: unit unknown, up unknown (no OUT/sfm/frame.json: known cameras" in proc.stdout
     assert format_info(ws, images=False).count("\n") < proc.stdout.count("\n")
     log = ws.log_path.read_text()
     assert "stage sfm" in log and "range [2, 6]" in log
@@ -181,3 +182,14 @@ def test_end_to_end_until_depth_on_rendered_photos(tmp_path):
     assert all(ws.depth_path(c.name).is_file() for c in cams)
     info = mvs_recon("info", out)
     assert "registered 6/6" in info.stdout and "depth  done" in info.stdout
+
+
+def test_scale_distance_naming_no_photo_is_one_line_before_any_work(tmp_path):
+    photos = tmp_path / "photos"
+    write_images(photos, [f"img_{i}.png" for i in range(4)])
+    proc = mvs_recon("sfm", photos, tmp_path / "out", "--scale-distance", "img_7.png", "img_1.png", "2.5")
+    assert_clean_error(proc, r"--scale-distance: no photo named 'nope.png' \(did you mean 'img_.\.png'\?\)")
+    assert not (tmp_path / "out").exists()
+    proc = mvs_recon("sfm", photos, tmp_path / "out", "--set", "sfm.scale_distance=[img_0.png, 2.5]")
+    assert_clean_error(proc, r"scale_distance must be \[IMG_A, IMG_B, METRES\]")
+    assert not (tmp_path / "out").exists()

@@ -75,16 +75,21 @@ def export_obj(ws: Workspace, dest: Path) -> dict:
 
 
 def export_glb(ws: Workspace, dest: Path) -> dict:
-    """textured.glb (or mesh.glb with vertex colours) and cloud.glb (glTF points)."""
+    """textured.glb (or mesh.glb with vertex colours) and cloud.glb (glTF points), +Y up (glTF's) when
+    the frame's up is known, the unit in ``asset.extras``."""
     import trimesh
 
+    from ..io.frame import read_frame
+    from ..io.gltf import glb_bytes
     from ..io.ply import read_point_ply
+
+    frame = read_frame(ws.frame_json_path)
 
     files: list[str] = []
     if ws.textured_glb_path.is_file():
         _copy(ws.textured_glb_path, dest, files)
     elif ws.mesh_ply_path.is_file():
-        write_bytes_atomic(dest / "mesh.glb", _vertex_colour_mesh(ws).export(file_type="glb"))
+        write_bytes_atomic(dest / "mesh.glb", glb_bytes(_vertex_colour_mesh(ws), frame))
         files.append("mesh.glb")
     if ws.fused_ply_path.is_file():
         props = read_point_ply(ws.fused_ply_path)
@@ -93,7 +98,7 @@ def export_glb(ws: Workspace, dest: Path) -> dict:
                if all(k in props for k in ("red", "green", "blue")) else np.full((len(xyz), 3), 200, np.uint8))
         if len(xyz):
             rgba = np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], 1)
-            write_bytes_atomic(dest / "cloud.glb", trimesh.PointCloud(xyz, colors=rgba).export(file_type="glb"))
+            write_bytes_atomic(dest / "cloud.glb", glb_bytes(trimesh.PointCloud(xyz, colors=rgba), frame))
             files.append("cloud.glb")
     return {"files": files, "path": str(dest)}
 

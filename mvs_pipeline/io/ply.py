@@ -6,6 +6,7 @@ Files open in MeshLab, Blender, CloudCompare and Open3D: standard names ``x y z`
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -22,9 +23,47 @@ _NP_TYPES.update({"float32": np.dtype("float32"), "float64": np.dtype("float64")
                   "int32": np.dtype("int32")})
 
 
+def _comment_lines(comments: Sequence[str]) -> list[str]:
+    for c in comments:
+        if "\n" in c or "\r" in c or not c.isascii():
+            raise ValueError(f"a PLY comment is one ASCII line, got {c!r}")
+    return [f"comment {c}" for c in comments]
+
+
+def add_header_comments(path: Path | str, comments: Sequence[str]) -> None:
+    """Insert ``comments`` after the format line of the PLY at ``path`` (one another program wrote, e.g.
+    Open3D's mesh), in place: call it on a temporary file before it is renamed."""
+    if not comments:
+        return
+    import shutil
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".comments")
+    with open(path, "rb") as src, open(tmp, "wb") as out:
+        out.write(src.readline())  # ply
+        out.write(src.readline())  # format ...
+        out.write(("\n".join(_comment_lines(comments)) + "\n").encode("ascii"))
+        shutil.copyfileobj(src, out, 16 << 20)
+    tmp.replace(path)
+
+
+def read_header_comments(path: Path | str) -> list[str]:
+    """The comment lines of a PLY header (without ``comment``)."""
+    out = []
+    with open(path, "rb") as f:
+        for _ in range(200):
+            line = f.readline().decode("ascii", "replace").strip()
+            if line == "end_header" or not line:
+                break
+            if line.startswith("comment "):
+                out.append(line[len("comment "):])
+    return out
+
+
 def write_point_ply(path: Path | str, xyz: np.ndarray, colors: np.ndarray | None = None,
-                    normals: np.ndarray | None = None, **scalars: np.ndarray) -> None:
-    """Write points xyz [N,3] with optional colors [N,3] uint8, normals [N,3], scalars [N]."""
+                    normals: np.ndarray | None = None, comments: Sequence[str] = (), **scalars: np.ndarray) -> None:
+    """Write points xyz [N,3] with optional colors [N,3] uint8, normals [N,3], scalars [N]; ``comments``
+    (one line each, e.g. ``unit metre``) go into the header."""
     xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
     n = len(xyz)
     fields: list[tuple[str, np.ndarray]] = [("x", xyz[:, 0]), ("y", xyz[:, 1]), ("z", xyz[:, 2])]
@@ -45,7 +84,7 @@ def write_point_ply(path: Path | str, xyz: np.ndarray, colors: np.ndarray | None
     for name, arr in fields:
         rec[name] = arr
     header = ["ply", "format binary_little_endian 1.0", "comment written by mvs_pipeline",
-              f"element vertex {n}"]
+              *_comment_lines(comments), f"element vertex {n}"]
     header += [f"property {_PLY_TYPES[arr.dtype]} {name}" for name, arr in fields]
     header.append("end_header")
     write_bytes_atomic(path, ("\n".join(header) + "\n").encode("ascii") + rec.tobytes())
@@ -88,10 +127,11 @@ class PointPlyWriter:
     """
 
     def __init__(self, path: Path | str, colors: bool = True, normals: bool = True,
-                 scalars: dict[str, np.dtype | str] | None = None) -> None:
+                 scalars: dict[str, np.dtype | str] | None = None, comments: Sequence[str] = ()) -> None:
         import tempfile
 
         self.path = Path(path)
+        self.comments = list(comments)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fields: list[tuple[str, np.dtype]] = [(n, np.dtype("<f4")) for n in ("x", "y", "z")]
         if normals:
@@ -134,7 +174,7 @@ class PointPlyWriter:
 
         self._spill.close()
         header = ["ply", "format binary_little_endian 1.0", "comment written by mvs_pipeline",
-                  f"element vertex {self.count}"]
+                  *_comment_lines(self.comments), f"element vertex {self.count}"]
         header += [f"property {_PLY_TYPES[self.dtype[name]]} {name}" for name in self.dtype.names]
         header.append("end_header")
         try:

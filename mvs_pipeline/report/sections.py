@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from ..io.depthmap import load_map
+from ..io.frame import describe_frame, read_frame
 from ..workspace import STAGES, Workspace, stem
 from . import plots, render
 from .data import Cloud, Mesh, SparseInfo, TexturedMesh, flat_items, stage_outputs, timing
@@ -110,8 +111,14 @@ def sfm(d: RunData) -> Html:
                   ("observations", sp.num_observations),
                   ("camera models", ", ".join(sp.camera_models))]
         shown |= {"mean_reprojection_error", "mean_track_length", "num_points"}
+    frame_info = read_frame(ws.frame_json_path)
+    items.append(("frame (unit, scale, up)", describe_frame(frame_info) if ws.frame_json_path.is_file()
+                  else "unit unknown, up unknown (no sfm/frame.json)"))
+    shown.add("frame")
     items += flat_items(summary, skip=tuple(shown))
     out.append(kv_table(items))
+    for warning in frame_info.get("warnings") or []:
+        out.append(note(f"Frame: {warning}", "warn"))
     if missing:
         out.append(note(f"{len(missing)} image(s) not registered: " + ", ".join(map(str, missing)), "warn"))
         out.append(_unregistered_thumbs(d, [str(m) for m in missing]))

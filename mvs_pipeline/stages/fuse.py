@@ -32,6 +32,7 @@ from ..geometry.intrinsics import PinholeCamera
 from ..io.atomic import write_bytes_atomic
 from ..io.colmap import read_sparse_model
 from ..io.depthmap import load_map
+from ..io.frame import ply_comments, read_frame
 from ..io.ply import PointPlyWriter
 from ..io.views import read_views
 from ..log import logger, progress
@@ -327,7 +328,8 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
     without = len(views) - len(names)
     if without:
         notes.append(f"{without} image(s) of the view selection have no depth map; they are skipped")
-    with PointPlyWriter(ws.fused_ply_path, scalars={"confidence": "float32", "views": "uint8"}) as writer:
+    with PointPlyWriter(ws.fused_ply_path, scalars={"confidence": "float32", "views": "uint8"},
+                        comments=ply_comments(read_frame(ws.frame_json_path))) as writer:
         for name in progress(names, desc="fuse"):
             ref = cache.get(name)
             conf = _load_confidence(ws, name, tuple(ref.depth.shape))

@@ -195,6 +195,10 @@ def describe_input(ws: Workspace, cfgs: dict[str, Any], source: dict) -> InputSu
         # too few image files: decoding the few there are names the unreadable ones in the error
         inputs.find_photos(folder, check_decode=True, exclude=(ws.root,), **options)
         raise
+    if kind == "photos":
+        from .sfm.frame import check_scale_distance
+
+        check_scale_distance(sfm.scale_distance, found.names)
     return _summarise(kind, found.folder, found.names)
 
 

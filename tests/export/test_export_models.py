@@ -188,3 +188,27 @@ def test_describe_files_groups_big_folders(tmp_path):
     (tmp_path / "pair.txt").write_text("1")
     files = sorted(["pair.txt"] + [f"images/{i}.jpg" for i in range(8)])
     assert describe_files(tmp_path, files) == ["pair.txt  (1 B)", "images/  (8 files, 8.0 KB)"]
+
+
+def test_glb_is_y_up_in_metres_when_the_frame_is_z_up(plain, tmp_path):
+    """glTF is +Y up: with frame.json saying z up, (x, y, z) of mesh.ply and fused.ply come out as
+    (x, z, -y), and the unit is in asset.extras; without frame.json the coordinates are unchanged."""
+    from mvs_pipeline.io.frame import write_frame
+    from mvs_pipeline.io.ply import read_header_comments
+
+    assert {"unit unknown", "up unknown"} <= set(read_header_comments(plain.mesh_ply_path))
+    assert {"unit unknown", "up unknown"} <= set(read_header_comments(plain.fused_ply_path))
+    export(plain, "glb", tmp_path / "before")
+    assert glb_json(tmp_path / "before" / "mesh.glb")["asset"]["extras"]["up"] == "unknown"
+    write_frame(plain.frame_json_path, {"unit": "metre", "up": "+z", "scale_source": "gps"})
+    export(plain, "glb", tmp_path / "after")
+    assert glb_json(tmp_path / "after" / "mesh.glb")["asset"]["extras"] == {
+        "unit": "metre", "up": "+y", "scale_source": "gps", "generator": "mvs_pipeline"}
+    ply = trimesh.load(str(plain.mesh_ply_path), process=False, force="mesh").vertices
+    for folder, want in (("before", ply), ("after", ply[:, [0, 2, 1]] * [1, 1, -1])):
+        glb = trimesh.load(str(tmp_path / folder / "mesh.glb"), process=False, force="mesh").vertices
+        assert np.allclose(glb, want, atol=1e-5), folder
+    pts = read_point_ply(plain.fused_ply_path)
+    cloud = trimesh.load(str(tmp_path / "after" / "cloud.glb"))
+    geom = next(iter(cloud.geometry.values())) if isinstance(cloud, trimesh.Scene) else cloud
+    assert np.allclose(geom.vertices, np.stack([pts["x"], pts["z"], -pts["y"]], 1), atol=1e-5)

@@ -108,3 +108,19 @@ def test_idr_cameras_refuse_a_file_without_projections(tmp_path):
     (tmp_path / "bad.npz").write_text("not numpy")
     with pytest.raises(InputError, match="cannot read IDR cameras"):
         read_idr_cameras(tmp_path / "bad.npz")
+
+
+def test_ply_header_comments(tmp_path):
+    """The frame's unit travels in PLY header comments, written by us or added to another writer's
+    file; readers skip them."""
+    from mvs_pipeline.io.ply import add_header_comments, read_header_comments, read_point_ply, write_point_ply
+
+    xyz = np.arange(12, dtype=np.float32).reshape(4, 3)
+    write_point_ply(tmp_path / "a.ply", xyz, comments=["unit metre", "up +z"])
+    assert read_header_comments(tmp_path / "a.ply") == ["written by mvs_pipeline", "unit metre", "up +z"]
+    assert np.array_equal(read_point_ply(tmp_path / "a.ply")["z"], xyz[:, 2])
+    add_header_comments(tmp_path / "a.ply", ["scale_source gps"])
+    assert read_header_comments(tmp_path / "a.ply")[0] == "scale_source gps"
+    assert np.array_equal(read_point_ply(tmp_path / "a.ply")["x"], xyz[:, 0])
+    with pytest.raises(ValueError):
+        write_point_ply(tmp_path / "b.ply", xyz, comments=["two\nlines"])

@@ -26,7 +26,8 @@ import numpy as np
 
 from ...config import Bounds, check_bounds, to_dict
 from ...errors import ConfigError, InputError, MVSError, StageError
-from ...io.atomic import atomic_path, write_text_atomic
+from ...io.atomic import atomic_path, write_bytes_atomic, write_text_atomic
+from ...io.frame import ply_comments, read_frame
 from ...log import Steps, logger
 from ...workspace import Workspace
 from ..base import Stage
@@ -138,21 +139,32 @@ def poisson_mesh(pcd, cfg: MeshConfig) -> tuple[Any, dict[str, Any]]:
     return mesh, info
 
 
-def write_mesh(path, mesh) -> None:
-    """Binary PLY with vertex colours and normals, written atomically."""
+def write_mesh(path, mesh, comments: list[str] | tuple[str, ...] = ()) -> None:
+    """Binary PLY with vertex colours and normals, written atomically; ``comments`` (the frame's unit
+    and up: :func:`~mvs_pipeline.io.frame.ply_comments`) go into its header."""
     import open3d as o3d
+
+    from ...io.ply import add_header_comments
 
     with atomic_path(path, suffix=".ply") as tmp:
         if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False):
             raise StageError(f"Open3D could not write the mesh to {path}")
+        add_header_comments(tmp, comments)
 
 
-def export_trimesh(ply_path, fmt: str):
-    """Write ``mesh.<fmt>`` (obj or glb) beside ``ply_path`` through trimesh; returns the path."""
+def export_trimesh(ply_path, fmt: str, frame: dict[str, Any] | None = None):
+    """Write ``mesh.<fmt>`` (obj or glb) beside ``ply_path`` through trimesh; returns the path. A GLB
+    is turned to glTF's +Y up and carries the unit of ``frame`` (:mod:`mvs_pipeline.io.gltf`)."""
     import trimesh
+
+    from ...io.frame import UNKNOWN
+    from ...io.gltf import glb_bytes
 
     out = ply_path.with_suffix(f".{fmt}")
     tm = trimesh.load(str(ply_path), process=False, force="mesh")
+    if fmt == "glb":
+        write_bytes_atomic(out, glb_bytes(tm, frame or UNKNOWN))
+        return out
     with atomic_path(out, suffix=f".{fmt}") as tmp:
         tm.export(str(tmp), file_type=fmt)
     return out
@@ -268,7 +280,7 @@ def _run(ws: Workspace, cfg: MeshConfig, steps: Steps, notes: list[str]) -> dict
         if len(mesh.triangles) == 0:
             raise StageError("the Poisson mesh is empty after trimming; lower mesh.trim_quantile")
         # the untextured mesh first: whatever happens while texturing, it is on disk
-        write_mesh(ws.mesh_ply_path, mesh)
+        write_mesh(ws.mesh_ply_path, mesh, ply_comments(read_frame(ws.frame_json_path)))
         write_text_atomic(ws.mesh_info_path, json.dumps({**_mesh_record(ws, cfg), "info": info}, indent=1))
     if cfg.texture:
         from .texture import texture_mesh
@@ -291,13 +303,14 @@ def _run(ws: Workspace, cfg: MeshConfig, steps: Steps, notes: list[str]) -> dict
                            reason, ws.mesh_ply_path)
         after = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None
         if after is not None and (before is None or not np.array_equal(before, after)):
-            write_mesh(ws.mesh_ply_path, mesh)  # the photos' colours (computed before the atlas)
+            # the photos' colours (computed before the atlas)
+            write_mesh(ws.mesh_ply_path, mesh, ply_comments(read_frame(ws.frame_json_path)))
     exports = {}
     if cfg.exports:
         steps.start("exports")
     for fmt in cfg.exports:
         try:
-            exports[fmt] = str(export_trimesh(ws.mesh_ply_path, fmt))
+            exports[fmt] = str(export_trimesh(ws.mesh_ply_path, fmt, read_frame(ws.frame_json_path)))
         except (ValueError, ImportError) as exc:
             raise ConfigError(f"could not export the mesh as {fmt}: {exc}") from None
     logger.info("mesh: %d vertices, %d triangles -> %s", info["vertices"], info["triangles"], ws.mesh_ply_path)

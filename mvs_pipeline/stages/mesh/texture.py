@@ -42,6 +42,8 @@ from ...errors import InputError, StageError
 from ...geometry.intrinsics import PinholeCamera
 from ...io.atomic import write_bytes_atomic, write_text_atomic
 from ...io.colmap import read_sparse_model
+from ...io.frame import read_frame
+from ...io.gltf import glb_bytes
 from ...log import logger, progress
 from ...runtime.resources import available_memory_bytes
 from ...workspace import Workspace
@@ -437,7 +439,7 @@ def write_textured(ws: Workspace, tm) -> dict[str, str]:
     write_bytes_atomic(ws.texture_png_path, buf.getvalue())
     write_text_atomic(ws.textured_mtl_path, mtl)
     write_text_atomic(ws.textured_obj_path, text)
-    write_bytes_atomic(ws.textured_glb_path, tm.export(file_type="glb"))
+    write_bytes_atomic(ws.textured_glb_path, glb_bytes(tm, read_frame(ws.frame_json_path)))
     return {"obj": str(ws.textured_obj_path), "mtl": str(ws.textured_mtl_path),
             "png": str(ws.texture_png_path), "glb": str(ws.textured_glb_path)}
 

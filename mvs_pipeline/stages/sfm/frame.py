@@ -85,7 +85,8 @@ def check_scale_distance(scale_distance: list | None, names: list[str]) -> None:
             from ...config import nearest
 
             hint = nearest(str(name), sorted(known))
-            raise InputError(f"--scale-distance: no photo named {name!r}" + (f" (did you mean {hint!r}?)" if hint else "")
+            raise InputError(f"--scale-distance: no photo named {name!r}"
+                             + (f" (did you mean {hint!r}?)" if hint else "")
                              + f"; give two of the {len(known)} photos' names, e.g. {sorted(known)[0]!r}")
 
 
@@ -139,8 +140,11 @@ def decide_frame(names: list[str], centres: np.ndarray, world_from_cam: np.ndarr
                        "residuals_m": {names[i]: round(float(r), 3) for i, r in zip(idx, residuals, strict=True)},
                        "up_in_sfm": up_gps.tolist(), "up_uncertainty_deg": round(sigma_gps, 4),
                        "angle_to_cameras_up_deg": round(angle_deg(up_gps, up_cam), 3)})
-    if sigma_gps > 3 * sigma_cam and angle_deg(up_gps, up_cam) > 3 * np.hypot(sigma_gps, sigma_cam):
-        warnings.append(f"the GPS vertical and the cameras' up differ by {angle_deg(up_gps, up_cam):.1f} deg")
+    apart = angle_deg(up_gps, up_cam)
+    if apart > max(3 * np.hypot(sigma_gps, sigma_cam), 2.0):
+        warnings.append(f"the GPS vertical and the cameras' up differ by {apart:.0f} deg (more than their "
+                        f"uncertainties, {sigma_gps:.2g} and {sigma_cam:.2g} deg): up follows the "
+                        f"{'GPS' if sigma_gps < sigma_cam else 'cameras'}")
     return {"unit": "metre", "up": "+z", "scale_source": "gps",
             "scale_uncertainty": round(float(fit.scale_uncertainty(centres[idx])), 5),
             "up_source": "gps+cameras", "up_uncertainty_deg": round(float(sigma_up), 4),
@@ -157,8 +161,9 @@ def _gps_fit(names, centres, gps, opts: FrameOptions, warnings: list[str]):
     if not with_gps:
         return None, None
     if len(idx) < MIN_GPS_FIXES:
+        no_alt = record["without_altitude"]
         warnings.append(f"GPS on only {len(idx)} of {len(names)} registered photos"
-                        + (f" ({record['without_altitude']} more without altitude)" if record["without_altitude"] else "")
+                        + (f" ({no_alt} more without altitude)" if no_alt else "")
                         + f": no scale from GPS (needs {MIN_GPS_FIXES} fixes)")
         record["rejected"] = "too few fixes"
         return None, record

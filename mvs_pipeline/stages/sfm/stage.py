@@ -130,8 +130,8 @@ def _check_separate(ws: Workspace, photos: Path, has_previous: bool) -> None:
 def _clear_outputs(ws: Workspace) -> None:
     """A fresh start: drop earlier SfM products of this workspace (only reached with --overwrite or
     on the very first run, where nothing exists)."""
-    for path in (ws.sfm_input_dir, ws.sfm_model_dir, ws.sfm_aligned_dir, ws.sparse_dir, ws.images_dir, ws.sfm_dir / "models",
-                 ws.sfm_dir / "undistorted.tmp"):
+    for path in (ws.sfm_input_dir, ws.sfm_model_dir, ws.sfm_aligned_dir, ws.sparse_dir, ws.images_dir,
+                 ws.sfm_dir / "models", ws.sfm_dir / "undistorted.tmp"):
         if path.exists():
             shutil.rmtree(path)
     for path in (ws.database_path, ws.known_views_path, ws.frames_json_path, ws.vocab_tree_path,

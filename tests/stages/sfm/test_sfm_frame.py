@@ -175,3 +175,39 @@ def test_frame_file_round_trip_and_ply_comments(tmp_path):
     assert back["version"] == 1 and back["unit"] == "metre" and back["world_from_sfm"] == frame["world_from_sfm"]
     assert read_frame(tmp_path / "missing.json")["unit"] == "unknown"
     assert ply_comments(back)[:2] == ["unit metre", "up +z"]
+
+
+def test_align_writes_the_turned_model_and_its_frame(tmp_path):
+    """On a COLMAP model (world +y up, arbitrary units) with exact GPS of 10x its centres: the model in
+    OUT/sfm/aligned has its cameras at their ENU metres about the mean fix and z up; OUT/sfm/model is
+    left as it was."""
+    import pycolmap
+    from frame_fixtures import blob_points, ring_cameras, write_model
+
+    from mvs_pipeline.io.photos import PhotoExif
+    from mvs_pipeline.stages.sfm.config import SfmConfig
+    from mvs_pipeline.stages.sfm.frame import align, model_arrays
+    from mvs_pipeline.workspace import Workspace
+
+    ws = Workspace(tmp_path / "ws")
+    cams = ring_cameras(8, step_deg=40)
+    write_model(ws.sfm_model_dir, cams, blob_points())
+    rec = pycolmap.Reconstruction(str(ws.sfm_model_dir))
+    names, centres, _, _ = model_arrays(rec)
+    enu_from_model = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]) * 10  # y up -> z up, 10 m per unit
+    enu = centres @ enu_from_model.T
+    lla = geodetic_from_enu(enu, ORIGIN)
+    exifs = {n: PhotoExif(gps=tuple(float(v) for v in lla[i])) for i, n in enumerate(names)}
+    frame = align(ws, SfmConfig(), rec, exifs)
+    assert frame["unit"] == "metre" and read_frame(ws.frame_json_path)["scale_source"] == "gps"
+    out_names, out_centres, out_rot, _ = model_arrays(pycolmap.Reconstruction(str(ws.sfm_aligned_dir)))
+    assert out_names == names
+    assert np.abs(out_centres - (enu - enu.mean(0))).max() < 1e-3
+    assert angle_deg(-out_rot[:, :, 1].mean(0), [0, 0, 1]) < 15  # cameras look slightly down: -y is near up
+    assert np.allclose(model_arrays(pycolmap.Reconstruction(str(ws.sfm_model_dir)))[1], centres)
+    assert not frame["warnings"]
+    # fixes that put the sky below: the GPS vertical wins over 8 cameras, and the log says they disagree
+    flipped = geodetic_from_enu(enu * [1, -1, -1], ORIGIN)
+    exifs = {n: PhotoExif(gps=tuple(float(v) for v in flipped[i])) for i, n in enumerate(names)}
+    frame = align(ws, SfmConfig(), rec, exifs)
+    assert any("GPS vertical and the cameras' up differ by 180" in w for w in frame["warnings"]), frame["warnings"]
