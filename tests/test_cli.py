@@ -188,7 +188,7 @@ def test_scale_distance_naming_no_photo_is_one_line_before_any_work(tmp_path):
     photos = tmp_path / "photos"
     write_images(photos, [f"img_{i}.png" for i in range(4)])
     proc = mvs_recon("sfm", photos, tmp_path / "out", "--scale-distance", "img_7.png", "img_1.png", "2.5")
-    assert_clean_error(proc, r"--scale-distance: no photo named 'nope.png' \(did you mean 'img_.\.png'\?\)")
+    assert_clean_error(proc, r"--scale-distance: no photo named 'img_7.png' \(did you mean 'img_.\.png'\?\)")
     assert not (tmp_path / "out").exists()
     proc = mvs_recon("sfm", photos, tmp_path / "out", "--set", "sfm.scale_distance=[img_0.png, 2.5]")
     assert_clean_error(proc, r"scale_distance must be \[IMG_A, IMG_B, METRES\]")
