@@ -283,8 +283,11 @@ def stage_range(from_stage: str | None, until_stage: str | None, mesh: bool = Tr
 def run_pipeline(photos: Path | str | None, out: Path | str, config: str | Path | None = None,
                  overrides: dict[str, Any] | None = None, sets: dict[str, Any] | None = None,
                  from_stage: str | None = None, until_stage: str | None = None, overwrite: bool = False,
-                 mesh: bool = True, sfm_model: Path | str | None = None) -> dict[str, dict]:
+                 mesh: bool = True, sfm_model: Path | str | None = None, drop_missing: bool = False) -> dict[str, dict]:
     """``mvs-recon PHOTOS OUT``: run the selected stages in order, skipping what is already done.
+
+    On a finished workspace, photos PHOTOS gained since are added to it and photos gone from it are
+    refused unless ``drop_missing`` (:func:`~mvs_pipeline.stages.additions.update_from_folder`).
 
     Returns ``{stage: summary}`` of the stages that ran. Expected failures raise MVSError subclasses.
     """
@@ -305,6 +308,10 @@ def run_pipeline(photos: Path | str | None, out: Path | str, config: str | Path 
         logger.info("preflight: options, inputs and weights checked; this run writes about %s, %.1f GB free",
                     estimate.describe(), estimate.free / 1e9)
         summaries: dict[str, dict] = {}
+        if "sfm" in names and photos is not None and sfm_model is None and ws.is_done("sfm"):
+            from .stages.additions import update_from_folder
+
+            update_from_folder(ws, cfgs, Path(photos), drop_missing, until=names[-1], overwrite=overwrite)
         for name in names:
             summaries[name] = run_stage(name, ws, cfgs[name], overwrite,
                                         **stage_inputs(name, cfgs, photos, sfm_model))

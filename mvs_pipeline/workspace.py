@@ -8,6 +8,7 @@ Layout (documented in docs/usage.md)::
     OUT/sfm/database.db, colmap.log           COLMAP database and pycolmap's log
     OUT/sfm/model/                            largest SfM model before undistortion
     OUT/sfm/sparse/{cameras,images,points3D}.bin   COLMAP model of the undistorted PINHOLE images
+    OUT/sfm/additions.json, add_pending.json  photos added later (mvs-recon add): each add's photos and what it redid; an add in progress
     OUT/sfm/known_views.json                  (known cameras only) depth ranges / pairs given with them
     OUT/images/                               undistorted images used downstream
     OUT/views/pairs.json, pair.txt            source views, scores, depth range per image
@@ -136,6 +137,17 @@ class Workspace:
     def known_views_path(self) -> Path:
         """Depth ranges / source lists that came with known cameras (MVSNet cams/, pair.txt)."""
         return self.sfm_dir / "known_views.json"
+
+    @property
+    def additions_path(self) -> Path:
+        """Photos added to the finished reconstruction (``mvs-recon add``), one record per add: the
+        photos, those left out and why, the depth maps redone and why, the times."""
+        return self.sfm_dir / "additions.json"
+
+    @property
+    def pending_add_path(self) -> Path:
+        """An ``add`` in progress: its photos, the state before it, how far it got (removed when done)."""
+        return self.sfm_dir / "add_pending.json"
 
     # --- views ------------------------------------------------------------------------------
     @property

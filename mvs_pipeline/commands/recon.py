@@ -45,8 +45,12 @@ def run(
     recursive: bool | None = typer.Option(None, "--recursive/--no-recursive", help=RECURSIVE_HELP),
     max_frames: int | None = typer.Option(None, "--max-frames", help=MAX_FRAMES_HELP),
     sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
+    drop_missing: bool = typer.Option(False, "--drop-missing",
+                                      help="Photos gone from PHOTOS since OUT was made are taken out of it "
+                                           "(default: refused)."),
 ) -> None:
-    """Photos (or a video) to point cloud (and mesh): sfm, views, (adapt,) depth, fuse, mesh."""
+    """Photos (or a video) to point cloud (and mesh): sfm, views, (adapt,) depth, fuse, mesh. Photos added
+    to PHOTOS since OUT was made join it (as `mvs-recon add`)."""
     from ..pipeline import option_overrides, parse_sets, run_pipeline
 
     setup_console()
@@ -56,7 +60,7 @@ def run(
                                             executor=executor, ray_address=ray_address, recursive=recursive,
                                             max_frames=max_frames),
                  sets=parse_sets(sets), from_stage=from_stage, until_stage=until_stage, overwrite=overwrite, mesh=mesh,
-                 sfm_model=sfm_model)
+                 sfm_model=sfm_model, drop_missing=drop_missing)
 
 
 def sfm(
@@ -160,6 +164,9 @@ def format_info(ws: Workspace, images: bool = True) -> str:
         if stage == "views" and images and ws.pairs_json_path.is_file():
             depth_cfg = ws.read_stage_config("depth") or {}
             lines += ["    " + s for s in _views_table(ws, depth_cfg.get("num_views"))]
+    from ..stages.additions import describe
+
+    lines += describe(ws)
     return "\n".join(lines)
 
 

@@ -7,9 +7,9 @@ import typer
 
 
 def register_all(app: typer.Typer) -> None:
-    # recon: run, sfm, views, info | dense: depth, fuse, mesh, export, eval cloud |
+    # recon: run, sfm, views, info | add: add | dense: depth, fuse, mesh, export, eval cloud |
     # training: synth, train, eval depth | labels: pseudo-labels | report: report | settings: config
-    from . import dense, labels, recon, report, settings, training
+    from . import add, dense, labels, recon, report, settings, training
 
-    for module in (recon, dense, training, labels, report, settings):
+    for module in (recon, add, dense, training, labels, report, settings):
         module.register(app)

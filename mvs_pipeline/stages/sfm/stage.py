@@ -135,7 +135,7 @@ def _clear_outputs(ws: Workspace) -> None:
             shutil.rmtree(path)
     for path in (ws.database_path, ws.known_views_path, ws.frames_json_path, ws.vocab_tree_path,
                  ws.vocab_tree_path.with_suffix(".json"), ws.retrieval_path, ws.retrieval_deep_path,
-                 ws.models_json_path):
+                 ws.models_json_path, ws.additions_path, ws.pending_add_path):
         path.unlink(missing_ok=True)
 
 

@@ -75,19 +75,33 @@ def undistort_model(rec, options) -> dict[int, tuple[object, object]]:
     return cameras
 
 
+def undistorted_cameras(rec, max_image_size: int) -> dict[str, list[float]]:
+    """The PINHOLE parameters (fx, fy, cx, cy) each registered image of ``rec`` gets when undistorted
+    (``rec`` is not changed)."""
+    import pycolmap
+
+    options = pycolmap.UndistortCameraOptions()
+    options.max_image_size = max_image_size
+    params = {cid: [float(p) for p in pycolmap.undistort_camera(options, rec.cameras[cid]).params]
+              for cid in rec.cameras}
+    return {rec.images[i].name: params[rec.images[i].camera_id] for i in rec.reg_image_ids()}
+
+
 def undistort_images(model: Path, image_dir: Path, out_dir: Path, max_image_size: int,
-                     threads: int | None = None) -> int:
+                     threads: int | None = None, names: list[str] | None = None) -> int:
     """Undistort the COLMAP model in ``model`` and its registered images (read from ``image_dir``):
     PINHOLE images into ``out_dir/images`` (same names, PNG stays PNG, JPEG at quality 100) and the
     model into ``out_dir/sparse``, on ``threads`` threads (None or < 1: one per core, up to 8).
-    Returns the number of images written."""
+    ``names``: write only these images (photos added to a model whose other images are undistorted
+    already). Returns the number of images written."""
     import cv2
     import pycolmap
 
     from ...runtime.resources import in_threads
 
     rec = pycolmap.Reconstruction(str(model))
-    logger.info("sfm: undistorting %d images to PINHOLE (max image size %d)", rec.num_reg_images(), max_image_size)
+    logger.info("sfm: undistorting %d images to PINHOLE (max image size %d)",
+                rec.num_reg_images() if names is None else len(names), max_image_size)
     options = pycolmap.UndistortCameraOptions()
     options.max_image_size = max_image_size
     cameras = undistort_model(rec, options)
@@ -99,14 +113,14 @@ def undistort_images(model: Path, image_dir: Path, out_dir: Path, max_image_size
         if scale >= PREFILTER_SCALE:  # warped at the photo's size, then area-averaged: no aliasing
             w, h, (fx, fy, cx, cy) = pinhole_params(w, h, fx, fy, cx, cy, scale)
         maps[camera_id] = (*undistortion_maps(distorted, fx, fy, cx, cy, w, h), size)
-    names = {rec.images[i].name: rec.images[i].camera_id for i in rec.reg_image_ids()}
+    camera_of = {rec.images[i].name: rec.images[i].camera_id for i in rec.reg_image_ids()}
     (out_dir / "images").mkdir(parents=True, exist_ok=True)
 
     def one(name: str) -> None:
         image = cv2.imread(str(image_dir / name), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
         if image is None:
             raise StageError(f"cannot read {image_dir / name} to undistort it; rerun the sfm stage with --overwrite")
-        map_x, map_y, size = maps[names[name]]
+        map_x, map_y, size = maps[camera_of[name]]
         out = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         if out.shape[1::-1] != size:
             out = cv2.resize(out, size, interpolation=cv2.INTER_AREA)
@@ -117,7 +131,7 @@ def undistort_images(model: Path, image_dir: Path, out_dir: Path, max_image_size
         if not cv2.imwrite(str(target), out, params):
             raise StageError(f"cannot write {target} (disk full?)")
 
-    order = sorted(names)
+    order = sorted(camera_of if names is None else set(names) & set(camera_of))
     for _ in progress(in_threads(one, order, threads), desc="sfm: undistort", total=len(order)):
         pass
     (out_dir / "sparse").mkdir(parents=True, exist_ok=True)
