@@ -174,7 +174,8 @@ def register(ws: Workspace, cfg: SfmConfig, old: list[str], new: list[str], refi
              old_centres: dict[str, list[float]]) -> tuple[object, dict[str, str], float, bool]:
     """Continue the model in OUT/sfm/model with the photos ``new`` (pycolmap incremental mapping with
     ``input_path``; existing frames and cameras fixed unless ``refine_existing``), bring it back onto
-    ``old_centres`` (name -> world centre before the add) when they moved, and write it atomically.
+    ``old_centres`` (name -> world centre before the add) when they moved, and write it atomically
+    when a new photo joined it.
     Returns (model, {left-out name: reason}, largest old-centre movement / spread, aligned)."""
     import pycolmap
 
@@ -223,7 +224,8 @@ def register(ws: Workspace, cfg: SfmConfig, old: list[str], new: list[str], refi
     missing = [n for n in new if n not in registered]
     reasons = {n: r["reason"] for n, r in mapping.describe_models(
         missing, [sorted(registered)], matched).items()} if missing else {}
-    inputs.write_model_atomic(rec, ws.sfm_model_dir)
+    if len(missing) < len(new):  # a model without a new photo stays as it was, byte for byte
+        inputs.write_model_atomic(rec, ws.sfm_model_dir)
     return rec, reasons, moved, aligned
 
 
