@@ -8,7 +8,8 @@ Layout (documented in docs/usage.md)::
     OUT/sfm/database.db, colmap.log           COLMAP database and pycolmap's log
     OUT/sfm/model/                            largest SfM model before undistortion
     OUT/sfm/sparse/{cameras,images,points3D}.bin   COLMAP model of the undistorted PINHOLE images
-    OUT/sfm/additions.json, add_pending.json  photos added later (mvs-recon add): each add's photos and what it redid; an add in progress
+    OUT/sfm/additions.json                    photos added later (mvs-recon add): each add's photos, what it redid
+    OUT/sfm/add_pending.json                  an add in progress (removed when it finishes)
     OUT/sfm/known_views.json                  (known cameras only) depth ranges / pairs given with them
     OUT/images/                               undistorted images used downstream
     OUT/views/pairs.json, pair.txt            source views, scores, depth range per image

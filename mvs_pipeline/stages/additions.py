@@ -298,10 +298,10 @@ def _step_sfm(ws: Workspace, cfgs: dict[str, Any], pending: dict[str, Any], **_:
     changed = extend.undistort_new(ws, cfg, registered)
     sparse = read_sparse_model(ws.sparse_dir, with_points=True)
     model_names = sorted(sparse.cameras)
+    left_out = sorted(set(summary.get("left_out", [])) | set(left))
     summary.update(
-        registered=model_names, num_registered=len(model_names),
-        num_images=summary.get("num_images", 0) + len(photos) - len(drop),
-        left_out=sorted(set(summary.get("left_out", [])) | set(left)),
+        registered=model_names, num_registered=len(model_names), num_images=len(model_names) + len(left_out),
+        left_out=left_out,
         left_out_reasons={**(summary.get("left_out_reasons") or {}),
                           **{n: {"reason": r} for n, r in left.items()}},
         num_points=int(len(sparse.points)), added=sorted({*summary.get("added", []), *registered}),

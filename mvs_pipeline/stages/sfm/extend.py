@@ -103,7 +103,7 @@ def plan_photos(ws: Workspace, files: list[tuple[Path, str]], known: dict[str, s
         p = Path(source)
         if p.is_file():
             by_size.setdefault(p.stat().st_size, []).append(name)
-    for staged, path in seen.items():
+    for path in seen.values():
         same = by_size.get(path.stat().st_size, [])
         if same:
             digest = _sha1(path)

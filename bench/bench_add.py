@@ -1,0 +1,162 @@
+"""Adding photos to a finished reconstruction (``mvs-recon add``, issue 39) against a run from scratch.
+
+A rendered 36-photo orbit with exact geometry (``mvs_pipeline.data.suite_scenes``, kind ``object``, 36
+views; rendered once into data/bench_add/, git-ignored): a full run on the first 30 photos, then
+``mvs-recon add`` of the last 6 (the orbit continued), against a full run on all 36 from scratch, one after
+the other in this process's hold of the machine, each as its own ``python -m mvs_pipeline`` process, so
+each pays the same start-up.
+
+Printed and written to ``--json``: the wall times and their ratio (add / full 36), the photos registered,
+how far the 30 old camera centres moved in the add (largest and mean, in % of the centres' spread: mean
+distance to their centroid), F / precision / recall at tau = 1 % of the true points' box diagonal of both
+clouds (each brought into the ground truth's frame by a similarity on its own cameras, bench_dense.gt_similarity),
+and the depth maps the add computed, listed with the reason, checked against the maps' files.
+
+    flock /tmp/heavy.lock python bench/bench_add.py [--config fast] [--set mesh.texture=false] \
+        [--json bench/results/add_object.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))  # this checkout's package, not an installed one
+
+import numpy as np  # noqa: E402
+from bench_dense import gt_similarity  # noqa: E402
+from suite import Truth, score  # noqa: E402
+
+from mvs_pipeline.data.suite_scenes import SuiteRender, render_suite_scene, write_suite_scene  # noqa: E402
+from mvs_pipeline.evaluation.pointcloud import load_points  # noqa: E402
+from mvs_pipeline.geometry.similarity import apply_similarity  # noqa: E402
+from mvs_pipeline.stages.sfm.extend import centres  # noqa: E402
+
+ROOT = REPO / "data" / "bench_add"
+
+
+def ensure_scene(kind: str, seed: int, render: SuiteRender) -> Path:
+    scene = ROOT / f"{kind}-{seed}-{render.views}"
+    if not (scene / "scene.json").is_file():
+        t = time.perf_counter()
+        write_suite_scene(scene, render_suite_scene(kind, seed, render), render)
+        print(f"rendered {scene.name}: {render.views} views {render.width}x{render.height} in "
+              f"{time.perf_counter() - t:.0f} s", flush=True)
+    return scene
+
+
+def mvs_recon(*args: str) -> float:
+    """Wall seconds of ``python -m mvs_pipeline ARGS`` (this checkout's code); its output to a log beside."""
+    t = time.perf_counter()
+    res = subprocess.run([sys.executable, "-m", "mvs_pipeline", *args], cwd=REPO, capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    if res.returncode != 0:
+        sys.exit(f"bench_add: `mvs-recon {' '.join(args)}` failed:\n{res.stderr[-3000:]}")
+    return wall
+
+
+def stage_times(out: Path) -> dict:
+    times = {}
+    for stage, folder in (("sfm", "sfm"), ("views", "views"), ("depth", "depth"), ("fuse", "fused"), ("mesh", "mesh")):
+        path = out / folder / "summary.json"
+        if path.is_file():
+            times[stage] = json.loads(path.read_text())["timing"]["wall_s"]
+    return times
+
+
+def cloud_score(out: Path, scene: Path, truth: Truth) -> dict:
+    s, R, t = gt_similarity(out, scene)
+    return score(apply_similarity(s, R, t, load_points(out / "fused" / "fused.ply")), truth)
+
+
+def depth_mtimes(out: Path) -> dict[str, int]:
+    return {p.name.removesuffix(".depth.npy"): p.stat().st_mtime_ns for p in (out / "depth").glob("*.depth.npy")}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--kind", default="object")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--views", type=int, default=36)
+    ap.add_argument("--new", type=int, default=6, help="photos added (the last ones of the orbit)")
+    ap.add_argument("--config", default="fast")
+    ap.add_argument("--set", dest="sets", action="append", default=[], help="SECTION.KEY=VALUE for every run")
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--render-only", action="store_true")
+    args = ap.parse_args()
+
+    scene = ensure_scene(args.kind, args.seed, SuiteRender(views=args.views))
+    if args.render_only:
+        return
+    images = sorted((scene / "images").iterdir())
+    old, new = images[:-args.new], images[-args.new:]
+    work = ROOT / "runs" / scene.name
+    if work.exists():
+        shutil.rmtree(work)
+    folders = {"old": work / "photos_old", "new": work / "photos_new", "all": work / "photos_all"}
+    for key, files in (("old", old), ("new", new), ("all", images)):
+        folders[key].mkdir(parents=True)
+        for f in files:
+            shutil.copy(f, folders[key] / f.name)
+    common = ["--config", args.config, *(x for s in args.sets for x in ("--set", s))]
+    added, scratch = work / "added", work / "scratch"
+
+    t_old = mvs_recon(str(folders["old"]), str(added), *common)
+    old_stages = stage_times(added)
+    print(f"full run on {len(old)} photos: {t_old:.1f} s {old_stages}", flush=True)
+    before_centres = centres(added / "sfm" / "model")
+    before_maps = depth_mtimes(added)
+    t_add = mvs_recon("add", str(added), str(folders["new"]))
+    print(f"add of {len(new)} photos: {t_add:.1f} s", flush=True)
+    t_all = mvs_recon(str(folders["all"]), str(scratch), *common)
+    print(f"full run on {len(images)} photos: {t_all:.1f} s {stage_times(scratch)}", flush=True)
+
+    record = json.loads((added / "sfm" / "additions.json").read_text())["additions"][-1]
+    after_centres = centres(added / "sfm" / "model")
+    was = np.array([before_centres[n] for n in sorted(before_centres)])
+    now = np.array([after_centres[n] for n in sorted(before_centres)])
+    spread = float(np.linalg.norm(was - was.mean(0), axis=1).mean())
+    moved = np.linalg.norm(now - was, axis=1) / spread
+    after_maps = depth_mtimes(added)
+    recomputed = sorted(n for n, t in after_maps.items() if before_maps.get(n) != t)
+    listed = sorted(Path(n).stem for n in record["depth_recomputed"])
+    sfm_added = json.loads((added / "sfm" / "summary.json").read_text())
+    sfm_scratch = json.loads((scratch / "sfm" / "summary.json").read_text())
+
+    truth = Truth(scene)
+    row = {
+        "scene": scene.name, "config": args.config, "sets": args.sets,
+        "photos": {"old": len(old), "new": len(new)},
+        "times_s": {"full_old": round(t_old, 1), "add": round(t_add, 1), "full_all": round(t_all, 1),
+                    "add_steps": record["times_s"], "full_old_stages": old_stages,
+                    "full_all_stages": stage_times(scratch)},
+        "time_ratio_add_over_full_all": round(t_add / t_all, 4),
+        "registered": {"added": len(record["registered"]), "of_new": len(new),
+                       "added_to_model": sfm_added["num_registered"], "scratch_model": sfm_scratch["num_registered"],
+                       "left_out": record["left_out"]},
+        "old_centres_moved_pct_of_spread": {"max": round(100 * float(moved.max()), 8),
+                                            "mean": round(100 * float(moved.mean()), 8)},
+        "add_pairing": {"method": record.get("pairing"), "pairs": record.get("pairs")},
+        "depth_recomputed": record["depth_recomputed"],
+        "depth_recomputed_count": {"new": sum(1 for r in record["depth_recomputed"].values() if r == "new photo"),
+                                   "old": sum(1 for r in record["depth_recomputed"].values() if r != "new photo"),
+                                   "total_maps": len(after_maps)},
+        "depth_files_rewritten_match_list": recomputed == listed,
+        "cloud_added": cloud_score(added, scene, truth),
+        "cloud_scratch": cloud_score(scratch, scene, truth),
+    }
+    row["fscore_difference"] = round(row["cloud_added"]["fscore"] - row["cloud_scratch"]["fscore"], 4)
+    print(json.dumps(row, indent=1))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(row, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
