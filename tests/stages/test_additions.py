@@ -211,3 +211,17 @@ def test_recorded_configs_round_trip(finished):
     wanted = load_pipeline_config("fast", sets=SETS)
     for name in ("sfm", "views", "depth", "fuse"):
         assert cfgs[name] == wanted[name], name
+
+
+def test_refine_existing_keeps_the_frame(finished, ws):
+    _, extra, _ = finished
+    before = centres(ws.sfm_model_dir)
+    record = add_photos(ws, recorded_configs(ws), [extra], refine_existing=True)
+    assert sorted(record["registered"]) == NEW and record["refine_existing"]
+    after = centres(ws.sfm_model_dir)
+    was = np.array([before[n] for n in sorted(before)])
+    now = np.array([after[n] for n in sorted(before)])
+    spread = np.linalg.norm(was - was.mean(0), axis=1).mean()
+    # the bundle adjustment moved the old cameras a little; the similarity keeps the frame
+    assert np.linalg.norm(now - was, axis=1).max() < 0.01 * spread
+    assert abs(record["old_centres_moved"] - np.linalg.norm(now - was, axis=1).max() / spread) < 1e-9
