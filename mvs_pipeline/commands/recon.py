@@ -50,8 +50,12 @@ def run(
                                                                  metavar="IMG_A IMG_B METRES",
                                                                  help=SCALE_DISTANCE_HELP),
     sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
+    drop_missing: bool = typer.Option(False, "--drop-missing",
+                                      help="Photos gone from PHOTOS since OUT was made are taken out of it "
+                                           "(default: refused)."),
 ) -> None:
-    """Photos (or a video) to point cloud (and mesh): sfm, views, (adapt,) depth, fuse, mesh."""
+    """Photos (or a video) to point cloud (and mesh): sfm, views, (adapt,) depth, fuse, mesh. Photos added
+    to PHOTOS since OUT was made join it (as `mvs-recon add`)."""
     from ..pipeline import option_overrides, parse_sets, run_pipeline
 
     setup_console()
@@ -61,7 +65,7 @@ def run(
                                             executor=executor, ray_address=ray_address, recursive=recursive,
                                             max_frames=max_frames, scale_distance=scale_distance),
                  sets=parse_sets(sets), from_stage=from_stage, until_stage=until_stage, overwrite=overwrite, mesh=mesh,
-                 sfm_model=sfm_model)
+                 sfm_model=sfm_model, drop_missing=drop_missing)
 
 
 def sfm(
@@ -171,6 +175,9 @@ def format_info(ws: Workspace, images: bool = True) -> str:
         if stage == "views" and images and ws.pairs_json_path.is_file():
             depth_cfg = ws.read_stage_config("depth") or {}
             lines += ["    " + s for s in _views_table(ws, depth_cfg.get("num_views"))]
+    from ..stages.additions import describe
+
+    lines += describe(ws)
     return "\n".join(lines)
 
 

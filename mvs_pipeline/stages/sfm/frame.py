@@ -36,7 +36,7 @@ from ...geometry.georef import (
     spread,
     tilt_uncertainty_deg,
 )
-from ...io.frame import describe_frame, write_frame
+from ...io.frame import describe_frame, read_frame, write_frame
 from ...log import logger
 
 MIN_GPS_FIXES = 3
@@ -248,21 +248,40 @@ def align(ws, cfg, rec, exifs: dict | None = None) -> dict[str, Any]:
     it is) from its cameras, its points and the photos' EXIF (``exifs``: PhotoExif by staged name),
     write the transformed model to OUT/sfm/aligned and the decision to OUT/sfm/frame.json, log it.
     Returns the frame record."""
-    import pycolmap
 
     from .inputs import write_model_atomic
 
     names, centres, rotations, points = model_arrays(rec)
     gps = {n: e.gps for n, e in (exifs or {}).items() if e is not None and e.gps}
     frame = decide_frame(names, centres, rotations, points, gps, FrameOptions.from_config(cfg))
-    sim = frame["world_from_sfm"]
-    aligned = pycolmap.Reconstruction(rec)
-    aligned.transform(pycolmap.Sim3d(sim["scale"], pycolmap.Rotation3d(np.asarray(sim["rotation"])),
-                                     np.asarray(sim["translation"])))
+    aligned = _transformed(rec, frame["world_from_sfm"])
     write_frame(ws.frame_json_path, frame)
     write_model_atomic(aligned, ws.sfm_aligned_dir)
     _log(frame)
     return frame
+
+
+def _transformed(rec, sim: dict[str, Any]):
+    """A copy of the pycolmap Reconstruction ``rec`` moved by the similarity record ``sim``."""
+    import pycolmap
+
+    out = pycolmap.Reconstruction(rec)
+    out.transform(pycolmap.Sim3d(sim["scale"], pycolmap.Rotation3d(np.asarray(sim["rotation"])),
+                                 np.asarray(sim["translation"])))
+    return out
+
+
+def realign(ws, rec):
+    """Write the changed model ``rec`` (OUT/sfm/model's frame, e.g. after photos were added) to
+    OUT/sfm/aligned through the similarity OUT/sfm/frame.json recorded, so the old cameras stay where
+    every later stage saw them. Returns the folder to undistort from: OUT/sfm/aligned, or OUT/sfm/model
+    for a workspace made before frames were recorded."""
+    from .inputs import write_model_atomic
+
+    if not ws.frame_json_path.is_file():
+        return ws.sfm_model_dir
+    write_model_atomic(_transformed(rec, read_frame(ws.frame_json_path)["world_from_sfm"]), ws.sfm_aligned_dir)
+    return ws.sfm_aligned_dir
 
 
 def _log(frame: dict[str, Any]) -> None:
