@@ -20,7 +20,7 @@ import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, Callable, ClassVar
 
 import numpy as np
 
@@ -30,6 +30,7 @@ from ...io.atomic import atomic_path, write_text_atomic
 from ...log import Steps, logger
 from ...workspace import Workspace
 from ..base import Stage
+from .trim import unseen_vertices
 
 EXPORT_FORMATS = ("obj", "glb")
 STAGE_VOLATILE = ("num_threads",)
@@ -46,6 +47,13 @@ class MeshConfig:
     """Remove connected pieces with fewer triangles than this fraction of the largest piece. (It was 0.05:
     once fusion kept more of the bundled example's ground, its two balls, 4.3 % of the ground's triangles
     and not joined to it in the mesh, were removed; its floaters have < 0.4 %.)"""
+    trim_distance: float = 2.0
+    """Remove the surface farther than this many Poisson octree cells from every fused point (the skirt
+    past a ground's edge, webs across gaps no photo saw); 0 = keep it."""
+    carve_views: int = 2
+    """Remove the surface that at least this many depth maps see through (more than ``trim_distance``
+    cells in front of what they saw, and more of them see through it than see it: bubbles over
+    texture-less ground); 0 = keep it."""
     target_triangles: int = 0
     """Quadric decimation to about this many triangles (0 = no decimation)."""
     voxel_size: float = 0.0
@@ -72,6 +80,7 @@ class MeshConfig:
 
     BOUNDS: ClassVar[dict[str, Bounds]] = {
         "depth": Bounds(4, 14), "trim_quantile": Bounds(0, 1, hi_open=True), "min_component_fraction": Bounds(0, 1),
+        "trim_distance": Bounds(0), "carve_views": Bounds(0, 100000),
         "target_triangles": Bounds(0), "voxel_size": Bounds(0), "max_points": Bounds(1000), "point_weight": Bounds(0),
         "num_threads": Bounds(0, 1024), "texture_size": Bounds(256, 8192), "texture_photos": Bounds(0, 100000),
         "texture_max_triangles": Bounds(0),
@@ -98,8 +107,23 @@ def _auto_voxel(points: np.ndarray, max_points: int) -> float:
     return float(np.sqrt(max(area, 1e-12) / max_points))
 
 
-def poisson_mesh(pcd, cfg: MeshConfig) -> tuple[Any, dict[str, Any]]:
-    """Poisson + trimming + cleaning + decimation of an Open3D point cloud with normals."""
+def octree_cell(points: np.ndarray, depth: int, scale: float = 1.1) -> float:
+    """Side of a Poisson octree cell at ``depth`` for points [N,3]: Open3D's cube is ``scale`` times the
+    largest side of their box.
+
+    >>> octree_cell(np.array([[0.0, 0, 0], [2.56, 1, 1]]), 8, scale=1.0)
+    0.01
+    """
+    return float(scale * (points.max(0) - points.min(0)).max() / 2 ** depth)
+
+
+def poisson_mesh(pcd, cfg: MeshConfig, unseen: Callable[[np.ndarray, np.ndarray, float], tuple[np.ndarray, dict]]
+                 | None = None) -> tuple[Any, dict[str, Any]]:
+    """Poisson + trimming + cleaning + decimation of an Open3D point cloud with normals.
+
+    ``unseen(vertices [N,3], cloud [P,3], max_distance)`` gives the vertices [N] bool of invented surface
+    (:func:`mvs_pipeline.stages.mesh.trim.unseen_vertices` on the workspace); called with
+    ``trim_distance`` cells when that is > 0."""
     import open3d as o3d
 
     info: dict[str, Any] = {"points": len(pcd.points)}
@@ -121,6 +145,11 @@ def poisson_mesh(pcd, cfg: MeshConfig) -> tuple[Any, dict[str, Any]]:
         cut = np.quantile(density, cfg.trim_quantile)
         mesh.remove_vertices_by_mask(density < cut)
         info["trim_density"] = float(cut)
+    if unseen is not None and cfg.trim_distance > 0 and len(mesh.vertices):
+        cell = octree_cell(np.asarray(pcd.points), cfg.depth)
+        remove, trim_info = unseen(np.asarray(mesh.vertices), np.asarray(pcd.points), cfg.trim_distance * cell)
+        mesh.remove_vertices_by_mask(remove)
+        info.update(octree_cell=round(cell, 6), **trim_info)
     if cfg.min_component_fraction > 0 and len(mesh.triangles):
         ids, counts, _ = mesh.cluster_connected_triangles()
         ids, counts = np.asarray(ids), np.asarray(counts)
@@ -263,7 +292,7 @@ def _run(ws: Workspace, cfg: MeshConfig, steps: Steps, notes: list[str]) -> dict
         if len(pcd.points) < 100:
             raise StageError(f"the fused cloud has only {len(pcd.points)} points; too few for a Poisson mesh")
         t0 = time.perf_counter()
-        mesh, info = poisson_mesh(pcd, cfg)
+        mesh, info = poisson_mesh(pcd, cfg, lambda v, c, d: unseen_vertices(ws, v, c, d, cfg.carve_views))
         info["poisson_s"] = round(time.perf_counter() - t0, 2)
         if len(mesh.triangles) == 0:
             raise StageError("the Poisson mesh is empty after trimming; lower mesh.trim_quantile")

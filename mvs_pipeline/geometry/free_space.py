@@ -1,0 +1,62 @@
+"""Where a surface lies in space no photo's depth saw anything: distance to the cloud, free space of
+depth maps. Pure numpy; the mesh stage's trimming (:mod:`mvs_pipeline.stages.mesh.trim`) calls them.
+
+Shape key: N points or vertices, P cloud points, H, W depth map height and width.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def distance_to_cloud(points: np.ndarray, cloud: np.ndarray, max_distance: float) -> np.ndarray:
+    """Distance [N] from each of points [N,3] to its nearest cloud point [P,3], ``inf`` beyond
+    ``max_distance`` (the search stops there, which keeps it fast).
+
+    >>> distance_to_cloud(np.array([[0.0, 0, 1], [0, 0, 5]]), np.zeros((1, 3)), 2.0).tolist()
+    [1.0, inf]
+    """
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    cloud = np.asarray(cloud, np.float64).reshape(-1, 3)
+    if max_distance <= 0:
+        raise ValueError(f"max_distance must be > 0, got {max_distance}")
+    if len(cloud) == 0:
+        return np.full(len(points), np.inf)
+    dist, _ = cKDTree(cloud).query(points, k=1, distance_upper_bound=max_distance, workers=-1)
+    return dist
+
+
+def free_space_votes(points: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+                     margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """Which points [N,3] one depth map [H,W] (0 or non-finite = nothing seen) sees through, and which
+    it sees: ``free`` [N] where the point projects onto a valid pixel and lies more than ``margin``
+    in front of the depth seen there (the camera saw past it), ``seen`` [N] where it lies within
+    ``margin`` of it. K [3,3] at the map's size, cam_from_world [4,4]; nearest pixel, centres at
+    integers.
+
+    >>> d = np.full((3, 3), 4.0)
+    >>> free, seen = free_space_votes(np.array([[0.0, 0, 2], [0, 0, 4.05], [0, 0, 6]]), d,
+    ...                               np.array([[1.0, 0, 1], [0, 1, 1], [0, 0, 1]]), np.eye(4), 0.1)
+    >>> free.tolist(), seen.tolist()
+    ([True, False, False], [False, True, False])
+    """
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    if depth.ndim != 2 or K.shape != (3, 3) or cam_from_world.shape != (4, 4):
+        raise ValueError(f"depth [H,W], K [3,3], cam_from_world [4,4] expected, got {depth.shape}, "
+                         f"{K.shape}, {cam_from_world.shape}")
+    h, w = depth.shape
+    pc = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    z = pc[:, 2]
+    front = z > 1e-12
+    uv = np.zeros((len(points), 2))
+    uv[front] = (pc[front] @ K.T)[:, :2] / z[front, None]
+    x, y = np.rint(uv[:, 0]), np.rint(uv[:, 1])
+    inside = front & (x >= 0) & (y >= 0) & (x <= w - 1) & (y <= h - 1)
+    d = np.zeros(len(points))
+    d[inside] = depth[y[inside].astype(np.int64), x[inside].astype(np.int64)]
+    valid = inside & np.isfinite(d) & (d > 0)
+    free = valid & (z < d - margin)
+    seen = valid & (np.abs(z - d) <= margin)
+    return free, seen

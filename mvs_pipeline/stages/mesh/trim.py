@@ -1,0 +1,91 @@
+"""Trimming the Poisson surface where nothing was seen (part of the mesh stage).
+
+Screened Poisson closes the surface everywhere: a skirt past the edge of the ground, bubbles over
+texture-less ground, webs across gaps no photo saw. Two tests remove that invented surface, vertex by
+vertex (a removed vertex takes its triangles), leaving holes where nothing was seen:
+
+1. **Far from the cloud**: vertices farther than ``max_distance`` from every fused point (a cloud
+   thinned to a quarter of that distance per voxel, so the search stays cheap on millions of points).
+   Thin parts are kept: their points are there.
+2. **Seen through**: vertices that at least ``carve_views`` depth maps see through (the vertex lies
+   more than ``max_distance`` in front of the depth the photo saw at its pixel) and more of them see
+   through than see it. Only the depth the fusion kept (its masks, ``fused/masks``) counts, each map
+   min-filtered over 3x3 pixels so a vertex on a silhouette is compared with its own surface rather
+   than the background behind it.
+
+Shape key: N vertices, P cloud points.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ...geometry.free_space import distance_to_cloud, free_space_votes
+from ...io.colmap import read_sparse_model
+from ...io.depthmap import load_map
+from ...log import logger
+from ...workspace import Workspace
+
+
+def kept_depth(ws: Workspace, name: str) -> np.ndarray | None:
+    """The depth map [H,W] of photo ``name`` where fusion kept it (its filter mask; without one, every
+    valid pixel), 3x3 min-filtered with unseen pixels as 0; None when the photo has no depth map."""
+    path = ws.depth_path(name)
+    if not path.is_file():
+        return None
+    depth = load_map(path).copy()
+    depth[~np.isfinite(depth)] = 0
+    mask_path = ws.filter_mask_path(name)
+    if mask_path.is_file():
+        mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
+        if mask is not None and mask.shape == depth.shape:
+            depth[mask == 0] = 0
+    return cv2.erode(depth, np.ones((3, 3), np.uint8))
+
+
+def carve_votes(ws: Workspace, vertices: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Per vertex [N]: how many depth maps see through it and how many see it (see the module
+    docstring), and how many depth maps were used."""
+    free = np.zeros(len(vertices), np.int32)
+    seen = np.zeros(len(vertices), np.int32)
+    used = 0
+    cameras = read_sparse_model(ws.sparse_dir, with_points=False).cameras
+    for name, cam in sorted(cameras.items()):
+        depth = kept_depth(ws, name)
+        if depth is None:
+            continue
+        cam.check_map_size(depth.shape)
+        f, s = free_space_votes(vertices, depth, cam.K_at(*depth.shape), cam.cam_from_world, margin)
+        free += f
+        seen += s
+        used += 1
+    return free, seen, used
+
+
+def unseen_vertices(ws: Workspace, vertices: np.ndarray, cloud: np.ndarray, max_distance: float,
+                    carve_views: int) -> tuple[np.ndarray, dict[str, Any]]:
+    """[N] bool: vertices [N,3] of invented surface, farther than ``max_distance`` from the cloud
+    [P,3] or seen through by >= ``carve_views`` depth maps (0 = that test off); and what was found."""
+    import open3d as o3d
+
+    voxel = max_distance / 4
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(cloud, np.float64)))
+    thinned = np.asarray(pcd.voxel_down_sample(voxel).points)
+    far = ~np.isfinite(distance_to_cloud(vertices, thinned, max_distance - voxel))
+    info: dict[str, Any] = {"trim_distance": round(float(max_distance), 6), "far_vertices": int(far.sum())}
+    remove = far.copy()
+    if carve_views > 0:
+        free, seen, used = carve_votes(ws, vertices, max_distance)
+        carved = (free >= carve_views) & (free > seen) & ~far
+        remove |= carved
+        info.update(carved_vertices=int(carved.sum()), carve_depth_maps=used)
+        if used == 0:
+            logger.info("mesh: no depth maps in %s: the surface is trimmed by its distance to the cloud only",
+                        ws.depth_dir)
+    logger.info("mesh: trimmed %d of %d vertices where nothing was seen (%d farther than %.4g from the cloud, "
+                "%d seen through by >= %d depth maps)", int(remove.sum()), len(vertices), info["far_vertices"],
+                max_distance, info.get("carved_vertices", 0), carve_views)
+    return remove, info
