@@ -18,9 +18,10 @@ from __future__ import annotations
 import json
 import re
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -82,7 +83,7 @@ class MeshConfig:
         "depth": Bounds(4, 14), "trim_quantile": Bounds(0, 1, hi_open=True), "min_component_fraction": Bounds(0, 1),
         "trim_distance": Bounds(0), "carve_views": Bounds(0, 100000),
         "target_triangles": Bounds(0), "voxel_size": Bounds(0), "max_points": Bounds(1000), "point_weight": Bounds(0),
-        "num_threads": Bounds(0, 1024), "texture_size": Bounds(256, 8192), "texture_photos": Bounds(0, 100000),
+        "num_threads": Bounds(0, 1024), "texture_size": Bounds(256, 16384), "texture_photos": Bounds(0, 100000),
         "texture_max_triangles": Bounds(0),
     }
 

@@ -1,4 +1,4 @@
-"""Textured mesh (part of the mesh stage): a UV atlas and a texture baked from the registered photos.
+"""Textured mesh (part of the mesh stage): a texture atlas cut from the registered photos.
 
 From the Poisson mesh, the undistorted photos in ``OUT/images`` and their cameras in ``OUT/sfm/sparse``:
 
@@ -14,13 +14,11 @@ From the Poisson mesh, the undistorted photos in ``OUT/images`` and their camera
    (Brown and Lowe's gain compensation on the mean colours of vertices two photos share, with a
    prior towards gain 1), applied to every photo before baking.
 5. **Vertex colours** of ``mesh.ply`` from the gain-corrected photos, weighted towards the best view.
-6. **Atlas**: the mesh, decimated to ``texture_max_triangles``, is unwrapped with
-   ``compute_uvatlas`` and the photos are projected with ``project_images_to_albedo``, which drops
-   texels hidden from a photo and blends the photos by a softmax of their footprint weights. That
-   blend also counts every photo that does not see a texel as black (weight e^-10), which darkens
-   texels seen by few photos or at grazing angles; a second pass with white photos measures that
-   fraction per texel and the texture is divided by it. Texels no photo sees take the vertex colours
-   (``bake_vertex_attr_textures``).
+6. **Atlas** (:mod:`mvs_pipeline.stages.mesh.atlas`): on the mesh (a copy decimated to
+   ``texture_max_triangles`` when it is larger), every triangle takes the photo that sees all its
+   corners largest, smoothed so neighbours share a photo; each chart's texture is the crop of its
+   photo, at the photo's resolution when the crops fit in ``texture_size``; triangles no photo sees
+   take their vertex colours. No unwrapper: any mesh, manifold or not, in pieces or not, textures.
 7. ``OUT/mesh/textured.obj`` + ``textured.mtl`` + ``textured.png`` and ``OUT/mesh/textured.glb``
    (one file, glTF 2.0 binary) through trimesh.
 
@@ -30,7 +28,6 @@ side, H, W image height and width.
 
 from __future__ import annotations
 
-import io
 import re
 import time
 from typing import Any
@@ -43,8 +40,8 @@ from ...geometry.intrinsics import PinholeCamera
 from ...io.atomic import write_bytes_atomic, write_text_atomic
 from ...io.colmap import read_sparse_model
 from ...log import logger, progress
-from ...runtime.resources import available_memory_bytes
 from ...workspace import Workspace
+from .atlas import Atlas, build_atlas, face_adjacency, projected_area, select_labels
 
 SAMPLE_VERTICES = 20_000
 """Vertices sampled for photo selection and exposure gains (all vertices get colours)."""
@@ -203,37 +200,6 @@ def unshare_uv_seams(faces: np.ndarray, corner_uvs: np.ndarray) -> tuple[np.ndar
     return uniq[:, 0], uvs, inverse.reshape(-1, 3)
 
 
-def bake_memory_bytes(size: int, workers: int) -> int:
-    """Estimated peak bytes of baking a size x size texture with ``workers`` threads."""
-    return size * size * (BAKE_BYTES_SHARED + BAKE_BYTES_PER_WORKER * max(1, workers))
-
-
-def fit_texture_size(size: int, workers: int, available: int, minimum: int = 256) -> int:
-    """The largest of size, size/2, size/4, ... (not below ``minimum``) whose bake fits in 80% of
-    ``available`` bytes.
-
-    >>> fit_texture_size(4096, 8, 16 * 2**30), fit_texture_size(4096, 2, 16 * 2**30)
-    (2048, 4096)
-    """
-    while size > minimum and bake_memory_bytes(size, workers) > 0.8 * available:
-        size //= 2
-    return size
-
-
-def normalise_albedo(albedo: np.ndarray, coverage: np.ndarray, fallback: np.ndarray,
-                     low: float = 0.02, high: float = 0.15) -> np.ndarray:
-    """Undo the darkening of ``project_images_to_albedo``'s blend and fill what no photo sees.
-
-    albedo [S,S,3] and coverage [S,S] (the same projection of white photos) in [0,1]; fallback
-    [S,S,3] (e.g. baked vertex colours). Where coverage >= high the result is albedo / coverage,
-    below low it is the fallback, in between a linear mix. Returns [S,S,3] in [0,1].
-    """
-    cov = coverage[..., None]
-    fixed = np.clip(albedo / np.maximum(cov, 1e-6), 0, 1)
-    alpha = np.clip((cov - low) / (high - low), 0, 1)
-    return alpha * fixed + (1 - alpha) * fallback
-
-
 # --- workspace steps --------------------------------------------------------------------------------
 def registered_photos(ws: Workspace) -> list[PinholeCamera]:
     """Every registered photo of ``OUT/sfm/sparse``, refusing a model with none or photos missing
@@ -316,10 +282,10 @@ def sample_colors(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 def photo_vertex_colors(vis: Visibility, vertices: np.ndarray, normals: np.ndarray, photos: list[PinholeCamera],
                         images: list[np.ndarray], Ks: list[np.ndarray],
-                        sharpness: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+                        sharpness: float = 4.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`blend_colors` of vertices [N,3] (unit normals [N,3]) over photos (images [H,W,3],
     Ks [3,3]) in two passes, so that only the weights [V,N] (float32) are held, not V colour arrays.
-    Returns colours [N,3] and seen [N]."""
+    Returns colours [N,3], seen [N] and the weights [V,N] (:meth:`Visibility.quality`, 0 = unseen)."""
     weights = np.stack([vis.quality(vertices, normals, K, p, img.shape[1], img.shape[0])[0].astype(np.float32)
                         for p, img, K in zip(photos, images, Ks, strict=True)])
     best = weights.max(0)
@@ -332,75 +298,43 @@ def photo_vertex_colors(vis: Visibility, vertices: np.ndarray, normals: np.ndarr
         rel = (w[idx] / best[idx]).astype(np.float64) ** sharpness
         acc[idx] += rel[:, None] * sample_colors(img, uv)
         total[idx] += rel
-    return acc / np.where(seen, total, 1)[:, None], seen
+    return acc / np.where(seen, total, 1)[:, None], seen, weights
 
 
-def _texture_mesh_copy(mesh, max_triangles: int) -> tuple[Any, dict[str, int]]:
-    """Legacy Open3D copy of ``mesh`` decimated to ``max_triangles`` and made manifold for the UV atlas
-    (which refuses edges of three or more triangles and bow-tie vertices) by splitting its vertices
-    per fan (:func:`~mvs_pipeline.geometry.manifold.split_non_manifold`): the cut keeps every
-    triangle but degenerate and duplicated ones. Returns the copy and what the split did."""
+def _texture_mesh_copy(mesh, max_triangles: int):
+    """Legacy Open3D copy of ``mesh`` decimated to ``max_triangles`` (0 or more than the mesh has:
+    the mesh itself), with vertex normals."""
     import open3d as o3d
 
-    from ...geometry.manifold import split_non_manifold
-
-    out = o3d.geometry.TriangleMesh(mesh)
-    if max_triangles > 0 and len(out.triangles) > max_triangles:
-        out = out.simplify_quadric_decimation(max_triangles)
-    v = np.asarray(out.vertices, np.float64)
-    scale = float(np.linalg.norm(v.max(0) - v.min(0))) if len(v) else 1.0
-    # slivers below a 1e-7 relative side are degenerate to the atlas' float32 arithmetic
-    split = split_non_manifold(v, np.asarray(out.triangles), min_area=(1e-7 * scale) ** 2)
-    if len(split.faces) == 0:
-        raise StageError(f"the mesh has no triangle the UV atlas can take ({len(out.triangles)} before cleaning)")
-    clean = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(split.vertices),
-                                      o3d.utility.Vector3iVector(split.faces.astype(np.int32)))
-    if out.has_vertex_colors():
-        clean.vertex_colors = o3d.utility.Vector3dVector(np.asarray(out.vertex_colors)[split.source])
-    clean.compute_vertex_normals()
-    return clean, split.as_dict()
+    if max_triangles <= 0 or len(mesh.triangles) <= max_triangles:
+        return mesh
+    out = o3d.geometry.TriangleMesh(mesh).simplify_quadric_decimation(max_triangles)
+    out.remove_degenerate_triangles()
+    out.remove_unreferenced_vertices()
+    out.compute_vertex_normals()
+    return out
 
 
-def atlas_partitions(num_triangles: int) -> int:
-    """Partitions of ``compute_uvatlas``: one is often 10-20x slower than a few (isochart's global
-    stage), even on 10k triangles; ~6k triangles each halved the atlas time of the bundled example's
-    100k against 20k each (6.5 s against 12.3 s, 128 charts against 66, the same share of texels
-    seen within 2%); a tiny mesh gets one (a partition must hold a triangle).
-
-    >>> atlas_partitions(1), atlas_partitions(500), atlas_partitions(150_000)
-    (1, 4, 25)
-    """
-    if num_triangles < 64:
-        return 1
-    return max(4, num_triangles // 6_000)
-
-
-def bake_atlas(tmesh, images: list[np.ndarray], Ks: list[np.ndarray], photos: list[PinholeCamera], size: int,
-               fill: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
-    """Texture [S,S,3] uint8 of an Open3D tensor mesh that has ``texture_uvs`` and vertex colours:
-    photos [H,W,3] float in [0,1] projected with ``project_images_to_albedo`` and normalised by the
-    same projection of white photos (see :func:`normalise_albedo`); chart-free texels get ``fill`` [3]."""
-    import open3d as o3d
-
-    Kt = [o3d.core.Tensor(K) for K in Ks]
-    Tt = [o3d.core.Tensor(p.cam_from_world) for p in photos]
-    t0 = time.perf_counter()
-    albedo = tmesh.project_images_to_albedo([o3d.t.geometry.Image(o3d.core.Tensor(im)) for im in images],
-                                            Kt, Tt, size, False).as_tensor().numpy()
-    white = [o3d.t.geometry.Image(o3d.core.Tensor(np.ones((im.shape[0], im.shape[1], 3), np.float32)))
-             for im in images]
-    coverage = tmesh.project_images_to_albedo(white, Kt, Tt, size, False).as_tensor().numpy()
-    t1 = time.perf_counter()
-    margin = max(2, size // 256)
-    baked = tmesh.bake_vertex_attr_textures(size, {"colors"}, margin, -1.0, False)["colors"].numpy()
-    charts = baked[..., 0] >= 0
-    fallback = np.where(charts[..., None], baked, fill[None, None, :])
-    tex = normalise_albedo(albedo.astype(np.float32) / 255.0, coverage[..., 0].astype(np.float32) / 255.0, fallback)
-    tex = np.where(charts[..., None], tex, fill[None, None, :])
-    seen = charts & (coverage[..., 0] >= 0.15 * 255)
-    info = {"project_s": round(t1 - t0, 2), "chart_fraction": round(float(charts.mean()), 4),
-            "photo_texel_fraction": round(float(seen.sum() / max(charts.sum(), 1)), 4)}
-    return np.clip(tex * 255 + 0.5, 0, 255).astype(np.uint8), info
+def projection_atlas(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, photos: list[PinholeCamera],
+                     images: list[np.ndarray], Ks: list[np.ndarray], vertex_colors: np.ndarray,
+                     size: int) -> Atlas:
+    """:func:`~mvs_pipeline.stages.mesh.atlas.build_atlas` of faces [F,3] (vertices [N,3]) from the
+    photos (images [H,W,3] float in [0,1], Ks [3,3]) that see all three corners of a face (weights
+    [V,N] > 0, :meth:`Visibility.quality`), each face's quality its projected area in pixels.
+    Faces no photo sees take the mean colour of their vertices (vertex_colors [N,3] in [0,1])."""
+    quality = np.zeros((len(faces), len(photos)))
+    corners = []
+    for v, (p, K) in enumerate(zip(photos, Ks, strict=True)):
+        uv, _ = project(vertices, K, p.cam_from_world)
+        px = uv[faces]  # [F,3,2]
+        visible = (weights[v][faces] > 0).all(1)
+        quality[visible, v] = projected_area(px[visible])
+        corners.append(np.nan_to_num(px))
+    pairs = face_adjacency(faces)
+    labels = select_labels(quality, pairs)
+    face_colors = np.clip(vertex_colors[faces].mean(1) * 255 + 0.5, 0, 255).astype(np.uint8)
+    photos8 = [np.clip(im * 255 + 0.5, 0, 255).astype(np.uint8) for im in images]
+    return build_atlas(vertices, faces, corners, labels, pairs, photos8, face_colors, size)
 
 
 def textured_trimesh(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, corner_uvs: np.ndarray,
@@ -432,9 +366,10 @@ def write_textured(ws: Workspace, tm) -> dict[str, str]:
     mtl = (f"# textured mesh written by mvs-recon\nnewmtl {names[0] if names else 'textured'}\n"
            "Ka 1.0 1.0 1.0\nKd 1.0 1.0 1.0\nKs 0.0 0.0 0.0\nNs 1.0\nd 1.0\nillum 1\n"
            f"map_Kd {ws.texture_png_path.name}\n")
-    buf = io.BytesIO()
-    tm.visual.material.baseColorTexture.save(buf, format="PNG")
-    write_bytes_atomic(ws.texture_png_path, buf.getvalue())
+    ok, png = cv2.imencode(".png", np.asarray(tm.visual.material.baseColorTexture)[..., ::-1])
+    if not ok:
+        raise StageError("could not encode the texture as PNG")
+    write_bytes_atomic(ws.texture_png_path, png.tobytes())
     write_text_atomic(ws.textured_mtl_path, mtl)
     write_text_atomic(ws.textured_obj_path, text)
     write_bytes_atomic(ws.textured_glb_path, tm.export(file_type="glb"))
@@ -492,55 +427,48 @@ def texture_mesh(ws: Workspace, mesh, *, texture_size: int, texture_photos: int,
                   for img, g in zip(images, gains, strict=True)]
 
     # 5: vertex colours of the full mesh
-    colors, seen = photo_vertex_colors(vis, vertices, normals, photos, images, Ks)
+    colors, seen, weights = photo_vertex_colors(vis, vertices, normals, photos, images, Ks)
     old = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.full((len(vertices), 3), 0.7)
     mesh.vertex_colors = o3d.utility.Vector3dVector(np.where(seen[:, None], colors, old))
     t_colors = time.perf_counter()
 
-    # 6: atlas and texture on the decimated copy, at a size whose bake fits in memory
-    import os
-
-    workers = min(os.cpu_count() or 1, len(photos))
-    size = fit_texture_size(texture_size, workers, available_memory_bytes("cpu"))
-    notes = []
-    if size < texture_size:
-        notes.append(f"texture_size lowered from {texture_size} to {size}: baking {texture_size}^2 with "
-                     f"{workers} threads needs ~{bake_memory_bytes(texture_size, workers) / 2**30:.1f} GB, "
-                     "more than 80% of the memory available")
-        logger.warning("mesh: %s", notes[-1])
-    tex_legacy, cleaning = _texture_mesh_copy(mesh, texture_max_triangles)
-    if any(cleaning.values()):
-        logger.info("mesh: texture copy made manifold: %s", ", ".join(f"{k} {v}" for k, v in cleaning.items()))
-    tmesh = o3d.t.geometry.TriangleMesh.from_legacy(tex_legacy)
-    partitions = atlas_partitions(len(tex_legacy.triangles))
-    try:
-        stretch, charts, _ = tmesh.compute_uvatlas(size=size, gutter=2.0, max_stretch=1 / 6,
-                                                   parallel_partitions=partitions,
-                                                   nthreads=num_threads or 0)
-    except RuntimeError as exc:
-        raise StageError(f"the UV atlas of the mesh failed ({str(exc).splitlines()[0]})") from None
+    # 6: the atlas cut from the photos, on a decimated copy when the mesh is larger than allowed
+    tex_legacy = _texture_mesh_copy(mesh, texture_max_triangles)
+    if tex_legacy is not mesh:
+        tv = np.asarray(tex_legacy.vertices, np.float64)
+        tn = np.asarray(tex_legacy.vertex_normals, np.float64)
+        copy_vis = Visibility(tv, np.asarray(tex_legacy.triangles, np.int64), scale)
+        weights = np.stack([copy_vis.quality(tv, tn, K, p, img.shape[1], img.shape[0])[0]
+                            for p, img, K in zip(photos, images, Ks, strict=True)])
+        tex_colors = np.asarray(tex_legacy.vertex_colors) if tex_legacy.has_vertex_colors() \
+            else np.full((len(tv), 3), 0.7)
+    else:
+        tex_colors = np.asarray(mesh.vertex_colors)
+    t_copy = time.perf_counter()
+    atlas = projection_atlas(np.asarray(tex_legacy.vertices, np.float64), np.asarray(tex_legacy.triangles, np.int64),
+                             weights, photos, images, Ks, tex_colors, texture_size)
     t_atlas = time.perf_counter()
-    fill = np.clip(colors[seen].mean(0) if seen.any() else np.full(3, 0.5), 0, 1).astype(np.float32)
-    texture, bake_info = bake_atlas(tmesh, images, Ks, photos, size, fill)
-    t_bake = time.perf_counter()
 
     # 7: files
     tm = textured_trimesh(np.asarray(tex_legacy.vertices), np.asarray(tex_legacy.triangles),
-                          np.asarray(tex_legacy.vertex_normals), tmesh.triangle.texture_uvs.numpy(), texture)
+                          np.asarray(tex_legacy.vertex_normals), atlas.corner_uvs, atlas.texture)
     files = write_textured(ws, tm)
     t_end = time.perf_counter()
+    height, width = atlas.texture.shape[:2]
     info = {
         "photos": [p.name for p in photos], "registered_photos": len(qualities),
-        "texture_size": size, "triangles": len(tex_legacy.triangles),
-        "vertices": len(tm.vertices), "charts": int(charts), "max_stretch": round(float(stretch), 4),
-        "manifold_cleaning": cleaning,
+        "texture_size": [width, height], "triangles": len(tex_legacy.triangles),
+        "vertices": len(tm.vertices), "charts": atlas.charts, "texels_per_photo_pixel": round(atlas.scale, 4),
+        "photo_area_fraction": round(atlas.photo_area_fraction, 4),
+        "faces_per_photo": {p.name: int((atlas.labels == i).sum()) for i, p in enumerate(photos)},
         "vertex_colour_fraction": round(float(seen.mean()), 4),
         "gains": {p.name: [round(float(v), 3) for v in g] for p, g in zip(photos, gains, strict=True)},
-        **bake_info, "files": files, "notes": notes,
-        "seconds": {"views_and_colours": round(t_colors - t_start, 2), "uv_atlas": round(t_atlas - t_colors, 2),
-                    "bake": round(t_bake - t_atlas, 2), "write": round(t_end - t_bake, 2),
+        "files": files,
+        "seconds": {"views_and_colours": round(t_colors - t_start, 2), "decimate": round(t_copy - t_colors, 2),
+                    "atlas": round(t_atlas - t_copy, 2), "write": round(t_end - t_atlas, 2),
                     "total": round(t_end - t_start, 2)},
     }
-    logger.info("mesh: textured mesh %d triangles, %d charts, %dx%d atlas, %.1f s -> %s", info["triangles"],
-                info["charts"], size, size, info["seconds"]["total"], ws.textured_glb_path)
+    logger.info("mesh: textured mesh %d triangles, %d charts, %dx%d atlas (%.2f texels per photo pixel, %.1f%% "
+                "of the surface from the photos), %.1f s -> %s", info["triangles"], atlas.charts, width, height,
+                atlas.scale, 100 * atlas.photo_area_fraction, info["seconds"]["total"], ws.textured_glb_path)
     return info
