@@ -47,9 +47,6 @@ SAMPLE_VERTICES = 20_000
 """Vertices sampled for photo selection and exposure gains (all vertices get colours)."""
 MIN_SHARED = 30
 """Vertices two photos must share before their colours enter the exposure gains."""
-BAKE_BYTES_SHARED, BAKE_BYTES_PER_WORKER = 64, 128
-"""Bytes per texel of ``project_images_to_albedo``: position map and sum (shared) plus, per worker
-thread (one photo each), its ray, hit and remap buffers; ~1.3 GB measured at 2048^2 with 2 threads."""
 
 
 # --- pure geometry and colour helpers -------------------------------------------------------------
@@ -182,7 +179,7 @@ def blend_colors(colors: np.ndarray, weights: np.ndarray, sharpness: float = 4.0
 def unshare_uv_seams(faces: np.ndarray, corner_uvs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-vertex UVs for formats that store one UV per vertex (OBJ through trimesh, glTF).
 
-    faces [F,3] int, corner_uvs [F,3,2] (the UV of each face corner, as ``compute_uvatlas`` stores
+    faces [F,3] int, corner_uvs [F,3,2] (the UV of each face corner, as the atlas gives
     them). A vertex whose corners carry different UVs (it lies on a chart seam) is split. Returns
     source [M] (the original vertex of each new vertex), uvs [M,2] and new faces [F,3].
 

@@ -13,7 +13,7 @@ import pytest
 import trimesh
 from scenes import render_scene, write_workspace
 
-from mvs_pipeline.geometry.manifold import is_manifold, overshared_faces, split_non_manifold
+from mvs_pipeline.geometry.intrinsics import PinholeCamera
 from mvs_pipeline.io.ply import write_point_ply
 from mvs_pipeline.pipeline import run_stage
 from mvs_pipeline.stages.mesh import stage as mesh_stage
@@ -65,69 +65,82 @@ def non_manifold_mesh(scale: float = 0.3, at=(0.0, 0.0, 0.0)) -> tuple[np.ndarra
     return v + np.asarray(at), f
 
 
-# --- the manifold split -----------------------------------------------------------------------------
-def test_split_keeps_every_face_of_a_non_manifold_mesh():
-    v, f = non_manifold_mesh(1.0)
-    legacy = _legacy(v, f)
-    assert not legacy.is_edge_manifold() and not legacy.is_vertex_manifold()
-    assert not is_manifold(f, len(v)) and overshared_faces(f, len(v)).sum() == 7  # 4 box faces + 3 fan
-    s = split_non_manifold(v, f)
-    out = _legacy(s.vertices, s.faces)
-    assert out.is_edge_manifold() and out.is_vertex_manifold() and is_manifold(s.faces, len(s.vertices))
-    assert len(s.faces) == len(f) and s.overshared == s.degenerate == s.duplicated == 0
-    np.testing.assert_array_equal(s.vertices, v[s.source])
-    # the cut is in the connectivity only: every face keeps its corner positions
-    np.testing.assert_allclose(s.vertices[s.faces], v[f[s.kept_faces]])
-    # the two boxes come apart at the shared edge, the fan faces from the box and each other
-    ids, counts, _ = out.cluster_connected_triangles()
-    assert sorted(np.asarray(counts).tolist()) == [1, 1, 1, 1, 12, 12]
+# --- the atlas cut from the photos ------------------------------------------------------------------
+def _top_camera(at=(0.0, 0.0, 0.0), height: float = 6.0) -> PinholeCamera:
+    """A 200x200 photo looking straight down at ``at`` from ``height`` above it."""
+    K = np.array([[150.0, 0, 99.5], [0, 150.0, 99.5], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = -T[:3, :3] @ (np.asarray(at, float) + [0, 0, height])
+    return PinholeCamera("top.png", K, T, 200, 200)
 
 
-def test_split_drops_degenerate_and_duplicated_faces():
-    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [2, 0, 0]], float)
-    f = np.array([[0, 1, 2], [2, 1, 3], [1, 2, 0], [0, 0, 1], [0, 1, 4]])  # dup (reordered), repeated, collinear
-    s = split_non_manifold(v, f, min_area=1e-12)
-    assert (s.duplicated, s.degenerate) == (1, 2)
-    assert s.kept_faces.tolist() == [0, 1]
-    with pytest.raises(ValueError, match="faces index vertices"):
-        split_non_manifold(v, np.array([[0, 1, 9]]))
-
-
-def test_split_leaves_a_manifold_mesh_as_it_is():
-    sphere = o3d.geometry.TriangleMesh.create_sphere(1.0, 12)
-    v, f = np.asarray(sphere.vertices), np.asarray(sphere.triangles)
-    s = split_non_manifold(v, f)
-    assert len(s.vertices) == len(v) and s.split_vertices == 0 and len(s.faces) == len(f)
-
-
-def test_split_of_a_random_triangle_soup_is_manifold():
-    rng = np.random.default_rng(3)
-    v = rng.normal(size=(40, 3))
-    f = rng.integers(0, 40, (300, 3))
-    assert not is_manifold(f, 40)
-    s = split_non_manifold(v, f)
-    out = _legacy(s.vertices, s.faces)
-    assert is_manifold(s.faces, len(s.vertices)) and out.is_edge_manifold() and out.is_vertex_manifold()
-    assert len(s.faces) > 0.5 * len(f)
+def _bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    return texture.sample_colors(img.astype(np.float32), xy)
 
 
 @pytest.mark.parametrize("kind", ["non-manifold", "two pieces", "one triangle", "tetrahedron"])
-def test_texture_copy_unwraps(kind):
+def test_projection_atlas_textures_any_mesh(kind):
+    """Every face gets UVs inside the atlas; a face the photo sees shows the photo's colour there; a
+    face it does not see (the boxes' bottoms) shows its vertex colour."""
     if kind == "non-manifold":
         v, f = non_manifold_mesh(1.0)
     elif kind == "two pieces":
-        v, f = _merged(_box(1.0, (0, 0, 0)), _box(1.0, (3, 0, 0)))
+        v, f = _merged(_box(1.0, (0, 0, 0)), _box(1.0, (2, 0, 0)))
     elif kind == "one triangle":
         v, f = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float), np.array([[0, 1, 2]])
     else:
         t = o3d.geometry.TriangleMesh.create_tetrahedron()
         v, f = np.asarray(t.vertices), np.asarray(t.triangles)
-    copy, _ = texture._texture_mesh_copy(_legacy(v, f), 0)
-    tmesh = o3d.t.geometry.TriangleMesh.from_legacy(copy)
-    _, charts, _ = tmesh.compute_uvatlas(size=256, parallel_partitions=texture.atlas_partitions(len(f)))
-    uv = tmesh.triangle.texture_uvs.numpy()
-    assert len(copy.triangles) == len(f) and uv.shape == (len(f), 3, 2)
-    assert 0 <= uv.min() and uv.max() <= 1 and charts >= (2 if kind == "two pieces" else 1)
+    m = _legacy(v, f)
+    v, f, n = np.asarray(m.vertices), np.asarray(m.triangles), np.asarray(m.vertex_normals)
+    cam = _top_camera(at=v.mean(0))
+    yy, xx = np.mgrid[0:200, 0:200]
+    photo = np.stack([xx / 199, yy / 199, np.full(xx.shape, 0.5)], -1).astype(np.float32)
+    scale = float(np.linalg.norm(v.max(0) - v.min(0)))
+    weights = texture.Visibility(v, f, scale).quality(v, n, cam.K, cam, 200, 200)[0][None]
+    vertex_colors = np.tile([[0.9, 0.1, 0.2]], (len(v), 1))
+    atlas = texture.projection_atlas(v, f, weights, [cam], [photo], [cam.K], vertex_colors, 256)
+    h, w = atlas.texture.shape[:2]
+    uv = atlas.corner_uvs
+    assert uv.shape == (len(f), 3, 2) and 0 <= uv.min() and uv.max() <= 1 and w <= 256 and h <= 256
+    texel = np.stack([uv[..., 0].mean(1) * w - 0.5, (1 - uv[..., 1].mean(1)) * h - 0.5], 1)
+    got = _bilinear(atlas.texture / 255.0, texel)
+    seen = atlas.labels >= 0
+    assert seen.any() and (atlas.photo_area_fraction > 0)
+    px, _ = texture.project(v[f].mean(1), cam.K, cam.cam_from_world)
+    np.testing.assert_allclose(got[seen], _bilinear(photo, px[seen]), atol=2.5 / 255)
+    np.testing.assert_allclose(got[~seen], np.tile([0.9, 0.1, 0.2], ((~seen).sum(), 1)), atol=1 / 255)
+    if kind in ("non-manifold", "two pieces"):
+        assert (~seen).any() and atlas.charts >= (2 if kind == "two pieces" else 1)
+
+
+def test_select_labels_prefers_the_best_view_and_smooths():
+    from mvs_pipeline.stages.mesh.atlas import select_labels
+
+    # a strip of 6 faces: photo 0 best everywhere but face 3 (slightly); face 5 seen by photo 1 only
+    q = np.array([[1.0, 0.5], [1.0, 0.5], [1.0, 0.5], [0.9, 1.0], [1.0, 0.5], [0.0, 1.0]])
+    pairs = np.array([[0, 1], [1, 2], [2, 3], [3, 4], [4, 5]])
+    assert select_labels(q, pairs, smoothness=0.0).tolist() == [0, 0, 0, 1, 0, 1]
+    assert select_labels(q, pairs, smoothness=0.5).tolist() == [0, 0, 0, 0, 0, 1]
+    assert select_labels(np.zeros((2, 3)), np.array([[0, 1]])).tolist() == [-1, -1]
+
+
+def test_pack_shelves_fits_or_refuses():
+    from mvs_pipeline.stages.mesh.atlas import pack_shelves
+
+    rng = np.random.default_rng(0)
+    sizes = rng.integers(1, 40, (100, 2))
+    pos = pack_shelves(sizes, 256, 256)
+    assert pos is not None
+    boxes = np.concatenate([pos, pos + sizes], 1)
+    assert (boxes[:, 2] <= 256).all() and (boxes[:, 3] <= 256).all()
+    for i in range(len(boxes)):  # no two rectangles overlap
+        a = boxes[i]
+        o = (np.minimum(a[2], boxes[:, 2]) > np.maximum(a[0], boxes[:, 0])) & \
+            (np.minimum(a[3], boxes[:, 3]) > np.maximum(a[1], boxes[:, 1]))
+        assert o.sum() == 1
+    assert pack_shelves(sizes, 64, 64) is None and pack_shelves(np.array([[300, 1]]), 256, 256) is None
 
 
 # --- the stage ----------------------------------------------------------------------------------
@@ -162,7 +175,7 @@ def _geometry(path) -> tuple[np.ndarray, np.ndarray]:
 
 def test_non_manifold_poisson_output_textures(base_ws, tmp_path, monkeypatch):
     """A Poisson mesh with edges of 3+ faces and a bow tie (standing on the table, in view) textures,
-    keeping every face, where the old cleaning deleted faces around them."""
+    keeping every face (the atlas needs no unwrapping, so no cleaning either)."""
     ws = _copy(base_ws, tmp_path / "ws")
     v, f = non_manifold_mesh(0.3, at=(-0.3, -0.3, 0.0))
     monkeypatch.setattr(mesh_stage, "poisson_mesh",
@@ -171,18 +184,17 @@ def test_non_manifold_poisson_output_textures(base_ws, tmp_path, monkeypatch):
     summary = mesh_run(ws, MeshConfig(**QUICK))
     tex = summary["texture"]
     assert "failed" not in tex, tex
-    assert tex["triangles"] == len(f) and tex["manifold_cleaning"]["split_vertices"] >= 3, tex
+    assert tex["triangles"] == len(f) and tex["photo_area_fraction"] > 0.5, tex
     tm = trimesh.load(str(ws.textured_glb_path), force="mesh")
     assert len(tm.faces) == len(f) and tm.visual.uv.shape == (len(tm.vertices), 2)
     assert len(_geometry(ws.mesh_ply_path)[1]) == len(f)  # mesh.ply itself is not cut
 
 
 def _fail_atlas(monkeypatch):
-    def fail(self, *args, **kwargs):
-        raise RuntimeError("\x1b[1;31m[Open3D Error] (UVUnwrapping.cpp:124): UVAtlasPartition: Non-manifold mesh\n"
-                           "more detail")
+    def fail(*args, **kwargs):
+        raise MemoryError("\x1b[1;31mcannot allocate the atlas\nmore detail")
 
-    monkeypatch.setattr(o3d.t.geometry.TriangleMesh, "compute_uvatlas", fail)
+    monkeypatch.setattr(texture, "build_atlas", fail)
 
 
 def test_failed_atlas_keeps_the_mesh_and_says_why(base_ws, tmp_path, monkeypatch, capsys):
@@ -193,12 +205,11 @@ def test_failed_atlas_keeps_the_mesh_and_says_why(base_ws, tmp_path, monkeypatch
     _fail_atlas(monkeypatch)
     assert main(["mesh", str(ws.root), "--depth", "6"]) == 0
     out = capsys.readouterr()
-    assert "texturing failed" in out.out and "UVAtlasPartition: Non-manifold mesh" in out.out
+    assert "texturing failed" in out.out and "cannot allocate the atlas" in out.out
     assert "Traceback" not in out.err
     summary = ws.read_summary("mesh")
     reason = summary["texture"]["failed"]
-    assert reason == "the UV atlas of the mesh failed ([Open3D Error] (UVUnwrapping.cpp:124): UVAtlasPartition: " \
-        "Non-manifold mesh)"
+    assert reason == "MemoryError: cannot allocate the atlas"
     assert any("texturing failed" in n for n in summary["notes"])
     v, f = _geometry(ws.mesh_ply_path)
     assert len(f) == summary["triangles"] > 1000
@@ -208,7 +219,7 @@ def test_failed_atlas_keeps_the_mesh_and_says_why(base_ws, tmp_path, monkeypatch
     cols = np.asarray(o3d.io.read_triangle_mesh(str(ws.mesh_ply_path)).vertex_colors)
     assert np.std(cols) > 0.05 and not np.allclose(cols, 160 / 255, atol=0.02)
     html = build_report(ws).read_text()
-    assert "Texturing failed: the UV atlas of the mesh failed" in html and "texture failed" in html
+    assert "Texturing failed: MemoryError: cannot allocate the atlas" in html and "texture failed" in html
     # a rerun with the same config is done: a deterministic failure is not retried every run
     assert main(["mesh", str(ws.root), "--depth", "6"]) == 0
     assert "already done" in capsys.readouterr().err
@@ -289,4 +300,5 @@ def test_multi_piece_and_tiny_meshes_texture(base_ws, tmp_path):
     info = texture.texture_mesh(ws, tiny, **cfg.texture_options())
     assert info["triangles"] == 1 and info["charts"] == 1
     tm = trimesh.load(str(ws.textured_glb_path), force="mesh")
-    assert len(tm.faces) == 1 and tm.visual.material.baseColorTexture.size == (256, 256)
+    width, height = tm.visual.material.baseColorTexture.size
+    assert len(tm.faces) == 1 and width == 256 and 8 <= height <= 256

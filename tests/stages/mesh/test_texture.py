@@ -229,16 +229,6 @@ def test_doctests():
     assert doctest.testmod(texture).failed == 0
 
 
-def test_texture_size_is_lowered_to_fit_memory(fused, tmp_path, monkeypatch):
-    ws = _copy(fused, tmp_path / "ws")
-    monkeypatch.setattr("mvs_pipeline.stages.mesh.texture.available_memory_bytes", lambda device: 50 * 2**20)
-    info = mesh_run(ws, MeshConfig(depth=6, texture_size=512, texture_photos=4, texture_max_triangles=3000))["texture"]
-    assert info["texture_size"] == 256 and "lowered from 512 to 256" in info["notes"][0]
-    tm = trimesh.load(str(ws.textured_glb_path), force="mesh")
-    assert tm.visual.material.baseColorTexture.size == (256, 256)
-    assert texture.fit_texture_size(2048, 4, 2**40) == 2048 and texture.fit_texture_size(2048, 4, 0) == 256
-
-
 def test_select_views_prefers_complementary_photos():
     w = np.zeros((4, 100))
     w[0, :60] = 1.0  # left part
@@ -280,17 +270,6 @@ def test_unshare_uv_seams_round_trip():
         texture.unshare_uv_seams(faces, corner[:, :2])
 
 
-def test_normalise_albedo_undoes_darkening_and_fills_unseen():
-    true = np.full((4, 4, 3), 0.6)
-    cov = np.array([1.0, 0.5, 0.1, 0.0])[None, :].repeat(4, 0)
-    fallback = np.full((4, 4, 3), 0.2)
-    out = texture.normalise_albedo(true * cov[..., None], cov, fallback)
-    np.testing.assert_allclose(out[:, 0], 0.6)
-    np.testing.assert_allclose(out[:, 1], 0.6)
-    np.testing.assert_allclose(out[:, 3], 0.2)
-    assert 0.2 < out[0, 2, 0] < 0.6
-
-
 def test_view_quality_occlusion_and_frame():
     K = np.array([[100.0, 0, 50], [0, 100, 50], [0, 0, 1]])
     pts = np.array([[0, 0, 2.0], [0, 0, 4.0], [5, 0, 2.0], [0, 0, -1.0]])
@@ -319,7 +298,7 @@ def test_streamed_vertex_colours_equal_the_blend():
         images.append(rng.uniform(size=(48, 64, 3)).astype(np.float32))
     wall = o3d.geometry.TriangleMesh.create_box(0.1, 0.1, 0.01).translate((5, 5, 5))  # occludes nothing
     vis = texture.Visibility(np.asarray(wall.vertices), np.asarray(wall.triangles), 1.0)
-    got, seen = texture.photo_vertex_colors(vis, pts, nrm, cams, images, [K] * 3)
+    got, seen, _ = texture.photo_vertex_colors(vis, pts, nrm, cams, images, [K] * 3)
     w = np.stack([vis.quality(pts, nrm, K, c, 64, 48)[0] for c in cams])
     cols = np.stack([texture.sample_colors(im, vis.quality(pts, nrm, K, c, 64, 48)[1])
                      for c, im in zip(cams, images, strict=True)])
@@ -327,16 +306,3 @@ def test_streamed_vertex_colours_equal_the_blend():
     np.testing.assert_array_equal(seen, want_seen)
     np.testing.assert_allclose(got[seen], want[seen], atol=1e-5)
     assert seen.mean() > 0.5
-
-
-def test_texture_mesh_copy_is_manifold():
-    a = o3d.geometry.TriangleMesh.create_tetrahedron()
-    v = np.asarray(a.vertices)
-    b = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(2 * v[0] - v), a.triangles)  # mirrored through v0
-    bowtie = a + b
-    bowtie.merge_close_vertices(1e-9)
-    assert not bowtie.is_vertex_manifold()
-    out, cleaning = texture._texture_mesh_copy(bowtie, 0)
-    assert out.is_vertex_manifold() and out.is_edge_manifold()
-    # cut at the shared vertex, not deleted around it: both tetrahedra keep all their faces
-    assert len(out.triangles) == 8 and cleaning["split_vertices"] == 1, cleaning

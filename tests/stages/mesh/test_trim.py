@@ -1,0 +1,68 @@
+"""Trimming the Poisson surface where nothing was seen (stages/mesh/trim.py, geometry/free_space.py)."""
+
+from __future__ import annotations
+
+import doctest
+
+import numpy as np
+import pytest
+from scenes import render_scene, write_workspace
+
+from mvs_pipeline.geometry import free_space
+from mvs_pipeline.stages.mesh.trim import unseen_vertices
+
+
+def _grid(lo: float, hi: float, z: float, step: float) -> np.ndarray:
+    t = np.arange(lo, hi + 1e-9, step)
+    x, y = np.meshgrid(t, t)
+    return np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], 1)
+
+
+def test_doctests():
+    assert doctest.testmod(free_space).failed == 0
+
+
+def test_free_space_bad_input():
+    with pytest.raises(ValueError):
+        free_space.free_space_votes(np.zeros((2, 3)), np.ones(4), np.eye(3), np.eye(4), 0.1)
+    with pytest.raises(ValueError):
+        free_space.distance_to_cloud(np.zeros((2, 3)), np.zeros((2, 3)), 0.0)
+    assert np.isinf(free_space.distance_to_cloud(np.zeros((2, 3)), np.zeros((0, 3)), 1.0)).all()
+
+
+@pytest.fixture(scope="module")
+def table_ws(tmp_path_factory):
+    scene = render_scene("table", num_cams=8, width=160, height=120)
+    ws = write_workspace(scene, tmp_path_factory.mktemp("trim") / "ws")  # with the exact depth maps
+    return scene, ws
+
+
+def test_skirt_and_bubble_are_trimmed_the_seen_ground_kept(table_ws):
+    """A surface over [-2,2]^2 at the plate's height (the plate is [-1,1]^2) and a bubble floating
+    above the plate's corner whose vertices are in the cloud (floaters): the skirt past the plate's
+    edge goes for its distance to the cloud, the bubble because the depth maps see the plate through
+    it, the open plate stays."""
+    scene, ws = table_ws
+    ground = _grid(-2.0, 2.0, 0.0, 0.02)
+    bubble = _grid(0.6, 0.9, 0.3, 0.02) + [0.0, -0.1, 0.0]
+    vertices = np.concatenate([ground, bubble])
+    cloud = np.concatenate([scene.visible_surface_points(n=60_000, min_views=2), bubble])
+    remove, info = unseen_vertices(ws, vertices, cloud, 0.05, carve_views=2)
+    g, b = remove[:len(ground)], remove[len(ground):]
+    skirt = np.abs(ground[:, :2]).max(1) > 1.1
+    open_plate = (np.abs(ground[:, 0]) < 0.9) & (ground[:, 1] > 0.6) & (ground[:, 1] < 0.9)
+    assert g[skirt].all()
+    assert g[open_plate].mean() < 0.02
+    assert b.mean() > 0.9 and info["carved_vertices"] >= 0.9 * len(bubble) and info["carve_depth_maps"] == 8
+    # without carving the bubble stays: its vertices are near cloud points
+    remove, info = unseen_vertices(ws, vertices, cloud, 0.05, carve_views=0)
+    assert not remove[len(ground):].any() and "carved_vertices" not in info
+
+
+def test_thin_parts_seen_by_the_photos_are_kept(table_ws):
+    """The torus (a thin part, 0.08 tube radius) sampled as vertices: nothing of it is trimmed."""
+    scene, ws = table_ws
+    cloud = scene.visible_surface_points(n=60_000, min_views=2)
+    torus = cloud[(np.linalg.norm(cloud[:, :2] - [-0.1, -0.55], axis=1) < 0.36) & (cloud[:, 2] > 0.02)]
+    remove, _ = unseen_vertices(ws, torus[::3], cloud, 0.05, carve_views=2)
+    assert len(torus) > 300 and remove.mean() < 0.01
