@@ -28,6 +28,26 @@ def distance_to_cloud(points: np.ndarray, cloud: np.ndarray, max_distance: float
     return dist
 
 
+def voxel_centres(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Centres [M,3] of the voxels of side ``voxel`` (a grid through the origin) that hold at least one
+    of points [P,3]: a thinned cloud whose every point is within ``voxel * sqrt(3) / 2`` of a centre.
+
+    >>> voxel_centres(np.array([[0.1, 0.1, 0.1], [0.2, 0.3, 0.1], [1.5, 0.1, 0.1]]), 1.0).tolist()
+    [[0.5, 0.5, 0.5], [1.5, 0.5, 0.5]]
+    """
+    if voxel <= 0:
+        raise ValueError(f"voxel must be > 0, got {voxel}")
+    cells = np.floor(np.asarray(points, np.float64).reshape(-1, 3) / voxel).astype(np.int64)
+    if len(cells) == 0:
+        return np.zeros((0, 3))
+    lo = cells.min(0)
+    span = cells.max(0) - lo + 1
+    key = ((cells[:, 0] - lo[0]) * span[1] + (cells[:, 1] - lo[1])) * span[2] + (cells[:, 2] - lo[2])
+    key = np.unique(key)
+    c = np.stack([key // (span[1] * span[2]), (key // span[2]) % span[1], key % span[2]], 1) + lo
+    return (c + 0.5) * voxel
+
+
 def free_space_votes(points: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
                      margin: float) -> tuple[np.ndarray, np.ndarray]:
     """Which points [N,3] one depth map [H,W] (0 or non-finite = nothing seen) sees through, and which

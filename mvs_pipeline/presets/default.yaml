@@ -16,9 +16,9 @@ fuse:
   geometric: static     # 1 px / 1 % with >= min_views agreeing sources; 'dynamic' for large outdoor scenes
   min_views: 4
 mesh:
-  depth: 9
+  depth: 8
   trim_quantile: 0.05
-  texture: true           # UV atlas + texture from the photos: OUT/mesh/textured.obj/.mtl/.png, textured.glb
+  texture: true           # texture atlas cut from the photos: OUT/mesh/textured.obj/.mtl/.png, textured.glb
   texture_size: 2048
   texture_photos: 20
   texture_max_triangles: 150000

@@ -40,15 +40,17 @@ STAGE_VOLATILE = ("num_threads",)
 
 @dataclass
 class MeshConfig:
-    depth: int = 9
-    """Poisson octree depth (grid up to 2^depth per side); 8 coarse and fast, 10-11 fine and slow."""
+    depth: int = 8
+    """Poisson octree depth (grid up to 2^depth per side). 8: on bench_mesh's object-0 (2.1 M points) mesh F
+    0.998 in 4.7 s of Poisson against 0.994 in 16.7 s at 9 (the texture carries the fine detail); 10-11
+    finer and much slower."""
     trim_quantile: float = 0.05
     """Remove vertices whose Poisson density is in the lowest this fraction (0 = keep all)."""
     min_component_fraction: float = 0.01
     """Remove connected pieces with fewer triangles than this fraction of the largest piece. (It was 0.05:
     once fusion kept more of the bundled example's ground, its two balls, 4.3 % of the ground's triangles
     and not joined to it in the mesh, were removed; its floaters have < 0.4 %.)"""
-    trim_distance: float = 2.0
+    trim_distance: float = 1.0
     """Remove the surface farther than this many Poisson octree cells from every fused point (the skirt
     past a ground's edge, webs across gaps no photo saw); 0 = keep it."""
     carve_views: int = 2
@@ -71,9 +73,10 @@ class MeshConfig:
     """Bake a textured mesh from the registered photos (OUT/mesh/textured.obj/.mtl/.png and textured.glb)
     and colour mesh.ply's vertices from the photos; off: mesh.ply keeps Poisson's colours from the cloud."""
     texture_size: int = 2048
-    """Side of the square texture atlas in pixels (256..8192); time grows with its square."""
+    """Width and largest height of the texture atlas in pixels: the photo crops are copied at one texel per
+    photo pixel and scaled down only when they would not fit."""
     texture_photos: int = 20
-    """Photos projected onto the texture, picked for coverage and resolution (0 = every registered photo)."""
+    """Photos a triangle can take its colour from, picked for coverage and resolution (0 = every registered photo)."""
     texture_max_triangles: int = 150_000
     """The textured mesh is a copy decimated to at most this many triangles (0 = as many as mesh.ply)."""
     texture_exposure: bool = True

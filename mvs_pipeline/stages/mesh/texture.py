@@ -28,7 +28,6 @@ side, H, W image height and width.
 
 from __future__ import annotations
 
-import re
 import time
 from typing import Any
 
@@ -39,6 +38,7 @@ from ...errors import InputError, StageError
 from ...geometry.intrinsics import PinholeCamera
 from ...io.atomic import write_bytes_atomic, write_text_atomic
 from ...io.colmap import read_sparse_model
+from ...io.obj import mtl_text, textured_obj_text
 from ...log import logger, progress
 from ...workspace import Workspace
 from .atlas import Atlas, build_atlas, face_adjacency, projected_area, select_labels
@@ -352,23 +352,15 @@ def textured_trimesh(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarra
 
 def write_textured(ws: Workspace, tm) -> dict[str, str]:
     """``textured.obj`` + ``textured.mtl`` + ``textured.png`` and ``textured.glb`` in OUT/mesh
-    (each written atomically); returns {kind: path}."""
-    from trimesh.exchange.obj import export_obj
-
-    text, files = export_obj(tm, include_normals=True, include_color=False, include_texture=True,
-                             return_texture=True, mtl_name=ws.textured_mtl_path.name)
-    # our own MTL: trimesh's sets Kd/Ks to 0.4, and the MTL rules multiply map_Kd by Kd (darker in
-    # Blender or MeshLab) and add a specular highlight the photos already hold
-    names = re.findall(r"^newmtl\s+(\S+)", files[ws.textured_mtl_path.name].decode("utf-8"), re.M)
-    mtl = (f"# textured mesh written by mvs-recon\nnewmtl {names[0] if names else 'textured'}\n"
-           "Ka 1.0 1.0 1.0\nKd 1.0 1.0 1.0\nKs 0.0 0.0 0.0\nNs 1.0\nd 1.0\nillum 1\n"
-           f"map_Kd {ws.texture_png_path.name}\n")
+    (each written atomically) of the trimesh ``tm`` (:func:`textured_trimesh`); returns {kind: path}."""
     ok, png = cv2.imencode(".png", np.asarray(tm.visual.material.baseColorTexture)[..., ::-1])
     if not ok:
         raise StageError("could not encode the texture as PNG")
     write_bytes_atomic(ws.texture_png_path, png.tobytes())
-    write_text_atomic(ws.textured_mtl_path, mtl)
-    write_text_atomic(ws.textured_obj_path, text)
+    write_text_atomic(ws.textured_mtl_path, mtl_text(ws.texture_png_path.name))
+    write_text_atomic(ws.textured_obj_path, textured_obj_text(
+        np.asarray(tm.vertices), np.asarray(tm.visual.uv), np.asarray(tm.vertex_normals), np.asarray(tm.faces),
+        ws.textured_mtl_path.name))
     write_bytes_atomic(ws.textured_glb_path, tm.export(file_type="glb"))
     return {"obj": str(ws.textured_obj_path), "mtl": str(ws.textured_mtl_path),
             "png": str(ws.texture_png_path), "glb": str(ws.textured_glb_path)}

@@ -4,8 +4,9 @@ Screened Poisson closes the surface everywhere: a skirt past the edge of the gro
 texture-less ground, webs across gaps no photo saw. Two tests remove that invented surface, vertex by
 vertex (a removed vertex takes its triangles), leaving holes where nothing was seen:
 
-1. **Far from the cloud**: vertices farther than ``max_distance`` from every fused point (a cloud
-   thinned to a quarter of that distance per voxel, so the search stays cheap on millions of points).
+1. **Far from the cloud**: vertices farther than ``max_distance`` from every fused point (measured to
+   the centres of the occupied voxels a quarter of that distance wide, so the search stays cheap on
+   millions of points).
    Thin parts are kept: their points are there.
 2. **Seen through**: vertices that at least ``carve_views`` depth maps see through (the vertex lies
    more than ``max_distance`` in front of the depth the photo saw at its pixel) and more of them see
@@ -23,7 +24,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ...geometry.free_space import distance_to_cloud, free_space_votes
+from ...geometry.free_space import distance_to_cloud, free_space_votes, voxel_centres
 from ...io.colmap import read_sparse_model
 from ...io.depthmap import load_map
 from ...log import logger
@@ -69,12 +70,9 @@ def unseen_vertices(ws: Workspace, vertices: np.ndarray, cloud: np.ndarray, max_
                     carve_views: int) -> tuple[np.ndarray, dict[str, Any]]:
     """[N] bool: vertices [N,3] of invented surface, farther than ``max_distance`` from the cloud
     [P,3] or seen through by >= ``carve_views`` depth maps (0 = that test off); and what was found."""
-    import open3d as o3d
-
     voxel = max_distance / 4
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(cloud, np.float64)))
-    thinned = np.asarray(pcd.voxel_down_sample(voxel).points)
-    far = ~np.isfinite(distance_to_cloud(vertices, thinned, max_distance - voxel))
+    centres = voxel_centres(cloud, voxel)  # every point within 0.43 voxel of a centre
+    far = ~np.isfinite(distance_to_cloud(vertices, centres, max_distance))
     info: dict[str, Any] = {"trim_distance": round(float(max_distance), 6), "far_vertices": int(far.sum())}
     remove = far.copy()
     if carve_views > 0:
