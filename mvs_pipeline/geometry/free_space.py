@@ -28,6 +28,34 @@ def distance_to_cloud(points: np.ndarray, cloud: np.ndarray, max_distance: float
     return dist
 
 
+def far_from_cloud(points: np.ndarray, cloud: np.ndarray, distance: float, spacing_factor: float = 3.0,
+                   cap: float = 4.0) -> np.ndarray:
+    """[N] bool: points [N,3] farther from the cloud [P,3] than ``distance`` and than ``spacing_factor``
+    times the cloud's spacing where it is nearest (the distance from the nearest cloud point to its own
+    nearest neighbour), at most ``cap * distance``: a sparsely sampled surface (far from the cameras)
+    keeps the surface between its points, a dense one is held to ``distance``.
+
+    >>> cloud = np.array([[0.0, 0, 0], [0.1, 0, 0], [5, 0, 0], [6, 0, 0]])  # dense left, sparse right
+    >>> far_from_cloud(np.array([[0.0, 0.5, 0], [5.5, 0.5, 0], [5.5, 9, 0]]), cloud, 0.2).tolist()
+    [True, False, True]
+    """
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    cloud = np.asarray(cloud, np.float64).reshape(-1, 3)
+    if distance <= 0:
+        raise ValueError(f"distance must be > 0, got {distance}")
+    if len(cloud) < 2:
+        return ~np.isfinite(distance_to_cloud(points, cloud, distance))
+    tree = cKDTree(cloud)
+    d, idx = tree.query(points, k=1, distance_upper_bound=cap * distance, workers=-1)
+    near = np.isfinite(d)
+    spacing = np.zeros(len(points))
+    if near.any():
+        spacing[near] = tree.query(cloud[idx[near]], k=2, workers=-1)[0][:, 1]
+    return ~near | (d > np.minimum(np.maximum(distance, spacing_factor * spacing), cap * distance))
+
+
 def voxel_centres(points: np.ndarray, voxel: float) -> np.ndarray:
     """Centres [M,3] of the voxels of side ``voxel`` (a grid through the origin) that hold at least one
     of points [P,3]: a thinned cloud whose every point is within ``voxel * sqrt(3) / 2`` of a centre.

@@ -6,7 +6,8 @@ vertex (a removed vertex takes its triangles), leaving holes where nothing was s
 
 1. **Far from the cloud**: vertices farther than ``max_distance`` from every fused point (measured to
    the centres of the occupied voxels a quarter of that distance wide, so the search stays cheap on
-   millions of points).
+   millions of points), or where the cloud is sparse (surface far from the cameras) than 3x its
+   spacing there, up to 4x ``max_distance``: sparsely seen surface keeps the surface between its points.
    Thin parts are kept: their points are there.
 2. **Seen through**: vertices that at least ``carve_views`` depth maps see through (the vertex lies
    more than ``max_distance`` in front of the depth the photo saw at its pixel) and more of them see
@@ -24,7 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ...geometry.free_space import distance_to_cloud, free_space_votes, voxel_centres
+from ...geometry.free_space import far_from_cloud, free_space_votes, voxel_centres
 from ...io.colmap import read_sparse_model
 from ...io.depthmap import load_map
 from ...log import logger
@@ -72,7 +73,7 @@ def unseen_vertices(ws: Workspace, vertices: np.ndarray, cloud: np.ndarray, max_
     [P,3] or seen through by >= ``carve_views`` depth maps (0 = that test off); and what was found."""
     voxel = max_distance / 4
     centres = voxel_centres(cloud, voxel)  # every point within 0.43 voxel of a centre
-    far = ~np.isfinite(distance_to_cloud(vertices, centres, max_distance))
+    far = far_from_cloud(vertices, centres, max_distance)
     info: dict[str, Any] = {"trim_distance": round(float(max_distance), 6), "far_vertices": int(far.sum())}
     remove = far.copy()
     if carve_views > 0:

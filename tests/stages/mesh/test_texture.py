@@ -97,7 +97,7 @@ def test_textured_obj_and_glb_load_back_with_the_texture(textured):
         tm = trimesh.load(str(path), force="mesh")
         assert isinstance(tm.visual, trimesh.visual.TextureVisuals), path
         image = tm.visual.material.baseColorTexture if path.suffix == ".glb" else tm.visual.material.image
-        assert image.size == (512, 512), path
+        assert image.size[0] == 512 and 8 <= image.size[1] <= 512, path  # as high as the charts need
         assert tm.visual.uv.shape == (len(tm.vertices), 2)
         assert len(tm.faces) == info["triangles"] > 1000
         assert 0 <= tm.visual.uv.min() and tm.visual.uv.max() <= 1
@@ -105,7 +105,7 @@ def test_textured_obj_and_glb_load_back_with_the_texture(textured):
     assert glb[:4] == b"glTF" and int.from_bytes(glb[4:8], "little") == 2
     assert int.from_bytes(glb[8:12], "little") == len(glb)
     assert len(info["photos"]) == 8 and info["registered_photos"] == 16
-    assert info["chart_fraction"] > 0.3 and info["photo_texel_fraction"] > 0.8
+    assert info["charts"] >= 1 and info["photo_area_fraction"] > 0.8 and info["texels_per_photo_pixel"] > 0.5
 
 
 def test_texture_reproduces_the_photos(textured, obj):
