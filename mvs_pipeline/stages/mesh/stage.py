@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import re
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -31,6 +32,7 @@ from ...io.frame import ply_comments, read_frame
 from ...log import Steps, logger
 from ...workspace import Workspace
 from ..base import Stage
+from .trim import unseen_vertices
 
 EXPORT_FORMATS = ("obj", "glb")
 STAGE_VOLATILE = ("num_threads",)
@@ -39,14 +41,23 @@ STAGE_VOLATILE = ("num_threads",)
 
 @dataclass
 class MeshConfig:
-    depth: int = 9
-    """Poisson octree depth (grid up to 2^depth per side); 8 coarse and fast, 10-11 fine and slow."""
+    depth: int = 8
+    """Poisson octree depth (grid up to 2^depth per side). 8: on bench_mesh's object-0 (2.1 M points) mesh F
+    0.998 in 4.7 s of Poisson against 0.994 in 16.7 s at 9 (the texture carries the fine detail); 10-11
+    finer and much slower."""
     trim_quantile: float = 0.05
     """Remove vertices whose Poisson density is in the lowest this fraction (0 = keep all)."""
     min_component_fraction: float = 0.01
     """Remove connected pieces with fewer triangles than this fraction of the largest piece. (It was 0.05:
     once fusion kept more of the bundled example's ground, its two balls, 4.3 % of the ground's triangles
     and not joined to it in the mesh, were removed; its floaters have < 0.4 %.)"""
+    trim_distance: float = 1.0
+    """Remove the surface farther than this many Poisson octree cells from every fused point (the skirt
+    past a ground's edge, webs across gaps no photo saw); 0 = keep it."""
+    carve_views: int = 2
+    """Remove the surface that at least this many depth maps see through (more than ``trim_distance``
+    cells in front of what they saw, and more of them see through it than see it: bubbles over
+    texture-less ground); 0 = keep it."""
     target_triangles: int = 0
     """Quadric decimation to about this many triangles (0 = no decimation)."""
     voxel_size: float = 0.0
@@ -63,9 +74,10 @@ class MeshConfig:
     """Bake a textured mesh from the registered photos (OUT/mesh/textured.obj/.mtl/.png and textured.glb)
     and colour mesh.ply's vertices from the photos; off: mesh.ply keeps Poisson's colours from the cloud."""
     texture_size: int = 2048
-    """Side of the square texture atlas in pixels (256..8192); time grows with its square."""
+    """Width and largest height of the texture atlas in pixels: the photo crops are copied at one texel per
+    photo pixel and scaled down only when they would not fit."""
     texture_photos: int = 20
-    """Photos projected onto the texture, picked for coverage and resolution (0 = every registered photo)."""
+    """Photos a triangle can take its colour from, picked for coverage and resolution (0 = every registered photo)."""
     texture_max_triangles: int = 150_000
     """The textured mesh is a copy decimated to at most this many triangles (0 = as many as mesh.ply)."""
     texture_exposure: bool = True
@@ -73,8 +85,9 @@ class MeshConfig:
 
     BOUNDS: ClassVar[dict[str, Bounds]] = {
         "depth": Bounds(4, 14), "trim_quantile": Bounds(0, 1, hi_open=True), "min_component_fraction": Bounds(0, 1),
+        "trim_distance": Bounds(0), "carve_views": Bounds(0, 100000),
         "target_triangles": Bounds(0), "voxel_size": Bounds(0), "max_points": Bounds(1000), "point_weight": Bounds(0),
-        "num_threads": Bounds(0, 1024), "texture_size": Bounds(256, 8192), "texture_photos": Bounds(0, 100000),
+        "num_threads": Bounds(0, 1024), "texture_size": Bounds(256, 16384), "texture_photos": Bounds(0, 100000),
         "texture_max_triangles": Bounds(0),
     }
 
@@ -99,8 +112,23 @@ def _auto_voxel(points: np.ndarray, max_points: int) -> float:
     return float(np.sqrt(max(area, 1e-12) / max_points))
 
 
-def poisson_mesh(pcd, cfg: MeshConfig) -> tuple[Any, dict[str, Any]]:
-    """Poisson + trimming + cleaning + decimation of an Open3D point cloud with normals."""
+def octree_cell(points: np.ndarray, depth: int, scale: float = 1.1) -> float:
+    """Side of a Poisson octree cell at ``depth`` for points [N,3]: Open3D's cube is ``scale`` times the
+    largest side of their box.
+
+    >>> octree_cell(np.array([[0.0, 0, 0], [2.56, 1, 1]]), 8, scale=1.0)
+    0.01
+    """
+    return float(scale * (points.max(0) - points.min(0)).max() / 2 ** depth)
+
+
+def poisson_mesh(pcd, cfg: MeshConfig, unseen: Callable[[np.ndarray, np.ndarray, float], tuple[np.ndarray, dict]]
+                 | None = None) -> tuple[Any, dict[str, Any]]:
+    """Poisson + trimming + cleaning + decimation of an Open3D point cloud with normals.
+
+    ``unseen(vertices [N,3], cloud [P,3], max_distance)`` gives the vertices [N] bool of invented surface
+    (:func:`mvs_pipeline.stages.mesh.trim.unseen_vertices` on the workspace); called with
+    ``trim_distance`` cells when that is > 0."""
     import open3d as o3d
 
     info: dict[str, Any] = {"points": len(pcd.points)}
@@ -122,6 +150,11 @@ def poisson_mesh(pcd, cfg: MeshConfig) -> tuple[Any, dict[str, Any]]:
         cut = np.quantile(density, cfg.trim_quantile)
         mesh.remove_vertices_by_mask(density < cut)
         info["trim_density"] = float(cut)
+    if unseen is not None and cfg.trim_distance > 0 and len(mesh.vertices):
+        cell = octree_cell(np.asarray(pcd.points), cfg.depth)
+        remove, trim_info = unseen(np.asarray(mesh.vertices), np.asarray(pcd.points), cfg.trim_distance * cell)
+        mesh.remove_vertices_by_mask(remove)
+        info.update(octree_cell=round(cell, 6), **trim_info)
     if cfg.min_component_fraction > 0 and len(mesh.triangles):
         ids, counts, _ = mesh.cluster_connected_triangles()
         ids, counts = np.asarray(ids), np.asarray(counts)
@@ -275,7 +308,7 @@ def _run(ws: Workspace, cfg: MeshConfig, steps: Steps, notes: list[str]) -> dict
         if len(pcd.points) < 100:
             raise StageError(f"the fused cloud has only {len(pcd.points)} points; too few for a Poisson mesh")
         t0 = time.perf_counter()
-        mesh, info = poisson_mesh(pcd, cfg)
+        mesh, info = poisson_mesh(pcd, cfg, lambda v, c, d: unseen_vertices(ws, v, c, d, cfg.carve_views))
         info["poisson_s"] = round(time.perf_counter() - t0, 2)
         if len(mesh.triangles) == 0:
             raise StageError("the Poisson mesh is empty after trimming; lower mesh.trim_quantile")
