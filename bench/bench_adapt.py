@@ -25,11 +25,11 @@ import numpy as np
 from mvs_pipeline.evaluation.pointcloud import cloud_metrics, load_points
 from mvs_pipeline.io.colmap import read_sparse_model
 from mvs_pipeline.io.depthmap import load_map
+from mvs_pipeline.io.masks import load_folder_mask as load_mask
 from mvs_pipeline.io.views import read_views
 from mvs_pipeline.log import setup_console
 from mvs_pipeline.pipeline import load_pipeline_config, open_workspace, run_pipeline, run_stage
 from mvs_pipeline.stages.adapt.pseudo_labels import LabelConfig, label_maps
-from mvs_pipeline.stages.fuse import load_mask
 from mvs_pipeline.workspace import Workspace
 
 
@@ -85,20 +85,21 @@ def main() -> None:
     args = ap.parse_args()
     setup_console()
     base = args.out / "base"
+    mask_dir = args.photos / "masks" if (args.photos / "masks").is_dir() else None
     t0 = time.perf_counter()
-    run_pipeline(args.photos, base, config=args.config, until_stage="views")
+    run_pipeline(args.photos, base, config=args.config, until_stage="views",
+                 overrides={"sfm.mask_dir": str(mask_dir)} if mask_dir else None)
     results: dict[str, dict] = {"sfm_views_s": round(time.perf_counter() - t0, 1)}
     gt = gt_points(args.photos)
-    mask_dir = args.photos / "masks" if (args.photos / "masks").is_dir() else None
     if mask_dir is not None:
-        print(f"{mask_dir}: consistency and fusion inside the masks", flush=True)
+        print(f"{mask_dir}: the whole pipeline inside the masks (--masks), consistency too", flush=True)
     keys = [k for k in ("planesweep", "mvster", "adapted") if k in args.methods.split(",")]
     for key in keys:
         out = args.out / key
         if out.exists():
             shutil.rmtree(out)
         shutil.copytree(base, out)
-        common = {"adapt.budget_s": args.budget, **({"fuse.mask_dir": str(mask_dir)} if mask_dir else {})}
+        common = {"adapt.budget_s": args.budget}
         over = dict(common)
         over.update({"depth.method": key} if key != "adapted" else {"depth.adapt": "on"})
         cfgs = load_pipeline_config(args.config, over)

@@ -40,10 +40,10 @@ from mvs_pipeline.errors import MVSError
 from mvs_pipeline.evaluation.pointcloud import align_to_cameras, load_points, precision_recall
 from mvs_pipeline.geometry.similarity import apply_similarity
 from mvs_pipeline.io.colmap import read_sparse_model
+from mvs_pipeline.io.masks import load_folder_mask as load_mask
 from mvs_pipeline.io.mvsnet import read_cam_txt
 from mvs_pipeline.log import setup_console
 from mvs_pipeline.pipeline import load_pipeline_config, open_workspace, run_pipeline, run_stage
-from mvs_pipeline.stages.fuse import load_mask
 
 REPO = Path(__file__).resolve().parent.parent
 OPENMVS = REPO.parent / "shared" / "peers" / "openmvs"
@@ -241,12 +241,14 @@ def main() -> None:
         fail(f"unknown runs {unknown}; choose from {','.join(RUNS)}")
     bin_dir = openmvs_bin(args.openmvs) if "openmvs" in runs else None
     setup_console()
+    mask_dir = args.source / "masks" if (args.source / "masks").is_dir() else None
+    # masks are an input of the whole pipeline (--masks): given to the shared SfM, used by every stage
     base, prep_s = prepare_base(args.source.resolve(), args.out, args.config, args.sfm,
-                                parse_sets(args.sfm_set))
+                                {**({"sfm.mask_dir": str(mask_dir.resolve())} if mask_dir else {}),
+                                 **parse_sets(args.sfm_set)})
     align = to_gt_frame(base, args.source) if args.sfm else None
     gt = gt_points(args.source)
-    mask_dir = args.source / "masks" if (args.source / "masks").is_dir() else None
-    common = {"fuse.mask_dir": str(mask_dir)} if mask_dir else {}
+    common: dict = {}
     if args.weights:
         common["depth.weights"] = str(args.weights.resolve())
     extra = parse_sets(args.set)

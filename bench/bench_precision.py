@@ -181,7 +181,7 @@ def our_points(ws: Workspace) -> dict[str, np.ndarray]:
     recorded = yaml.safe_load((ws.stage_dir("fuse") / "config.yaml").read_text())
     names = {f.name for f in fields(FuseConfig)}
     cfg = FuseConfig(**{k: v for k, v in recorded.items() if k in names})
-    if cfg.mask_dir or cfg.bbox or cfg.geometric != "static":
+    if cfg.bbox or cfg.geometric != "static" or (ws.root / "masks").is_dir():
         fail("the rule classes need a static-mode fusion without masks or box (the suite's runs)")
     model = read_sparse_model(ws.sparse_dir, with_points=False)
     views = read_views(ws.pairs_json_path)

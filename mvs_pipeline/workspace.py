@@ -4,13 +4,16 @@ Layout (documented in docs/usage.md)::
 
     OUT/mvs_pipeline.log                      log of every run
     OUT/sfm/input/                            photos or video frames staged for SfM: upright, working resolution
+    OUT/sfm/masks/<name>.png                  (--masks) the photos' masks as staged (COLMAP's convention)
     OUT/sfm/frames.json                       (video only) frames kept for SfM and frames rejected, with reasons
     OUT/sfm/database.db, colmap.log           COLMAP database and pycolmap's log
     OUT/sfm/model/                            largest SfM model before undistortion
     OUT/sfm/sparse/{cameras,images,points3D}.bin   COLMAP model of the undistorted PINHOLE images
     OUT/sfm/known_views.json                  (known cameras only) depth ranges / pairs given with them
     OUT/images/                               undistorted images used downstream
+    OUT/masks/<stem>.png                      (--masks) object masks of OUT/images (same size, 255 = keep)
     OUT/views/pairs.json, pair.txt            source views, scores, depth range per image
+    OUT/views/object.json                     (--object) the region most cameras look at
     OUT/adapt/                                (--adapt) teacher maps, labels, fine-tuning, weights.pt
     OUT/depth/<stem>.depth.npy, <stem>.conf.npy   float32 HxW, 0 = invalid
     OUT/fused/fused.ply                       fused coloured point cloud
@@ -54,6 +57,20 @@ class Workspace:
     def images_dir(self) -> Path:
         """Undistorted (pinhole) images used by every stage after sfm."""
         return self.root / "images"
+
+    @property
+    def masks_dir(self) -> Path:
+        """(--masks) object masks of the undistorted images, one per image (255 = keep)."""
+        return self.root / "masks"
+
+    def mask_path(self, name: str) -> Path:
+        """The object mask of image ``name`` in OUT/images: same size, 8-bit PNG, 255 = keep."""
+        return self.masks_dir / f"{stem(name)}.png"
+
+    @property
+    def has_masks(self) -> bool:
+        """Whether the sfm stage staged object masks (every later stage then uses them)."""
+        return self.masks_dir.is_dir()
 
     @property
     def report_path(self) -> Path:
@@ -128,6 +145,15 @@ class Workspace:
         return self.sfm_dir / "input"
 
     @property
+    def sfm_masks_dir(self) -> Path:
+        """(--masks) the photos' masks staged with them, for SfM's feature extraction."""
+        return self.sfm_dir / "masks"
+
+    def staged_mask_path(self, name: str) -> Path:
+        """The staged mask of photo ``name``: COLMAP's convention, ``<name>.png``."""
+        return self.sfm_masks_dir / f"{name}.png"
+
+    @property
     def frames_json_path(self) -> Path:
         """(video input only) the frames chosen for SfM, and every rejected frame with its reason."""
         return self.sfm_dir / "frames.json"
@@ -149,6 +175,12 @@ class Workspace:
     @property
     def pair_txt_path(self) -> Path:
         return self.views_dir / "pair.txt"
+
+    @property
+    def object_region_path(self) -> Path:
+        """(--object) the region most cameras look at: a box and the share of cameras that must frame
+        a point (:mod:`mvs_pipeline.geometry.object_region`)."""
+        return self.views_dir / "object.json"
 
     # --- adapt ------------------------------------------------------------------------------
     @property

@@ -100,7 +100,6 @@ def fuse(
     min_confidence: float | None = typer.Option(None, "--min-confidence", help="Photometric threshold."),
     min_views: int | None = typer.Option(None, "--min-views", help="Agreeing source views needed (static)."),
     geometric: str | None = typer.Option(None, "--geometric", help="static or dynamic consistency."),
-    masks: Path | None = typer.Option(None, "--masks", help="Folder of per-image masks (non-zero = keep)."),
     bbox: str | None = typer.Option(None, "--bbox", help="xmin,ymin,zmin,xmax,ymax,zmax world crop."),
     sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
 ) -> None:
@@ -114,7 +113,7 @@ def fuse(
         except ValueError:
             raise ConfigError(f"--bbox must be six comma-separated numbers, got '{bbox}'") from None
     ws, summary = _run_stage(out, config, "fuse", overwrite, sets, min_confidence=min_confidence, min_views=min_views,
-                             geometric=geometric, masks=masks, bbox=box)
+                             geometric=geometric, bbox=box)
     typer.echo(f"{summary.get('points', 0)} points -> {ws.fused_ply_path}")
 
 

@@ -14,6 +14,11 @@ from . import ADAPT_HELP, CONFIG_HELP, EXECUTOR_HELP, METHOD_HELP, RAY_ADDRESS_H
 PHOTOS_HELP = "Folder of photos, a video (mp4, mov, ...), or an MVSNet folder with images/, cams/, pair.txt."
 RECURSIVE_HELP = "Also use the photos in subfolders (names keep the subfolder, as COLMAP's)."
 MAX_FRAMES_HELP = "Video input: most frames kept for SfM (sfm.max_frames)."
+MASKS_HELP = ("Folder of object masks, one per photo (<photo name>.png or the photo's stem, any image format; "
+              "white = keep): features, depth, fusion, mesh and texture only inside them (sfm.mask_dir).")
+MASKS_OPTIONAL_HELP = "With --masks: keep a photo without a mask whole instead of stopping (sfm.masks_optional)."
+OBJECT_HELP = ("Keep only the region most cameras look at (the object of an orbit): depth ranges, fusion and "
+               "mesh limited to it (views.object).")
 OUT_HELP = "Output folder (workspace); rerunning the same command resumes it."
 
 
@@ -44,6 +49,9 @@ def run(
     ray_address: str | None = typer.Option(None, "--ray-address", help=RAY_ADDRESS_HELP),
     recursive: bool | None = typer.Option(None, "--recursive/--no-recursive", help=RECURSIVE_HELP),
     max_frames: int | None = typer.Option(None, "--max-frames", help=MAX_FRAMES_HELP),
+    masks: Path | None = typer.Option(None, "--masks", help=MASKS_HELP),
+    masks_optional: bool | None = typer.Option(None, "--masks-optional", help=MASKS_OPTIONAL_HELP),
+    object_mode: bool | None = typer.Option(None, "--object/--no-object", help=OBJECT_HELP),
     sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
 ) -> None:
     """Photos (or a video) to point cloud (and mesh): sfm, views, (adapt,) depth, fuse, mesh."""
@@ -54,7 +62,8 @@ def run(
                  overrides=option_overrides(max_image_size=max_image_size, device=device, num_views=num_views,
                                             weights=weights, depth_method=depth_method, adapt=adapt,
                                             executor=executor, ray_address=ray_address, recursive=recursive,
-                                            max_frames=max_frames),
+                                            max_frames=max_frames, masks=masks, masks_optional=masks_optional,
+                                            object=object_mode),
                  sets=parse_sets(sets), from_stage=from_stage, until_stage=until_stage, overwrite=overwrite, mesh=mesh,
                  sfm_model=sfm_model)
 
@@ -68,6 +77,8 @@ def sfm(
     sfm_model: Path | None = typer.Option(None, "--sfm-model", help="Existing COLMAP model: skip SfM."),
     recursive: bool | None = typer.Option(None, "--recursive/--no-recursive", help=RECURSIVE_HELP),
     max_frames: int | None = typer.Option(None, "--max-frames", help=MAX_FRAMES_HELP),
+    masks: Path | None = typer.Option(None, "--masks", help=MASKS_HELP),
+    masks_optional: bool | None = typer.Option(None, "--masks-optional", help=MASKS_OPTIONAL_HELP),
     sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
 ) -> None:
     """Stage sfm: features, matching, mapping, undistortion (or import known cameras)."""
@@ -76,7 +87,8 @@ def sfm(
 
     setup_console()
     cfgs = load_pipeline_config(config, option_overrides(max_image_size=max_image_size, recursive=recursive,
-                                                         max_frames=max_frames), parse_sets(sets))
+                                                         max_frames=max_frames, masks=masks,
+                                                         masks_optional=masks_optional), parse_sets(sets))
     if not photos.exists():
         raise InputError(f"photo folder {photos} does not exist")
     check_run(out, cfgs, ["sfm"], photos=photos, sfm_model=sfm_model, overwrite=overwrite)

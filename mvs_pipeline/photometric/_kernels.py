@@ -71,10 +71,12 @@ def window_stats(ref: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray, np
 @njit(cache=True, nogil=True)
 def _ncc_band(ref: np.ndarray, mu_r: np.ndarray, rs_r: np.ndarray, inv_n: np.ndarray, src: np.ndarray,
               M: np.ndarray, b: np.ndarray, hyp: np.ndarray, half: int, k: int, y_lo: int, y_hi: int,
-              out: np.ndarray) -> None:
+              x_lo: int, x_hi: int, out: np.ndarray) -> None:
     """Rows y_lo..y_hi-1 of the aggregated NCC out [H,W] at the per-pixel depths hyp [H,W]: per source s
     (src [S,H,W]) the pixel (x, y) at depth d lands at the homogeneous pixel M[s] (x, y, 1) d + b[s];
-    the mean of the k best sources per pixel among those that see its window (-1 where none does)."""
+    the mean of the k best sources per pixel among those that see its window (-1 where none does).
+    A pixel with d <= 0 (outside the region worked on) is seen by no source; only the columns
+    x_lo..x_hi-1 are worked (those within ``half`` of a pixel with d > 0), the others are -1."""
     H, W = ref.shape
     S = src.shape[0]
     win = 2 * half + 1
@@ -95,7 +97,7 @@ def _ncc_band(ref: np.ndarray, mu_r: np.ndarray, rs_r: np.ndarray, inv_n: np.nda
             c0, c1, c2, c3 = col[s, 0], col[s, 1], col[s, 2], col[s, 3]
             if y - win >= first:  # the row leaving the window (the same products as when it entered)
                 rr = ref[y - win]
-                for x in range(W):
+                for x in range(x_lo, x_hi):
                     w = np.float64(rw[x])
                     c0[x] -= w
                     c1[x] -= w * w
@@ -110,7 +112,7 @@ def _ncc_band(ref: np.ndarray, mu_r: np.ndarray, rs_r: np.ndarray, inv_n: np.nda
                 b0, b1, b2 = b[s, 0], b[s, 1], b[s, 2]
                 img = src[s]
                 hy = hyp[y]
-                for x in range(W):
+                for x in range(x_lo, x_hi):
                     xf = np.float64(x)
                     a0 = np.float32(m[0, 0] * xf + r0)
                     a1 = np.float32(m[1, 0] * xf + r1)
@@ -119,7 +121,7 @@ def _ncc_band(ref: np.ndarray, mu_r: np.ndarray, rs_r: np.ndarray, inv_n: np.nda
                     z = a2 * d + b2
                     w = np.float32(0.0)
                     seen = np.float32(0.0)
-                    if z > 1e-6:
+                    if d > 0.0 and z > 1e-6:
                         iz = np.float32(1.0) / z
                         u = (a0 * d + b0) * iz
                         v = (a1 * d + b1) * iz
@@ -137,7 +139,7 @@ def _ncc_band(ref: np.ndarray, mu_r: np.ndarray, rs_r: np.ndarray, inv_n: np.nda
                     rw[x] = w
                     ri[x] = seen
                 rr = ref[y]
-                for x in range(W):
+                for x in range(x_lo, x_hi):
                     w = np.float64(rw[x])
                     c0[x] += w
                     c1[x] += w * w
@@ -146,16 +148,16 @@ def _ncc_band(ref: np.ndarray, mu_r: np.ndarray, rs_r: np.ndarray, inv_n: np.nda
             yo = y - half
             if yo < y_lo:
                 continue
-            for x in range(W):
+            for x in range(x_lo, x_hi):
                 pre[0, x + 1] = pre[0, x] + c0[x]
                 pre[1, x + 1] = pre[1, x] + c1[x]
                 pre[2, x + 1] = pre[2, x] + c2[x]
                 pre[3, x + 1] = pre[3, x] + c3[x]
             p0, p1, p2, p3 = pre[0], pre[1], pre[2], pre[3]
             mu_row, rs_row, inv_row, sc = mu_r[yo], rs_r[yo], inv_n[yo], scores[s]
-            for x in range(W):
-                lo = max(x - half, 0)
-                hi = min(x + half, W - 1) + 1
+            for x in range(x_lo, x_hi):
+                lo = max(x - half, x_lo)
+                hi = min(x + half, x_hi - 1) + 1
                 inv = inv_row[x]
                 mu_s = (p0[hi] - p0[lo]) * inv
                 var_s = np.float32(max((p1[hi] - p1[lo]) * inv - mu_s * mu_s, 0.0))
@@ -166,7 +168,9 @@ def _ncc_band(ref: np.ndarray, mu_r: np.ndarray, rs_r: np.ndarray, inv_n: np.nda
         if yo < y_lo:
             continue
         out_row = out[yo]
-        for x in range(W):  # the mean of the k best sources that see the window, summed best first
+        out_row[:x_lo] = INVALID
+        out_row[x_hi:] = INVALID
+        for x in range(x_lo, x_hi):  # the mean of the k best sources that see the window, summed best first
             for s in range(S):
                 v = scores[s, x]
                 i = s
@@ -195,11 +199,34 @@ def ncc_volume(ref: np.ndarray, mu_r: np.ndarray, rs_r: np.ndarray, inv_n: np.nd
     depth d lands at the homogeneous source pixel M[s] (x, y, 1) d + b[s]. Each hypothesis is cut into
     ``bands`` bands of rows, one job each.
     """
-    D, H, _ = hyp.shape
+    D, H, W = hyp.shape
     step = -(-H // bands)
     for job in prange(D * bands):
         d = job // bands
         y_lo = (job % bands) * step
         y_hi = min(y_lo + step, H)
         if y_lo < y_hi:
-            _ncc_band(ref, mu_r, rs_r, inv_n, src, M, b, hyp[d], half, k, y_lo, y_hi, out[d])
+            x_lo, x_hi = _worked_columns(hyp[d], max(y_lo - half, 0), min(y_hi + half, H), half)
+            if x_lo >= x_hi:
+                out[d, y_lo:y_hi] = INVALID
+            else:
+                _ncc_band(ref, mu_r, rs_r, inv_n, src, M, b, hyp[d], half, k, y_lo, y_hi, x_lo, x_hi, out[d])
+
+
+@njit(cache=True, nogil=True)
+def _worked_columns(hyp: np.ndarray, y0: int, y1: int, half: int) -> tuple[int, int]:
+    """(x_lo, x_hi): the columns within ``half`` of a pixel with hyp > 0 in rows y0..y1-1 of hyp [H,W]
+    (x_lo >= x_hi when there is none)."""
+    W = hyp.shape[1]
+    first, last = W, -1
+    for y in range(y0, y1):
+        row = hyp[y]
+        for x in range(first):
+            if row[x] > 0:
+                first = x
+                break
+        for x in range(W - 1, last, -1):
+            if row[x] > 0:
+                last = x
+                break
+    return max(first - half, 0), min(last + half + 1, W)

@@ -140,7 +140,7 @@ def ncc_scores_torch(images: torch.Tensor, K: torch.Tensor, cam_from_world: torc
         for j in range(1, V):
             p = A_all[j - 1][None] * d + b_all[j - 1][None, :, None]  # [Dc,3,HW]
             z = p[:, 2]
-            ok = z > 1e-6
+            ok = (z > 1e-6) & (d[:, 0] > 0)  # a hypothesis <= 0 marks a pixel outside the worked region
             u = p[:, 0] / z.clamp(min=1e-6)
             v = p[:, 1] / z.clamp(min=1e-6)
             grid = torch.stack([2 * u / (W - 1) - 1, 2 * v / (H - 1) - 1], dim=-1).reshape(-1, H, W, 2)

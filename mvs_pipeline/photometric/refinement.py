@@ -92,6 +92,7 @@ def propagate_depth(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch
         raise ValueError(f"propagation spread must be >= 1 pixel, got {spread}")
     cands = shifted_depths(depth, propagation_offsets(spread))
     cands = torch.where(cands > 0, cands, depth[None])  # an invalid neighbour offers nothing new
+    cands = torch.where(depth[None] > 0, cands, torch.zeros_like(cands))  # an invalid pixel is not scored
     scores = ncc_scores(images.float(), K.float(), cam_from_world.float(), cands, cfg or NCCConfig())
     best, idx = scores.to(depth.device).max(0)
     take = (best > score) & (depth > 0)
@@ -194,14 +195,38 @@ class Refinement:
         return {"refine": float(self.rel_range), **on}
 
     def __call__(self, images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth: torch.Tensor,
-                 depth_range: tuple[float, float] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                 depth_range: tuple[float, float] | None = None, region: torch.Tensor | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """:func:`photometric_refine` with these settings (call only when on); ``depth_range`` (min, max)
-        is needed when ``sweep`` > 0."""
+        is needed when ``sweep`` > 0. ``region`` [H,W] bool: only there (depth 0 and score -1 elsewhere);
+        the pixels outside it and its NCC window's reach are skipped, not scored."""
+        worked = None
+        if region is not None:
+            worked = grow_region(region, self.ncc.window // 2)
+            depth = torch.where(worked, depth, torch.zeros_like(depth))
         second = None
         if self.sweep:
             if depth_range is None:
                 raise ValueError("a refinement with a coarse sweep needs the depth range")
             second = coarse_plane_sweep(images, K, cam_from_world, float(depth_range[0]), float(depth_range[1]),
-                                        self.sweep, SWEEP_FACTOR, self.ncc)
-        return photometric_refine(images, K, cam_from_world, depth, self.rel_range, self.steps, self.rounds,
-                                  self.ncc, second, SWEEP_MIN_NCC)
+                                        self.sweep, SWEEP_FACTOR, self.ncc, region=worked)
+        depth, score = photometric_refine(images, K, cam_from_world, depth, self.rel_range, self.steps, self.rounds,
+                                          self.ncc, second, SWEEP_MIN_NCC)
+        if region is not None:
+            depth = torch.where(region, depth, torch.zeros_like(depth))
+            score = torch.where(region, score, torch.full_like(score, -1.0))
+        return depth, score
+
+
+def grow_region(region: torch.Tensor, radius: int) -> torch.Tensor:
+    """region [H,W] bool grown by ``radius`` pixels (a square): the pixels whose NCC windows the region's
+    windows reach.
+
+    >>> r = torch.zeros(5, 5, dtype=torch.bool); r[2, 2] = True
+    >>> int(grow_region(r, 1).sum())
+    9
+    """
+    if radius <= 0:
+        return region
+    k = 2 * radius + 1
+    return F.max_pool2d(region[None, None].float(), k, stride=1, padding=radius)[0, 0] > 0

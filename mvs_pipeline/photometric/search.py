@@ -57,7 +57,9 @@ def refine_depth(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Te
     inv0 = 1.0 / torch.where(valid, base, torch.ones_like(base)).double()
     factors = torch.linspace(1.0 - rel_range, 1.0 + rel_range, steps, dtype=torch.float64, device=depth.device)
     inv = inv0[None] * factors[:, None, None]  # far to near
-    scores = ncc_scores(images.float(), K.float(), cam_from_world.float(), (1.0 / inv).float(), cfg)
+    # an invalid pixel's hypotheses are 0: the scores skip it (and a window reaching it is not seen)
+    hyp = torch.where(valid[None], (1.0 / inv).float(), torch.zeros((), dtype=torch.float32, device=depth.device))
+    scores = ncc_scores(images.float(), K.float(), cam_from_world.float(), hyp, cfg)
     scores = scores.to(depth.device)
     best, idx = scores.max(0)
     inv_best = inv.gather(0, idx[None])[0] + subplane_offset(scores, idx).double() * (inv[1] - inv[0])

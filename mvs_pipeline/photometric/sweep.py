@@ -48,10 +48,12 @@ def inverse_depth_planes(depth_min: float, depth_max: float, num: int) -> torch.
 
 @torch.no_grad()
 def plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth_min: float,
-                depth_max: float, cfg: PlaneSweepConfig | None = None) -> dict[str, torch.Tensor]:
+                depth_max: float, cfg: PlaneSweepConfig | None = None, region: torch.Tensor | None = None
+                ) -> dict[str, torch.Tensor]:
     """Winner-take-all depth of the reference view.
 
-    images [V,3,H,W] in [0,1] (reference first), K [V,3,3], cam_from_world [V,4,4].
+    images [V,3,H,W] in [0,1] (reference first), K [V,3,3], cam_from_world [V,4,4]; region [H,W] bool
+    (flat schedule): only those pixels are scored (the others get the far plane and confidence -1).
     Returns ``{"depth": [H,W], "confidence": [H,W] (best NCC), "hypotheses_total": int}``.
     """
     cfg = cfg or PlaneSweepConfig()
@@ -60,6 +62,8 @@ def plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Ten
     if cfg.schedule == "flat":
         planes = inverse_depth_planes(depth_min, depth_max, cfg.num_planes)
         hyp = planes[:, None, None].expand(-1, H, W)
+        if region is not None:
+            hyp = torch.where(region.to(hyp.device)[None], hyp, torch.zeros((), dtype=hyp.dtype))
         scores = ncc_scores(images, K, cam_from_world, hyp, cfg.ncc)
         best, idx = scores.max(0)
         if not cfg.subplane or cfg.num_planes < 3:
@@ -106,15 +110,16 @@ def downscale_views(images: torch.Tensor, K: torch.Tensor, factor: int) -> tuple
 
 @torch.no_grad()
 def coarse_plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor, depth_min: float,
-                       depth_max: float, num_planes: int, factor: int = 2, ncc: NCCConfig | None = None
-                       ) -> torch.Tensor:
+                       depth_max: float, num_planes: int, factor: int = 2, ncc: NCCConfig | None = None,
+                       region: torch.Tensor | None = None) -> torch.Tensor:
     """Depth [H,W] of a flat plane sweep of ``num_planes`` planes run at 1/``factor`` of the size of
     images [V,3,H,W] (K [V,3,3], cam_from_world [V,4,4]), its inverse depth upsampled bilinearly; the
     factor is lowered where the small images would be narrower than the NCC window.
 
     At half the size a plane costs a quarter of a full-size one and the NCC window covers four times
     the surface, so it finds the right depth over a large surface that another start got wrong
-    (:func:`~.refinement.photometric_refine`'s second start), though not its detail.
+    (:func:`~.refinement.photometric_refine`'s second start), though not its detail. With ``region``
+    [H,W] bool only the small pixels that cover some of it are swept.
     """
     ncc = ncc or NCCConfig()
     H, W = images.shape[-2:]
@@ -122,6 +127,9 @@ def coarse_plane_sweep(images: torch.Tensor, K: torch.Tensor, cam_from_world: to
         factor = max(1, min(H, W) // ncc.window)
     small, Ks = downscale_views(images.float(), K.float(), factor)
     sweep = PlaneSweepConfig(schedule="flat", num_planes=num_planes, subplane=True, ncc=ncc)
-    depth = plane_sweep(small, Ks, cam_from_world, depth_min, depth_max, sweep)["depth"]
+    small_region = None
+    if region is not None:
+        small_region = F.interpolate(region[None, None].float(), size=small.shape[-2:], mode="area")[0, 0] > 0
+    depth = plane_sweep(small, Ks, cam_from_world, depth_min, depth_max, sweep, small_region)["depth"]
     inv = F.interpolate((1.0 / depth)[None, None], size=(H, W), mode="bilinear", align_corners=False)[0, 0]
     return 1.0 / inv

@@ -10,7 +10,8 @@ Per reference image (MVSTER's test-time procedure, see docs/dense.md):
    (capped at the number of sources the image has). ``geometric: dynamic`` instead keeps a pixel
    when, for some level n in 2..``dynamic_max_level``, at least n sources agree within
    n * ``dynamic_px_per_level`` px and n * ``dynamic_rel_per_level`` (the Tanks and Temples mode);
-3. optional per-image masks and a world bounding box.
+3. the object masks of the images (``--masks``: ``OUT/masks``, staged by the sfm stage), the object
+   region (``--object``: ``OUT/views/object.json``) and an optional world bounding box.
 
 The fused depth is the mean of the reference depth and its agreeing reprojected source depths.
 Each point carries the reference colour, a normal from the depth map, the confidence and the
@@ -27,12 +28,14 @@ import cv2
 import numpy as np
 
 from ..config import Bounds, check_bounds
-from ..errors import ConfigError, InputError, StageError
+from ..errors import InputError, StageError
 from ..geometry.intrinsics import PinholeCamera
 from ..io.atomic import write_bytes_atomic
 from ..io.colmap import read_sparse_model
 from ..io.depthmap import load_map
+from ..io.masks import load_mask
 from ..io.ply import PointPlyWriter
+from ..io.region import read_object_region
 from ..io.views import read_views
 from ..log import logger, progress
 from ..runtime.lru import LRUCache
@@ -82,8 +85,6 @@ class FuseConfig:
     """Dynamic mode: highest level n tried (levels run 2..min(this, number of sources))."""
     max_sources: int = 0
     """Source views checked per image, best first; 0 = all listed by the views stage (as the official code)."""
-    mask_dir: str | None = None
-    """Folder of per-image masks (same stem as the image, any image format; non-zero = keep)."""
     bbox: list[float] | None = None
     """World bounding box [xmin, ymin, zmin, xmax, ymax, zmax]; points outside are dropped."""
     cache_maps: int = 24
@@ -145,20 +146,15 @@ def load_view(ws: Workspace, cameras: dict[str, PinholeCamera], name: str) -> De
     return view_of(cameras[name], load_map(path))
 
 
-def load_mask(mask_dir: Path, name: str, shape: tuple[int, int]) -> np.ndarray:
-    """Mask [h,w] bool for image ``name`` from ``mask_dir`` (same stem, any extension, or the full name + .png)."""
-    stem = Path(name).with_suffix("").as_posix()
-    candidates = [mask_dir / f"{name}.png", *sorted(mask_dir.glob(f"{stem}.*"))]
-    for path in candidates:
-        if path.is_file():
-            img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-            if img is None:
-                continue
-            if img.ndim == 3:
-                img = img.max(axis=2)
-            img = cv2.resize(img, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
-            return img > 0
-    raise InputError(f"no mask for image {name} in {mask_dir} (expected {stem}.png or {name}.png)")
+def workspace_mask(ws: Workspace, name: str, shape: tuple[int, int]) -> np.ndarray | None:
+    """The object mask [h,w] bool of image ``name`` at a map's size; None without masks (``--masks``)."""
+    if not ws.has_masks:
+        return None
+    path = ws.mask_path(name)
+    if not path.is_file():
+        raise InputError(f"no mask {path} for image {name} although the sfm stage staged masks; rerun sfm "
+                         "with --overwrite")
+    return load_mask(path, shape)
 
 
 def load_colors(path: Path, shape: tuple[int, int]) -> np.ndarray:
@@ -290,7 +286,8 @@ def _describe_empty(totals: dict[str, int], cfg: FuseConfig) -> str:
                 f"min_views = {cfg.min_views}")
         return (f"the geometric filter ({what}) removed every pixel; the depth maps disagree between views: "
                 "relax fuse.max_reproj_px / fuse.max_rel_depth or lower fuse.min_views")
-    return "the mask / bounding-box crop (fuse.mask_dir, fuse.bbox) removed every point; check them"
+    return ("the masks / object region / bounding box (--masks, --object, fuse.bbox) removed every point; "
+            "check them")
 
 
 def _encode_png(mask: np.ndarray) -> bytes:
@@ -306,10 +303,9 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
         import torch
 
         torch.set_num_threads(cfg.num_threads)
-    mask_dir = Path(cfg.mask_dir).expanduser() if cfg.mask_dir else None
-    if mask_dir is not None and not mask_dir.is_dir():
-        raise ConfigError(f"fuse.mask_dir {mask_dir} is not a folder")
     model = read_sparse_model(ws.sparse_dir, with_points=False)
+    region = read_object_region(ws.object_region_path)
+    in_region = region_test(region, model.cameras) if region is not None else None
     views = read_views(ws.pairs_json_path)
     names = [n for n in views if ws.depth_path(n).is_file()]
     if not names:
@@ -321,6 +317,8 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
     # each source map is read from disk about once
     cache = LRUCache(lambda n: load_view(ws, model.cameras, n), cfg.cache_maps)
     totals = dict.fromkeys(STEPS, 0)
+    if in_region is not None:
+        totals["outside_object"] = 0
     per_image: dict[str, dict[str, Any]] = {}
     notes: list[str] = []
     lowered: dict[str, int] = {}
@@ -344,12 +342,14 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
                 notes.append(f"{name}: no source view with a depth map; image contributes no points")
             shape = tuple(ref.depth.shape)
             colors = load_colors(ws.images_dir / name, shape)
-            mask = load_mask(mask_dir, name, shape) if mask_dir is not None else None
+            mask = workspace_mask(ws, name, shape)
             res = filter_reference(ref, conf, sources, cfg, colors, mask)
+            if in_region is not None:
+                res = _crop(res, in_region(res.xyz))
             writer.append(res.xyz, res.colors, res.normals, confidence=res.confidence, views=res.views)
             if cfg.write_masks:
                 write_bytes_atomic(ws.filter_mask_path(name), _encode_png(res.mask))
-            for k in STEPS:
+            for k in totals:
                 totals[k] += res.counts[k]
             per_image[name] = {**res.counts, "sources": len(sources), "min_views": res.min_views}
             logger.info("fuse: %s: %d px -> photometric %d -> geometric %d -> mask/bbox %d (%d sources)",
@@ -365,9 +365,33 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
                        min(lowered.values()))
     logger.info("fuse: total %d px -> photometric %d -> geometric %d -> mask/bbox %d points in %s",
                 *(totals[k] for k in STEPS), ws.fused_ply_path)
+    if ws.has_masks:
+        logger.info("fuse: points limited to the object masks (OUT/masks)")
+    if in_region is not None:
+        logger.info("fuse: object region: %d points outside it were cut (%.1f%% of those the filters kept)",
+                    totals["outside_object"], 100 * totals["outside_object"] / max(1, totals["outside_object"]
+                                                                                  + totals["after_mask_bbox"]))
     return {"points": totals["after_mask_bbox"], "totals": totals, "images": per_image, "notes": notes,
+            "masks": ws.has_masks, "object_region": region is not None,
             "min_views_lowered": lowered,
             "ply": str(ws.fused_ply_path), "geometric": cfg.geometric}
+
+
+def region_test(region, cameras: dict[str, PinholeCamera]):
+    """``inside(points [N,3]) -> [N] bool`` of the object region with the model's cameras."""
+    cams = [cameras[n] for n in sorted(cameras)]
+    K = np.stack([c.K for c in cams])
+    T = np.stack([c.cam_from_world for c in cams])
+    sizes = np.array([[c.width, c.height] for c in cams])
+    return lambda points: region.contains(points, K, T, sizes)
+
+
+def _crop(res: FusedView, keep: np.ndarray) -> FusedView:
+    """``res`` without the points where ``keep`` [N] is False (counted as ``outside_object``; the
+    filter mask keeps them: it marks what the depth filters kept)."""
+    counts = {**res.counts, "after_mask_bbox": int(keep.sum()), "outside_object": int((~keep).sum())}
+    return FusedView(res.xyz[keep], res.colors[keep], res.normals[keep], res.confidence[keep], res.views[keep],
+                     counts, res.mask, res.min_views)
 
 
 def _load_confidence(ws: Workspace, name: str, shape: tuple[int, int]) -> np.ndarray:

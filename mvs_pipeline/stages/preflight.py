@@ -12,7 +12,8 @@ by every stage command) raises one clear :class:`~mvs_pipeline.errors.MVSError` 
   its turn comes, unless an earlier stage of this run recomputes (then it is recomputed anyway);
 - the weights: when MVSTER runs, the checkpoint is a torch checkpoint holding an MVSTER state dict
   (:func:`mvs_pipeline.io.checkpoint.check_checkpoint_file`, no torch import);
-- ``fuse.mask_dir`` is a folder;
+- ``--masks`` (``sfm.mask_dir``): a folder holding a mask of each photo's aspect for every photo
+  (headers only; unless ``sfm.masks_optional``);
 - free disk: the workspace this run will write (:func:`estimate_workspace`) fits in the free space.
 
 Nothing here imports torch or pycolmap, so a refusal takes a fraction of a second.
@@ -28,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..errors import ConfigError, InputError
+from ..errors import InputError
 from ..log import logger
 from ..workspace import Workspace
 
@@ -110,10 +111,8 @@ def check_run(out: Path | str, cfgs: dict[str, Any], names: list[str], photos: P
             writes.append(name)
     if "depth" in names:
         check_depth_method(cfgs["depth"])
-    if "fuse" in names and cfgs["fuse"].mask_dir:
-        masks = Path(cfgs["fuse"].mask_dir).expanduser()
-        if not masks.is_dir():
-            raise ConfigError(f"fuse.mask_dir {masks} is not a folder (--masks)")
+    if "sfm" in names and cfgs["sfm"].mask_dir and source is not None:
+        check_masks(ws, cfgs["sfm"], source)
     summary = describe_input(ws, cfgs, source) if "sfm" in names else _workspace_images(ws)
     estimate = estimate_workspace(ws, cfgs, writes, summary)
     estimate.free = free_bytes(ws.root)
@@ -196,6 +195,24 @@ def describe_input(ws: Workspace, cfgs: dict[str, Any], source: dict) -> InputSu
         inputs.find_photos(folder, check_decode=True, exclude=(ws.root,), **options)
         raise
     return _summarise(kind, found.folder, found.names)
+
+
+def check_masks(ws: Workspace, sfm: Any, source: dict) -> None:
+    """Every photo of the input has a mask of its aspect in ``sfm.mask_dir`` (file headers only)."""
+    from .sfm import inputs
+    from .sfm.masks import check_mask_dir, match_masks
+
+    mask_dir = check_mask_dir(sfm.mask_dir)
+    if source["kind"] == "video":
+        raise InputError("--masks (sfm.mask_dir) works with a folder of photos or known cameras, not a video")
+    if source["kind"] == "colmap":
+        return  # the model's images are known only once it is read: the sfm stage checks them
+    folder = Path(source["photos"]) / ("images" if source["kind"] == "mvsnet" else "")
+    with _quiet():
+        found = inputs.find_photos(folder, check_decode=False, exclude=(ws.root,),
+                                   recursive=sfm.recursive and source["kind"] == "photos",
+                                   min_images=inputs.MIN_KNOWN_VIEWS)
+        match_masks(mask_dir, folder, found.names, sfm.masks_optional)
 
 
 @contextlib.contextmanager

@@ -63,12 +63,19 @@ class ViewsConfig:
     """A range with depth_max / depth_min above this is rejected (fallback)."""
     fallback_neighbours: int = 4
     """A rejected range is replaced by the union of the ranges of this many best sources."""
+    object: bool = False
+    """Object mode (``--object``): keep only the region most cameras look at (inside a box, framed by
+    ``object_fraction`` of the cameras; OUT/views/object.json): every depth range is narrowed to it,
+    and fusion and the mesh drop what lies outside (for an orbit of an object in a cluttered place)."""
+    object_fraction: float = 0.8
+    """Object mode: the share of the cameras that must frame a point of the object region."""
 
     BOUNDS: ClassVar[dict[str, Bounds]] = {
         "max_sources": Bounds(1), "theta0": Bounds(0, 90, lo_open=True), "sigma1": Bounds(0, lo_open=True),
         "sigma2": Bounds(0, lo_open=True), "min_score": Bounds(0), "percentile_low": Bounds(0, 100, hi_open=True),
         "percentile_high": Bounds(0, 100, lo_open=True), "margin": Bounds(0, 10), "min_points": Bounds(1),
         "max_depth_ratio": Bounds(1, lo_open=True), "fallback_neighbours": Bounds(1),
+        "object_fraction": Bounds(0, 1, lo_open=True),
     }
 
     def __post_init__(self) -> None:
@@ -227,6 +234,9 @@ def run(ws: Workspace, cfg: ViewsConfig) -> dict:
     known_path = ws.known_views_path
     known = read_views(known_path) if known_path.is_file() else None
     views = select_views(model, cfg, known)
+    region = _object_region(ws, model, views, cfg) if cfg.object else None
+    if region is None:
+        ws.object_region_path.unlink(missing_ok=True)
     for name, v in views.items():
         logger.info("views: %s range [%.4g, %.4g] (%s, %d pts), sources %s", name, v.depth_min, v.depth_max,
                     v.range_source, v.num_points, ", ".join(v.sources) or "none")
@@ -249,7 +259,52 @@ def run(ws: Workspace, cfg: ViewsConfig) -> dict:
         "depth_min": round(min(v.depth_min for v in views.values()), 6),
         "depth_max": round(max(v.depth_max for v in views.values()), 6),
         "pairs_json": str(Path(ws.pairs_json_path).relative_to(ws.root)),
+        **({"object": region} if region else {}),
     }
+
+
+def _object_region(ws: Workspace, model: SparseModel, views: dict[str, ViewInfo], cfg: ViewsConfig) -> dict:
+    """Fit the object region (:mod:`~mvs_pipeline.geometry.object_region`), narrow every depth range to
+    it, write OUT/views/object.json; returns what was decided (logged: what it cuts)."""
+    from ..geometry.object_region import depth_span, fit_object_region
+    from ..io.region import write_object_region
+
+    names = sorted(views)
+    cams = [model.cameras[n] for n in names]
+    K = np.stack([c.K for c in cams])
+    T = np.stack([c.cam_from_world for c in cams])
+    sizes = np.array([[c.width, c.height] for c in cams])
+    ranges = np.array([[views[n].depth_min, views[n].depth_max] for n in names])
+    try:
+        region, info = fit_object_region(K, T, sizes, ranges, cfg.object_fraction,
+                                         model.points if len(model.points) else None)
+    except ValueError as exc:
+        raise StageError(f"--object: {exc}; the photos do not look at one object (lower views.object_fraction "
+                         f"{cfg.object_fraction:g} or run without --object)") from None
+    narrowed = 0
+    for n, c in zip(names, cams, strict=True):
+        span = depth_span(region, c.K, c.cam_from_world, (c.width, c.height))
+        v = views[n]
+        if span is None:
+            continue
+        lo, hi = max(v.depth_min, span[0]), min(v.depth_max, span[1])
+        if lo < hi and (lo, hi) != (v.depth_min, v.depth_max):
+            v.notes.append(f"depth range [{v.depth_min:.4g}, {v.depth_max:.4g}] narrowed to the object region")
+            v.depth_min, v.depth_max = float(lo), float(hi)
+            narrowed += 1
+    if len(model.points):
+        inside = region.contains(model.points, K, T, sizes)
+        info["sparse_points_inside"] = int(inside.sum())
+    info["ranges_narrowed"] = narrowed
+    extent = region.box_max - region.box_min
+    logger.info("views: object region (%s): box %s .. %s (size %s), framed by >= %d of %d cameras; %d depth "
+                "ranges narrowed to it%s; fusion and the mesh keep only what lies inside", info["from"],
+                np.round(region.box_min, 4).tolist(), np.round(region.box_max, 4).tolist(),
+                np.round(extent, 4).tolist(), region.need, region.cameras, narrowed,
+                f"; {len(model.points) - info['sparse_points_inside']} of {len(model.points)} sparse points "
+                "lie outside" if len(model.points) else "")
+    write_object_region(ws.object_region_path, region, info)
+    return {**region.to_dict(), **info}
 
 
 STAGE = Stage("views", ViewsConfig, run, summary="ranked sources and depth range per image",

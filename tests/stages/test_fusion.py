@@ -16,6 +16,7 @@ from mvs_pipeline.evaluation.pointcloud import precision_recall
 from mvs_pipeline.geometry.consistency import dynamic_keep, forward_backward, sample_bilinear
 from mvs_pipeline.geometry.normals import normals_from_depth
 from mvs_pipeline.io.depthmap import save_map
+from mvs_pipeline.io.masks import write_mask
 from mvs_pipeline.io.ply import read_point_ply
 from mvs_pipeline.pipeline import run_stage
 from mvs_pipeline.stages.fuse import FuseConfig
@@ -161,14 +162,13 @@ def test_depth_maps_at_lower_resolution_than_images(table, gt_points, tmp_path):
 
 def test_masks_and_bbox_honoured(table, tmp_path):
     ws = write_workspace(table, tmp_path / "ws")
-    masks = tmp_path / "masks"
-    masks.mkdir()
-    for n in table.names:
-        m = np.zeros((table.height, table.width), np.uint8)
-        m[:, : table.width // 2] = 255
-        cv2.imwrite(str(masks / n), m)
+    for n in table.names:  # the masks as the sfm stage stages them (OUT/masks, the images' pixels)
+        m = np.zeros((table.height, table.width), bool)
+        m[:, : table.width // 2] = True
+        write_mask(ws.mask_path(n), m)
     bbox = [-0.5, -1.0, -0.1, 1.0, 1.0, 1.0]
-    summary = run(ws, FuseConfig(mask_dir=str(masks), bbox=bbox))
+    summary = run(ws, FuseConfig(bbox=bbox))
+    assert summary["masks"]
     pts = _cloud(ws)
     assert len(pts) > 1000
     assert (pts >= np.array(bbox[:3]) - 1e-5).all() and (pts <= np.array(bbox[3:]) + 1e-5).all()

@@ -209,9 +209,9 @@ def test_a_changed_config_of_a_later_stage_is_refused_before_earlier_stages_run(
 
 
 def test_missing_inputs_and_masks_are_refused_up_front(finished, tmp_path):
-    cfgs = load_pipeline_config("default", {"fuse.mask_dir": str(tmp_path / "no_masks")})
-    with pytest.raises(ConfigError, match="mask_dir .* is not a folder"):
-        check_run(finished / "out", cfgs, ["views", "depth", "fuse"])
+    cfgs = load_pipeline_config("default", {"sfm.mask_dir": str(tmp_path / "no_masks")})
+    with pytest.raises(InputError, match="mask folder .* does not exist"):
+        check_run(tmp_path / "o1", cfgs, ["sfm"], photos=finished / "scan" / "images")
     with pytest.raises(InputError, match="stage 'sfm' is not done .*does not exist"):
         check_run(tmp_path / "fresh", load_pipeline_config(), ["depth"])
     with pytest.raises(InputError, match="holds no COLMAP model"):

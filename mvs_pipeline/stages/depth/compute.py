@@ -13,6 +13,7 @@ from ...errors import InputError, StageError
 from ...geometry.intrinsics import PinholeCamera
 from ...io.atomic import write_bytes_atomic
 from ...io.depthmap import save_map
+from ...io.masks import dilate_mask, load_mask
 from ...runtime.lru import LRUCache
 from ...workspace import Workspace
 from .config import DepthConfig
@@ -97,13 +98,27 @@ def _write_maps(ws: Workspace, cfg: DepthConfig, name: str, depth: np.ndarray, c
     save_map(ws.depth_path(name), depth)
 
 
+def mask_region(ws: Workspace, cam: PinholeCamera, size: tuple[int, int], margin: float) -> np.ndarray | None:
+    """Where the depth of image ``cam.name`` is computed: its object mask (``--masks``) at the working
+    ``size`` (h, w), dilated by ``margin`` of the image diagonal; None without masks."""
+    if not ws.has_masks:
+        return None
+    path = ws.mask_path(cam.name)
+    if not path.is_file():
+        raise InputError(f"no mask {path} for image {cam.name} although the sfm stage staged masks; rerun sfm "
+                         "with --overwrite")
+    radius = round(margin * float(np.hypot(*size)))
+    return dilate_mask(load_mask(path, size), radius)
+
+
 def predict_image(method: DepthMethod, name: str, views: dict, cameras: dict[str, PinholeCamera],
-                  images: LRUCache, num_views: int, notes: list[str]
+                  images: LRUCache, num_views: int, notes: list[str], region: np.ndarray | None = None
                   ) -> tuple[np.ndarray, np.ndarray, list[str]] | None:
     """Depth [h,w] and confidence [h,w] float32 of image ``name`` (0 = no depth; confidence 0 there)
     with its first ``num_views - 1`` sources, and those sources; None (with a note) when it has none.
 
-    images: a cache whose ``get(name)`` gives (image [h,w,3] uint8 RGB, K [3,3]) at the working size.
+    images: a cache whose ``get(name)`` gives (image [h,w,3] uint8 RGB, K [3,3]) at the working size;
+    region [h,w] bool: where depth is computed (None: everywhere).
     """
     info = views[name]
     sources = _sources(name, info.sources, cameras, num_views, notes)
@@ -112,8 +127,9 @@ def predict_image(method: DepthMethod, name: str, views: dict, cameras: dict[str
         return None
     items = [images.get(n) for n in [name, *sources]]
     poses = np.stack([cameras[n].cam_from_world for n in [name, *sources]])
+    extra = {"region": region} if region is not None else {}
     res = method.predict([img for img, _ in items], np.stack([K for _, K in items]), poses,
-                         info.depth_min, info.depth_max)
+                         info.depth_min, info.depth_max, **extra)
     depth = np.where(np.isfinite(res.depth) & (res.depth > 0), res.depth, 0).astype(np.float32)
     conf = np.where(depth > 0, np.nan_to_num(res.confidence, nan=0.0), 0).astype(np.float32)
     return depth, conf, sources
@@ -131,7 +147,12 @@ def compute_image(ws: Workspace, cfg: DepthConfig, method: DepthMethod, name: st
     notes: list[str] = []
     info = views[name]
     t0 = time.perf_counter()
-    maps = predict_image(method, name, views, cameras, images, cfg.num_views, notes)
+    region = mask_region(ws, cameras[name], method.working_size(cameras[name].height, cameras[name].width),
+                         cfg.mask_margin)
+    if region is not None and not region.any():
+        notes.append(f"{name}: its mask keeps nothing; no depth map")
+        return None, notes
+    maps = predict_image(method, name, views, cameras, images, cfg.num_views, notes, region)
     if maps is None:
         return None, notes
     depth, conf, sources = maps
@@ -140,7 +161,8 @@ def compute_image(ws: Workspace, cfg: DepthConfig, method: DepthMethod, name: st
     return {"size": [int(depth.shape[0]), int(depth.shape[1])], "sources": sources,
             "depth_min": info.depth_min, "depth_max": info.depth_max,
             "mean_confidence": float(conf[depth > 0].mean()) if (depth > 0).any() else 0.0,
-            "valid_fraction": float((depth > 0).mean()), "seconds": round(dt, 3)}, notes
+            "valid_fraction": float((depth > 0).mean()), "seconds": round(dt, 3),
+            **({"region_fraction": round(float(region.mean()), 4)} if region is not None else {})}, notes
 
 
 def remove_partial_files(ws: Workspace) -> int:

@@ -75,6 +75,10 @@ class DepthConfig:
     consistency 89.32 -> 86.71 % and 3 % of the points (docs/training.md, phase 12)."""
     planes: int = 96
     """method planesweep: inverse-depth planes."""
+    mask_margin: float = 0.01
+    """With object masks (``--masks``): depth is computed only inside each image's mask dilated by this
+    share of the image diagonal (a mask's edge is rarely exact; fusion then keeps the mask itself). The
+    network still sees the whole image; the refinement and the coarse sweep skip what lies outside."""
     adapt: Literal["off", "on"] = "off"
     """'on': the adapt stage first fine-tunes MVSTER on these photos, and its self-check picks the method
     (plane sweep, MVSTER or the adapted MVSTER) that this stage runs; ``method`` is then not used."""
@@ -101,7 +105,7 @@ class DepthConfig:
     BOUNDS: ClassVar[dict[str, Bounds]] = {
         "num_views": Bounds(2, 64), "max_image_size": Bounds(64, 16384), "memory_limit_gb": Bounds(0),
         "preview_size": Bounds(16, 4096), "image_cache": Bounds(2), "num_threads": Bounds(0, 1024),
-        "planes": Bounds(2, 1024), "refine": REFINEMENT_BOUNDS["rel_range"],
+        "planes": Bounds(2, 1024), "mask_margin": Bounds(0, 1), "refine": REFINEMENT_BOUNDS["rel_range"],
         "refine_steps": REFINEMENT_BOUNDS["steps"], "refine_rounds": REFINEMENT_BOUNDS["rounds"],
         "refine_sweep": REFINEMENT_BOUNDS["sweep"],
         "ray_workers": Bounds(0, 100000), "ray_threads": Bounds(1, 1024),

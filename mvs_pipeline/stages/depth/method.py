@@ -57,9 +57,11 @@ class DepthMethod(Protocol):
         """Estimated peak resident bytes of :meth:`predict` for that photo size and view count."""
 
     def predict(self, images: Any, K: np.ndarray, cam_from_world: np.ndarray, depth_min: float,
-                depth_max: float) -> DepthPrediction:
+                depth_max: float, region: np.ndarray | None = None) -> DepthPrediction:
         """Depth and confidence of view 0. images [V,H,W,3] uint8 (or float in [0,1]; a list of
-        differently sized images works), K [V,3,3] at each photo's resolution, cam_from_world [V,4,4]."""
+        differently sized images works), K [V,3,3] at each photo's resolution, cam_from_world [V,4,4];
+        region [h,w] bool at the working size: depth only there (0 elsewhere), skipping the rest where
+        the method can (None: everywhere)."""
 
 
 def resolve_device(device: Any) -> torch.device:
@@ -138,6 +140,19 @@ def check_views(images: Any, K: Any, cam_from_world: Any, depth_min: float, dept
     if not (0 < depth_min < depth_max) or not math.isfinite(depth_max):
         raise InputError(f"invalid depth range [{depth_min}, {depth_max}]; need 0 < min < max")
     return K, cam_from_world
+
+
+def region_tensor(region: np.ndarray | None, size: tuple[int, int], device: torch.device) -> torch.Tensor | None:
+    """region [h,w] bool (at the working ``size``) as a bool tensor on ``device``; None stays None."""
+    import torch
+
+    if region is None:
+        return None
+    region = np.asarray(region, bool)
+    if region.shape != tuple(size):
+        raise InputError(f"depth region is {region.shape[1]}x{region.shape[0]} but the working size is "
+                         f"{size[1]}x{size[0]}")
+    return torch.from_numpy(np.ascontiguousarray(region)).to(device)
 
 
 def prepare_views(images: Any, K: np.ndarray, size: tuple[int, int], device: torch.device

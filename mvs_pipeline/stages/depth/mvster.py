@@ -32,6 +32,7 @@ from .method import (
     pad_views,
     padded_size,
     prepare_views,
+    region_tensor,
     resolve_device,
     working_size,
 )
@@ -91,11 +92,14 @@ class DepthPredictor:
         refine = _MEM_BASE + h * w * self.refinement.bytes_per_pixel(num_views)
         return int(max(network, refine))
 
-    def predict(self, images, K, cam_from_world, depth_min: float, depth_max: float) -> DepthPrediction:
+    def predict(self, images, K, cam_from_world, depth_min: float, depth_max: float,
+                region: np.ndarray | None = None) -> DepthPrediction:
         """Depth and confidence of view 0.
 
         images [V,H,W,3] uint8 (or float in [0,1]; a list of differently sized [H_i,W_i,3] works),
-        K [V,3,3] at each photo's resolution, cam_from_world [V,4,4], depth range (same units as poses).
+        K [V,3,3] at each photo's resolution, cam_from_world [V,4,4], depth range (same units as poses);
+        region [h,w] bool at the working size: depth only there. The network sees the whole image (its
+        views must share one size); the refinement skips what lies outside.
         """
         K, cam_from_world = check_views(images, K, cam_from_world, depth_min, depth_max)
         H, W = np.asarray(images[0]).shape[:2]
@@ -103,6 +107,7 @@ class DepthPredictor:
         with torch.inference_mode():
             imgs, Ks = prepare_views(images, K, size, self.device)
             dev = self.device
+            keep = region_tensor(region, size, dev)
             K_t = torch.from_numpy(Ks).float().to(dev)
             T_t = torch.from_numpy(cam_from_world).float().to(dev)
             args = (pad_views(imgs, SIZE_MULTIPLE), K_t[None], T_t[None],
@@ -115,11 +120,14 @@ class DepthPredictor:
                 out = self.model(*args)
             if self.refinement:
                 d, score = self.refinement(imgs[0], K_t, T_t, out["depth"][0, :h, :w].float(),
-                                           depth_range=(depth_min, depth_max))
+                                           depth_range=(depth_min, depth_max), region=keep)
                 del out
                 depth, conf = d.cpu().numpy(), score.clamp(0, 1).cpu().numpy()
             else:
                 depth = out["depth"][0, :h, :w].float().cpu().numpy()
                 conf = out["confidence"][0, :h, :w].float().cpu().numpy()
+                if keep is not None:
+                    outside = ~keep.cpu().numpy()
+                    depth[outside], conf[outside] = 0.0, 0.0
         return DepthPrediction(depth=depth.astype(np.float32), confidence=conf.astype(np.float32), K=Ks[0],
                                size=size, photo_size=(H, W))

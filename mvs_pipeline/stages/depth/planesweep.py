@@ -16,9 +16,9 @@ import numpy as np
 import torch
 
 from ...photometric.ncc import ncc_bytes_per_pixel
-from ...photometric.refinement import Refinement
+from ...photometric.refinement import Refinement, grow_region
 from ...photometric.sweep import PlaneSweepConfig, plane_sweep
-from .method import DepthPrediction, check_views, prepare_views, resolve_device, working_size
+from .method import DepthPrediction, check_views, prepare_views, region_tensor, resolve_device, working_size
 
 
 class PlaneSweepPredictor:
@@ -43,8 +43,10 @@ class PlaneSweepPredictor:
         h, w = self.working_size(height, width)
         return int(300e6 + h * w * ncc_bytes_per_pixel(num_views, self.cfg.num_planes, self.cfg.ncc.chunk))
 
-    def predict(self, images, K, cam_from_world, depth_min: float, depth_max: float) -> DepthPrediction:
-        """Depth and NCC confidence of view 0 (arguments as DepthMethod.predict)."""
+    def predict(self, images, K, cam_from_world, depth_min: float, depth_max: float,
+                region: np.ndarray | None = None) -> DepthPrediction:
+        """Depth and NCC confidence of view 0 (arguments as DepthMethod.predict; outside ``region`` the
+        sweep and the refinement skip the pixels, depth 0)."""
         K, cam_from_world = check_views(images, K, cam_from_world, depth_min, depth_max)
         H, W = np.asarray(images[0]).shape[:2]
         size = self.working_size(H, W)
@@ -52,10 +54,15 @@ class PlaneSweepPredictor:
             imgs, Ks = prepare_views(images, K, size, self.device)
             K_t = torch.from_numpy(Ks).float().to(self.device)
             T_t = torch.from_numpy(cam_from_world).float().to(self.device)
-            out = plane_sweep(imgs[0], K_t, T_t, float(depth_min), float(depth_max), self.cfg)
+            keep = region_tensor(region, size, self.device)
+            worked = grow_region(keep, self.cfg.ncc.window // 2) if keep is not None else None
+            out = plane_sweep(imgs[0], K_t, T_t, float(depth_min), float(depth_max), self.cfg, worked)
             depth, conf = out["depth"], out["confidence"]
             if self.refinement:
-                depth, conf = self.refinement(imgs[0], K_t, T_t, depth)
+                depth, conf = self.refinement(imgs[0], K_t, T_t, depth, region=keep)
+            elif keep is not None:
+                depth = torch.where(keep, depth, torch.zeros_like(depth))
+                conf = torch.where(keep, conf, torch.full_like(conf, -1.0))
         depth = depth.float().cpu().numpy().astype(np.float32)
         conf = conf.float().clamp(0, 1).cpu().numpy().astype(np.float32)
         return DepthPrediction(depth=depth, confidence=conf, K=Ks[0], size=size, photo_size=(H, W))

@@ -98,8 +98,9 @@ def _auto_voxel(points: np.ndarray, max_points: int) -> float:
     return float(np.sqrt(max(area, 1e-12) / max_points))
 
 
-def poisson_mesh(pcd, cfg: MeshConfig) -> tuple[Any, dict[str, Any]]:
-    """Poisson + trimming + cleaning + decimation of an Open3D point cloud with normals."""
+def poisson_mesh(pcd, cfg: MeshConfig, keep: Any = None) -> tuple[Any, dict[str, Any]]:
+    """Poisson + trimming + cleaning + decimation of an Open3D point cloud with normals; ``keep``
+    (vertices [N,3] -> [N] bool) removes the vertices it rejects after trimming (object masks, region)."""
     import open3d as o3d
 
     info: dict[str, Any] = {"points": len(pcd.points)}
@@ -121,6 +122,12 @@ def poisson_mesh(pcd, cfg: MeshConfig) -> tuple[Any, dict[str, Any]]:
         cut = np.quantile(density, cfg.trim_quantile)
         mesh.remove_vertices_by_mask(density < cut)
         info["trim_density"] = float(cut)
+    if keep is not None and len(mesh.vertices):
+        inside = keep(np.asarray(mesh.vertices))
+        mesh.remove_vertices_by_mask(~inside)
+        info["outside_removed"] = int((~inside).sum())
+        logger.info("mesh: removed %d of %d vertices outside the object (masks / object region)",
+                    info["outside_removed"], len(inside))
     if cfg.min_component_fraction > 0 and len(mesh.triangles):
         ids, counts, _ = mesh.cluster_connected_triangles()
         ids, counts = np.asarray(ids), np.asarray(counts)
@@ -136,6 +143,38 @@ def poisson_mesh(pcd, cfg: MeshConfig) -> tuple[Any, dict[str, Any]]:
     info["vertices"] = len(mesh.vertices)
     info["triangles"] = len(mesh.triangles)
     return mesh, info
+
+
+def object_filter(ws: Workspace) -> Any:
+    """``keep(vertices [N,3]) -> [N] bool`` of the object: inside every framing view's mask (``--masks``,
+    dilated by 1 % of the image diagonal: a mask edge is rarely exact, the surface is kept up to it) and
+    inside the object region (``--object``); None when the workspace has neither."""
+    from ...geometry.object_region import mask_misses
+    from ...io.colmap import read_sparse_model
+    from ...io.masks import dilate_mask, load_mask
+    from ...io.region import read_object_region
+    from ..fuse import region_test
+
+    region = read_object_region(ws.object_region_path)
+    if not ws.has_masks and region is None:
+        return None
+    cameras = read_sparse_model(ws.sparse_dir, with_points=False).cameras
+    in_region = region_test(region, cameras) if region is not None else None
+    masked = [c for _, c in sorted(cameras.items()) if ws.mask_path(c.name).is_file()] if ws.has_masks else []
+    masks = [dilate_mask(load_mask(ws.mask_path(c.name), (c.height, c.width)),
+                         round(0.01 * float(np.hypot(c.width, c.height)))) for c in masked]
+    K = np.stack([c.K for c in masked]) if masked else None
+    T = np.stack([c.cam_from_world for c in masked]) if masked else None
+
+    def keep(vertices: np.ndarray) -> np.ndarray:
+        ok = np.ones(len(vertices), bool)
+        if masked:
+            ok &= mask_misses(vertices, K, T, masks) == 0
+        if in_region is not None:
+            ok &= in_region(vertices)
+        return ok
+
+    return keep
 
 
 def write_mesh(path, mesh) -> None:
@@ -263,7 +302,7 @@ def _run(ws: Workspace, cfg: MeshConfig, steps: Steps, notes: list[str]) -> dict
         if len(pcd.points) < 100:
             raise StageError(f"the fused cloud has only {len(pcd.points)} points; too few for a Poisson mesh")
         t0 = time.perf_counter()
-        mesh, info = poisson_mesh(pcd, cfg)
+        mesh, info = poisson_mesh(pcd, cfg, object_filter(ws))
         info["poisson_s"] = round(time.perf_counter() - t0, 2)
         if len(mesh.triangles) == 0:
             raise StageError("the Poisson mesh is empty after trimming; lower mesh.trim_quantile")

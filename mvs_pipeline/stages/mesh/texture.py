@@ -42,6 +42,7 @@ from ...errors import InputError, StageError
 from ...geometry.intrinsics import PinholeCamera
 from ...io.atomic import write_bytes_atomic, write_text_atomic
 from ...io.colmap import read_sparse_model
+from ...io.masks import load_mask, resize_mask
 from ...log import logger, progress
 from ...runtime.resources import available_memory_bytes
 from ...workspace import Workspace
@@ -268,6 +269,14 @@ def load_photo(ws: Workspace, photo: PinholeCamera) -> tuple[np.ndarray, np.ndar
     return np.ascontiguousarray(img[..., ::-1], np.float32) / 255.0, K
 
 
+def photo_masks(ws: Workspace, photos: list[PinholeCamera]) -> dict[str, np.ndarray | None]:
+    """Each photo's object mask [H,W] bool at its camera's size (``--masks``), None without one."""
+    if not ws.has_masks:
+        return {p.name: None for p in photos}
+    return {p.name: load_mask(ws.mask_path(p.name), (p.height, p.width)) if ws.mask_path(p.name).is_file() else None
+            for p in photos}
+
+
 class Visibility:
     """Which mesh points each photo sees, through one Open3D ray-casting scene of the mesh."""
 
@@ -290,14 +299,34 @@ class Visibility:
         return t * length >= length - self.tol
 
     def quality(self, points: np.ndarray, normals: np.ndarray, K: np.ndarray, photo: PinholeCamera,
-                width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-        """:func:`view_quality` with the occlusion test: weight [N], uv [N,2]."""
+                width: int, height: int, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`view_quality` with the occlusion test (and, with the photo's object ``mask`` [H,W] bool,
+        0 where a point lands outside it): weight [N], uv [N,2]."""
         weight, uv = view_quality(points, normals, K, photo.cam_from_world, width, height)
+        if mask is not None:
+            weight = weight * inside_mask(mask, uv, width, height)
         idx = np.nonzero(weight > 0)[0]
         if len(idx):
             center = -photo.cam_from_world[:3, :3].T @ photo.cam_from_world[:3, 3]
             weight[idx[~self.unoccluded(points[idx], center)]] = 0
         return weight, uv
+
+
+def inside_mask(mask: np.ndarray, uv: np.ndarray, width: int, height: int) -> np.ndarray:
+    """[N] bool: pixel coordinates uv [N,2] of an image of ``width`` x ``height`` fall inside ``mask``
+    [H,W] bool (any size: scaled); False outside the frame.
+
+    >>> inside_mask(np.array([[True, False]]), np.array([[0.2, 0.0], [1.4, 0.0]]), 2, 1).tolist()
+    [True, False]
+    """
+    h, w = mask.shape
+    uv = np.nan_to_num(uv, nan=-1.0)
+    u = np.floor((uv[:, 0] + 0.5) * w / width).astype(np.int64)
+    v = np.floor((uv[:, 1] + 0.5) * h / height).astype(np.int64)
+    ok = (u >= 0) & (v >= 0) & (u < w) & (v < h)
+    out = np.zeros(len(uv), bool)
+    out[ok] = mask[v[ok], u[ok]]
+    return out
 
 
 def sample_colors(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -315,13 +344,14 @@ def sample_colors(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 
 def photo_vertex_colors(vis: Visibility, vertices: np.ndarray, normals: np.ndarray, photos: list[PinholeCamera],
-                        images: list[np.ndarray], Ks: list[np.ndarray],
-                        sharpness: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+                        images: list[np.ndarray], Ks: list[np.ndarray], sharpness: float = 4.0,
+                        masks: list[np.ndarray | None] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`blend_colors` of vertices [N,3] (unit normals [N,3]) over photos (images [H,W,3],
-    Ks [3,3]) in two passes, so that only the weights [V,N] (float32) are held, not V colour arrays.
-    Returns colours [N,3] and seen [N]."""
-    weights = np.stack([vis.quality(vertices, normals, K, p, img.shape[1], img.shape[0])[0].astype(np.float32)
-                        for p, img, K in zip(photos, images, Ks, strict=True)])
+    Ks [3,3], optional object masks [H,W] bool) in two passes, so that only the weights [V,N] (float32)
+    are held, not V colour arrays. Returns colours [N,3] and seen [N]."""
+    masks = masks or [None] * len(photos)
+    weights = np.stack([vis.quality(vertices, normals, K, p, img.shape[1], img.shape[0], m)[0].astype(np.float32)
+                        for p, img, K, m in zip(photos, images, Ks, masks, strict=True)])
     best = weights.max(0)
     seen = best > 0
     total = np.zeros(len(vertices))
@@ -376,19 +406,25 @@ def atlas_partitions(num_triangles: int) -> int:
 
 
 def bake_atlas(tmesh, images: list[np.ndarray], Ks: list[np.ndarray], photos: list[PinholeCamera], size: int,
-               fill: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+               fill: np.ndarray, masks: list[np.ndarray | None] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
     """Texture [S,S,3] uint8 of an Open3D tensor mesh that has ``texture_uvs`` and vertex colours:
     photos [H,W,3] float in [0,1] projected with ``project_images_to_albedo`` and normalised by the
-    same projection of white photos (see :func:`normalise_albedo`); chart-free texels get ``fill`` [3]."""
+    same projection of white photos (see :func:`normalise_albedo`); chart-free texels get ``fill`` [3].
+    With object ``masks`` [H,W] bool the pixels outside them are black in both projections, so they
+    weigh nothing in the normalised texture: it is made of masked pixels only."""
     import open3d as o3d
+
+    masks = masks or [None] * len(images)
+    whites = [np.ones((im.shape[0], im.shape[1], 3), np.float32) if m is None else
+              np.repeat(m[..., None].astype(np.float32), 3, axis=2) for im, m in zip(images, masks, strict=True)]
+    images = [im if m is None else im * w for im, m, w in zip(images, masks, whites, strict=True)]
 
     Kt = [o3d.core.Tensor(K) for K in Ks]
     Tt = [o3d.core.Tensor(p.cam_from_world) for p in photos]
     t0 = time.perf_counter()
     albedo = tmesh.project_images_to_albedo([o3d.t.geometry.Image(o3d.core.Tensor(im)) for im in images],
                                             Kt, Tt, size, False).as_tensor().numpy()
-    white = [o3d.t.geometry.Image(o3d.core.Tensor(np.ones((im.shape[0], im.shape[1], 3), np.float32)))
-             for im in images]
+    white = [o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(w))) for w in whites]
     coverage = tmesh.project_images_to_albedo(white, Kt, Tt, size, False).as_tensor().numpy()
     t1 = time.perf_counter()
     margin = max(2, size // 256)
@@ -463,7 +499,8 @@ def texture_mesh(ws: Workspace, mesh, *, texture_size: int, texture_photos: int,
     # 2-3: which photos see the surface best
     rng = np.random.default_rng(0)
     sample = np.sort(rng.choice(len(vertices), min(SAMPLE_VERTICES, len(vertices)), replace=False))
-    qualities = np.stack([vis.quality(vertices[sample], normals[sample], p.K, p, p.width, p.height)[0]
+    masks = photo_masks(ws, photos)
+    qualities = np.stack([vis.quality(vertices[sample], normals[sample], p.K, p, p.width, p.height, masks[p.name])[0]
                           for p in photos])
     if not (qualities > 0).any():
         raise StageError("cannot texture the mesh: none of the registered photos sees it "
@@ -480,9 +517,11 @@ def texture_mesh(ws: Workspace, mesh, *, texture_size: int, texture_photos: int,
         img, K = load_photo(ws, p)
         images.append(img)
         Ks.append(K)
+    chosen_masks = [None if masks[p.name] is None else resize_mask(masks[p.name], img.shape[:2])
+                    for p, img in zip(photos, images, strict=True)]
     sample_w, sample_c = [], []
-    for p, img, K in zip(photos, images, Ks, strict=True):
-        w, uv = vis.quality(vertices[sample], normals[sample], K, p, img.shape[1], img.shape[0])
+    for p, img, K, m in zip(photos, images, Ks, chosen_masks, strict=True):
+        w, uv = vis.quality(vertices[sample], normals[sample], K, p, img.shape[1], img.shape[0], m)
         sample_w.append(w)
         sample_c.append(sample_colors(img, uv))
     gains = np.ones((len(photos), 3))
@@ -492,7 +531,7 @@ def texture_mesh(ws: Workspace, mesh, *, texture_size: int, texture_photos: int,
                   for img, g in zip(images, gains, strict=True)]
 
     # 5: vertex colours of the full mesh
-    colors, seen = photo_vertex_colors(vis, vertices, normals, photos, images, Ks)
+    colors, seen = photo_vertex_colors(vis, vertices, normals, photos, images, Ks, masks=chosen_masks)
     old = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.full((len(vertices), 3), 0.7)
     mesh.vertex_colors = o3d.utility.Vector3dVector(np.where(seen[:, None], colors, old))
     t_colors = time.perf_counter()
@@ -521,7 +560,7 @@ def texture_mesh(ws: Workspace, mesh, *, texture_size: int, texture_photos: int,
         raise StageError(f"the UV atlas of the mesh failed ({str(exc).splitlines()[0]})") from None
     t_atlas = time.perf_counter()
     fill = np.clip(colors[seen].mean(0) if seen.any() else np.full(3, 0.5), 0, 1).astype(np.float32)
-    texture, bake_info = bake_atlas(tmesh, images, Ks, photos, size, fill)
+    texture, bake_info = bake_atlas(tmesh, images, Ks, photos, size, fill, chosen_masks)
     t_bake = time.perf_counter()
 
     # 7: files

@@ -105,6 +105,13 @@ class SfmConfig:
     mapping: dict[str, Any] = field(default_factory=dict)
     """Extra pycolmap options of the mapper: IncrementalPipelineOptions, e.g. {"mapper.init_min_tri_angle": 8},
     or with mapper=global GlobalPipelineOptions, e.g. {"mapper.ba_num_iterations": 5}."""
+    mask_dir: str | None = None
+    """Folder of object masks, one per photo (``--masks``): COLMAP's ``<photo name>.png`` or the photo's stem
+    with any image extension; non-zero (white) = keep, an RGBA cut-out keeps its opaque pixels. Any size of
+    the photo's aspect (resized); turned with the photo's EXIF orientation when it has the stored pixels'
+    shape. Used by every stage: features, depth (where the dilated mask is), fusion, mesh and texture."""
+    masks_optional: bool = False
+    """With mask_dir: a photo without a mask is kept whole instead of stopping the run (``--masks-optional``)."""
     recursive: bool = False
     """Also search the subfolders of PHOTOS; image names keep the subfolder (``a/b.jpg``), as COLMAP's."""
     max_frames: int = 120

@@ -22,6 +22,8 @@ def extract(ws: Workspace, cfg: SfmConfig, staged: Path, names: list[str], group
 
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = cfg.camera_model
+    if ws.sfm_masks_dir.is_dir():  # COLMAP's convention: <mask_path>/<image name>.png, black = no features
+        reader.mask_path = str(ws.sfm_masks_dir)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = cfg.feature_max_image_size
     extraction.sift.max_num_features = cfg.max_num_features

@@ -38,6 +38,7 @@ from ...runtime.resources import in_threads
 from ...workspace import Workspace
 from ..base import Stage
 from . import cameras, features, inputs, mapping, matching, undistort, video
+from . import masks as sfm_masks
 from . import pairing as sfm_pairing
 from .colmap import colmap_log
 from .config import MIN_REGISTERED, VIDEO_KEYS, SfmConfig
@@ -74,6 +75,8 @@ def run(ws: Workspace, cfg: SfmConfig, source: dict) -> dict:
     if source["kind"] == "colmap":
         return _run_known_model(ws, cfg, Path(source["photos"]), Path(source["sfm_model"]))
     if source["kind"] == "video":
+        if cfg.mask_dir:
+            raise InputError("--masks (sfm.mask_dir) works with a folder of photos or known cameras, not a video")
         return _run_video(ws, cfg, Path(source["photos"]))
     return _run_sfm(ws, cfg, Path(source["photos"]))
 
@@ -130,7 +133,7 @@ def _clear_outputs(ws: Workspace) -> None:
     """A fresh start: drop earlier SfM products of this workspace (only reached with --overwrite or
     on the very first run, where nothing exists)."""
     for path in (ws.sfm_input_dir, ws.sfm_model_dir, ws.sparse_dir, ws.images_dir, ws.sfm_dir / "models",
-                 ws.sfm_dir / "undistorted.tmp"):
+                 ws.sfm_dir / "undistorted.tmp", ws.sfm_masks_dir, ws.masks_dir):
         if path.exists():
             shutil.rmtree(path)
     for path in (ws.database_path, ws.known_views_path, ws.frames_json_path, ws.vocab_tree_path,
@@ -141,7 +144,18 @@ def _clear_outputs(ws: Workspace) -> None:
 
 def _run_sfm(ws: Workspace, cfg: SfmConfig, photo_folder: Path) -> dict:
     photos = inputs.find_photos(photo_folder, recursive=cfg.recursive, exclude=(ws.root,))
+    mask_dir = sfm_masks.check_mask_dir(cfg.mask_dir)
+    plans = sfm_masks.match_masks(mask_dir, photo_folder, photos.names, cfg.masks_optional) if mask_dir else {}
     sizes = inputs.stage_photos(photos, ws.sfm_input_dir, cfg.max_image_size)
+    masked_out = []
+    if plans:
+        masked_out = sfm_masks.stage_masks(ws, {n: plans[n] for n in photos.names}, sizes,
+                                           {n: inputs.staged_name(n) for n in photos.names})
+        photos.names[:] = [n for n in photos.names if n not in masked_out]
+        if len(photos.names) < inputs.MIN_IMAGES:
+            raise InputError(f"only {len(photos.names)} photo(s) have a mask that keeps anything; need "
+                             f"{inputs.MIN_IMAGES}")
+        sizes = {inputs.staged_name(n): sizes[inputs.staged_name(n)] for n in photos.names}
     names = [inputs.staged_name(n) for n in photos.names]
     exifs = dict(zip(names, in_threads(lambda n: read_exif(photo_folder / n), photos.names), strict=True))
     groups = cameras.camera_groups(names, sizes, exifs, cfg.intrinsics)
@@ -157,7 +171,8 @@ def _run_sfm(ws: Workspace, cfg: SfmConfig, photo_folder: Path) -> dict:
     summary = _reconstruct(ws, cfg, names, groups, "photos")
     renamed = {inputs.staged_name(n): n for n in photos.names if inputs.staged_name(n) != n}
     return {"method": "sfm", "photos": str(photo_folder), **summary, "unreadable": sorted(photos.skipped),
-            "unreadable_reasons": photos.skipped, **({"renamed": renamed} if renamed else {})}
+            "unreadable_reasons": photos.skipped, **({"renamed": renamed} if renamed else {}),
+            **({"masks": str(mask_dir), "masked_out": masked_out} if mask_dir else {})}
 
 
 def _run_video(ws: Workspace, cfg: SfmConfig, clip: Path) -> dict:
@@ -315,8 +330,11 @@ def _undistort(ws: Workspace, cfg: SfmConfig, model: Path, image_path: Path) -> 
     tmp = ws.sfm_dir / "undistorted.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
-    undistort.undistort_images(model, image_path, tmp, cfg.max_image_size, cfg.num_threads)
+    masks = ws.sfm_masks_dir if ws.sfm_masks_dir.is_dir() else None
+    undistort.undistort_images(model, image_path, tmp, cfg.max_image_size, cfg.num_threads, mask_dir=masks)
     inputs.replace_dir(tmp / "images", ws.images_dir)
+    if masks is not None:
+        inputs.replace_dir(tmp / "masks", ws.masks_dir)
     inputs.replace_dir(tmp / "sparse", ws.sparse_dir)
     shutil.rmtree(tmp, ignore_errors=True)
 
@@ -329,8 +347,12 @@ def _run_mvsnet(ws: Workspace, cfg: SfmConfig, folder: Path) -> dict:
     logger.info("sfm: imported %d cameras; depth ranges from cams/, sources from pair.txt for %d images",
                 len(cams), with_pairs)
     names = sorted(c.name for c in cams)
+    mask_dir = sfm_masks.check_mask_dir(cfg.mask_dir)
+    masked_out = sfm_masks.import_masks(ws, mask_dir, folder / "images", {c.name: (c.width, c.height) for c in cams},
+                                        cfg.masks_optional) if mask_dir else []
     return {"method": "mvsnet", "photos": str(folder), "num_images": len(names), "num_registered": len(names),
-            "registered": names, "left_out": [], "num_points": 0, "pair_txt": with_pairs > 0}
+            "registered": names, "left_out": [], "num_points": 0, "pair_txt": with_pairs > 0,
+            **({"masks": str(mask_dir), "masked_out": masked_out} if mask_dir else {})}
 
 
 def _run_known_model(ws: Workspace, cfg: SfmConfig, photo_folder: Path, model: Path) -> dict:
@@ -343,6 +365,13 @@ def _run_known_model(ws: Workspace, cfg: SfmConfig, photo_folder: Path, model: P
         cam = filtered.camera(image.camera_id)
         sizes[image.name] = (int(cam.width), int(cam.height))
     image_path = inputs.stage_for_model(how, photo_folder, ws.sfm_input_dir, sizes)
+    mask_dir = sfm_masks.check_mask_dir(cfg.mask_dir)
+    if mask_dir:
+        plans = sfm_masks.match_masks(mask_dir, photo_folder, sorted(sizes), cfg.masks_optional)
+        # a photo read as stored keeps its mask as stored; one turned upright for the model turns its mask
+        plans = {n: sfm_masks.MaskPlan(p.path, p.turn and how[n].startswith("upright"), p.orientation)
+                 for n, p in plans.items()}
+        sfm_masks.stage_masks(ws, plans, sizes, {n: n for n in plans})
     _undistort(ws, cfg, ws.sfm_model_dir, image_path)
     rec = load_reconstruction(ws.sparse_dir)
     registered = sorted(rec.image(i).name for i in rec.reg_image_ids())

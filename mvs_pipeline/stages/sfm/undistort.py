@@ -16,7 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import StageError
+from ...io.masks import read_mask, resize_mask, write_mask
 from ...log import logger, progress
+from ...workspace import stem
 
 PREFILTER_SCALE = 1.5
 """From this reduction (photo size / undistorted size) the photo is warped at its own size and then
@@ -76,10 +78,12 @@ def undistort_model(rec, options) -> dict[int, tuple[object, object]]:
 
 
 def undistort_images(model: Path, image_dir: Path, out_dir: Path, max_image_size: int,
-                     threads: int | None = None) -> int:
+                     threads: int | None = None, mask_dir: Path | None = None) -> int:
     """Undistort the COLMAP model in ``model`` and its registered images (read from ``image_dir``):
     PINHOLE images into ``out_dir/images`` (same names, PNG stays PNG, JPEG at quality 100) and the
     model into ``out_dir/sparse``, on ``threads`` threads (None or < 1: one per core, up to 8).
+    With ``mask_dir`` (masks ``<name>.png`` of the photos' pixels) each mask is warped the same way
+    (nearest neighbour, nothing kept outside the photo) into ``out_dir/masks/<stem>.png``.
     Returns the number of images written."""
     import cv2
     import pycolmap
@@ -116,6 +120,8 @@ def undistort_images(model: Path, image_dir: Path, out_dir: Path, max_image_size
         params = [cv2.IMWRITE_JPEG_QUALITY, 100] if target.suffix.lower() in (".jpg", ".jpeg") else []
         if not cv2.imwrite(str(target), out, params):
             raise StageError(f"cannot write {target} (disk full?)")
+        if mask_dir is not None:
+            _undistort_mask(mask_dir / f"{name}.png", out_dir / "masks" / f"{stem(name)}.png", map_x, map_y, size)
 
     order = sorted(names)
     for _ in progress(in_threads(one, order, threads), desc="sfm: undistort", total=len(order)):
@@ -123,3 +129,15 @@ def undistort_images(model: Path, image_dir: Path, out_dir: Path, max_image_size
     (out_dir / "sparse").mkdir(parents=True, exist_ok=True)
     rec.write(str(out_dir / "sparse"))
     return len(order)
+
+
+def _undistort_mask(src: Path, target: Path, map_x: np.ndarray, map_y: np.ndarray, size: tuple[int, int]) -> None:
+    """A staged mask warped like its photo (nearest neighbour; 0 outside the photo), at ``size`` (w, h)."""
+    import cv2
+
+    mask = read_mask(src)
+    if mask is None:
+        raise StageError(f"cannot read the staged mask {src}; rerun the sfm stage with --overwrite")
+    out = cv2.remap(mask.astype(np.uint8), map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=0) > 0
+    write_mask(target, resize_mask(out, (size[1], size[0])))
