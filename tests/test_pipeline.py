@@ -146,3 +146,12 @@ def test_rerun_of_a_stage_invalidates_later_ones(tmp_path, scan):
                  overwrite=True)
     assert ws.read_summary("views")["max_sources"] == 3
     assert not ws.is_done("depth") and not ws.stage_config_path("depth").exists()
+
+
+def test_masks_and_object_options_set_one_key_each():
+    from pathlib import Path
+
+    assert option_overrides(masks=Path("m"), masks_optional=True, object=True) == {
+        "sfm.mask_dir": "m", "sfm.masks_optional": True, "views.object": True}
+    cfgs = load_pipeline_config("default", option_overrides(masks=Path("m")))
+    assert cfgs["sfm"].mask_dir == "m" and not hasattr(cfgs["fuse"], "mask_dir")

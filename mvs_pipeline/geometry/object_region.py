@@ -13,6 +13,7 @@ Pure numpy. Shape key: N points, C cameras, G voxels.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +47,16 @@ class ObjectRegion:
         if len(idx):
             out[idx] = frame_counts(points[idx], K, cam_from_world, sizes) >= self.need
         return out
+
+
+def region_test(region: ObjectRegion, cameras: dict) -> Callable[[np.ndarray], np.ndarray]:
+    """``inside(points [N,3]) -> [N] bool``: :meth:`ObjectRegion.contains` with the cameras of a model
+    (``{name: PinholeCamera}``)."""
+    cams = [cameras[n] for n in sorted(cameras)]
+    K = np.stack([c.K for c in cams])
+    T = np.stack([c.cam_from_world for c in cams])
+    sizes = np.array([[c.width, c.height] for c in cams])
+    return lambda points: region.contains(points, K, T, sizes)
 
 
 def frame_counts(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, sizes: np.ndarray,

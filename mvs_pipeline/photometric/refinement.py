@@ -210,6 +210,8 @@ class Refinement:
                 raise ValueError("a refinement with a coarse sweep needs the depth range")
             second = coarse_plane_sweep(images, K, cam_from_world, float(depth_range[0]), float(depth_range[1]),
                                         self.sweep, SWEEP_FACTOR, self.ncc, region=worked)
+            if worked is not None:  # its local search too only where the region's windows reach
+                second = torch.where(worked, second, torch.zeros_like(second))
         depth, score = photometric_refine(images, K, cam_from_world, depth, self.rel_range, self.steps, self.rounds,
                                           self.ncc, second, SWEEP_MIN_NCC)
         if region is not None:

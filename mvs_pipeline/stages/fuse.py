@@ -30,6 +30,7 @@ import numpy as np
 from ..config import Bounds, check_bounds
 from ..errors import InputError, StageError
 from ..geometry.intrinsics import PinholeCamera
+from ..geometry.object_region import region_test
 from ..io.atomic import write_bytes_atomic
 from ..io.colmap import read_sparse_model
 from ..io.depthmap import load_map
@@ -375,15 +376,6 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
             "masks": ws.has_masks, "object_region": region is not None,
             "min_views_lowered": lowered,
             "ply": str(ws.fused_ply_path), "geometric": cfg.geometric}
-
-
-def region_test(region, cameras: dict[str, PinholeCamera]):
-    """``inside(points [N,3]) -> [N] bool`` of the object region with the model's cameras."""
-    cams = [cameras[n] for n in sorted(cameras)]
-    K = np.stack([c.K for c in cams])
-    T = np.stack([c.cam_from_world for c in cams])
-    sizes = np.array([[c.width, c.height] for c in cams])
-    return lambda points: region.contains(points, K, T, sizes)
 
 
 def _crop(res: FusedView, keep: np.ndarray) -> FusedView:

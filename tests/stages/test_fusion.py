@@ -263,3 +263,17 @@ def test_normals_of_a_tilted_plane():
     n, ok = normals_from_depth(depth, K)
     assert not ok[:, :20].any() and ok[:, 21:].all()
     assert torch.allclose(n[:, 25], n_true.expand(30, 3), atol=1e-4)
+
+
+def test_object_region_crops_the_cloud_and_counts_the_cut(table, tmp_path):
+    from mvs_pipeline.geometry.object_region import ObjectRegion
+    from mvs_pipeline.io.region import write_object_region
+
+    ws = write_workspace(table, tmp_path / "ws")
+    region = ObjectRegion(np.array([-0.3, -1.0, -0.3]), np.array([0.3, 1.0, 0.3]), need=1, cameras=len(table.names))
+    write_object_region(ws.object_region_path, region, {"from": "test"})
+    summary = run(ws, FuseConfig())
+    pts = _cloud(ws)
+    assert len(pts) > 500 and (np.abs(pts[:, [0, 2]]) <= 0.3 + 1e-5).all()
+    assert summary["object_region"] and summary["totals"]["outside_object"] > 0
+    assert summary["points"] == len(pts)

@@ -149,11 +149,10 @@ def object_filter(ws: Workspace) -> Any:
     """``keep(vertices [N,3]) -> [N] bool`` of the object: inside every framing view's mask (``--masks``,
     dilated by 1 % of the image diagonal: a mask edge is rarely exact, the surface is kept up to it) and
     inside the object region (``--object``); None when the workspace has neither."""
-    from ...geometry.object_region import mask_misses
+    from ...geometry.object_region import mask_misses, region_test
     from ...io.colmap import read_sparse_model
     from ...io.masks import dilate_mask, load_mask
     from ...io.region import read_object_region
-    from ..fuse import region_test
 
     region = read_object_region(ws.object_region_path)
     if not ws.has_masks and region is None:

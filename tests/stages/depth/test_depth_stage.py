@@ -197,3 +197,26 @@ def test_auto_method_and_recorded_keys(scene, tmp_path, predictor):
     assert again["computed"] == len(scene.names) and again["method"] == "mvster"
     with pytest.raises(ConfigError, match="changed: method"):
         run(ws, DepthConfig(method="planesweep", num_views=3, max_image_size=256))
+
+
+def test_masks_limit_the_depth_maps_to_the_dilated_mask(scene, tmp_path):
+    """With OUT/masks (as the sfm stage stages them), depth exists only inside each image's mask grown
+    by depth.mask_margin; inside it is as good as without masks."""
+    from mvs_pipeline.io.masks import dilate_mask, resize_mask, write_mask
+
+    ws = write_workspace(scene, tmp_path / "ws", with_depth=False)
+    for name in scene.names:
+        keep = np.zeros((scene.height, scene.width), bool)
+        keep[:, : scene.width // 2] = True
+        write_mask(ws.mask_path(name), keep)
+    cfg = DepthConfig(num_views=3, max_image_size=192, method="planesweep", planes=48, device="cpu")
+    summary = run(ws, cfg)
+    for name in scene.names:
+        d, c = load_map(ws.depth_path(name)), load_map(ws.conf_path(name))
+        keep = resize_mask(cv2.imread(str(ws.mask_path(name)), 0) > 0, d.shape)
+        region = dilate_mask(keep, round(cfg.mask_margin * np.hypot(*d.shape)))
+        assert (d[~region] == 0).all() and (c[~region] == 0).all()
+        gt = cv2.resize(scene.depths[name], (d.shape[1], d.shape[0]), interpolation=cv2.INTER_NEAREST)
+        valid = keep & (gt > 0) & (c > 0.5)
+        assert valid.mean() > 0.1 and (np.abs(d[valid] - gt[valid]) < 0.05 * gt[valid]).mean() > 0.6
+        assert 0.5 < summary["images"][name]["region_fraction"] < 0.6
