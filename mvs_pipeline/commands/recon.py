@@ -210,6 +210,10 @@ def _describe(stage: str, summary: dict) -> list[str]:
             out.append(f"left out: {', '.join(summary['left_out'])}")
         if summary.get("unreadable"):
             out.append(f"unreadable: {', '.join(summary['unreadable'])}")
+        if summary.get("masks"):
+            black = summary.get("masked_out") or []
+            out.append(f"object masks from {summary['masks']} (OUT/masks)"
+                       + (f"; left out, all black: {', '.join(black)}" if black else ""))
         return out
     if stage == "adapt":
         cons = summary.get("consistency") or {}
@@ -225,6 +229,11 @@ def _describe(stage: str, summary: dict) -> list[str]:
                f"{summary.get('depth_max')}]"]
         if summary.get("fallback_ranges"):
             out.append(f"fallback ranges: {', '.join(summary['fallback_ranges'])}")
+        region = summary.get("object")
+        if region:
+            out.append(f"object region ({region.get('from')}): box {region['box_min']} .. {region['box_max']}, "
+                       f"framed by >= {region['need']} of {region['cameras']} cameras; "
+                       f"{region.get('ranges_narrowed', 0)} depth ranges narrowed")
         return out
     skip = {"timing"}
     return [f"{k}: {json.dumps(v) if not isinstance(v, str) else v}" for k, v in summary.items()

@@ -157,3 +157,26 @@ def test_views_stage_writes_and_resumes(tmp_path, ring_model):
     again = run_stage("views", ws, ViewsConfig(max_sources=3), overwrite=True)
     assert again["max_sources"] == 3
     assert json.loads(ws.stage_summary_path("views").read_text())["max_sources"] == 3
+
+
+def test_object_mode_narrows_ranges_and_writes_the_region(tmp_path):
+    """An orbit around a blob with far background points: --object keeps the blob's region, narrows
+    the depth ranges to it, and a run without it leaves no region behind."""
+    cams = ring_cameras(n=10, step_deg=25)
+    rng = np.random.default_rng(1)
+    far = rng.uniform(-1, 1, (200, 3)) * 3 + np.array([0.0, 0.0, 9.0])  # behind the blob for some cameras
+    ws = Workspace(tmp_path)
+    write_model(ws.sparse_dir, cams, np.concatenate([blob_points(400, scale=0.4), far]))
+    plain = run_stage("views", ws, ViewsConfig())
+    assert "object" not in plain and not ws.object_region_path.exists()
+    before = read_views(ws.pairs_json_path)
+    summary = run_stage("views", ws, ViewsConfig(object=True), overwrite=True)
+    region = summary["object"]
+    assert ws.object_region_path.is_file() and region["from"] == "view cones and sparse points"
+    assert np.all(np.array(region["box_min"]) > -1.0) and np.all(np.array(region["box_max"]) < 1.0)
+    after = read_views(ws.pairs_json_path)
+    assert region["ranges_narrowed"] > 0
+    for name in after:
+        assert before[name].depth_min <= after[name].depth_min < after[name].depth_max <= before[name].depth_max
+    run_stage("views", ws, ViewsConfig(), overwrite=True)
+    assert not ws.object_region_path.exists()
