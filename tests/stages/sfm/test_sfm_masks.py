@@ -131,3 +131,23 @@ def test_sfm_features_only_inside_the_masks_and_masks_undistorted(tmp_path):
         image = cv2.imread(str(ws.images_dir / name))
         mask = read_mask(ws.mask_path(name))
         assert mask.shape == image.shape[:2] and 0.5 < mask.mean() < 0.75
+
+
+def test_a_heic_photo_keeps_its_mask_under_the_staged_jpeg_name(tmp_path):
+    from mvs_pipeline.io.photos import register_heif
+    from mvs_pipeline.stages.sfm import inputs
+
+    register_heif()
+    folder = tmp_path / "p"
+    folder.mkdir()
+    for i in range(3):
+        Image.fromarray(np.random.default_rng(i).integers(0, 255, (48, 64, 3), np.uint8)).save(
+            folder / f"IMG_{i}.HEIC", quality=90)
+        _mask(tmp_path / "m" / f"IMG_{i}.png", (128, 96))  # twice the photo's size
+    photos = inputs.find_photos(folder)
+    plans = match_masks(tmp_path / "m", folder, photos.names)
+    ws = Workspace(tmp_path / "out")
+    sizes = inputs.stage_photos(photos, ws.sfm_input_dir, 1600)
+    assert stage_masks(ws, plans, sizes, {n: inputs.staged_name(n) for n in photos.names}) == []
+    staged = read_mask(ws.staged_mask_path("IMG_0.jpg"))  # COLMAP's name of the staged IMG_0.jpg
+    assert staged.shape == (48, 64) and staged[:24, :21].all() and not staged[24:].any()
