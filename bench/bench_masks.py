@@ -7,7 +7,10 @@ object masks in ``masks/``, from bench/prepare_dtu.py) reconstructed three ways 
 
 Prints, per run, the depth stage's and fusion's wall time, points, and the mask-based figures of
 bench/bench_dense.py (precision: share of points inside the masks of every view that frames them;
-coverage: share of mask pixels some point lands on), then the depth time of ``none`` over ``masks``.
+coverage: share of mask pixels some point lands on; ``coverage_correct``: the same counting only the points
+that pass the precision test, since a wrong point landing on a mask pixel of some view counts in the
+plain coverage), then the depth time of ``none`` over ``masks``. ``--rescore`` recomputes the figures of
+the workspaces of an earlier run (no pipeline run; its timings are kept from the JSON).
 Timings are only meaningful on a quiet machine: run it alone (``flock /tmp/heavy.lock ...``).
 
     python bench/prepare_dtu.py ../shared/datasets/dtu_scan24 data/dtu24_25 --views 0-48:2
@@ -24,10 +27,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from bench_dense import mask_figures
 
 from mvs_pipeline.errors import MVSError
 from mvs_pipeline.evaluation.pointcloud import load_points
+from mvs_pipeline.io.colmap import read_sparse_model
+from mvs_pipeline.io.masks import load_folder_mask
 from mvs_pipeline.log import setup_console
 from mvs_pipeline.pipeline import run_pipeline
 
@@ -37,6 +43,29 @@ RUNS = ("none", "masks", "object")
 def fail(message: str) -> None:
     print(f"bench_masks: error: {message}", file=sys.stderr)
     raise SystemExit(2)
+
+
+def correct(points: np.ndarray, ws: Path, masks: Path) -> np.ndarray:
+    """[N] bool: the points inside the mask of every view of workspace ``ws`` that frames them (the
+    precision test of bench_dense.mask_figures)."""
+    ok = np.ones(len(points), bool)
+    for name, cam in read_sparse_model(ws / "sfm" / "sparse", with_points=False).cameras.items():
+        p = points @ cam.cam_from_world[:3, :3].T + cam.cam_from_world[:3, 3]
+        front = np.flatnonzero(p[:, 2] > 1e-9)
+        uv = (p[front, :2] / p[front, 2:3]) @ cam.K[:2, :2].T + cam.K[:2, 2]
+        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        seen = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+        mask = load_folder_mask(masks, name, (cam.height, cam.width))
+        ok[front[seen]] &= mask[v[seen], u[seen]]
+    return ok
+
+
+def figures(ply: Path, ws: Path, masks: Path, prefix: str = "") -> dict:
+    points = load_points(ply)
+    row = {k: round(v, 4) for k, v in mask_figures(points, ws, masks).items()}
+    right = points[correct(points, ws, masks)]
+    row["mask_coverage_correct"] = round(mask_figures(right, ws, masks)["mask_coverage"], 4) if len(right) else 0.0
+    return {f"{prefix}{k}": v for k, v in row.items()}
 
 
 def run_one(scan: Path, out: Path, config: str, overrides: dict, mesh: bool) -> dict:
@@ -73,6 +102,7 @@ def main() -> None:
     ap.add_argument("--runs", default=",".join(RUNS))
     ap.add_argument("--mesh", action="store_true", help="also run the mesh stage (with its texture)")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--rescore", action="store_true", help="recompute the figures of --out's workspaces")
     args = ap.parse_args()
     masks = args.scan / "masks"
     if not masks.is_dir():
@@ -83,17 +113,21 @@ def main() -> None:
     setup_console()
     overrides = {"none": {}, "masks": {"sfm.mask_dir": str(masks.resolve())}, "object": {"views.object": True}}
     results: dict = {"scan": str(args.scan), "config": args.config}
+    if args.rescore:
+        if not (args.json and args.json.is_file()):
+            fail("--rescore needs --json of the earlier run")
+        results = json.loads(args.json.read_text())
     for key in runs:
         ws = args.out / key
-        row = run_one(args.scan.resolve(), ws, args.config, overrides[key], args.mesh)
-        row.update({k: round(v, 4) for k, v in mask_figures(load_points(ws / "fused" / "fused.ply"), ws,
-                                                                 masks).items()})
-        if args.mesh:
-            row.update({f"mesh_{k}": round(v, 4) for k, v in
-                        mask_figures(load_points(ws / "mesh" / "mesh.ply"), ws, masks).items()})
+        row = results[key] if args.rescore else run_one(args.scan.resolve(), ws, args.config, overrides[key],
+                                                         args.mesh)
+        row.update(figures(ws / "fused" / "fused.ply", ws, masks))
+        if args.mesh or (ws / "mesh" / "mesh.ply").is_file():
+            row.update(figures(ws / "mesh" / "mesh.ply", ws, masks, "mesh_"))
         results[key] = row
         print(key, json.dumps(row), flush=True)
-    cols = ("depth_s", "fuse_s", "points", "mask_precision", "mask_coverage", "mask_f")
+    cols = ("depth_s", "fuse_s", "points", "mask_precision", "mask_coverage", "mask_coverage_correct",
+            "mesh_mask_precision")
     print(f"\n{args.scan} ({args.config})")
     print(f"{'run':8s} " + " ".join(f"{c:>15s}" for c in cols))
     for key in runs:

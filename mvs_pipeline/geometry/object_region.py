@@ -161,10 +161,11 @@ def depth_span(region: ObjectRegion, K: np.ndarray, cam_from_world: np.ndarray, 
 def mask_misses(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, masks: list[np.ndarray]
                 ) -> np.ndarray:
     """[N] int: how many of the C cameras (K [C,3,3], cam_from_world [C,4,4], masks: C arrays [H,W] bool,
-    the camera's image size) frame each point [N,3] outside their mask: > 0 means the point is not on
-    the object (a point of it projects inside its silhouette in every view that frames it).
+    the camera's image size; pixel centres at integer coordinates, as the depth maps') frame each point
+    [N,3] outside their mask: > 0 means the point is not on the object (a point of it projects inside
+    its silhouette in every view that frames it).
 
-    >>> K = np.array([[[10.0, 0, 1.5], [0, 10, 1.5], [0, 0, 1]]]); m = np.zeros((3, 3), bool); m[1, 1] = True
+    >>> K = np.array([[[10.0, 0, 1.0], [0, 10, 1.0], [0, 0, 1]]]); m = np.zeros((3, 3), bool); m[1, 1] = True
     >>> mask_misses(np.array([[0.0, 0, 1], [0.1, 0, 1]]), K, np.eye(4)[None], [m]).tolist()
     [0, 1]
     """
@@ -176,7 +177,7 @@ def mask_misses(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, m
         z = pc[:, 2]
         idx = np.flatnonzero(z > 1e-9)
         uv = (pc[idx, :2] / z[idx, None]) @ K[c, :2, :2].T + K[c, :2, 2]
-        u, v = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+        u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)  # centres at integers
         framed = (u >= 0) & (v >= 0) & (u < w) & (v < h)
         idx, u, v = idx[framed], u[framed], v[framed]
         misses[idx] += ~mask[v, u]

@@ -307,6 +307,7 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
     model = read_sparse_model(ws.sparse_dir, with_points=False)
     region = read_object_region(ws.object_region_path)
     in_region = region_test(region, model.cameras) if region is not None else None
+    in_masks = silhouette_test(ws, model.cameras) if ws.has_masks else None
     views = read_views(ws.pairs_json_path)
     names = [n for n in views if ws.depth_path(n).is_file()]
     if not names:
@@ -318,6 +319,8 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
     # each source map is read from disk about once
     cache = LRUCache(lambda n: load_view(ws, model.cameras, n), cfg.cache_maps)
     totals = dict.fromkeys(STEPS, 0)
+    if in_masks is not None:
+        totals["outside_masks"] = 0
     if in_region is not None:
         totals["outside_object"] = 0
     per_image: dict[str, dict[str, Any]] = {}
@@ -345,8 +348,10 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
             colors = load_colors(ws.images_dir / name, shape)
             mask = workspace_mask(ws, name, shape)
             res = filter_reference(ref, conf, sources, cfg, colors, mask)
+            if in_masks is not None:
+                res = _crop(res, in_masks(res.xyz), "outside_masks")
             if in_region is not None:
-                res = _crop(res, in_region(res.xyz))
+                res = _crop(res, in_region(res.xyz), "outside_object")
             writer.append(res.xyz, res.colors, res.normals, confidence=res.confidence, views=res.views)
             if cfg.write_masks:
                 write_bytes_atomic(ws.filter_mask_path(name), _encode_png(res.mask))
@@ -366,8 +371,11 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
                        min(lowered.values()))
     logger.info("fuse: total %d px -> photometric %d -> geometric %d -> mask/bbox %d points in %s",
                 *(totals[k] for k in STEPS), ws.fused_ply_path)
-    if ws.has_masks:
-        logger.info("fuse: points limited to the object masks (OUT/masks)")
+    if in_masks is not None:
+        logger.info("fuse: object masks: %d points that a framing view sees outside its mask were cut (%.1f%% of "
+                    "those the filters kept in their own image's mask)", totals["outside_masks"],
+                    100 * totals["outside_masks"] / max(1, totals["outside_masks"] + totals["after_mask_bbox"]
+                                                        + totals.get("outside_object", 0)))
     if in_region is not None:
         logger.info("fuse: object region: %d points outside it were cut (%.1f%% of those the filters kept)",
                     totals["outside_object"], 100 * totals["outside_object"] / max(1, totals["outside_object"]
@@ -378,10 +386,23 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
             "ply": str(ws.fused_ply_path), "geometric": cfg.geometric}
 
 
-def _crop(res: FusedView, keep: np.ndarray) -> FusedView:
-    """``res`` without the points where ``keep`` [N] is False (counted as ``outside_object``; the
-    filter mask keeps them: it marks what the depth filters kept)."""
-    counts = {**res.counts, "after_mask_bbox": int(keep.sum()), "outside_object": int((~keep).sum())}
+def silhouette_test(ws: Workspace, cameras: dict[str, PinholeCamera]):
+    """``inside(points [N,3]) -> [N] bool``: inside the object mask of every image that frames the point
+    (the visual hull of the masks): a point near a silhouette whose depth mixes the object with what is
+    behind it lies inside its own image's mask but outside another view's."""
+    from ..geometry.object_region import mask_misses
+
+    cams = [c for _, c in sorted(cameras.items()) if ws.mask_path(c.name).is_file()]
+    masks = [load_mask(ws.mask_path(c.name), (c.height, c.width)) for c in cams]
+    K = np.stack([c.K for c in cams])
+    T = np.stack([c.cam_from_world for c in cams])
+    return lambda points: mask_misses(points, K, T, masks) == 0
+
+
+def _crop(res: FusedView, keep: np.ndarray, why: str) -> FusedView:
+    """``res`` without the points where ``keep`` [N] is False (counted as ``why``; the filter mask
+    keeps them: it marks what the depth filters kept)."""
+    counts = {**res.counts, "after_mask_bbox": int(keep.sum()), why: int((~keep).sum()) + res.counts.get(why, 0)}
     return FusedView(res.xyz[keep], res.colors[keep], res.normals[keep], res.confidence[keep], res.views[keep],
                      counts, res.mask, res.min_views)
 

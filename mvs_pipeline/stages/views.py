@@ -67,8 +67,11 @@ class ViewsConfig:
     """Object mode (``--object``): keep only the region most cameras look at (inside a box, framed by
     ``object_fraction`` of the cameras; OUT/views/object.json): every depth range is narrowed to it,
     and fusion and the mesh drop what lies outside (for an orbit of an object in a cluttered place)."""
-    object_fraction: float = 0.8
-    """Object mode: the share of the cameras that must frame a point of the object region."""
+    object_fraction: float = 0.6
+    """Object mode: the share of the cameras that must frame a point of the object region. Higher cuts
+    more clutter and more of an object that fills the frames: on DTU scan24 (25 views, the fused cloud
+    without masks), 0.8 gave mask precision 0.990 at coverage 0.838, 0.7 0.989 / 0.897, 0.6 0.982 / 0.940,
+    0.5 0.977 / 0.960, against 0.973 / 0.976 uncut (bench/bench_masks.py)."""
 
     BOUNDS: ClassVar[dict[str, Bounds]] = {
         "max_sources": Bounds(1), "theta0": Bounds(0, 90, lo_open=True), "sigma1": Bounds(0, lo_open=True),

@@ -161,21 +161,24 @@ def test_depth_maps_at_lower_resolution_than_images(table, gt_points, tmp_path):
 
 
 def test_masks_and_bbox_honoured(table, tmp_path):
+    """Masks of the half of the scene with x < 0 (as the sfm stage stages them: OUT/masks, the images'
+    pixels): fusion keeps a point only inside the mask of every image that frames it, then the box."""
     ws = write_workspace(table, tmp_path / "ws")
-    for n in table.names:  # the masks as the sfm stage stages them (OUT/masks, the images' pixels)
-        m = np.zeros((table.height, table.width), bool)
-        m[:, : table.width // 2] = True
-        write_mask(ws.mask_path(n), m)
-    bbox = [-0.5, -1.0, -0.1, 1.0, 1.0, 1.0]
+    for n in table.names:
+        d = table.depths[n]
+        v, u = np.mgrid[0:table.height, 0:table.width]
+        rays = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(table.K[n]).T
+        T = np.linalg.inv(table.cam_from_world[n])
+        X = (rays * d.reshape(-1, 1)) @ T[:3, :3].T + T[:3, 3]
+        write_mask(ws.mask_path(n), ((X[:, 0] < 0) & (d.reshape(-1) > 0)).reshape(d.shape))
+    bbox = [-1.0, -1.0, -0.1, 1.0, 1.0, 1.0]
     summary = run(ws, FuseConfig(bbox=bbox))
-    assert summary["masks"]
+    assert summary["masks"] and summary["totals"]["outside_masks"] >= 0
     pts = _cloud(ws)
     assert len(pts) > 1000
     assert (pts >= np.array(bbox[:3]) - 1e-5).all() and (pts <= np.array(bbox[3:]) + 1e-5).all()
-    for n in table.names:
-        kept = cv2.imread(str(ws.filter_mask_path(n)), 0) > 0
-        assert kept[:, table.width // 2:].sum() == 0
-    assert summary["totals"]["after_mask_bbox"] < summary["totals"]["after_geometric"]
+    assert (pts[:, 0] < 0.02 * table.scene_size).all()
+    assert summary["totals"]["after_mask_bbox"] < 0.7 * summary["totals"]["after_geometric"]
 
 
 def test_no_depth_maps_is_a_clear_error(table, tmp_path):

@@ -145,10 +145,16 @@ def poisson_mesh(pcd, cfg: MeshConfig, keep: Any = None) -> tuple[Any, dict[str,
     return mesh, info
 
 
+CARVE_MARGIN = 0.002
+"""Mesh vertices are carved outside the object masks dilated by this share of the image diagonal
+(2 px at 1000 px): the fused points are inside every framing mask, and a wider margin kept the Poisson
+surface's overhang beyond the silhouettes (DTU scan24: mesh mask precision 0.94 at 1 %)."""
+
+
 def object_filter(ws: Workspace) -> Any:
     """``keep(vertices [N,3]) -> [N] bool`` of the object: inside every framing view's mask (``--masks``,
-    dilated by 1 % of the image diagonal: a mask edge is rarely exact, the surface is kept up to it) and
-    inside the object region (``--object``); None when the workspace has neither."""
+    dilated by :data:`CARVE_MARGIN`, at least a pixel) and inside the object region (``--object``);
+    None when the workspace has neither."""
     from ...geometry.object_region import mask_misses, region_test
     from ...io.colmap import read_sparse_model
     from ...io.masks import dilate_mask, load_mask
@@ -161,7 +167,7 @@ def object_filter(ws: Workspace) -> Any:
     in_region = region_test(region, cameras) if region is not None else None
     masked = [c for _, c in sorted(cameras.items()) if ws.mask_path(c.name).is_file()] if ws.has_masks else []
     masks = [dilate_mask(load_mask(ws.mask_path(c.name), (c.height, c.width)),
-                         round(0.01 * float(np.hypot(c.width, c.height)))) for c in masked]
+                         max(1, round(CARVE_MARGIN * float(np.hypot(c.width, c.height))))) for c in masked]
     K = np.stack([c.K for c in masked]) if masked else None
     T = np.stack([c.cam_from_world for c in masked]) if masked else None
 
