@@ -120,3 +120,28 @@ def test_doctests_of_the_undistortion_and_the_png_check():
     for module in (undistort, inputs):
         result = doctest.testmod(module)
         assert result.attempted > 0 and result.failed == 0, module.__name__
+
+
+def test_masks_are_warped_with_their_photos_by_nearest_neighbour(tmp_path):
+    """A mask that is the photo's own bright pixels stays the undistorted photo's bright pixels: the
+    same warp, 0/255 only, nothing kept outside the photo."""
+    from mvs_pipeline.io.masks import read_mask, resize_mask, write_mask
+    from mvs_pipeline.workspace import stem
+
+    names = distorted_model(tmp_path, "SIMPLE_RADIAL", lambda f, cx, cy: [f, cx, cy, 0.2])
+    v, u = np.mgrid[0:120, 0:160]
+    disc = (u - 120) ** 2 + (v - 90) ** 2 < 30 ** 2  # near a corner, where the distortion moves it
+    for n in names:
+        cv2.imwrite(str(tmp_path / "photos" / n), np.repeat(disc[..., None] * np.uint8(255), 3, axis=2))
+        write_mask(tmp_path / "masks" / f"{n}.png", disc)
+    undistort.undistort_images(tmp_path / "model", tmp_path / "photos", tmp_path / "out", 160,
+                               mask_dir=tmp_path / "masks")
+    for n in names:
+        image = cv2.imread(str(tmp_path / "out" / "images" / n), cv2.IMREAD_GRAYSCALE)
+        mask = read_mask(tmp_path / "out" / "masks" / f"{stem(n)}.png")
+        assert mask.shape == image.shape
+        assert set(np.unique(cv2.imread(str(tmp_path / "out" / "masks" / f"{stem(n)}.png"), -1))) <= {0, 255}
+        warped = image > 127
+        assert warped.sum() > 1000 and (mask != warped).sum() < 0.05 * warped.sum()  # edge pixels only
+        unwarped = resize_mask(disc, mask.shape)  # what a mask only resized, not warped, would be
+        assert (unwarped != warped).sum() > 2 * (mask != warped).sum()
