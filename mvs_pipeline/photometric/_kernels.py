@@ -75,8 +75,8 @@ def _ncc_band(ref: np.ndarray, mu_r: np.ndarray, rs_r: np.ndarray, inv_n: np.nda
     """Rows y_lo..y_hi-1 of the aggregated NCC out [H,W] at the per-pixel depths hyp [H,W]: per source s
     (src [S,H,W]) the pixel (x, y) at depth d lands at the homogeneous pixel M[s] (x, y, 1) d + b[s];
     the mean of the k best sources per pixel among those that see its window (-1 where none does).
-    A pixel with d <= 0 (outside the region worked on) is seen by no source; only the columns
-    x_lo..x_hi-1 are worked (those within ``half`` of a pixel with d > 0), the others are -1."""
+    A pixel with d <= 0 (outside the region worked on) is seen by no source and not scored (-1); only
+    the columns x_lo..x_hi-1 are worked (those within ``half`` of a pixel with d > 0), the others are -1."""
     H, W = ref.shape
     S = src.shape[0]
     win = 2 * half + 1
@@ -154,8 +154,11 @@ def _ncc_band(ref: np.ndarray, mu_r: np.ndarray, rs_r: np.ndarray, inv_n: np.nda
                 pre[2, x + 1] = pre[2, x] + c2[x]
                 pre[3, x + 1] = pre[3, x] + c3[x]
             p0, p1, p2, p3 = pre[0], pre[1], pre[2], pre[3]
-            mu_row, rs_row, inv_row, sc = mu_r[yo], rs_r[yo], inv_n[yo], scores[s]
+            mu_row, rs_row, inv_row, sc, hy_o = mu_r[yo], rs_r[yo], inv_n[yo], scores[s], hyp[yo]
             for x in range(x_lo, x_hi):
+                if hy_o[x] <= 0.0:  # outside the worked region: not scored
+                    sc[x] = np.float32(INVALID)
+                    continue
                 lo = max(x - half, x_lo)
                 hi = min(x + half, x_hi - 1) + 1
                 inv = inv_row[x]
@@ -170,7 +173,11 @@ def _ncc_band(ref: np.ndarray, mu_r: np.ndarray, rs_r: np.ndarray, inv_n: np.nda
         out_row = out[yo]
         out_row[:x_lo] = INVALID
         out_row[x_hi:] = INVALID
+        hy_o = hyp[yo]
         for x in range(x_lo, x_hi):  # the mean of the k best sources that see the window, summed best first
+            if hy_o[x] <= 0.0:
+                out_row[x] = INVALID
+                continue
             for s in range(S):
                 v = scores[s, x]
                 i = s
