@@ -166,7 +166,7 @@ def test_non_manifold_poisson_output_textures(base_ws, tmp_path, monkeypatch):
     ws = _copy(base_ws, tmp_path / "ws")
     v, f = non_manifold_mesh(0.3, at=(-0.3, -0.3, 0.0))
     monkeypatch.setattr(mesh_stage, "poisson_mesh",
-                        lambda pcd, cfg: (_legacy(v, f), {"points": len(pcd.points), "vertices": len(v),
+                        lambda pcd, cfg, keep=None: (_legacy(v, f), {"points": len(pcd.points), "vertices": len(v),
                                                           "triangles": len(f)}))
     summary = mesh_run(ws, MeshConfig(**QUICK))
     tex = summary["texture"]
