@@ -14,6 +14,11 @@ from . import ADAPT_HELP, CONFIG_HELP, EXECUTOR_HELP, METHOD_HELP, RAY_ADDRESS_H
 PHOTOS_HELP = "Folder of photos, a video (mp4, mov, ...), or an MVSNet folder with images/, cams/, pair.txt."
 RECURSIVE_HELP = "Also use the photos in subfolders (names keep the subfolder, as COLMAP's)."
 MAX_FRAMES_HELP = "Video input: most frames kept for SfM (sfm.max_frames)."
+MASKS_HELP = ("Folder of object masks, one per photo (<photo name>.png or the photo's stem, any image format; "
+              "white = keep): features, depth, fusion, mesh and texture only inside them (sfm.mask_dir).")
+MASKS_OPTIONAL_HELP = "With --masks: keep a photo without a mask whole instead of stopping (sfm.masks_optional)."
+OBJECT_HELP = ("Keep only the region most cameras look at (the object of an orbit): depth ranges, fusion and "
+               "mesh limited to it (views.object).")
 OUT_HELP = "Output folder (workspace); rerunning the same command resumes it."
 SCALE_DISTANCE_HELP = ("Scale the model to metres: the camera positions of photos IMG_A and IMG_B are METRES apart "
                        "(sfm.scale_distance; else EXIF GPS scales it when photos carry it).")
@@ -49,6 +54,9 @@ def run(
     scale_distance: tuple[str, str, float] | None = typer.Option(None, "--scale-distance",
                                                                  metavar="IMG_A IMG_B METRES",
                                                                  help=SCALE_DISTANCE_HELP),
+    masks: Path | None = typer.Option(None, "--masks", help=MASKS_HELP),
+    masks_optional: bool | None = typer.Option(None, "--masks-optional", help=MASKS_OPTIONAL_HELP),
+    object_mode: bool | None = typer.Option(None, "--object/--no-object", help=OBJECT_HELP),
     sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
     drop_missing: bool = typer.Option(False, "--drop-missing",
                                       help="Photos gone from PHOTOS since OUT was made are taken out of it "
@@ -63,7 +71,8 @@ def run(
                  overrides=option_overrides(max_image_size=max_image_size, device=device, num_views=num_views,
                                             weights=weights, depth_method=depth_method, adapt=adapt,
                                             executor=executor, ray_address=ray_address, recursive=recursive,
-                                            max_frames=max_frames, scale_distance=scale_distance),
+                                            max_frames=max_frames, scale_distance=scale_distance, masks=masks,
+                                            masks_optional=masks_optional, object=object_mode),
                  sets=parse_sets(sets), from_stage=from_stage, until_stage=until_stage, overwrite=overwrite, mesh=mesh,
                  sfm_model=sfm_model, drop_missing=drop_missing)
 
@@ -80,6 +89,8 @@ def sfm(
     scale_distance: tuple[str, str, float] | None = typer.Option(None, "--scale-distance",
                                                                  metavar="IMG_A IMG_B METRES",
                                                                  help=SCALE_DISTANCE_HELP),
+    masks: Path | None = typer.Option(None, "--masks", help=MASKS_HELP),
+    masks_optional: bool | None = typer.Option(None, "--masks-optional", help=MASKS_OPTIONAL_HELP),
     sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
 ) -> None:
     """Stage sfm: features, matching, mapping, undistortion (or import known cameras)."""
@@ -88,7 +99,8 @@ def sfm(
 
     setup_console()
     cfgs = load_pipeline_config(config, option_overrides(max_image_size=max_image_size, recursive=recursive,
-                                                         max_frames=max_frames, scale_distance=scale_distance),
+                                                         max_frames=max_frames, scale_distance=scale_distance,
+                                                         masks=masks, masks_optional=masks_optional),
                                 parse_sets(sets))
     if not photos.exists():
         raise InputError(f"photo folder {photos} does not exist")
@@ -227,6 +239,10 @@ def _describe(stage: str, summary: dict) -> list[str]:
             out.append(f"left out: {', '.join(summary['left_out'])}")
         if summary.get("unreadable"):
             out.append(f"unreadable: {', '.join(summary['unreadable'])}")
+        if summary.get("masks"):
+            black = summary.get("masked_out") or []
+            out.append(f"object masks from {summary['masks']} (OUT/masks)"
+                       + (f"; left out, all black: {', '.join(black)}" if black else ""))
         return out
     if stage == "adapt":
         cons = summary.get("consistency") or {}
@@ -242,6 +258,11 @@ def _describe(stage: str, summary: dict) -> list[str]:
                f"{summary.get('depth_max')}]"]
         if summary.get("fallback_ranges"):
             out.append(f"fallback ranges: {', '.join(summary['fallback_ranges'])}")
+        region = summary.get("object")
+        if region:
+            out.append(f"object region ({region.get('from')}): box {region['box_min']} .. {region['box_max']}, "
+                       f"framed by >= {region['need']} of {region['cameras']} cameras; "
+                       f"{region.get('ranges_narrowed', 0)} depth ranges narrowed")
         return out
     skip = {"timing"}
     return [f"{k}: {json.dumps(v) if not isinstance(v, str) else v}" for k, v in summary.items()

@@ -16,6 +16,7 @@ from mvs_pipeline.evaluation.pointcloud import precision_recall
 from mvs_pipeline.geometry.consistency import dynamic_keep, forward_backward, sample_bilinear
 from mvs_pipeline.geometry.normals import normals_from_depth
 from mvs_pipeline.io.depthmap import save_map
+from mvs_pipeline.io.masks import write_mask
 from mvs_pipeline.io.ply import read_point_ply
 from mvs_pipeline.pipeline import run_stage
 from mvs_pipeline.stages.fuse import FuseConfig
@@ -160,22 +161,24 @@ def test_depth_maps_at_lower_resolution_than_images(table, gt_points, tmp_path):
 
 
 def test_masks_and_bbox_honoured(table, tmp_path):
+    """Masks of the half of the scene with x < 0 (as the sfm stage stages them: OUT/masks, the images'
+    pixels): fusion keeps a point only inside the mask of every image that frames it, then the box."""
     ws = write_workspace(table, tmp_path / "ws")
-    masks = tmp_path / "masks"
-    masks.mkdir()
     for n in table.names:
-        m = np.zeros((table.height, table.width), np.uint8)
-        m[:, : table.width // 2] = 255
-        cv2.imwrite(str(masks / n), m)
-    bbox = [-0.5, -1.0, -0.1, 1.0, 1.0, 1.0]
-    summary = run(ws, FuseConfig(mask_dir=str(masks), bbox=bbox))
+        d = table.depths[n]
+        v, u = np.mgrid[0:table.height, 0:table.width]
+        rays = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(table.K[n]).T
+        T = np.linalg.inv(table.cam_from_world[n])
+        X = (rays * d.reshape(-1, 1)) @ T[:3, :3].T + T[:3, 3]
+        write_mask(ws.mask_path(n), ((X[:, 0] < 0) & (d.reshape(-1) > 0)).reshape(d.shape))
+    bbox = [-1.0, -1.0, -0.1, 1.0, 1.0, 1.0]
+    summary = run(ws, FuseConfig(bbox=bbox))
+    assert summary["masks"] and summary["totals"]["outside_masks"] >= 0
     pts = _cloud(ws)
     assert len(pts) > 1000
     assert (pts >= np.array(bbox[:3]) - 1e-5).all() and (pts <= np.array(bbox[3:]) + 1e-5).all()
-    for n in table.names:
-        kept = cv2.imread(str(ws.filter_mask_path(n)), 0) > 0
-        assert kept[:, table.width // 2:].sum() == 0
-    assert summary["totals"]["after_mask_bbox"] < summary["totals"]["after_geometric"]
+    assert (pts[:, 0] < 0.02 * table.scene_size).all()
+    assert summary["totals"]["after_mask_bbox"] < 0.7 * summary["totals"]["after_geometric"]
 
 
 def test_no_depth_maps_is_a_clear_error(table, tmp_path):
@@ -263,3 +266,17 @@ def test_normals_of_a_tilted_plane():
     n, ok = normals_from_depth(depth, K)
     assert not ok[:, :20].any() and ok[:, 21:].all()
     assert torch.allclose(n[:, 25], n_true.expand(30, 3), atol=1e-4)
+
+
+def test_object_region_crops_the_cloud_and_counts_the_cut(table, tmp_path):
+    from mvs_pipeline.geometry.object_region import ObjectRegion
+    from mvs_pipeline.io.region import write_object_region
+
+    ws = write_workspace(table, tmp_path / "ws")
+    region = ObjectRegion(np.array([-0.3, -1.0, -0.3]), np.array([0.3, 1.0, 0.3]), need=1, cameras=len(table.names))
+    write_object_region(ws.object_region_path, region, {"from": "test"})
+    summary = run(ws, FuseConfig())
+    pts = _cloud(ws)
+    assert len(pts) > 500 and (np.abs(pts[:, [0, 2]]) <= 0.3 + 1e-5).all()
+    assert summary["object_region"] and summary["totals"]["outside_object"] > 0
+    assert summary["points"] == len(pts)

@@ -123,12 +123,13 @@ def octree_cell(points: np.ndarray, depth: int, scale: float = 1.1) -> float:
 
 
 def poisson_mesh(pcd, cfg: MeshConfig, unseen: Callable[[np.ndarray, np.ndarray, float], tuple[np.ndarray, dict]]
-                 | None = None) -> tuple[Any, dict[str, Any]]:
+                 | None = None, keep: Any = None) -> tuple[Any, dict[str, Any]]:
     """Poisson + trimming + cleaning + decimation of an Open3D point cloud with normals.
 
     ``unseen(vertices [N,3], cloud [P,3], max_distance)`` gives the vertices [N] bool of invented surface
     (:func:`mvs_pipeline.stages.mesh.trim.unseen_vertices` on the workspace); called with
-    ``trim_distance`` cells when that is > 0."""
+    ``trim_distance`` cells when that is > 0. ``keep`` (vertices [N,3] -> [N] bool) removes the vertices
+    it rejects after trimming (object masks, region: :func:`object_filter`)."""
     import open3d as o3d
 
     info: dict[str, Any] = {"points": len(pcd.points)}
@@ -155,6 +156,12 @@ def poisson_mesh(pcd, cfg: MeshConfig, unseen: Callable[[np.ndarray, np.ndarray,
         remove, trim_info = unseen(np.asarray(mesh.vertices), np.asarray(pcd.points), cfg.trim_distance * cell)
         mesh.remove_vertices_by_mask(remove)
         info.update(octree_cell=round(cell, 6), **trim_info)
+    if keep is not None and len(mesh.vertices):
+        inside = keep(np.asarray(mesh.vertices))
+        mesh.remove_vertices_by_mask(~inside)
+        info["outside_removed"] = int((~inside).sum())
+        logger.info("mesh: removed %d of %d vertices outside the object (masks / object region)",
+                    info["outside_removed"], len(inside))
     if cfg.min_component_fraction > 0 and len(mesh.triangles):
         ids, counts, _ = mesh.cluster_connected_triangles()
         ids, counts = np.asarray(ids), np.asarray(counts)
@@ -170,6 +177,43 @@ def poisson_mesh(pcd, cfg: MeshConfig, unseen: Callable[[np.ndarray, np.ndarray,
     info["vertices"] = len(mesh.vertices)
     info["triangles"] = len(mesh.triangles)
     return mesh, info
+
+
+CARVE_MARGIN = 0.002
+"""Mesh vertices are carved outside the object masks dilated by this share of the image diagonal
+(2 px at 1000 px): the fused points are inside every framing mask, and a wider margin kept the Poisson
+surface's overhang beyond the silhouettes (DTU scan24: mesh mask precision 0.94 at 1 %)."""
+
+
+def object_filter(ws: Workspace) -> Any:
+    """``keep(vertices [N,3]) -> [N] bool`` of the object: inside every framing view's mask (``--masks``,
+    dilated by :data:`CARVE_MARGIN`, at least a pixel) and inside the object region (``--object``);
+    None when the workspace has neither."""
+    from ...geometry.object_region import mask_misses, region_test
+    from ...io.colmap import read_sparse_model
+    from ...io.masks import dilate_mask, load_mask
+    from ...io.region import read_object_region
+
+    region = read_object_region(ws.object_region_path)
+    if not ws.has_masks and region is None:
+        return None
+    cameras = read_sparse_model(ws.sparse_dir, with_points=False).cameras
+    in_region = region_test(region, cameras) if region is not None else None
+    masked = [c for _, c in sorted(cameras.items()) if ws.mask_path(c.name).is_file()] if ws.has_masks else []
+    masks = [dilate_mask(load_mask(ws.mask_path(c.name), (c.height, c.width)),
+                         max(1, round(CARVE_MARGIN * float(np.hypot(c.width, c.height))))) for c in masked]
+    K = np.stack([c.K for c in masked]) if masked else None
+    T = np.stack([c.cam_from_world for c in masked]) if masked else None
+
+    def keep(vertices: np.ndarray) -> np.ndarray:
+        ok = np.ones(len(vertices), bool)
+        if masked:
+            ok &= mask_misses(vertices, K, T, masks) == 0
+        if in_region is not None:
+            ok &= in_region(vertices)
+        return ok
+
+    return keep
 
 
 def write_mesh(path, mesh, comments: list[str] | tuple[str, ...] = ()) -> None:
@@ -308,7 +352,8 @@ def _run(ws: Workspace, cfg: MeshConfig, steps: Steps, notes: list[str]) -> dict
         if len(pcd.points) < 100:
             raise StageError(f"the fused cloud has only {len(pcd.points)} points; too few for a Poisson mesh")
         t0 = time.perf_counter()
-        mesh, info = poisson_mesh(pcd, cfg, lambda v, c, d: unseen_vertices(ws, v, c, d, cfg.carve_views))
+        mesh, info = poisson_mesh(pcd, cfg, lambda v, c, d: unseen_vertices(ws, v, c, d, cfg.carve_views),
+                                  object_filter(ws))
         info["poisson_s"] = round(time.perf_counter() - t0, 2)
         if len(mesh.triangles) == 0:
             raise StageError("the Poisson mesh is empty after trimming; lower mesh.trim_quantile")

@@ -40,6 +40,7 @@ from ...io.atomic import write_bytes_atomic, write_text_atomic
 from ...io.colmap import read_sparse_model
 from ...io.frame import read_frame
 from ...io.gltf import glb_bytes
+from ...io.masks import load_mask, resize_mask
 from ...io.obj import mtl_text, textured_obj_text
 from ...log import logger, progress
 from ...workspace import Workspace
@@ -233,6 +234,14 @@ def load_photo(ws: Workspace, photo: PinholeCamera) -> tuple[np.ndarray, np.ndar
     return np.ascontiguousarray(img[..., ::-1], np.float32) / 255.0, K
 
 
+def photo_masks(ws: Workspace, photos: list[PinholeCamera]) -> dict[str, np.ndarray | None]:
+    """Each photo's object mask [H,W] bool at its camera's size (``--masks``), None without one."""
+    if not ws.has_masks:
+        return {p.name: None for p in photos}
+    return {p.name: load_mask(ws.mask_path(p.name), (p.height, p.width)) if ws.mask_path(p.name).is_file() else None
+            for p in photos}
+
+
 class Visibility:
     """Which mesh points each photo sees, through one Open3D ray-casting scene of the mesh."""
 
@@ -255,14 +264,34 @@ class Visibility:
         return t * length >= length - self.tol
 
     def quality(self, points: np.ndarray, normals: np.ndarray, K: np.ndarray, photo: PinholeCamera,
-                width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-        """:func:`view_quality` with the occlusion test: weight [N], uv [N,2]."""
+                width: int, height: int, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`view_quality` with the occlusion test (and, with the photo's object ``mask`` [H,W] bool,
+        0 where a point lands outside it): weight [N], uv [N,2]."""
         weight, uv = view_quality(points, normals, K, photo.cam_from_world, width, height)
+        if mask is not None:
+            weight = weight * inside_mask(mask, uv, width, height)
         idx = np.nonzero(weight > 0)[0]
         if len(idx):
             center = -photo.cam_from_world[:3, :3].T @ photo.cam_from_world[:3, 3]
             weight[idx[~self.unoccluded(points[idx], center)]] = 0
         return weight, uv
+
+
+def inside_mask(mask: np.ndarray, uv: np.ndarray, width: int, height: int) -> np.ndarray:
+    """[N] bool: pixel coordinates uv [N,2] of an image of ``width`` x ``height`` fall inside ``mask``
+    [H,W] bool (any size: scaled); False outside the frame.
+
+    >>> inside_mask(np.array([[True, False]]), np.array([[0.2, 0.0], [1.4, 0.0]]), 2, 1).tolist()
+    [True, False]
+    """
+    h, w = mask.shape
+    uv = np.nan_to_num(uv, nan=-1.0)
+    u = np.floor((uv[:, 0] + 0.5) * w / width).astype(np.int64)
+    v = np.floor((uv[:, 1] + 0.5) * h / height).astype(np.int64)
+    ok = (u >= 0) & (v >= 0) & (u < w) & (v < h)
+    out = np.zeros(len(uv), bool)
+    out[ok] = mask[v[ok], u[ok]]
+    return out
 
 
 def sample_colors(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -280,13 +309,15 @@ def sample_colors(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 
 def photo_vertex_colors(vis: Visibility, vertices: np.ndarray, normals: np.ndarray, photos: list[PinholeCamera],
-                        images: list[np.ndarray], Ks: list[np.ndarray],
-                        sharpness: float = 4.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                        images: list[np.ndarray], Ks: list[np.ndarray], sharpness: float = 4.0,
+                        masks: list[np.ndarray | None] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`blend_colors` of vertices [N,3] (unit normals [N,3]) over photos (images [H,W,3],
-    Ks [3,3]) in two passes, so that only the weights [V,N] (float32) are held, not V colour arrays.
-    Returns colours [N,3], seen [N] and the weights [V,N] (:meth:`Visibility.quality`, 0 = unseen)."""
-    weights = np.stack([vis.quality(vertices, normals, K, p, img.shape[1], img.shape[0])[0].astype(np.float32)
-                        for p, img, K in zip(photos, images, Ks, strict=True)])
+    Ks [3,3], optional object masks [H,W] bool) in two passes, so that only the weights [V,N] (float32)
+    are held, not V colour arrays. Returns colours [N,3], seen [N] and the weights [V,N]
+    (:meth:`Visibility.quality`, 0 = unseen or outside the photo's mask)."""
+    masks = masks or [None] * len(photos)
+    weights = np.stack([vis.quality(vertices, normals, K, p, img.shape[1], img.shape[0], m)[0].astype(np.float32)
+                        for p, img, K, m in zip(photos, images, Ks, masks, strict=True)])
     best = weights.max(0)
     seen = best > 0
     total = np.zeros(len(vertices))
@@ -389,7 +420,8 @@ def texture_mesh(ws: Workspace, mesh, *, texture_size: int, texture_photos: int,
     # 2-3: which photos see the surface best
     rng = np.random.default_rng(0)
     sample = np.sort(rng.choice(len(vertices), min(SAMPLE_VERTICES, len(vertices)), replace=False))
-    qualities = np.stack([vis.quality(vertices[sample], normals[sample], p.K, p, p.width, p.height)[0]
+    masks = photo_masks(ws, photos)
+    qualities = np.stack([vis.quality(vertices[sample], normals[sample], p.K, p, p.width, p.height, masks[p.name])[0]
                           for p in photos])
     if not (qualities > 0).any():
         raise StageError("cannot texture the mesh: none of the registered photos sees it "
@@ -406,9 +438,11 @@ def texture_mesh(ws: Workspace, mesh, *, texture_size: int, texture_photos: int,
         img, K = load_photo(ws, p)
         images.append(img)
         Ks.append(K)
+    chosen_masks = [None if masks[p.name] is None else resize_mask(masks[p.name], img.shape[:2])
+                    for p, img in zip(photos, images, strict=True)]
     sample_w, sample_c = [], []
-    for p, img, K in zip(photos, images, Ks, strict=True):
-        w, uv = vis.quality(vertices[sample], normals[sample], K, p, img.shape[1], img.shape[0])
+    for p, img, K, m in zip(photos, images, Ks, chosen_masks, strict=True):
+        w, uv = vis.quality(vertices[sample], normals[sample], K, p, img.shape[1], img.shape[0], m)
         sample_w.append(w)
         sample_c.append(sample_colors(img, uv))
     gains = np.ones((len(photos), 3))
@@ -418,7 +452,7 @@ def texture_mesh(ws: Workspace, mesh, *, texture_size: int, texture_photos: int,
                   for img, g in zip(images, gains, strict=True)]
 
     # 5: vertex colours of the full mesh
-    colors, seen, weights = photo_vertex_colors(vis, vertices, normals, photos, images, Ks)
+    colors, seen, weights = photo_vertex_colors(vis, vertices, normals, photos, images, Ks, masks=chosen_masks)
     old = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.full((len(vertices), 3), 0.7)
     mesh.vertex_colors = o3d.utility.Vector3dVector(np.where(seen[:, None], colors, old))
     t_colors = time.perf_counter()
@@ -429,8 +463,8 @@ def texture_mesh(ws: Workspace, mesh, *, texture_size: int, texture_photos: int,
         tv = np.asarray(tex_legacy.vertices, np.float64)
         tn = np.asarray(tex_legacy.vertex_normals, np.float64)
         copy_vis = Visibility(tv, np.asarray(tex_legacy.triangles, np.int64), scale)
-        weights = np.stack([copy_vis.quality(tv, tn, K, p, img.shape[1], img.shape[0])[0]
-                            for p, img, K in zip(photos, images, Ks, strict=True)])
+        weights = np.stack([copy_vis.quality(tv, tn, K, p, img.shape[1], img.shape[0], m)[0]
+                            for p, img, K, m in zip(photos, images, Ks, chosen_masks, strict=True)])
         tex_colors = np.asarray(tex_legacy.vertex_colors) if tex_legacy.has_vertex_colors() \
             else np.full((len(tv), 3), 0.7)
     else:
