@@ -2,11 +2,16 @@
 
 For each dataset: run the sfm stage into a temporary (or given) workspace, align the SfM camera
 centres to the calibrated ones with a similarity (Umeyama), and print registered/total, the centre
-error as % of the camera ring radius (RMS and max) and the wall time.
+error as % of the camera ring radius (RMS and max), the wall time and what each step of SfM took
+(features, matching and verification per round with the pairs it rejected, mapping, undistortion).
+The time is also given in forwards of the official MVSTER on 5 views of 512x640, timed in the same run
+(bench_model.py's reference implementation, default allocator), a unit that does not depend on how
+fast the machine is. Rows and steps go to ``bench/results/sfm_<config>.json`` (``--json``).
 
     python bench/bench_sfm.py                       # templeSparseRing, dtu_scan24, strecha_herzjesu_p25
-    python bench/bench_sfm.py --datasets temple     # one of them (also: buddha, buddha_gray's given cameras)
-    python bench/bench_sfm.py --config fast --keep out_dir
+    python bench/bench_sfm.py --datasets temple     # one of them (also: buddha, buddha_gray's given cameras;
+                                                    # skull: no calibration, registered count only)
+    python bench/bench_sfm.py --config fast --keep out_dir --no-forward
 
 Timings are only meaningful on a quiet machine.
 """
@@ -14,6 +19,10 @@ Timings are only meaningful on a quiet machine.
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -89,17 +98,44 @@ def run_dataset(name: str, photos: Path, reference_fn, config: str, out: Path) -
         t0 = time.perf_counter()
         summary = run_stage("sfm", ws, cfgs["sfm"], overwrite=True, photos=photos)
         wall = time.perf_counter() - t0
-    errors = center_errors(ws.sparse_dir, reference_fn(summary["registered"] + summary["left_out"]))
+    reference = reference_fn(summary["registered"] + summary["left_out"])
+    errors = center_errors(ws.sparse_dir, reference) if reference else {}
     return {"dataset": name, "registered": summary["num_registered"], "total": summary["num_images"],
-            "points": summary["num_points"], "time_s": wall, **errors}
+            "points": summary["num_points"], "time_s": wall, **errors, "steps_s": summary.get("steps_s"),
+            "matching": summary.get("matching_steps"), "pairs": (summary.get("pairing") or {}).get("pairs")}
+
+
+def official_forward_s(size: str = "512x640", views: int = 5) -> float | None:
+    """Median wall time of one forward of the official MVSTER (bench_model.py's reference port, default
+    allocator, all cores) on ``views`` views of ``size``, in a fresh process; None when it fails."""
+    cmd = [sys.executable, str(REPO / "bench" / "bench_model.py"), "--worker", "--size", size, "--impl", "reference",
+           "--views", str(views), "--malloc", "default", "--repeats", "2", "--warmup", "1",
+           "--threads", str(os.cpu_count() or 1)]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        print(f"official MVSTER forward failed: {proc.stderr.strip().splitlines()[-1:]}")
+        return None
+    return float(json.loads(proc.stdout.strip().splitlines()[-1])["median_s"])
+
+
+def print_steps(row: dict) -> None:
+    steps = row.get("steps_s") or {}
+    print(f"{row['dataset']}: " + ", ".join(f"{k.replace('_', ' ')} {v:.1f} s" for k, v in steps.items()))
+    for what, st in (row.get("matching") or {}).items():
+        print(f"  {what}: {st['pairs']} pairs {st['total_s']:.1f} s ({1000 * st['total_s'] / max(1, st['pairs']):.0f} "
+              f"ms a pair; read {st['read_s']:.1f}, match {st['match_s']:.1f}, verify {st['verify_s']:.1f}, guided "
+              f"{st['guided_s']:.1f} s); {st['verified']} verified, {st['failed']} failed, {st['early_rejected']} "
+              "rejected before RANSAC")
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--datasets", nargs="+", default=["temple", "dtu", "herzjesu"],
-                        choices=["temple", "dtu", "herzjesu", "buddha"])
+                        choices=["temple", "dtu", "herzjesu", "buddha", "skull"])
     parser.add_argument("--config", default="default", help="preset or YAML file (sfm section is used)")
     parser.add_argument("--keep", type=Path, help="keep workspaces under this folder")
+    parser.add_argument("--no-forward", action="store_true", help="skip timing the official MVSTER forward")
+    parser.add_argument("--json", type=Path, help="results file (default bench/results/sfm_<config>.json)")
     args = parser.parse_args(argv)
     from mvs_pipeline.log import setup_console
 
@@ -111,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         "herzjesu": ("strecha_herzjesu_p25", lambda d: d / "images",
                      lambda d, names: strecha_centers(d / "cameras", names)),
         "buddha": ("buddha_gray", lambda d: d / "images", lambda d, names: projection_centers(d / "cameras", names)),
+        "skull": ("skull_cameramoves_flash", lambda d: d / "images", lambda d, names: {}),
     }
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -123,11 +160,22 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             rows.append(run_dataset(key, photos_fn(data), lambda names, d=data, f=ref_fn: f(d, names),
                                     args.config, root / key))
+    forward = None if args.no_forward else official_forward_s()
     print(f"\n{'dataset':8s} {'registered':>10s} {'points':>7s} {'rms % radius':>12s} {'max % radius':>12s} "
-          f"{'time s':>7s}")
+          f"{'time s':>7s} {'forwards':>8s}")
     for r in rows:
-        print(f"{r['dataset']:8s} {r['registered']:>5d}/{r['total']:<4d} {r['points']:>7d} {r['rms_pct']:>12.3f} "
-              f"{r['max_pct']:>12.3f} {r['time_s']:>7.1f}")
+        r["forwards"] = r["time_s"] / forward if forward else None
+        print(f"{r['dataset']:8s} {r['registered']:>5d}/{r['total']:<4d} {r['points']:>7d} "
+              f"{r.get('rms_pct', math.nan):>12.3f} {r.get('max_pct', math.nan):>12.3f} {r['time_s']:>7.1f} "
+              f"{r['forwards'] or math.nan:>8.1f}")
+    if forward:
+        print(f"official MVSTER forward, 5 views 512x640: {forward:.2f} s (this run)")
+    for r in rows:
+        print_steps(r)
+    out = args.json or REPO / "bench" / "results" / f"sfm_{Path(args.config).stem}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"config": args.config, "official_forward_s": forward, "rows": rows}, indent=1))
+    print(f"results: {out}")
     return 0
 
 

@@ -107,6 +107,12 @@ class Workspace:
         return self.sfm_dir / "retrieval_deep.jsonl"
 
     @property
+    def matching_stats_path(self) -> Path:
+        """What each matching round (exhaustive, retrieval, expansion, bridge, ...) took per step and how
+        many of its pairs verification kept or rejected."""
+        return self.sfm_dir / "matching.json"
+
+    @property
     def models_json_path(self) -> Path:
         """The photos of every model the mapper found (the kept one first), and why it stopped early
         when it did."""

@@ -87,6 +87,12 @@ class SfmConfig:
     pair at 8000 features. auto: only when images have at most guided_max_features features on average."""
     guided_max_features: int = 3000
     """matcher guided_matching=auto: the mean feature count per image up to which guided matching runs."""
+    verify_max_trials: int = 2000
+    """Geometric verification: most RANSAC trials per pair (COLMAP's default: 10,000). A pair that fails
+    verification runs to the cap, one that passes stops long before it. On DTU's 49 photos (800 px) a
+    failing pair took 349 ms at 10,000 trials and 128 ms at 2,000, a verified one 23 ms at both, and the
+    same pairs were verified (verified pairs' inlier ratio was 0.56 or more for 90 % of them, found
+    within 2,000 trials with 96 % confidence down to 0.4)."""
     sequential_overlap: int = 10
     """Sequential matcher: match each image with this many following ones (in name order)."""
     camera_model: Literal["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"] = "SIMPLE_RADIAL"
@@ -102,6 +108,8 @@ class SfmConfig:
     """Extra pycolmap FeatureExtractionOptions, e.g. {"sift.peak_threshold": 0.004}."""
     matching: dict[str, Any] = field(default_factory=dict)
     """Extra pycolmap FeatureMatchingOptions, e.g. {"sift.max_ratio": 0.85}."""
+    verification: dict[str, Any] = field(default_factory=dict)
+    """Extra pycolmap TwoViewGeometryOptions of the verification, e.g. {"ransac.max_error": 2.0}."""
     mapping: dict[str, Any] = field(default_factory=dict)
     """Extra pycolmap options of the mapper: IncrementalPipelineOptions, e.g. {"mapper.init_min_tri_angle": 8},
     or with mapper=global GlobalPipelineOptions, e.g. {"mapper.ba_num_iterations": 5}."""
@@ -122,7 +130,8 @@ class SfmConfig:
     BOUNDS: ClassVar[dict[str, Bounds]] = {
         "max_image_size": Bounds(64, 16384, also=(-1,)), "feature_max_image_size": Bounds(64, 16384),
         "max_num_features": Bounds(100, 10_000_000), "exhaustive_max_images": Bounds(2),
-        "guided_max_features": Bounds(0), "prune_min_images": Bounds(2), "sequential_overlap": Bounds(1),
+        "guided_max_features": Bounds(0), "verify_max_trials": Bounds(10, 1_000_000),
+        "prune_min_images": Bounds(2), "sequential_overlap": Bounds(1),
         "retrieval_neighbors": Bounds(1, 1000), "retrieval_expansion": Bounds(0, 1000),
         "retrieval_bridge": Bounds(0, 1000), "mapping_time_per_image": Bounds(0, lo_open=True),
         "mapping_retry_time": Bounds(0), "mapping_retry_attempts": Bounds(0, also=(-1,)),

@@ -1,15 +1,19 @@
 """Matching and geometric verification of image pairs with pycolmap, with progress and resume per
-block of pairs; the inlier counts verification left in the database."""
+block of pairs; the inlier counts verification left in the database, and what each round of
+matching took and decided (log and ``OUT/sfm/matching.json``)."""
 
 from __future__ import annotations
 
 import functools
+import json
+import time
 from collections.abc import Callable
 from pathlib import Path
 
 from ...io.atomic import write_text_atomic
 from ...log import logger
 from ...workspace import Workspace
+from . import verify
 from .colmap import colmap_log, set_options, watch_progress
 from .config import SfmConfig
 from .pairing import build_vocabulary, has_spaces, ordered, train_descriptors
@@ -60,11 +64,14 @@ def matching_options(ws: Workspace, cfg: SfmConfig, names: list[str]):
 
 
 def match(ws: Workspace, cfg: SfmConfig, names: list[str], pairs: list[tuple[str, str]], what: str) -> None:
-    """Match ``pairs`` (progress bar; pairs matched before an interruption are skipped, so a killed run
-    redoes at most one block of MATCH_BLOCK pairs)."""
+    """Match and verify ``pairs`` (progress bar; pairs matched before an interruption are skipped, so a
+    killed run redoes at most one block of MATCH_BLOCK pairs); logs what it took and how many pairs
+    verification rejected, and adds that to ``OUT/sfm/matching.json`` under ``what``."""
     import pycolmap
 
     matching, mean_features, guided = matching_options(ws, cfg, names)
+    verification = verify.verification_options(cfg)
+    t0 = time.perf_counter()
     db = pycolmap.Database.open(str(ws.database_path))
     try:
         ids = {im.name: im.image_id for im in db.read_all_images()}
@@ -81,12 +88,13 @@ def match(ws: Workspace, cfg: SfmConfig, names: list[str], pairs: list[tuple[str
         logger.info("sfm: image names with spaces: matching with pycolmap's own %s pairing", what)
         with colmap_log(ws.colmap_log_path):
             if what == "exhaustive":
-                pycolmap.match_exhaustive(ws.database_path, matching_options=matching, device=pycolmap.Device.cpu)
+                pycolmap.match_exhaustive(ws.database_path, matching_options=matching,
+                                          verification_options=verification, device=pycolmap.Device.cpu)
             else:
                 seq = pycolmap.SequentialPairingOptions()
                 seq.overlap = cfg.sequential_overlap
                 pycolmap.match_sequential(ws.database_path, matching_options=matching, pairing_options=seq,
-                                          device=pycolmap.Device.cpu)
+                                          verification_options=verification, device=pycolmap.Device.cpu)
         return
     if not todo:
         return
@@ -101,8 +109,16 @@ def match(ws: Workspace, cfg: SfmConfig, names: list[str], pairs: list[tuple[str
     with colmap_log(ws.colmap_log_path), watch_progress(
             lambda: max(0, blocks() - 1) * MATCH_BLOCK, len(todo), f"sfm: matching ({what})"):
         pycolmap.match_image_pairs(ws.database_path, matching_options=matching, pairing_options=pairing,
-                                   device=pycolmap.Device.cpu)
+                                   verification_options=verification, device=pycolmap.Device.cpu)
     list_path.unlink(missing_ok=True)
+    elapsed = time.perf_counter() - t0
+    floor = int(verification.min_num_inliers)
+    found = verify.outcome(ws.database_path, todo, floor)
+    logger.info("sfm: %s: %d pairs matched and verified in %.1f s (%.0f ms a pair%s): %d verified, %d rejected by "
+                "verification (RANSAC of at most %d trials), %d with fewer than %d matches", what, found.pairs,
+                elapsed, 1000 * elapsed / max(1, found.pairs), ", guided" if guided else "", found.verified,
+                found.failed, verification.ransac.max_num_trials, found.below_floor, floor)
+    _add_record(ws, what, {**found.record(), "time_s": elapsed, "guided": guided})
 
 
 MATCH_BLOCK = 64
@@ -142,6 +158,7 @@ def match_vocabtree(ws: Workspace, cfg: SfmConfig, names: list[str]) -> None:
                      train_descriptors(cfg, len(names)), cfg.seed, cfg.num_threads,
                      functools.partial(colmap_log, ws.colmap_log_path))
     matching, _, _ = matching_options(ws, cfg, names)
+    verification = verify.verification_options(cfg)
     pairing = pycolmap.VocabTreePairingOptions()
     pairing.vocab_tree_path = vocab
     pairing.num_images = cfg.retrieval_neighbors + 1
@@ -150,4 +167,22 @@ def match_vocabtree(ws: Workspace, cfg: SfmConfig, names: list[str]) -> None:
     logger.info("sfm: image names with spaces: matching with pycolmap's own vocab-tree pairing")
     with colmap_log(ws.colmap_log_path):
         pycolmap.match_vocabtree(ws.database_path, matching_options=matching, pairing_options=pairing,
-                                 device=pycolmap.Device.cpu)
+                                 verification_options=verification, device=pycolmap.Device.cpu)
+
+
+def _add_record(ws: Workspace, what: str, row: dict) -> None:
+    """Add a matching call's counts and time to ``OUT/sfm/matching.json`` (summed by ``what``: a resumed
+    round adds what the rerun did)."""
+    record = matching_record(ws)
+    old = record.get(what, {})
+    record[what] = {k: (v if isinstance(v, bool) else round(old.get(k, 0) + v, 2)) for k, v in row.items()}
+    write_text_atomic(ws.matching_stats_path, json.dumps(record, indent=1))
+
+
+def matching_record(ws: Workspace) -> dict:
+    """``OUT/sfm/matching.json``: per round of matching (exhaustive, retrieval, expansion, bridge, ...) its
+    pairs, how many verification kept and rejected, and the seconds it took."""
+    try:
+        return json.loads(ws.matching_stats_path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return {}

@@ -135,7 +135,7 @@ def _clear_outputs(ws: Workspace) -> None:
             shutil.rmtree(path)
     for path in (ws.database_path, ws.known_views_path, ws.frames_json_path, ws.vocab_tree_path,
                  ws.vocab_tree_path.with_suffix(".json"), ws.retrieval_path, ws.retrieval_deep_path,
-                 ws.models_json_path):
+                 ws.models_json_path, ws.matching_stats_path):
         path.unlink(missing_ok=True)
 
 
@@ -221,7 +221,9 @@ def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], groups: list[c
 
     staged = ws.sfm_input_dir
     mapping.mapper_options(cfg, len(names))  # a bad sfm.mapping key fails now, not after the matching
+    t0 = time.perf_counter()
     features.extract(ws, cfg, staged, names, groups)
+    features_s = time.perf_counter() - t0
     choice = sfm_pairing.choose_pairing(len(names), cfg.matcher, auto_matcher, cfg.exhaustive_max_images)
     logger.info("sfm: %s pairing of %d images (%s)", choice.method, len(names), choice.reason)
     t0 = time.perf_counter()
@@ -267,8 +269,14 @@ def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], groups: list[c
             "take more overlapping photos (60-80% overlap, textured surfaces), try --config high, "
             "or sfm.intrinsics: shared if all photos come from one camera"
         )
+    t0 = time.perf_counter()
     _undistort(ws, cfg, ws.sfm_model_dir, staged)
+    steps = {"features": features_s, "pairing_and_matching": pairing["pairing_and_matching_s"], "mapping": mapping_s,
+             "undistortion": time.perf_counter() - t0}
+    logger.info("sfm: took %s", ", ".join(f"{k.replace('_', ' ')} {v:.1f} s" for k, v in steps.items()))
     return {
+        "steps_s": {k: round(v, 2) for k, v in steps.items()},
+        "matching_steps": matching.matching_record(ws),
         "num_images": len(names),
         "num_registered": len(registered),
         "registered": registered,

@@ -53,6 +53,12 @@ def test_temple_small_registers_and_aligns(temple_small):
     assert max(rec.cameras[1].width, rec.cameras[1].height) <= 480
     log = ws.colmap_log_path.read_text()
     assert "Feature extraction" in log and "incremental" in log.lower()
+    # what each step took, and what verification made of the pairs (OUT/sfm/matching.json)
+    assert set(summary["steps_s"]) == {"features", "pairing_and_matching", "mapping", "undistortion"}
+    assert all(v >= 0 for v in summary["steps_s"].values())
+    stats = summary["matching_steps"]["exhaustive"]
+    assert stats["pairs"] == 16 * 15 // 2 and stats["verified"] + stats["failed"] + stats["below_floor"] == 120
+    assert stats["verified"] >= 15 and stats["time_s"] > 0
 
 
 def test_benchmark_camera_readers(tmp_path):
