@@ -150,7 +150,8 @@ def run_one(photos: Path, truth: dict, out: Path, config: str, overrides: dict) 
     return {"pairing": pairing.get("method", summary["matcher"]), "pairs": pairing.get("pairs"),
             "registered": summary["num_registered"], "total": summary["num_images"], "rms_pct": rms,
             "max_pct": worst, "time_s": wall, "matching_s": pairing.get("pairing_and_matching_s"),
-            "mapping_s": summary.get("mapping_s")}
+            "mapping_s": summary.get("mapping_s"), "steps_s": summary.get("steps_s"),
+            "matching": summary.get("matching_steps")}
 
 
 def main(argv: list[str] | None = None) -> int:
