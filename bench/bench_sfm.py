@@ -122,10 +122,10 @@ def print_steps(row: dict) -> None:
     steps = row.get("steps_s") or {}
     print(f"{row['dataset']}: " + ", ".join(f"{k.replace('_', ' ')} {v:.1f} s" for k, v in steps.items()))
     for what, st in (row.get("matching") or {}).items():
-        print(f"  {what}: {st['pairs']} pairs {st['total_s']:.1f} s ({1000 * st['total_s'] / max(1, st['pairs']):.0f} "
-              f"ms a pair; read {st['read_s']:.1f}, match {st['match_s']:.1f}, verify {st['verify_s']:.1f}, guided "
-              f"{st['guided_s']:.1f} s); {st['verified']} verified, {st['failed']} failed, {st['early_rejected']} "
-              "rejected before RANSAC")
+        print(f"  {what}: {st['pairs']} pairs matched and verified in {st['time_s']:.1f} s "
+              f"({1000 * st['time_s'] / max(1, st['pairs']):.0f} ms a pair{', guided' if st.get('guided') else ''}): "
+              f"{st['verified']} verified, {st['failed']} rejected by RANSAC, {st['below_floor']} below the "
+              "inlier floor")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -170,11 +170,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['forwards'] or math.nan:>8.1f}")
     if forward:
         print(f"official MVSTER forward, 5 views 512x640: {forward:.2f} s (this run)")
-    for r in rows:
-        print_steps(r)
     out = args.json or REPO / "bench" / "results" / f"sfm_{Path(args.config).stem}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"config": args.config, "official_forward_s": forward, "rows": rows}, indent=1))
+    for r in rows:
+        print_steps(r)
     print(f"results: {out}")
     return 0
 

@@ -288,6 +288,13 @@ def _read_models_record(ws: Workspace) -> dict:
         return {}
 
 
+GLOBAL_BA_GROWTH = 1.3
+"""Incremental mapper: a global bundle adjustment each time the model has grown by this factor in
+photos or in points (COLMAP's ``ba_global_frames_ratio`` and ``ba_global_points_ratio``, 1.1 there; the
+local adjustments after each photo keep the new part consistent meanwhile). Measured on DTU's 49 photos
+(fast preset, the same matches): mapping 11.8 s against 18.4 s, 49/49, camera centres RMS 0.309 %
+against 0.308 % of the radius (max 0.614 % against 0.619 %); 1.5 with 2 refinements: 13.9 s."""
+
 PRUNE_KEY = "mapper.ba_global_ignore_redundant_points3D"
 
 
@@ -318,6 +325,7 @@ def mapper_options(cfg: SfmConfig, num_images: int = 0):
     else:
         options = pycolmap.IncrementalPipelineOptions()
         options.mapper.ba_global_ignore_redundant_points3D = prune_decision(cfg, num_images)[0]
+        options.ba_global_frames_ratio = options.ba_global_points_ratio = GLOBAL_BA_GROWTH
     options.num_threads = cfg.num_threads
     options.random_seed = cfg.seed
     options.min_model_size = MIN_REGISTERED

@@ -135,3 +135,12 @@ def test_two_scenes_unbounded_map_both(tmp_path):
     assert summary["models"][:2] == [len(larger), len(smaller)]
     assert all(r["model"] == 2 and r["reason"].startswith(f"in model 2 ({len(smaller)} photos)")
                for r in summary["left_out_reasons"].values())
+
+
+def test_global_adjustments_every_30_percent_of_growth_unless_overridden():
+    options = mapping.mapper_options(sfm.SfmConfig(), 49)
+    assert options.ba_global_frames_ratio == pytest.approx(mapping.GLOBAL_BA_GROWTH)
+    assert options.ba_global_points_ratio == pytest.approx(mapping.GLOBAL_BA_GROWTH)
+    mine = mapping.mapper_options(from_dict(sfm.SfmConfig, {"mapping": {"ba_global_frames_ratio": 1.1}}), 49)
+    assert mine.ba_global_frames_ratio == pytest.approx(1.1)
+    assert mine.ba_global_points_ratio == pytest.approx(mapping.GLOBAL_BA_GROWTH)
