@@ -91,8 +91,8 @@ class SfmConfig:
     """Geometric verification: most RANSAC trials per pair (COLMAP's default: 10,000). A pair that fails
     verification runs to the cap, one that passes stops long before it. On DTU's 49 photos (800 px) a
     failing pair took 349 ms at 10,000 trials and 128 ms at 2,000, a verified one 23 ms at both, and the
-    same pairs were verified (verified pairs' inlier ratio was 0.56 or more for 90 % of them, found
-    within 2,000 trials with 96 % confidence down to 0.4)."""
+    same pairs of a sample of 50 were verified (verified pairs: median 89 inliers of 120 putative
+    matches; 2,000 trials find an inlier ratio of 0.4 with 96 % probability)."""
     sequential_overlap: int = 10
     """Sequential matcher: match each image with this many following ones (in name order)."""
     camera_model: Literal["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"] = "SIMPLE_RADIAL"

@@ -4,8 +4,8 @@
 A pair that fails verification costs its RANSAC's whole trial budget: no model reaches the inlier
 ratio that would stop it early. On DTU's 49 photos at 800 px (3,657 SIFT per photo) a failing pair
 took 349 ms at COLMAP's cap of 10,000 trials, 128 ms at 2,000 and 68 ms at 1,000, a verified pair 23 ms
-at any of them (its inlier ratio, 0.56 at the 10th percentile, stops the RANSAC after a few hundred
-trials), with the same pairs verified. ``sfm.verify_max_trials`` sets the cap.
+at any of them (its inlier ratio stops the RANSAC long before the cap), with the same pairs of a
+sample of 50 verified. ``sfm.verify_max_trials`` sets the cap.
 """
 
 from __future__ import annotations
