@@ -19,13 +19,17 @@ class Reprojection:
 
     dist [N]: pixel distance between the reference pixel and its round trip; rel [N]: relative depth
     difference |d_back - d_ref| / d_ref; depth_back [N]: the source depth carried back into the
-    reference camera (z); valid [N] bool: the point projected inside the source map onto valid depth.
+    reference camera (z); valid [N] bool: the point projected inside the source map onto valid depth;
+    uv_src [N,2]: where the reference point lands in the source map; depth_in_src [N]: its z in the
+    source camera (<= 0 where it is behind the source).
     """
 
     dist: torch.Tensor
     rel: torch.Tensor
     depth_back: torch.Tensor
     valid: torch.Tensor
+    uv_src: torch.Tensor
+    depth_in_src: torch.Tensor
 
 
 def sample_bilinear(image: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -133,6 +137,7 @@ def forward_backward(uv_ref: torch.Tensor, depth_ref: torch.Tensor, K_ref: torch
 
     zs = affine(A[2], u, v, d, a[2])
     front = zs > 1e-9
+    depth_in_src = zs.clone()
     inv_z = zs.clamp_(min=1e-9).reciprocal_()
     us = affine(A[0], u, v, d, a[0]).mul_(inv_z)
     vs = affine(A[1], u, v, d, a[1]).mul_(inv_z)
@@ -144,7 +149,7 @@ def forward_backward(uv_ref: torch.Tensor, depth_ref: torch.Tensor, K_ref: torch
     dv = affine(B[1], us, vs, d_src, b[1]).mul_(inv_zr).sub_(v)
     dist = du.mul_(du).addcmul_(dv, dv).sqrt_()
     rel = (zr - d).abs_().div_(d)
-    return Reprojection(dist, rel, zr, front & ok & back)
+    return Reprojection(dist, rel, zr, front & ok & back, torch.stack([us, vs], 1), depth_in_src)
 
 
 def static_agreement(rep: Reprojection, max_reproj_px: float = 1.0, max_rel_depth: float = 0.01) -> torch.Tensor:

@@ -74,6 +74,21 @@ class FuseConfig:
     """Static mode: a pixel is also kept when one source agrees within this share of both thresholds
     (0 = off): a surface only two photos see (the ground at the edge of the frames) is kept where the
     two agree very closely."""
+    free_space_views: int = 0
+    """Visibility: drop a point when at least this many of its sources see a confident surface (their
+    confidence > min_confidence) behind it by more than ``free_space_margin``: they see through where the
+    point would be, so it floats in free space (0 = off)."""
+    free_space_margin: float = 0.01
+    """Visibility: the relative depth by which a source's surface must lie behind a point to see through it."""
+    edge_px: int = 0
+    """Silhouettes: drop pixels within this many pixels of an edge of the reference's confident depth (an
+    invalid or unconfident neighbour, or a depth jump > ``edge_jump``), where the NCC window fattens the
+    nearer surface across a silhouette (0 = off)."""
+    edge_rule: Literal["pair", "all"] = "pair"
+    """Silhouettes: 'pair' drops only the edge pixels that the one-source rule (``pair_factor``) would keep,
+    'all' every edge pixel within ``edge_px``."""
+    edge_jump: float = 0.03
+    """Silhouettes: the relative depth difference between neighbours that makes an edge."""
     dynamic_px_per_level: float = 0.25
     """Dynamic mode: level n accepts reprojection error < n * this (px)."""
     dynamic_rel_per_level: float = 1.0 / 1300.0
@@ -97,6 +112,8 @@ class FuseConfig:
         "min_confidence": Bounds(0, 1, hi_open=True), "max_reproj_px": Bounds(0, lo_open=True),
         "max_rel_depth": Bounds(0, 1, lo_open=True), "min_views": Bounds(1), "tight_views": Bounds(0),
         "tight_factor": Bounds(0, 1, lo_open=True), "pair_factor": Bounds(0, 1),
+        "free_space_views": Bounds(0), "free_space_margin": Bounds(0, 1), "edge_px": Bounds(0, 64),
+        "edge_jump": Bounds(0, 1, lo_open=True),
         "dynamic_px_per_level": Bounds(0, lo_open=True), "dynamic_rel_per_level": Bounds(0, 1, lo_open=True),
         "dynamic_max_level": Bounds(2), "max_sources": Bounds(0),
         "cache_maps": Bounds(2), "num_threads": Bounds(0, 1024),
@@ -118,6 +135,7 @@ class DepthView:
     K: torch.Tensor              # [3,3] at (h,w)
     cam_from_world: torch.Tensor  # [4,4]
     prepared: torch.Tensor | None = None  # [1,2,h,w] depth + validity for sampling
+    confidence: torch.Tensor | None = None  # [h,w], for the free-space test (None: every depth trusted)
 
     def __post_init__(self) -> None:
         if self.prepared is None:
@@ -125,24 +143,44 @@ class DepthView:
 
             self.prepared = prepare_depth(self.depth)
 
+    def trusted(self, min_confidence: float) -> torch.Tensor:
+        """[1,2,h,w] the depth where the confidence is above ``min_confidence`` (0 elsewhere) + validity."""
+        if self.confidence is None:
+            return self.prepared
+        import torch
 
-def view_of(cam: PinholeCamera, depth: np.ndarray) -> DepthView:
-    """A depth map [h,w] (non-finite or <= 0 = none) with ``cam`` scaled to the map's size; a map whose
-    aspect cannot belong to the camera's image is refused."""
+        from ..geometry.consistency import prepare_depth
+
+        return prepare_depth(torch.where(self.confidence > min_confidence, self.depth, 0.0))
+
+
+def view_of(cam: PinholeCamera, depth: np.ndarray, confidence: np.ndarray | None = None) -> DepthView:
+    """A depth map [h,w] (non-finite or <= 0 = none) with ``cam`` scaled to the map's size and its
+    confidence [h,w] if given; a map whose aspect cannot belong to the camera's image is refused."""
     import torch
 
     cam.check_map_size(depth.shape)
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+    conf = None
+    if confidence is not None:
+        if confidence.shape != depth.shape:
+            raise InputError(f"confidence map is {confidence.shape[1]}x{confidence.shape[0]} but depth map is "
+                             f"{depth.shape[1]}x{depth.shape[0]}")
+        conf = torch.from_numpy(np.nan_to_num(confidence, nan=0.0).astype(np.float32))
     return DepthView(torch.from_numpy(depth), torch.from_numpy(cam.K_at(*depth.shape)),
-                     torch.from_numpy(cam.cam_from_world))
+                     torch.from_numpy(cam.cam_from_world), confidence=conf)
 
 
-def load_view(ws: Workspace, cameras: dict[str, PinholeCamera], name: str) -> DepthView | None:
-    """The depth map of ``name`` with its camera at the map's size; None without map or camera."""
+def load_view(ws: Workspace, cameras: dict[str, PinholeCamera], name: str,
+              with_confidence: bool = False) -> DepthView | None:
+    """The depth map of ``name`` with its camera at the map's size (and its confidence map); None without
+    map or camera."""
     path = ws.depth_path(name)
     if not path.is_file() or name not in cameras:
         return None
-    return view_of(cameras[name], load_map(path))
+    depth = load_map(path)
+    conf = _load_confidence(ws, name, depth.shape) if with_confidence else None
+    return view_of(cameras[name], depth, conf)
 
 
 def load_mask(mask_dir: Path, name: str, shape: tuple[int, int]) -> np.ndarray:
@@ -194,6 +232,7 @@ def filter_reference(ref: DepthView, conf: np.ndarray, sources: list[DepthView],
     from ..geometry.camera import backproject_pixels, transform_points
     from ..geometry.consistency import dynamic_keep, dynamic_levels, forward_backward, static_agreement
     from ..geometry.normals import normals_from_depth
+    from ..geometry.visibility import near_edges, sees_past
 
     depth = ref.depth
     h, w = depth.shape
@@ -215,6 +254,7 @@ def filter_reference(ref: DepthView, conf: np.ndarray, sources: list[DepthView],
     agree = torch.zeros(len(idx), dtype=torch.int16)
     tight = torch.zeros(len(idx), dtype=torch.int16)
     pair = torch.zeros(len(idx), dtype=torch.bool)
+    seen_through = torch.zeros(len(idx), dtype=torch.int16)
     if cfg.geometric == "dynamic":
         levels = torch.arange(2, max(2, min(cfg.dynamic_max_level, n_src)) + 1)
         level_counts = torch.zeros((len(levels), len(idx)), dtype=torch.int16)
@@ -237,6 +277,8 @@ def filter_reference(ref: DepthView, conf: np.ndarray, sources: list[DepthView],
                 pair |= static_agreement(rep, f * cfg.max_reproj_px, f * cfg.max_rel_depth)
         agree += ok
         depth_sum += torch.where(ok, rep.depth_back, torch.zeros_like(d_ref))
+        if cfg.free_space_views:
+            seen_through += sees_past(rep, src.trusted(cfg.min_confidence), cfg.free_space_margin)
     if cfg.geometric == "dynamic":
         need = int(levels[0]) if n_src >= 2 else 1
         keep = dynamic_keep(level_counts, levels) if n_src >= 2 else agree >= 1
@@ -245,7 +287,18 @@ def filter_reference(ref: DepthView, conf: np.ndarray, sources: list[DepthView],
         keep = agree >= need
         if cfg.tight_views and cfg.tight_views < need:
             keep |= tight >= cfg.tight_views
+        strict = keep.clone()
         keep |= pair
+        if cfg.edge_px:
+            confident = torch.where(alive, depth, torch.zeros_like(depth))
+            at_edge = near_edges(confident, cfg.edge_px, cfg.edge_jump).reshape(-1)[idx]
+            dropped = keep & at_edge & (~strict if cfg.edge_rule == "pair" else torch.ones_like(keep))
+            counts["removed_at_edges"] = int(dropped.sum())
+            keep &= ~dropped
+    if cfg.free_space_views:
+        dropped = keep & (seen_through >= cfg.free_space_views)
+        counts["removed_free_space"] = int(dropped.sum())
+        keep &= ~dropped
     if n_src == 0:
         keep = torch.zeros_like(keep)
     counts["after_geometric"] = int(keep.sum())
@@ -319,7 +372,8 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
         raise InputError(f"depth map(s) for {missing[0]} (and {len(missing) - 1} more) have no camera in "
                          f"{ws.sparse_dir}; the sparse model and depth maps do not match")
     # each source map is read from disk about once
-    cache = LRUCache(lambda n: load_view(ws, model.cameras, n), cfg.cache_maps)
+    cache = LRUCache(lambda n: load_view(ws, model.cameras, n, with_confidence=cfg.free_space_views > 0),
+                     cfg.cache_maps)
     totals = dict.fromkeys(STEPS, 0)
     per_image: dict[str, dict[str, Any]] = {}
     notes: list[str] = []
@@ -349,8 +403,8 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
             writer.append(res.xyz, res.colors, res.normals, confidence=res.confidence, views=res.views)
             if cfg.write_masks:
                 write_bytes_atomic(ws.filter_mask_path(name), _encode_png(res.mask))
-            for k in STEPS:
-                totals[k] += res.counts[k]
+            for k, n in res.counts.items():
+                totals[k] = totals.get(k, 0) + n
             per_image[name] = {**res.counts, "sources": len(sources), "min_views": res.min_views}
             logger.info("fuse: %s: %d px -> photometric %d -> geometric %d -> mask/bbox %d (%d sources)",
                         name, *(res.counts[k] for k in STEPS), len(sources))
@@ -365,6 +419,10 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
                        min(lowered.values()))
     logger.info("fuse: total %d px -> photometric %d -> geometric %d -> mask/bbox %d points in %s",
                 *(totals[k] for k in STEPS), ws.fused_ply_path)
+    for key, why in (("removed_at_edges", f"within {cfg.edge_px} px of a silhouette or depth edge ({cfg.edge_rule})"),
+                     ("removed_free_space", f"seen through by >= {cfg.free_space_views} source(s)")):
+        if key in totals:
+            logger.info("fuse: the geometric step removed %d point(s) %s", totals[key], why)
     return {"points": totals["after_mask_bbox"], "totals": totals, "images": per_image, "notes": notes,
             "min_views_lowered": lowered,
             "ply": str(ws.fused_ply_path), "geometric": cfg.geometric}

@@ -263,3 +263,68 @@ def test_normals_of_a_tilted_plane():
     n, ok = normals_from_depth(depth, K)
     assert not ok[:, :20].any() and ok[:, 21:].all()
     assert torch.allclose(n[:, 25], n_true.expand(30, 3), atol=1e-4)
+
+
+def _floater_views(src_conf: float = 1.0):
+    """A wall at depth 4 seen by a reference and three sources shifted along x, and a floating 7x7 patch at
+    depth 2 in the reference that the first source also has (so one source agrees with it exactly) while
+    the other two see the wall through it."""
+    from mvs_pipeline.geometry.intrinsics import PinholeCamera
+    from mvs_pipeline.stages.fuse import view_of
+
+    f, c, n = 20.0, 15.0, 31
+    K = np.array([[f, 0, c], [0, f, c], [0, 0, 1]])
+
+    def cam(tx: float) -> PinholeCamera:
+        T = np.eye(4)
+        T[0, 3] = -tx
+        return PinholeCamera(name=f"c{tx}", K=K, cam_from_world=T, width=n, height=n)
+
+    ref = np.full((n, n), 4.0, np.float32)
+    ref[12:19, 12:19] = 2.0
+    first = np.full((n, n), 4.0, np.float32)
+    first[12:19, 10:17] = 2.0  # the same patch seen from x = 0.2: shifted by f * 0.2 / 2 = 2 px
+    sources = [view_of(cam(tx), d, np.full((n, n), src_conf, np.float32))
+               for tx, d in ((0.2, first), (-0.2, np.full((n, n), 4.0, np.float32)),
+                             (0.4, np.full((n, n), 4.0, np.float32)))]
+    return view_of(cam(0.0), ref), np.ones((n, n), np.float32), sources
+
+
+def test_free_space_removes_a_floater_that_one_source_confirms():
+    from mvs_pipeline.stages.fuse import filter_reference
+
+    ref, conf, sources = _floater_views()
+    patch = np.zeros((31, 31), bool)
+    patch[12:19, 12:19] = True
+    plain = filter_reference(ref, conf, sources, FuseConfig())
+    assert plain.mask[patch].all()  # the pair rule keeps the floater
+    for views in (1, 2):
+        res = filter_reference(ref, conf, sources, FuseConfig(free_space_views=views))
+        assert not res.mask[patch].any() and res.counts["removed_free_space"] == patch.sum()
+        assert (res.mask == (plain.mask & ~patch)).all()  # the wall, occluded or not, stays
+    assert filter_reference(ref, conf, sources, FuseConfig(free_space_views=3)).mask[patch].all()
+    # a source's unconfident depth is no evidence of free space
+    ref, conf, untrusted = _floater_views(src_conf=0.2)
+    assert filter_reference(ref, conf, untrusted, FuseConfig(free_space_views=1)).mask[patch].all()
+    with pytest.raises(ValueError, match="free_space_views"):
+        FuseConfig(free_space_views=-1)
+
+
+def test_edge_filter_drops_one_source_pixels_at_silhouettes():
+    from mvs_pipeline.stages.fuse import filter_reference
+
+    ref, conf, sources = _floater_views()
+    plain = filter_reference(ref, conf, sources, FuseConfig())
+    res = filter_reference(ref, conf, sources, FuseConfig(edge_px=1))
+    inner = np.zeros((31, 31), bool)
+    inner[14:17, 14:17] = True
+    ring = np.zeros((31, 31), bool)
+    ring[12:19, 12:19] = True
+    ring &= ~inner
+    # the patch's border pixels (kept by one source alone) go, its interior and the wall (kept by two
+    # tightly agreeing sources) stay
+    assert res.mask[inner].all() and not res.mask[ring].any()
+    assert (res.mask == (plain.mask & ~ring)).all() and res.counts["removed_at_edges"] == ring.sum()
+    # 'all' also drops the wall's pixels beside the patch
+    every = filter_reference(ref, conf, sources, FuseConfig(edge_px=1, edge_rule="all"))
+    assert not every.mask[12:19, 11].any() and every.mask[12:19, 9].all()

@@ -82,7 +82,7 @@ def label_maps(names: list[str], views: dict[str, ViewInfo], cameras: dict[str, 
         if maps is None or name not in cameras:
             return None
         depth, conf = maps
-        return view_of(cameras[name], depth), np.nan_to_num(conf, nan=0.0).astype(np.float32)
+        return view_of(cameras[name], depth, conf), np.nan_to_num(conf, nan=0.0).astype(np.float32)
 
     cache = LRUCache(view, 24)
     for name in names:
