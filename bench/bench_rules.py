@@ -72,7 +72,7 @@ def candidates(ws: Workspace) -> dict[str, np.ndarray]:
         conf = torch.from_numpy(np.nan_to_num(load_map(ws.conf_path(n)), nan=0.0))
         d = torch.where(conf > MIN_CONF, maps[n].depth, torch.zeros_like(maps[n].depth))
         trusted[n] = d
-    out: dict[str, list] = {k: [] for k in ("xyz", "ratios", "n_src", "viol", "edge", "conf")}
+    out: dict[str, list] = {k: [] for k in ("xyz", "ratios", "n_src", "viol", "edge", "edge_inv", "conf")}
     for name in names:
         ref = maps[name]
         conf = torch.from_numpy(np.nan_to_num(load_map(ws.conf_path(name)), nan=0.0))
@@ -103,17 +103,17 @@ def candidates(ws: Workspace) -> dict[str, np.ndarray]:
         cand = agree > 0
         fused = (depth_sum / (agree + 1))[cand]
         xyz = transform_points(world_from_ref.float()[None], backproject_pixels(uv[cand], fused, ref.K)[None])[0]
-        edge = torch.full((h, w), 99, dtype=torch.int16)
         conf_depth = torch.where(alive, depth, torch.zeros_like(depth))
-        for radius in reversed(EDGE_RADII):
-            edge[near_edges(conf_depth, radius)] = radius
-        edge[near_edges(conf_depth, 0)] = 0
+        for key, jump in (("edge", 0.03), ("edge_inv", float("inf"))):
+            edge = torch.full((h, w), 99, dtype=torch.int16)
+            for radius in (*reversed(EDGE_RADII), 0):
+                edge[near_edges(conf_depth, radius, jump)] = radius
+            out[key].append(edge.reshape(-1)[idx[cand]].numpy())
         ratios = torch.sort(ratios[:, cand], 0).values.T
         out["xyz"].append(xyz.numpy())
         out["ratios"].append(np.pad(ratios.numpy(), ((0, 0), (0, 10 - ratios.shape[1])), constant_values=np.inf))
         out["n_src"].append(np.full(int(cand.sum()), len(srcs)))
         out["viol"].append(viol[:, cand].T.numpy())
-        out["edge"].append(edge.reshape(-1)[idx[cand]].numpy())
         out["conf"].append(conf.reshape(-1)[idx[cand]].numpy())
     return {k: np.concatenate(v) for k, v in out.items()}
 
@@ -124,9 +124,12 @@ def agreeing(c: dict, factor: float) -> np.ndarray:
 
 
 def keep_rule(c: dict, min_views: int = 4, tight_views: int = 2, tight_factor: float = 0.5,
-              pair_factor: float = 0.25, pair_edge: int = 0, edge_all: int = 0, fs: int = 0,
-              fs_margin: int = 0, pair_conf: float = 0.0, fs_pair_only: bool = False) -> np.ndarray:
-    """Keep mask [N] of a static rule with the extra filters this bench tries."""
+              pair_factor: float = 0.25, pair_edge: int = -1, edge_all: int = -1, fs: int = 0,
+              fs_margin: int = 0, pair_conf: float = 0.0, fs_pair_only: bool = False,
+              edge_key: str = "edge") -> np.ndarray:
+    """Keep mask [N] of a static rule with the extra filters this bench tries (edge radii: -1 = off, r =
+    drop the points within r px of an edge; ``edge_key`` 'edge_inv': edges of the confident region only,
+    no depth jumps)."""
     need = np.minimum(min_views, c["n_src"])
     strict = agreeing(c, 1.0) >= need
     keep = strict.copy()
@@ -134,15 +137,15 @@ def keep_rule(c: dict, min_views: int = 4, tight_views: int = 2, tight_factor: f
         keep |= (tight_views < need) & (agreeing(c, tight_factor) >= tight_views)
     if pair_factor:
         pair = (agreeing(c, pair_factor) >= 1) & ~keep
-        if pair_edge:
-            pair &= c["edge"] > pair_edge
+        if pair_edge >= 0:
+            pair &= c[edge_key] > pair_edge
         if pair_conf:
             pair &= c["conf"] > pair_conf
         if fs and fs_pair_only:
             pair &= c["viol"][:, fs_margin] < fs
         keep |= pair
-    if edge_all:
-        keep &= c["edge"] > edge_all
+    if edge_all >= 0:
+        keep &= c[edge_key] > edge_all
     if fs and not fs_pair_only:
         keep &= c["viol"][:, fs_margin] < fs
     return keep
@@ -158,8 +161,19 @@ RULES = {
     "pair_edge2": {"pair_edge": 2},
     "pair_edge4": {"pair_edge": 4},
     "pair_conf0.8": {"pair_conf": 0.8},
+    "edge0": {"edge_all": 0},
     "edge1": {"edge_all": 1},
     "edge2": {"edge_all": 2},
+    "edge3": {"edge_all": 3},
+    "inv_edge0": {"edge_all": 0, "edge_key": "edge_inv"},
+    "inv_edge1": {"edge_all": 1, "edge_key": "edge_inv"},
+    "inv_edge2": {"edge_all": 2, "edge_key": "edge_inv"},
+    "inv_pair_edge1": {"pair_edge": 1, "edge_key": "edge_inv"},
+    "inv_edge1_pf0.15": {"edge_all": 1, "edge_key": "edge_inv", "pair_factor": 0.15},
+    "pair_edge1": {"pair_edge": 1},
+    "edge0_pair_edge2": {"edge_all": 0, "pair_edge": 2},
+    "edge1_pf0.1": {"edge_all": 1, "pair_factor": 0.1},
+    "edge1_pf0": {"edge_all": 1, "pair_factor": 0.0},
     "fs1": {"fs": 1},
     "fs2": {"fs": 2},
     "fs1_m3": {"fs": 1, "fs_margin": 1},
@@ -192,6 +206,7 @@ def classes(c: dict, err: np.ndarray, keep: np.ndarray) -> dict:
     tight = ~strict & ((2 < need) & (agreeing(c, 0.5)[keep] >= 2))
     labels = {"rule": np.where(strict, "min_views", np.where(tight, "tight", "pair")),
               "edge px": np.minimum(c["edge"][keep], 6).astype(str),
+              "edge px (no jumps)": np.minimum(c["edge_inv"][keep], 6).astype(str),
               "violations 1%": np.minimum(c["viol"][keep, 0], 3).astype(str),
               "violations 3%": np.minimum(c["viol"][keep, 1], 3).astype(str)}
     out = {}

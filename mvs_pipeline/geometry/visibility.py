@@ -39,8 +39,9 @@ def sees_past(rep: Reprojection, depth_src: torch.Tensor, margin: float = 0.01) 
 
 def depth_edges(depth: torch.Tensor, max_jump: float = 0.03) -> torch.Tensor:
     """Edge pixels [H,W] bool of a depth map [H,W] (0 = invalid): valid pixels with an invalid
-    8-neighbour or an 8-neighbour whose depth differs from theirs by more than ``max_jump`` relative to
-    the nearer of the two. The map's own border is not an edge (it is no silhouette).
+    8-neighbour or a valid 8-neighbour whose depth differs from theirs by more than ``max_jump`` relative
+    to the nearer of the two (``inf``: no jump makes an edge). The map's own border is not an edge (it is
+    no silhouette).
 
     >>> d = torch.ones(5, 5); d[:, 3:] = 2.0
     >>> depth_edges(d)[2].tolist()
@@ -51,13 +52,15 @@ def depth_edges(depth: torch.Tensor, max_jump: float = 0.03) -> torch.Tensor:
     if max_jump < 0:
         raise ValueError(f"depth_edges needs max_jump >= 0, got {max_jump}")
     valid = depth > 0
-    # an invalid neighbour counts as infinitely far for the max and as zero for the min, so a valid
-    # pixel beside one is an edge; the border is replicated, so it is not
-    far = torch.where(valid, depth, torch.full_like(depth, torch.finfo(depth.dtype).max))
-    dmax = F.max_pool2d(F.pad(far[None, None], (1, 1, 1, 1), mode="replicate"), 3, stride=1)[0, 0]
-    near = torch.where(valid, depth, torch.zeros_like(depth))
-    dmin = -F.max_pool2d(F.pad(-near[None, None], (1, 1, 1, 1), mode="replicate"), 3, stride=1)[0, 0]
-    return valid & ((dmax > depth * (1.0 + max_jump)) | (dmin * (1.0 + max_jump) < depth))
+
+    def pool(x: torch.Tensor) -> torch.Tensor:  # 3x3 max, the border replicated (so it makes no edge)
+        return F.max_pool2d(F.pad(x[None, None], (1, 1, 1, 1), mode="replicate"), 3, stride=1)[0, 0]
+
+    hole = pool((~valid).to(depth.dtype)) > 0
+    dmax = pool(torch.where(valid, depth, torch.zeros_like(depth)))
+    dmin = -pool(torch.where(valid, -depth, torch.full_like(depth, -torch.finfo(depth.dtype).max)))
+    jump = (dmax > depth * (1.0 + max_jump)) | (dmin * (1.0 + max_jump) < depth)
+    return valid & (hole | jump)
 
 
 def near_edges(depth: torch.Tensor, radius: int, max_jump: float = 0.03) -> torch.Tensor:

@@ -81,14 +81,16 @@ class FuseConfig:
     free_space_margin: float = 0.01
     """Visibility: the relative depth by which a source's surface must lie behind a point to see through it."""
     edge_px: int = 0
-    """Silhouettes: drop pixels within this many pixels of an edge of the reference's confident depth (an
-    invalid or unconfident neighbour, or a depth jump > ``edge_jump``), where the NCC window fattens the
-    nearer surface across a silhouette (0 = off)."""
-    edge_rule: Literal["pair", "all"] = "pair"
-    """Silhouettes: 'pair' drops only the edge pixels that the one-source rule (``pair_factor``) would keep,
-    'all' every edge pixel within ``edge_px``."""
+    """Silhouettes: static mode: the width in pixels of the band dropped along every edge of the
+    reference's confident depth (a pixel with an invalid or unconfident neighbour, or a neighbour deeper or
+    nearer by > ``edge_jump``), edge pixels included: 1 = the edge pixels, 2 = them and their neighbours
+    (0 = off). There the NCC window straddles two surfaces and fattens the nearer across the silhouette."""
+    edge_rule: Literal["pair", "all"] = "all"
+    """Silhouettes: 'all' drops every pixel of the band, 'pair' only those that the one-source rule
+    (``pair_factor``) alone would keep."""
     edge_jump: float = 0.03
-    """Silhouettes: the relative depth difference between neighbours that makes an edge."""
+    """Silhouettes: the relative depth difference between neighbours that makes an edge (0 = none does:
+    only the border of the confident depth is an edge)."""
     dynamic_px_per_level: float = 0.25
     """Dynamic mode: level n accepts reprojection error < n * this (px)."""
     dynamic_rel_per_level: float = 1.0 / 1300.0
@@ -113,7 +115,7 @@ class FuseConfig:
         "max_rel_depth": Bounds(0, 1, lo_open=True), "min_views": Bounds(1), "tight_views": Bounds(0),
         "tight_factor": Bounds(0, 1, lo_open=True), "pair_factor": Bounds(0, 1),
         "free_space_views": Bounds(0), "free_space_margin": Bounds(0, 1), "edge_px": Bounds(0, 64),
-        "edge_jump": Bounds(0, 1, lo_open=True),
+        "edge_jump": Bounds(0, 1),
         "dynamic_px_per_level": Bounds(0, lo_open=True), "dynamic_rel_per_level": Bounds(0, 1, lo_open=True),
         "dynamic_max_level": Bounds(2), "max_sources": Bounds(0),
         "cache_maps": Bounds(2), "num_threads": Bounds(0, 1024),
@@ -291,7 +293,8 @@ def filter_reference(ref: DepthView, conf: np.ndarray, sources: list[DepthView],
         keep |= pair
         if cfg.edge_px:
             confident = torch.where(alive, depth, torch.zeros_like(depth))
-            at_edge = near_edges(confident, cfg.edge_px, cfg.edge_jump).reshape(-1)[idx]
+            jump = cfg.edge_jump or float("inf")
+            at_edge = near_edges(confident, cfg.edge_px - 1, jump).reshape(-1)[idx]
             dropped = keep & at_edge & (~strict if cfg.edge_rule == "pair" else torch.ones_like(keep))
             counts["removed_at_edges"] = int(dropped.sum())
             keep &= ~dropped
@@ -419,7 +422,8 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
                        min(lowered.values()))
     logger.info("fuse: total %d px -> photometric %d -> geometric %d -> mask/bbox %d points in %s",
                 *(totals[k] for k in STEPS), ws.fused_ply_path)
-    for key, why in (("removed_at_edges", f"within {cfg.edge_px} px of a silhouette or depth edge ({cfg.edge_rule})"),
+    for key, why in (("removed_at_edges", f"in the {cfg.edge_px} px band along the edges of the confident depth "
+                                          f"({cfg.edge_rule})"),
                      ("removed_free_space", f"seen through by >= {cfg.free_space_views} source(s)")):
         if key in totals:
             logger.info("fuse: the geometric step removed %d point(s) %s", totals[key], why)

@@ -50,6 +50,8 @@ def test_depth_edges_jumps_and_invalid():
     assert e[3, 4] and e[3, 5] and not e[3, 3] and not e[3, 6]
     assert e[0, 1] and e[1, 1] and e[1, 0] and not e[0, 0]
     assert not depth_edges(d, 0.10)[3, 4]
+    # no jump makes an edge at inf; the invalid pixel's neighbours still are
+    assert depth_edges(d, float("inf")).nonzero().tolist() == [[0, 1], [1, 0], [1, 1]]
     # the map's border is no silhouette
     assert not depth_edges(torch.ones(4, 4)).any()
     with pytest.raises(ValueError):

@@ -315,7 +315,7 @@ def test_edge_filter_drops_one_source_pixels_at_silhouettes():
 
     ref, conf, sources = _floater_views()
     plain = filter_reference(ref, conf, sources, FuseConfig())
-    res = filter_reference(ref, conf, sources, FuseConfig(edge_px=1))
+    res = filter_reference(ref, conf, sources, FuseConfig(edge_px=2, edge_rule="pair"))
     inner = np.zeros((31, 31), bool)
     inner[14:17, 14:17] = True
     ring = np.zeros((31, 31), bool)
@@ -326,5 +326,9 @@ def test_edge_filter_drops_one_source_pixels_at_silhouettes():
     assert res.mask[inner].all() and not res.mask[ring].any()
     assert (res.mask == (plain.mask & ~ring)).all() and res.counts["removed_at_edges"] == ring.sum()
     # 'all' also drops the wall's pixels beside the patch
-    every = filter_reference(ref, conf, sources, FuseConfig(edge_px=1, edge_rule="all"))
-    assert not every.mask[12:19, 11].any() and every.mask[12:19, 9].all()
+    every = filter_reference(ref, conf, sources, FuseConfig(edge_px=2))
+    assert not every.mask[12:19, 10].any() and every.mask[12:19, 9].all()
+    # a band of 1: the edge pixels alone (the patch's outer ring, the wall's column beside it)
+    one = filter_reference(ref, conf, sources, FuseConfig(edge_px=1))
+    assert not one.mask[12:19, 11].any() and one.mask[12:19, 10].all() and one.mask[13:18, 13].all()
+    assert not one.mask[12:19, 12].any()
