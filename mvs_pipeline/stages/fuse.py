@@ -80,11 +80,12 @@ class FuseConfig:
     point would be, so it floats in free space (0 = off)."""
     free_space_margin: float = 0.01
     """Visibility: the relative depth by which a source's surface must lie behind a point to see through it."""
-    edge_px: int = 0
+    edge_px: int = 1
     """Silhouettes: static mode: the width in pixels of the band dropped along every edge of the
     reference's confident depth (a pixel with an invalid or unconfident neighbour, or a neighbour deeper or
     nearer by > ``edge_jump``), edge pixels included: 1 = the edge pixels, 2 = them and their neighbours
-    (0 = off). There the NCC window straddles two surfaces and fattens the nearer across the silhouette."""
+    (0 = off). There the NCC window straddles two surfaces and fattens the nearer across the silhouette
+    (the suite, docs/dense.md: 1 raised precision on all 9 scenes and F on 6 of them)."""
     edge_rule: Literal["pair", "all"] = "all"
     """Silhouettes: 'all' drops every pixel of the band, 'pair' only those that the one-source rule
     (``pair_factor``) alone would keep."""

@@ -296,16 +296,16 @@ def test_free_space_removes_a_floater_that_one_source_confirms():
     ref, conf, sources = _floater_views()
     patch = np.zeros((31, 31), bool)
     patch[12:19, 12:19] = True
-    plain = filter_reference(ref, conf, sources, FuseConfig())
+    plain = filter_reference(ref, conf, sources, FuseConfig(edge_px=0))
     assert plain.mask[patch].all()  # the pair rule keeps the floater
     for views in (1, 2):
-        res = filter_reference(ref, conf, sources, FuseConfig(free_space_views=views))
+        res = filter_reference(ref, conf, sources, FuseConfig(free_space_views=views, edge_px=0))
         assert not res.mask[patch].any() and res.counts["removed_free_space"] == patch.sum()
         assert (res.mask == (plain.mask & ~patch)).all()  # the wall, occluded or not, stays
-    assert filter_reference(ref, conf, sources, FuseConfig(free_space_views=3)).mask[patch].all()
+    assert filter_reference(ref, conf, sources, FuseConfig(free_space_views=3, edge_px=0)).mask[patch].all()
     # a source's unconfident depth is no evidence of free space
     ref, conf, untrusted = _floater_views(src_conf=0.2)
-    assert filter_reference(ref, conf, untrusted, FuseConfig(free_space_views=1)).mask[patch].all()
+    assert filter_reference(ref, conf, untrusted, FuseConfig(free_space_views=1, edge_px=0)).mask[patch].all()
     with pytest.raises(ValueError, match="free_space_views"):
         FuseConfig(free_space_views=-1)
 
@@ -314,7 +314,7 @@ def test_edge_filter_drops_one_source_pixels_at_silhouettes():
     from mvs_pipeline.stages.fuse import filter_reference
 
     ref, conf, sources = _floater_views()
-    plain = filter_reference(ref, conf, sources, FuseConfig())
+    plain = filter_reference(ref, conf, sources, FuseConfig(edge_px=0))
     res = filter_reference(ref, conf, sources, FuseConfig(edge_px=2, edge_rule="pair"))
     inner = np.zeros((31, 31), bool)
     inner[14:17, 14:17] = True
