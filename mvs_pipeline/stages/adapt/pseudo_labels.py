@@ -73,9 +73,11 @@ def label_maps(names: list[str], views: dict[str, ViewInfo], cameras: dict[str, 
     from ...runtime.lru import LRUCache
     from ..fuse import DepthView, FuseConfig, filter_reference, view_of
 
+    # no silhouette band: it was chosen for the fused cloud's precision, and the labels' own test (pixels
+    # that >= min_views agree on) was measured without it (a label map full of depth jumps lost a third)
     fuse_cfg = FuseConfig(min_confidence=cfg.min_confidence, min_views=cfg.min_views,
                           max_reproj_px=cfg.max_reproj_px, max_rel_depth=cfg.max_rel_depth,
-                          max_sources=max_sources, write_masks=False)
+                          max_sources=max_sources, write_masks=False, edge_px=0)
 
     def view(name: str) -> tuple[DepthView, np.ndarray] | None:
         maps = load(name)
