@@ -74,7 +74,8 @@ def test_glb_export_textured_mesh_and_cloud(textured, tmp_path):
     assert {"POSITION", "TEXCOORD_0"} <= set(prim["attributes"]) and doc["images"] and doc["textures"]
     tm = trimesh.load(str(tmp_path / "glb" / "textured.glb"), force="mesh")
     assert isinstance(tm.visual, trimesh.visual.TextureVisuals)
-    assert tm.visual.material.baseColorTexture.size == (256, 256)
+    width, height = tm.visual.material.baseColorTexture.size  # the atlas: texture_size wide, as tall as it needs
+    assert width == 256 and 0 < height <= 256
     cloud_doc = glb_json(tmp_path / "glb" / "cloud.glb")
     cprim = cloud_doc["meshes"][0]["primitives"][0]
     assert cprim.get("mode") == 0 and "COLOR_0" in cprim["attributes"]  # glTF points with colours
@@ -130,7 +131,9 @@ def test_obj_export_textured(textured, tmp_path):
     res = export(textured, "obj", tmp_path / "obj")
     assert res["files"] == ["textured.mtl", "textured.obj", "textured.png"]
     tm = trimesh.load(str(tmp_path / "obj" / "textured.obj"), force="mesh")
-    assert isinstance(tm.visual, trimesh.visual.TextureVisuals) and tm.visual.material.image.size == (256, 256)
+    assert isinstance(tm.visual, trimesh.visual.TextureVisuals)
+    width, height = tm.visual.material.image.size  # the atlas: texture_size wide, as tall as it needs
+    assert width == 256 and 0 < height <= 256
 
 
 def test_obj_export_without_texture_keeps_vertex_colours(plain, tmp_path):

@@ -65,7 +65,9 @@ def test_viewer_loads_without_console_errors_and_draws(report, tmp_path):
     attrs, console = _viewer_attrs(tmp_path, page)
     assert console == [], console
     assert attrs["data-viewer-status"] == "ok", attrs
-    assert attrs.get("data-viewer-texture") == "256x256", attrs  # the atlas decoded and went to the GPU
+    atlas = cv2.imread(str(ws.texture_png_path))  # texture_size wide, as tall as the charts need
+    # the atlas decoded and went to the GPU
+    assert attrs.get("data-viewer-texture") == f"{atlas.shape[1]}x{atlas.shape[0]}", attrs
     drawn, total = int(attrs["data-viewer-drawn"]), int(attrs["data-viewer-pixels"])
     assert drawn > 0.1 * total, (drawn, total)
     layers = dict(item.split(":") for item in attrs["data-viewer-layers"].split(","))
