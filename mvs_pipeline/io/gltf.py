@@ -29,3 +29,28 @@ def glb_bytes(geometry, frame: dict[str, Any]) -> bytes:
         tree.setdefault("asset", {})["extras"] = extras
 
     return geometry.export(file_type="glb", tree_postprocessor=add_extras)
+
+
+def glb_up(data: bytes) -> str:
+    """The ``asset.extras.up`` a GLB written by :func:`glb_bytes` declares ("+y" or "unknown"; "unknown"
+    for any other GLB): read from its JSON chunk."""
+    import json
+    import struct
+
+    if len(data) < 20 or data[:4] != b"glTF":
+        return "unknown"
+    length, kind = struct.unpack_from("<II", data, 12)
+    if kind != 0x4E4F534A:  # "JSON"
+        return "unknown"
+    try:
+        doc = json.loads(data[20:20 + length])
+    except ValueError:
+        return "unknown"
+    up = ((doc.get("asset") or {}).get("extras") or {}).get("up")
+    return up if up == "+y" else "unknown"
+
+
+def to_z_up(vertices: np.ndarray) -> np.ndarray:
+    """Vertices [N,3] of a +Y-up GLB (:func:`glb_bytes`) back in our z-up frame: (x, y, z) -> (x, -z, y)."""
+    return np.asarray(vertices, np.float64) @ Y_UP_FROM_Z_UP[:3, :3]
+

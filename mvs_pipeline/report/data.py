@@ -164,18 +164,24 @@ class TexturedMesh:
 
 
 def load_textured_mesh(path: Path) -> TexturedMesh | None:
-    """The textured GLB of the mesh stage (geometry, UVs, base-colour texture) via trimesh, or None
-    when there is none."""
+    """The textured GLB of the mesh stage (geometry, UVs, base-colour texture) via trimesh, in the
+    workspace's frame (a GLB written +Y up is turned back to z up, as the cloud and cameras are), or
+    None when there is none."""
     if not path.is_file():
         return None
     import trimesh
+
+    from ..io.gltf import glb_up, to_z_up
 
     tm = trimesh.load(str(path), force="mesh", process=False)
     image = getattr(getattr(tm.visual, "material", None), "baseColorTexture", None)
     uvs = getattr(tm.visual, "uv", None)
     if image is None or uvs is None or len(uvs) != len(tm.vertices):
         raise ValueError(f"{path.name} has no texture or no UVs")
-    return TexturedMesh(np.asarray(tm.vertices, np.float64), np.asarray(tm.faces, np.int64),
+    vertices = np.asarray(tm.vertices, np.float64)
+    if glb_up(path.read_bytes()) == "+y":
+        vertices = to_z_up(vertices)
+    return TexturedMesh(vertices, np.asarray(tm.faces, np.int64),
                         np.asarray(uvs, np.float64), np.asarray(image.convert("RGB")))
 
 
