@@ -156,6 +156,10 @@ def _require_finished_photos_run(ws: Workspace) -> dict[str, Any]:
     if summary.get("method") != "sfm":
         raise InputError(f"{ws.root} was made from {summary.get('method')} input; adding photos works for a "
                          "reconstruction made from a photo folder")
+    if ws.has_masks:
+        # the new photos' masks are not staged yet: fusion would stop at them
+        raise InputError(f"{ws.root} was made with --masks; adding photos to a masked reconstruction is not "
+                         "supported yet: rerun it on all the photos and their masks")
     return summary
 
 

@@ -229,3 +229,15 @@ def test_refine_existing_keeps_the_frame(finished, ws):
     # the bundle adjustment moved the old cameras a little; the similarity keeps the frame
     assert np.linalg.norm(now - was, axis=1).max() < 0.01 * spread
     assert abs(record["old_centres_moved"] - np.linalg.norm(now - was, axis=1).max() / spread) < 1e-9
+
+
+def test_adding_to_a_masked_reconstruction_is_refused_in_one_line(finished, ws, capsys):
+    from mvs_pipeline.cli import main
+
+    _, extra, _ = finished
+    ws.masks_dir.mkdir()  # what --masks leaves: OUT/masks
+    before = sorted(p.name for p in ws.sfm_input_dir.iterdir())
+    assert main(["add", str(ws.root), str(extra)]) != 0
+    err = capsys.readouterr().err.strip()
+    assert "--masks" in err and "\n" not in err and "Traceback" not in err, err
+    assert sorted(p.name for p in ws.sfm_input_dir.iterdir()) == before and not ws.pending_add_path.exists()
