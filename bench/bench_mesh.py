@@ -57,7 +57,8 @@ from mvs_pipeline.workspace import Workspace
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "bench" / "results"
-SUITE = REPO.parent / "wt-prec" / "data" / "suite"  # bench/suite.py's cache (scenes, shared SfM, OpenMVS)
+SUITE = Path(os.environ.get("MVS_SUITE_DIR", REPO / "data" / "suite"))
+"""bench/suite.py's cache (scenes, shared SfM, OpenMVS): this checkout's data/suite, or $MVS_SUITE_DIR."""
 VIEW_TOL = 0.01  # relative depth agreement for a view to count as seeing one of our points
 
 
