@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .intrinsics import nearest_pixels
+
 
 def distance_to_cloud(points: np.ndarray, cloud: np.ndarray, max_distance: float) -> np.ndarray:
     """Distance [N] from each of points [N,3] to its nearest cloud point [P,3], ``inf`` beyond
@@ -95,15 +97,9 @@ def free_space_votes(points: np.ndarray, depth: np.ndarray, K: np.ndarray, cam_f
         raise ValueError(f"depth [H,W], K [3,3], cam_from_world [4,4] expected, got {depth.shape}, "
                          f"{K.shape}, {cam_from_world.shape}")
     h, w = depth.shape
-    pc = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-    z = pc[:, 2]
-    front = z > 1e-12
-    uv = np.zeros((len(points), 2))
-    uv[front] = (pc[front] @ K.T)[:, :2] / z[front, None]
-    x, y = np.rint(uv[:, 0]), np.rint(uv[:, 1])
-    inside = front & (x >= 0) & (y >= 0) & (x <= w - 1) & (y <= h - 1)
+    inside, x, y, z = nearest_pixels(points, K, cam_from_world, w, h)
     d = np.zeros(len(points))
-    d[inside] = depth[y[inside].astype(np.int64), x[inside].astype(np.int64)]
+    d[inside] = depth[y[inside], x[inside]]
     valid = inside & np.isfinite(d) & (d > 0)
     free = valid & (z < d - margin)
     seen = valid & (np.abs(z - d) <= margin)

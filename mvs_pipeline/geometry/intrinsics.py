@@ -1,4 +1,5 @@
-"""The pinhole camera as numpy data, and every rescaling of intrinsics to another image size.
+"""The pinhole camera as numpy data, every rescaling of intrinsics to another image size, and the
+nearest pixel of world points in a camera.
 
 One type for a camera anywhere in the package: registered images read from COLMAP, cameras given
 with an MVSNet folder, virtual cameras of the report's previews.
@@ -62,3 +63,26 @@ class PinholeCamera:
                 f"{what} of {self.name} is {w}x{h} but the image is {self.width}x{self.height} (aspect "
                 "ratios differ); the maps do not belong to these cameras: rerun the depth stage with --overwrite"
             )
+
+
+def nearest_pixels(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, width: int, height: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The pixel world points [N,3] fall on in a pinhole camera K [3,3], cam_from_world [4,4] with an
+    image ``width`` x ``height`` (nearest pixel, centres at integers): inside [N] bool (in front of the
+    camera and in the frame), x [N] and y [N] int64 (0 where not inside), depth z [N].
+
+    >>> inside, x, y, z = nearest_pixels(np.array([[0.0, 0, 2], [0.4, 0, 2], [0, 0, -1]]),
+    ...                                  np.array([[10.0, 0, 1], [0, 10, 1], [0, 0, 1]]), np.eye(4), 3, 3)
+    >>> inside.tolist(), x.tolist(), y.tolist()
+    ([True, False, False], [1, 0, 0], [1, 0, 0])
+    """
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    pc = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    z = pc[:, 2]
+    front = z > 1e-9
+    uv = np.zeros((len(points), 2))
+    uv[front] = (pc[front] @ K.T)[:, :2] / z[front, None]
+    x, y = np.rint(uv[:, 0]), np.rint(uv[:, 1])
+    inside = front & (x >= 0) & (y >= 0) & (x <= width - 1) & (y <= height - 1)
+    return inside, np.where(inside, x, 0).astype(np.int64), np.where(inside, y, 0).astype(np.int64), z
+

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .intrinsics import nearest_pixels
+
 
 @dataclass(frozen=True)
 class ObjectRegion:
@@ -173,12 +175,6 @@ def mask_misses(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, m
     misses = np.zeros(len(points), np.int64)
     for c, mask in enumerate(masks):
         h, w = mask.shape
-        pc = points @ cam_from_world[c, :3, :3].T + cam_from_world[c, :3, 3]
-        z = pc[:, 2]
-        idx = np.flatnonzero(z > 1e-9)
-        uv = (pc[idx, :2] / z[idx, None]) @ K[c, :2, :2].T + K[c, :2, 2]
-        u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)  # centres at integers
-        framed = (u >= 0) & (v >= 0) & (u < w) & (v < h)
-        idx, u, v = idx[framed], u[framed], v[framed]
-        misses[idx] += ~mask[v, u]
+        framed, u, v, _ = nearest_pixels(points, K[c], cam_from_world[c], w, h)
+        misses[framed] += ~mask[v[framed], u[framed]]
     return misses
