@@ -184,7 +184,8 @@ def added_options(ws: Workspace) -> dict[str, list[str]]:
     for name, stage in STAGES.items():
         previous = ws.read_stage_config(name)
         if previous is not None:
-            missing = sorted(set(stage.defaults()) - set(previous) - set(stage.volatile))
+            missing = sorted(set(stage.defaults()) - set(previous) - set(stage.volatile)
+                             - set(stage.unrecorded))
             if missing:
                 out[name] = missing
     return out

@@ -169,3 +169,18 @@ def test_config_changes_ignores_added_defaults_and_removed_options():
     assert config_changes({"a": 1, "old": 3}, {"a": 1, "new": 0.5}, defaults=defaults) == {}
     assert config_changes({"a": 1}, {"a": 1, "new": 0.7}, defaults=defaults) == {"new": (None, 0.7)}
     assert config_changes({"a": 1, "t": 2}, {"a": 2, "t": 4}, ignore_keys=("t",)) == {"a": (1, 2)}
+
+
+def test_added_options_leaves_out_what_a_record_omits_by_design(tmp_path):
+    """A run on photos records no video options (nor ``recursive`` when it is off): `info` must not call
+    them options added since; an option really missing from the record still is."""
+    from mvs_pipeline.pipeline import added_options
+
+    ws = Workspace(tmp_path / "out")
+    ws.root.mkdir()
+    record = STAGES["sfm"].recorded(ws, load_pipeline_config()["sfm"], photos=EXAMPLE)
+    assert "max_frames" not in record and "recursive" not in record
+    ws.record_stage_config("sfm", record)
+    assert "sfm" not in added_options(ws)
+    ws.record_stage_config("sfm", {k: v for k, v in record.items() if k != "verify_max_trials"})
+    assert added_options(ws)["sfm"] == ["verify_max_trials"]

@@ -43,6 +43,8 @@ class Stage:
     outputs(ws) -> paths a finished stage must still have to be skipped.
     clear(ws): removes earlier outputs before a fresh start (first run or changed config).
     volatile: config keys that do not change the output (threads, caches, previews).
+    unrecorded: config keys ``record`` may leave out by design (sfm's video options in a run on
+        photos): their absence from a record never reads as "an option added since".
     """
 
     name: str
@@ -54,6 +56,7 @@ class Stage:
     outputs: Callable[[Workspace], list[Path]] = _no_outputs
     clear: Callable[[Workspace], None] | None = None
     volatile: tuple[str, ...] = ()
+    unrecorded: tuple[str, ...] = ()
 
     def recorded(self, ws: Workspace, cfg: Any, **inputs: Any) -> dict[str, Any]:
         """The config as stored in ``OUT/<stage>/config.yaml`` and compared on a rerun."""

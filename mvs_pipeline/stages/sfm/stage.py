@@ -400,4 +400,4 @@ def _run_known_model(ws: Workspace, cfg: SfmConfig, photo_folder: Path, model: P
 STAGE = Stage("sfm", SfmConfig, run, summary="registered images, left-out and unreadable photos, matcher, "
               "reprojection error", record=record, prepare=prepare,
               outputs=lambda ws: [ws.sparse_dir, ws.images_dir], clear=_clear_outputs,
-              volatile=("num_threads",))
+              volatile=("num_threads",), unrecorded=(*VIDEO_KEYS, "recursive"))
