@@ -33,7 +33,7 @@ from ..io.views import ViewInfo, read_views
 from ..log import logger
 from ..workspace import Workspace, config_changes
 from . import STAGES, execute
-from .sfm import extend, inputs, matching
+from .sfm import added_inputs, extend, inputs, matching
 from .sfm.config import SfmConfig
 
 RANGE_TOLERANCE = 0.05
@@ -137,6 +137,8 @@ def known_photos(ws: Workspace) -> dict[str, str]:
     name -> the file it came from."""
     summary = ws.read_summary("sfm") or {}
     folder = Path(summary.get("photos", ""))
+    if summary.get("method") == "mvsnet":
+        folder = folder / "images"
     renamed = summary.get("renamed") or {}
     out = {n: str(folder / renamed.get(n, n)) for n in [*summary.get("registered", []), *summary.get("left_out", [])]}
     for record in read_history(ws):
@@ -149,13 +151,17 @@ def known_photos(ws: Workspace) -> dict[str, str]:
     return out
 
 
+KINDS = {"sfm": "a photo folder", "video": "a video", "mvsnet": "known cameras (an MVSNet folder)"}
+"""The sfm summary's ``method`` of the reconstructions photos can be added to."""
+
+
 def _require_finished_photos_run(ws: Workspace) -> dict[str, Any]:
     summary = ws.read_summary("sfm")
     if summary is None:
         raise InputError(f"no finished sfm stage in {ws.root}; run `mvs-recon PHOTOS {ws.root}` first")
-    if summary.get("method") != "sfm":
+    if summary.get("method") not in KINDS:
         raise InputError(f"{ws.root} was made from {summary.get('method')} input; adding photos works for a "
-                         "reconstruction made from a photo folder")
+                         f"reconstruction made from {', '.join(KINDS.values())}")
     if ws.has_masks:
         # the new photos' masks are not staged yet: fusion would stop at them
         raise InputError(f"{ws.root} was made with --masks; adding photos to a masked reconstruction is not "
@@ -163,10 +169,27 @@ def _require_finished_photos_run(ws: Workspace) -> dict[str, Any]:
     return summary
 
 
+def _known_cameras(ws: Workspace) -> bool:
+    return (ws.read_summary("sfm") or {}).get("method") == "mvsnet"
+
+
+def given_photos(ws: Workspace, cfg: SfmConfig, paths: list[Path]) -> tuple[list[tuple[Path, str]], list[Path],
+                                                                              dict[str, str | None]]:
+    """The photos among ``paths`` ((file, name) pairs), the video clips, and (known cameras) each photo's
+    cam file by staged name."""
+    if _known_cameras(ws):
+        files, cams = added_inputs.known_camera_files(paths)
+        return files, [], cams
+    files, clips = extend.photo_files(paths, cfg.recursive)
+    return files, clips, {}
+
+
 def folder_changes(ws: Workspace, folder: Path, cfg: SfmConfig) -> tuple[list[Path], list[str]]:
     """Photos of ``folder`` (the recorded PHOTOS) the workspace has never seen, and photos of the model
     that came from it and are gone from it."""
     summary = _require_finished_photos_run(ws)
+    if summary.get("method") == "mvsnet":
+        folder = folder / "images"
     found = inputs.find_photos(folder, min_images=1, recursive=cfg.recursive, exclude=(ws.root,))
     present = {inputs.staged_name(n): n for n in found.names}
     known = known_photos(ws)
@@ -193,8 +216,10 @@ def add_photos(ws: Workspace, cfgs: dict[str, Any], paths: list[Path] | None = N
     if pending is not None:
         names = sorted(p["name"] for p in pending["photos"])
         if paths:
-            given = sorted(inputs.staged_name(n) for _, n in extend.photo_files(paths, cfgs["sfm"].recursive))
-            if given != names:
+            files, clips, _ = given_photos(ws, cfgs["sfm"], paths)
+            given = sorted([*(inputs.staged_name(n) for _, n in files), *map(str, clips)])
+            if given != sorted(p["source"] if p.get("frame") is not None else p["name"]
+                               for p in pending["photos"]):
                 raise InputError(f"an add of {len(names)} photo(s) ({', '.join(names[:5])}) is unfinished in "
                                  f"{ws.root}; finish it first with `mvs-recon add {ws.root}`")
         logger.info("add: resuming the unfinished add of %d photo(s) after step %s", len(names), pending["step"])
@@ -222,9 +247,20 @@ def _plan(ws: Workspace, cfgs: dict[str, Any], paths: list[Path], drop: list[str
           range_tolerance: float) -> dict[str, Any]:
     """Checks (nothing is written before they pass), then the pending record with the state before."""
     summary = _require_finished_photos_run(ws)
-    if cfgs["sfm"].mapper != "incremental":
+    known_cameras = summary.get("method") == "mvsnet"
+    if cfgs["sfm"].mapper != "incremental" and not known_cameras:
         raise InputError("adding photos needs sfm.mapper: incremental (the global mapper cannot continue a model)")
-    photos = extend.plan_photos(ws, extend.photo_files(paths, cfgs["sfm"].recursive), known_photos(ws))
+    files, clips, cams = given_photos(ws, cfgs["sfm"], paths)
+    known = known_photos(ws)
+    photos = extend.plan_photos(ws, files, known)
+    for photo in photos:
+        photo.cam = cams.get(photo.name)
+    clip_records = {}
+    for clip in clips:
+        _refuse_known_clip(ws, summary, clip)
+        chosen, clip_records[str(clip)] = added_inputs.plan_clip(
+            cfgs["sfm"], clip, {*known, *(p.name for p in photos)})
+        photos += [extend.NewPhoto(str(clip), name, frame=index) for index, name in sorted(chosen.items())]
     unknown = sorted(set(drop) - set(summary.get("registered", [])))
     if unknown:
         raise InputError(f"cannot drop {', '.join(unknown[:5])}: not in the reconstruction")
@@ -248,12 +284,26 @@ def _plan(ws: Workspace, cfgs: dict[str, Any], paths: list[Path], drop: list[str
     pending = {
         "version": 1, "started": time.time(), "step": "planned", "photos": [asdict(p) for p in photos],
         "drop": sorted(drop), "refine_existing": refine_existing, "range_tolerance": range_tolerance,
-        "before": {"centres": extend.centres(ws.sfm_model_dir),
+        "clips": clip_records,
+        "before": {"centres": extend.centres(ws.sparse_dir if known_cameras else ws.sfm_model_dir),
                    "cam_from_world": {n: c.cam_from_world[:3].tolist() for n, c in sparse.cameras.items()},
                    "made": made, "depth_images": depth.get("images", {}), "num_views": num_views},
     }
     _save_pending(ws, pending)
     return pending
+
+
+def _refuse_known_clip(ws: Workspace, summary: dict[str, Any], clip: Path) -> None:
+    """A clip already in the reconstruction (the one it was made from, or one an earlier add brought) is
+    refused in one line, as a photo given twice is."""
+    earlier = [summary["photos"]] if summary.get("method") == "video" else []
+    earlier += [p["source"] for r in read_history(ws) for p in r["photos"] if p.get("frame") is not None]
+    for path in map(Path, earlier):
+        if path.is_file() and (path.resolve() == clip.resolve() or
+                               (path.stat().st_size == clip.stat().st_size and
+                                extend._sha1(path) == extend._sha1(clip))):
+            raise InputError(f"video {clip} is already in the reconstruction in {ws.root} (frames of {path}); "
+                             "adding the same clip twice is refused")
 
 
 def _step_sfm(ws: Workspace, cfgs: dict[str, Any], pending: dict[str, Any], **_: Any) -> None:
@@ -268,17 +318,28 @@ def _step_sfm(ws: Workspace, cfgs: dict[str, Any], pending: dict[str, Any], **_:
             for path in (ws.depth_path(name), ws.conf_path(name), ws.depth_preview_path(name),
                          ws.conf_preview_path(name)):
                 path.unlink(missing_ok=True)
-    left: dict[str, str] = extend.stage_new(ws, cfg, photos)
+    known_cameras = summary.get("method") == "mvsnet"
+    left: dict[str, str] = {} if known_cameras else extend.stage_new(ws, cfg, photos)
     for name, reason in left.items():
         logger.warning("add: %s left out: %s", name, reason)
     readable = [p for p in photos if p.name not in left]
     registered: list[str] = []
     moved, aligned, pairs, method = 0.0, False, 0, None
-    if readable:
+    if known_cameras and readable:
+        registered, reasons = added_inputs.import_known(ws, cfg, readable)
+        left.update(reasons)
+        for name, reason in sorted(reasons.items()):
+            logger.warning("add: %s left out: %s", name, reason)
+        method = "known cameras"
+    elif readable:
         sources = {**known_photos(ws), **{p.name: p.source for p in photos}}
         extend.extract_new(ws, cfg, old, readable, sources)
         names = sorted({*old, *(p.name for p in readable)})
-        pair_list, method = extend.new_pairs(ws, cfg, names, [p.name for p in readable], video=False)
+        clips: dict[str, list[str]] = {}
+        for p in readable:
+            if p.frame is not None:
+                clips.setdefault(p.source, []).append(p.name)
+        pair_list, method = extend.new_pairs(ws, cfg, names, [p.name for p in readable], clips)
         matching.match(ws, cfg, names, pair_list, "add")
         pairs = len(pair_list)
         centres = {n: c for n, c in pending["before"]["centres"].items() if n in set(old)}
@@ -299,7 +360,7 @@ def _step_sfm(ws: Workspace, cfgs: dict[str, Any], pending: dict[str, Any], **_:
         raise StageError(f"none of the {len(photos)} photo(s) registered into the model ({first[0]}: {first[1]}"
                          f"{f'; {len(left) - 1} more in {ws.additions_path}' if len(left) > 1 else ''}); "
                          "nothing else was changed")
-    changed = extend.undistort_new(ws, cfg, registered)
+    changed = [] if known_cameras else extend.undistort_new(ws, cfg, registered)
     sparse = read_sparse_model(ws.sparse_dir, with_points=True)
     model_names = sorted(sparse.cameras)
     left_out = sorted(set(summary.get("left_out", [])) | set(left))
@@ -384,6 +445,8 @@ def _finish(ws: Workspace, pending: dict[str, Any], stages: list[str]) -> dict[s
     record = _record(pending, sfm.get("registered", []), sfm.get("left_out", {}), pending.get("redo", {}),
                      stages, sfm.get("moved", 0.0))
     record.update(pairs=sfm.get("pairs"), pairing=sfm.get("pairing"), aligned=sfm.get("aligned"))
+    if pending.get("clips"):
+        record["clips"] = pending["clips"]
     write_text_atomic(ws.additions_path, json.dumps({"additions": [*read_history(ws), record]}, indent=1))
     ws.pending_add_path.unlink(missing_ok=True)
     logger.info("add: done: %d photo(s) added%s; %d depth map(s) computed; redone: %s", len(record["registered"]),
@@ -400,7 +463,7 @@ def update_from_folder(ws: Workspace, cfgs: dict[str, Any], photos: Path, drop_m
     if read_pending(ws) is not None:
         return add_photos(ws, cfgs, until=until, overwrite=overwrite)
     summary = ws.read_summary("sfm")
-    if summary is None or summary.get("method") != "sfm":
+    if summary is None or summary.get("method") not in ("sfm", "mvsnet"):
         return None
     recorded = ws.read_stage_config("sfm") or {}
     resolved = STAGES["sfm"].recorded(ws, cfgs["sfm"], photos=photos, sfm_model=None)

@@ -241,3 +241,84 @@ def test_adding_to_a_masked_reconstruction_is_refused_in_one_line(finished, ws, 
     err = capsys.readouterr().err.strip()
     assert "--masks" in err and "\n" not in err and "Traceback" not in err, err
     assert sorted(p.name for p in ws.sfm_input_dir.iterdir()) == before and not ws.pending_add_path.exists()
+
+
+def test_add_with_recursive_takes_the_photos_in_subfolders(finished, ws, tmp_path):
+    from dataclasses import replace
+
+    _, extra, _ = finished
+    nested = tmp_path / "more"
+    for sub, name in (("left", "toy_06.jpg"), ("left", "toy_07.jpg"), ("right", "toy_08.jpg")):
+        (nested / sub).mkdir(parents=True, exist_ok=True)
+        shutil.copy(extra / name, nested / sub / name)
+    cfgs = recorded_configs(ws)
+    assert not cfgs["sfm"].recursive
+    with pytest.raises(InputError, match="--recursive"):  # the run was not recursive: subfolders not searched
+        add_photos(ws, cfgs, [nested])
+    assert not ws.pending_add_path.exists()
+    cfgs["sfm"] = replace(cfgs["sfm"], recursive=True)  # what `mvs-recon add --recursive` (or a --recursive run) does
+    record = add_photos(ws, cfgs, [nested])
+    added = ["left/toy_06.jpg", "left/toy_07.jpg", "right/toy_08.jpg"]
+    assert sorted(record["registered"]) == added and record["left_out"] == {}
+    assert sorted(read_sparse_model(ws.sparse_dir, with_points=False).cameras) == sorted(OLD + added)
+    for name in added:
+        assert (ws.sfm_input_dir / name).is_file() and (ws.images_dir / name).is_file()
+        assert ws.depth_path(name).is_file() and ws.depth_path(name).name.startswith(name.split("/")[0] + "__")
+    assert set(ws.read_summary("fuse")["images"]) == set(OLD + added)
+
+
+try:
+    import ray
+except ImportError:
+    ray = None
+needs_ray = pytest.mark.skipif(ray is None, reason="Ray is not installed (pip install 'mvs_pipeline[ray]'; "
+                                                   "`make test` installs it)")
+
+
+@pytest.fixture
+def ray_cluster():
+    """A Ray cluster on this machine only (loopback, two CPUs), as tests/stages/depth/test_ray_executor.py
+    starts it; yields its address."""
+    import os
+
+    from ray._private import ray_constants
+
+    repo = Path(__file__).resolve().parents[2]
+    saved = {k: os.environ.get(k) for k in ("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "PYTHONPATH")}
+    saved_constant = ray_constants.ENABLE_RAY_CLUSTER
+    os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(repo), *filter(None, [saved["PYTHONPATH"]])])
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    ray.init(address="local", num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1",
+             logging_level="warning")
+    try:
+        yield ray.get_runtime_context().gcs_address
+    finally:
+        ray.shutdown()
+        ray_constants.ENABLE_RAY_CLUSTER = saved_constant
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
+@needs_ray
+def test_add_on_the_ray_executor(finished, ws, ray_cluster):
+    from dataclasses import replace
+
+    _, extra, _ = finished
+    before = _maps(ws)
+    cfgs = recorded_configs(ws)
+    # what `mvs-recon add OUT PHOTOS --executor ray --ray-address HOST:PORT` (or a run recorded with ray) does
+    cfgs["depth"] = replace(cfgs["depth"], executor="ray", ray_address=ray_cluster)
+    record = add_photos(ws, cfgs, [extra])
+    assert sorted(record["registered"]) == NEW
+    depth = ws.read_summary("depth")
+    redo = record["depth_recomputed"]
+    assert depth["executor"] == "ray" and depth["computed"] == len(redo)
+    assert sum(depth["ray"]["workers"].values()) == len(redo), depth["ray"]
+    now = _maps(ws)
+    for name, mtime in before.items():
+        assert (now[name] == mtime) == (name.replace(".depth.npy", ".jpg") not in redo), name
+    assert all(ws.depth_path(n).is_file() for n in NEW) and set(ws.read_summary("fuse")["images"]) == set(OLD + NEW)

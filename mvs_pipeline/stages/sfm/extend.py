@@ -40,6 +40,10 @@ class NewPhoto:
 
     source: str
     name: str
+    frame: int | None = None
+    """A video frame: its index in the clip ``source``."""
+    cam: str | None = None
+    """Known cameras: the photo's MVSNet cam file (None: it has none)."""
 
 
 @dataclass
@@ -60,11 +64,14 @@ class Registration:
     """Old images whose undistorted camera changed (their images were written again)."""
 
 
-def photo_files(paths: list[Path], recursive: bool) -> list[tuple[Path, str]]:
+def photo_files(paths: list[Path], recursive: bool) -> tuple[list[tuple[Path, str]], list[Path]]:
     """(file, name) of each photo among ``paths``: a file under its own file name, the photos of a
-    folder under their names relative to it (:func:`~.inputs.find_photos`). One line for a path that is
-    neither."""
+    folder under their names relative to it (:func:`~.inputs.find_photos`); and the video clips among
+    them. One line for a path that is none of these."""
+    from .added_inputs import is_clip
+
     out: list[tuple[Path, str]] = []
+    clips: list[Path] = []
     for path in paths:
         path = Path(path).expanduser()
         if path.is_dir():
@@ -72,13 +79,18 @@ def photo_files(paths: list[Path], recursive: bool) -> list[tuple[Path, str]]:
             out += [(path / n, n) for n in found.names]
             for name, reason in found.skipped.items():
                 logger.warning("add: %s left out: %s", path / name, reason)
-        elif path.is_file():
-            if path.suffix.lower() not in inputs.IMAGE_EXTENSIONS:
-                raise InputError(f"{path} is not a photo (looked for {', '.join(inputs.IMAGE_EXTENSIONS)})")
+        elif path.is_file() and path.suffix.lower() in inputs.IMAGE_EXTENSIONS:
             out.append((path, path.name))
+        elif is_clip(path):
+            if path.resolve() in clips:
+                raise InputError(f"video {path} is given twice; each clip is added once")
+            clips.append(path.resolve())
+        elif path.is_file():
+            raise InputError(f"{path} is neither a photo ({', '.join(inputs.IMAGE_EXTENSIONS)}) nor a video "
+                             "OpenCV's FFmpeg backend reads")
         else:
             raise InputError(f"{path} does not exist")
-    return out
+    return out, clips
 
 
 def plan_photos(ws: Workspace, files: list[tuple[Path, str]], known: dict[str, str]) -> list[NewPhoto]:
@@ -124,9 +136,18 @@ def _sha1(path: Path) -> str:
 
 
 def stage_new(ws: Workspace, cfg: SfmConfig, photos: list[NewPhoto]) -> dict[str, str]:
-    """Stage the new photos into OUT/sfm/input as the stage does (upright, at the working size);
-    already staged ones are kept (resume). Returns {name: reason} of those that do not decode."""
+    """Stage the new photos into OUT/sfm/input as the stage does (upright, at the working size) and the
+    new clips' chosen frames as a video run does; already staged ones are kept (resume). Returns
+    {name: reason} of those that do not decode."""
+    from .added_inputs import extract_clip_frames
+
     todo = [p for p in photos if not (ws.sfm_input_dir / p.name).is_file()]
+    frames: dict[str, dict[int, str]] = {}
+    for p in todo:
+        if p.frame is not None:
+            frames.setdefault(p.source, {})[p.frame] = p.name
+    extract_clip_frames(ws, cfg, frames)
+    todo = [p for p in todo if p.frame is None]
     staged = in_threads(lambda p: inputs._stage_one(Path(p.source), ws.sfm_input_dir / p.name, cfg.max_image_size),
                         todo)
     return {p.name: "not a decodable image" for p, result in zip(todo, staged, strict=True) if result is None}
@@ -134,22 +155,36 @@ def stage_new(ws: Workspace, cfg: SfmConfig, photos: list[NewPhoto]) -> dict[str
 
 def extract_new(ws: Workspace, cfg: SfmConfig, old: list[str], new: list[NewPhoto], sources: dict[str, str]) -> None:
     """SIFT of the new photos; each joins the camera of the old photos it would have shared one with in
-    a run on all of them (:func:`~.cameras.camera_groups`; ``sources``: name -> file, for EXIF)."""
-    names = sorted([*old, *(p.name for p in new)])
+    a run on all of them (:func:`~.cameras.camera_groups`; ``sources``: name -> file, for EXIF); the frames
+    of each new clip share one camera of their own, as a video run's do (``sfm.intrinsics: per_image``:
+    one each)."""
+    frames = [p for p in new if p.frame is not None]
+    names = sorted([*old, *(p.name for p in new if p.frame is None)])
     sizes = {n: inputs._image_size(ws.sfm_input_dir / n) for n in names}
     readable = {n: Path(sources[n]) if n in sources and Path(sources[n]).is_file() else ws.sfm_input_dir / n
                 for n in names}
     exifs = dict(zip(names, in_threads(lambda n: read_exif(readable[n]), names), strict=True))
     groups = cameras.camera_groups(names, sizes, exifs, cfg.intrinsics)
-    features.extract(ws, cfg, ws.sfm_input_dir, names, groups)
+    by_clip: dict[str, list[str]] = {}
+    for p in frames:
+        by_clip.setdefault(p.source, []).append(p.name)
+    for clip_frames in by_clip.values():
+        size = inputs._image_size(ws.sfm_input_dir / clip_frames[0])
+        buckets = [[n] for n in sorted(clip_frames)] if cfg.intrinsics == "per_image" else [sorted(clip_frames)]
+        groups += [cameras.CameraGroup(b, "", size, None, None) for b in buckets]
+    features.extract(ws, cfg, ws.sfm_input_dir, sorted([*names, *(p.name for p in frames)]), groups)
 
 
-def new_pairs(ws: Workspace, cfg: SfmConfig, names: list[str], new: list[str], video: bool) -> tuple[list, str]:
-    """Pairs between the new photos and all photos by the pairing rule of the whole set of ``names``
-    (:func:`~.pairing.choose_pairing`): every such pair, the sequential neighbours, or each new photo's
-    retrieved neighbours (the vocabulary reused or built on all photos)."""
-    choice = sfm_pairing.choose_pairing(len(names), cfg.matcher, "sequential" if video else "photos",
-                                        cfg.exhaustive_max_images)
+def new_pairs(ws: Workspace, cfg: SfmConfig, names: list[str], new: list[str],
+              clips: dict[str, list[str]] | None = None) -> tuple[list, str]:
+    """Pairs between the new photos and all photos by the pairing rule of a photo set of ``names``
+    (:func:`~.pairing.choose_pairing`; a video run's sequential rule would only link a new clip's first
+    frames to the old clip's last): every such pair, the sequential neighbours, or each new photo's
+    retrieved neighbours (the vocabulary reused or built on all photos); and the frames of each new clip
+    (``clips``: clip -> frame names) with their neighbours in time, as a video run matches them."""
+    from .added_inputs import sequential_clip_pairs
+
+    choice = sfm_pairing.choose_pairing(len(names), cfg.matcher, "photos", cfg.exhaustive_max_images)
     fresh = set(new)
     if choice.method == "retrieval":
         from functools import partial
@@ -166,6 +201,9 @@ def new_pairs(ws: Workspace, cfg: SfmConfig, names: list[str], new: list[str], v
                                                                      sorted(names))
         pairs = [p for p in sfm_pairing.image_pairs(order, choice.method, cfg.sequential_overlap)
                  if p[0] in fresh or p[1] in fresh]
+    if clips:
+        seen = {frozenset(p) for p in pairs}
+        pairs = [*pairs, *(p for p in sequential_clip_pairs(clips, cfg.sequential_overlap) if frozenset(p) not in seen)]
     logger.info("add: %s pairing of the %d new photos with the model's (%s): %d pairs", choice.method, len(new),
                 choice.reason, len(pairs))
     return pairs, choice.method

@@ -326,8 +326,6 @@ def import_mvsnet(folder: Path | str, images_dir: Path, sparse_dir: Path,
     (``range_source="cams"``) and sources from ``pair.txt`` when present (else empty lists).
     Images without a cam file are skipped with a warning.
     """
-    import cv2
-
     folder = Path(folder)
     photos = find_photos(folder / "images", min_images=MIN_KNOWN_VIEWS)
     cams_dir = folder / "cams"
@@ -339,29 +337,9 @@ def import_mvsnet(folder: Path | str, images_dir: Path, sparse_dir: Path,
         if not cam_path.is_file():
             missing.append(name)
             continue
-        cam = read_cam_txt(cam_path)
-        src = folder / "images" / name
-        target = images_dir / name
-        if target.is_file():
-            w, h = _image_size(target)
-            w0, h0 = _image_size(src)
-        else:
-            image = cv2.imread(str(src), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-            h0, w0 = image.shape[:2]
-            scale = min(1.0, max_image_size / max(h0, w0)) if max_image_size > 0 else 1.0
-            # cams belong to the stored pixels: a file with an EXIF tag is re-encoded without it
-            if scale < 1.0 or exif_orientation(src) != 1:
-                if scale < 1.0:
-                    image = cv2.resize(image, (round(w0 * scale), round(h0 * scale)), interpolation=cv2.INTER_AREA)
-                with atomic_path(target, suffix=target.suffix) as tmp:
-                    cv2.imwrite(str(tmp), image)
-            else:
-                with atomic_path(target) as tmp:
-                    shutil.copyfile(src, tmp)
-            h, w = image.shape[:2]
-        K = scale_intrinsics(cam.K, w / w0, h / h0)
-        cams.append(PinholeCamera(name, K, cam.cam_from_world.copy(), w, h))
-        ranges[name] = cam.depth_range()
+        cam, ranges[name] = import_mvsnet_image(name, folder / "images" / name, cam_path, images_dir / name,
+                                                max_image_size)
+        cams.append(cam)
     if missing:
         logger.warning("skipping %d image(s) without a cam file in %s: %s", len(missing), cams_dir,
                        ", ".join(missing[:10]))
@@ -375,6 +353,36 @@ def import_mvsnet(folder: Path | str, images_dir: Path, sparse_dir: Path,
     if pair_path.is_file():
         _apply_pair_txt(pair_path, photos.names, views)
     return cams, views
+
+
+def import_mvsnet_image(name: str, src: Path, cam_path: Path, target: Path,
+                        max_image_size: int) -> tuple[PinholeCamera, tuple[float, float]]:
+    """One image of known camera, ``name``: the photo ``src`` written to ``target`` (downscaled to
+    ``max_image_size``, re-encoded without an EXIF tag: the cam belongs to the stored pixels; kept when
+    already there), its camera from the MVSNet ``cam_path`` with K scaled to match, and its depth range."""
+    import cv2
+
+    cam = read_cam_txt(cam_path)
+    if target.is_file():
+        w, h = _image_size(target)
+        w0, h0 = _image_size(src)
+    else:
+        image = cv2.imread(str(src), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+        if image is None:
+            raise InputError(f"cannot decode {src}")
+        h0, w0 = image.shape[:2]
+        scale = min(1.0, max_image_size / max(h0, w0)) if max_image_size > 0 else 1.0
+        if scale < 1.0 or exif_orientation(src) != 1:
+            if scale < 1.0:
+                image = cv2.resize(image, (round(w0 * scale), round(h0 * scale)), interpolation=cv2.INTER_AREA)
+            with atomic_path(target, suffix=target.suffix) as tmp:
+                cv2.imwrite(str(tmp), image)
+        else:
+            with atomic_path(target) as tmp:
+                shutil.copyfile(src, tmp)
+        h, w = image.shape[:2]
+    K = scale_intrinsics(cam.K, w / w0, h / h0)
+    return PinholeCamera(name, K, cam.cam_from_world.copy(), w, h), cam.depth_range()
 
 
 def _apply_pair_txt(path: Path, names: list[str], views: dict[str, ViewInfo]) -> None:
