@@ -321,11 +321,11 @@ def write_cloud_with_views(ws: Workspace, path: Path) -> dict:
     return {"points": int(len(xyz)), "mean_views": round(float(k.mean()), 2), "max_views": kmax}
 
 
-def ensure_openmvs(ws: Workspace, name: str, run_dir: Path, bin_dir: Path) -> dict:
+def ensure_openmvs(ws: Workspace, name: str, run_dir: Path, bin_dir: Path, clouds=("omvs", "ours")) -> dict:
     dest = run_dir / "openmvs"
     out = {"dense": ensure_dense(ws, name, dest, bin_dir)}
     key = out["dense"]["sfm_hash"]
-    for cloud in ("omvs", "ours"):
+    for cloud in clouds:
         record = dest / f"mesh_{cloud}.json"
         if record.is_file() and json.loads(record.read_text()).get("sfm_hash") == key and (
                 cloud == "omvs" or json.loads(record.read_text()).get("fused") == _fused_id(ws)):
@@ -453,11 +453,11 @@ def find_scene(spec: str, data: Path) -> tuple[str, Path]:
     fail(f"scene {spec!r} not found in {SUITE / 'scenes'} or {data / 'scenes'} (render it with bench/suite.py)")
 
 
-def run_scene(spec: str, data: Path, bin_dir: Path, renders: int) -> dict:
+def run_scene(spec: str, data: Path, bin_dir: Path, renders: int, clouds=("omvs", "ours")) -> dict:
     name, scene = find_scene(spec, data)
     run_dir = data / "runs" / name
     ws = ensure_ours(name, scene, run_dir)
-    omvs = ensure_openmvs(ws, name, run_dir, bin_dir)
+    omvs = ensure_openmvs(ws, name, run_dir, bin_dir, clouds)
     s, R, t = gt_similarity(ws.root, scene)
     truth = Truth(scene)
 
@@ -480,10 +480,10 @@ def run_scene(spec: str, data: Path, bin_dir: Path, renders: int) -> dict:
         "openmvs_mesh_on_its_cloud": {**mesh_row(dest / "mesh_omvs.ply"),
                                       "reconstruct_s": omvs["omvs"]["reconstruct_s"],
                                       "texture_s": omvs["omvs"]["texture_s"]},
-        "openmvs_mesh_on_our_cloud": {**mesh_row(dest / "mesh_ours.ply"),
-                                      "reconstruct_s": omvs["ours"]["reconstruct_s"],
-                                      "texture_s": omvs["ours"]["texture_s"],
-                                      "conversion": omvs["ours"]["conversion"]},
+        "openmvs_mesh_on_our_cloud": ({**mesh_row(dest / "mesh_ours.ply"),
+                                       "reconstruct_s": omvs["ours"]["reconstruct_s"],
+                                       "texture_s": omvs["ours"]["texture_s"],
+                                       "conversion": omvs["ours"]["conversion"]} if "ours" in omvs else None),
         "openmvs_dense": omvs["dense"],
     }
     if (ws.mesh_dir / "textured.obj").is_file():
@@ -529,6 +529,8 @@ def print_table(row: dict) -> None:
     for label, d in (("our cloud (fused.ply)", row["ours_cloud"]), ("our mesh (mesh.ply)", row["ours_mesh"]),
                      ("OpenMVS cloud (DensifyPointCloud)", row["openmvs_cloud"]),
                      ("OpenMVS mesh on its cloud", om), ("OpenMVS mesh on our cloud", oo)):
+        if d is None:
+            continue
         size = f"{d['triangles']:>8d} tris" if "triangles" in d else f"{d['points']:>8d} pts "
         print(f"  {label:34s} {fpr(d)}  {extra(d)}  {size}")
     if "ours_textured_mesh" in row:
@@ -541,7 +543,8 @@ def print_table(row: dict) -> None:
           f"(Poisson {t['poisson_s']} s, texture {t['texture_s']} s; {tex})")
     print(f"         OpenMVS densify {row['openmvs_dense'].get('densify_s')} s; on its cloud ReconstructMesh "
           f"{om['reconstruct_s']} s + TextureMesh {om['texture_s']} s = {om['reconstruct_s'] + om['texture_s']:.1f} s; "
-          f"on our cloud {oo['reconstruct_s']} s + {oo['texture_s']} s (conversion {oo['conversion']['seconds']} s)")
+          + (f"on our cloud {oo['reconstruct_s']} s + {oo['texture_s']} s (conversion {oo['conversion']['seconds']} s)"
+             if oo else "on our cloud not run (--openmvs-clouds)"))
     print(f"  must show: textured {m['textured']}; mesh F >= OpenMVS mesh F: {m['mesh_f_ge_openmvs_mesh_f']} "
           f"({row['ours_mesh']['fscore']:.4f} vs {om['fscore']:.4f}); mesh F >= cloud F - 0.01: "
           f"{m['mesh_f_ge_cloud_f_minus_0.01']} ({row['ours_mesh']['fscore']:.4f} vs "
@@ -559,9 +562,9 @@ def print_summary(rows: list[dict]) -> None:
           f"{'mesh/OMVS':>9s} | textured")
     for r in rows:
         t, m, om = r["times"], r["must_show"], r["openmvs_mesh_on_its_cloud"]
-        me = r["ours_mesh"]
+        me, oo = r["ours_mesh"], (r["openmvs_mesh_on_our_cloud"] or {}).get("fscore", float("nan"))
         print(f"{r['scene']:10s} | {r['ours_cloud']['fscore']:7.4f} | {me['fscore']:6.4f} {me['precision']:6.4f} "
-              f"{me['recall']:6.4f} | {om['fscore']:8.4f} | {r['openmvs_mesh_on_our_cloud']['fscore']:9.4f} | "
+              f"{me['recall']:6.4f} | {om['fscore']:8.4f} | {oo:9.4f} | "
               f"{t['depth_s']:7.1f} {t['mesh_s']:6.1f} {om['reconstruct_s'] + om['texture_s']:12.1f} | "
               f"{m['mesh_stage_over_depth']:10.3f} {m['mesh_stage_over_openmvs_mesh_texture']:9.3f} | {m['textured']}")
 
@@ -573,6 +576,8 @@ def main() -> None:
     ap.add_argument("--openmvs", default="auto",
                     help="folder of OpenMVS's binaries (auto: the peer's bin/ when its binaries run, else build.sh)")
     ap.add_argument("--renders", type=int, default=2, help="photo viewpoints to render each mesh from")
+    ap.add_argument("--openmvs-clouds", default="omvs,ours",
+                    help="the dense clouds OpenMVS meshes: omvs (its own, the must-show's peer), ours, or both")
     ap.add_argument("--table", action="store_true", help="print the tables of bench/results/mesh_SCENE.json only")
     args = ap.parse_args()
     if args.table:
@@ -588,7 +593,7 @@ def main() -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     rows = []
     for spec in args.scenes:
-        row = run_scene(spec, args.data, bin_dir, args.renders)
+        row = run_scene(spec, args.data, bin_dir, args.renders, tuple(args.openmvs_clouds.split(",")))
         (RESULTS / f"mesh_{row['scene']}.json").write_text(json.dumps(row, indent=1) + "\n")
         print_table(row)
         rows.append(row)

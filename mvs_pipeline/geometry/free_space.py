@@ -31,15 +31,23 @@ def distance_to_cloud(points: np.ndarray, cloud: np.ndarray, max_distance: float
 
 
 def far_from_cloud(points: np.ndarray, cloud: np.ndarray, distance: float, spacing_factor: float = 3.0,
-                   cap: float = 4.0) -> np.ndarray:
+                   cap: float = 4.0, footprint: np.ndarray | None = None, footprint_factor: float = 2.0
+                   ) -> np.ndarray:
     """[N] bool: points [N,3] farther from the cloud [P,3] than ``distance`` and than ``spacing_factor``
     times the cloud's spacing where it is nearest (the distance from the nearest cloud point to its own
     nearest neighbour), at most ``cap * distance``: a sparsely sampled surface (far from the cameras)
     keeps the surface between its points, a dense one is held to ``distance``.
 
+    With ``footprint`` [N] (the photos' pixel footprint at each point: :func:`pixel_footprint`) the
+    spacing counts only up to ``footprint_factor`` footprints: a surface far from the cameras is sparse
+    because each pixel covers more of it, but a few stray points near the cameras are sparse because
+    little was seen there, and the surface Poisson spans between them is held to ``distance``.
+
     >>> cloud = np.array([[0.0, 0, 0], [0.1, 0, 0], [5, 0, 0], [6, 0, 0]])  # dense left, sparse right
     >>> far_from_cloud(np.array([[0.0, 0.5, 0], [5.5, 0.5, 0], [5.5, 9, 0]]), cloud, 0.2).tolist()
     [True, False, True]
+    >>> far_from_cloud(np.array([[5.5, 0.5, 0]]), cloud, 0.2, footprint=np.array([0.01])).tolist()
+    [True]
     """
     from scipy.spatial import cKDTree
 
@@ -47,6 +55,8 @@ def far_from_cloud(points: np.ndarray, cloud: np.ndarray, distance: float, spaci
     cloud = np.asarray(cloud, np.float64).reshape(-1, 3)
     if distance <= 0:
         raise ValueError(f"distance must be > 0, got {distance}")
+    if footprint is not None and np.shape(footprint) != (len(points),):
+        raise ValueError(f"footprint [N] expected for {len(points)} points, got {np.shape(footprint)}")
     if len(cloud) < 2:
         return ~np.isfinite(distance_to_cloud(points, cloud, distance))
     tree = cKDTree(cloud)
@@ -55,7 +65,33 @@ def far_from_cloud(points: np.ndarray, cloud: np.ndarray, distance: float, spaci
     spacing = np.zeros(len(points))
     if near.any():
         spacing[near] = tree.query(cloud[idx[near]], k=2, workers=-1)[0][:, 1]
+    if footprint is not None:
+        spacing = np.minimum(spacing, footprint_factor * np.asarray(footprint, np.float64))
     return ~near | (d > np.minimum(np.maximum(distance, spacing_factor * spacing), cap * distance))
+
+
+def pixel_footprint(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, sizes: np.ndarray
+                    ) -> np.ndarray:
+    """The finest pixel footprint [N] at points [N,3] over V views (K [V,3,3], cam_from_world [V,4,4],
+    sizes [V,2] as width, height): depth / focal length in the view that frames the point nearest,
+    ``inf`` where no view frames it. How far apart a depth map's points fall on a surface facing it.
+
+    >>> K = np.array([[[100.0, 0, 50], [0, 100, 50], [0, 0, 1]]])
+    >>> pixel_footprint(np.array([[0.0, 0, 2], [0, 0, -2]]), K, np.eye(4)[None], np.array([[100, 100]])).tolist()
+    [0.02, inf]
+    """
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    K, cam_from_world, sizes = np.asarray(K), np.asarray(cam_from_world), np.asarray(sizes)
+    if K.shape[1:] != (3, 3) or cam_from_world.shape[1:] != (4, 4) or sizes.shape[1:] != (2,) or not (
+            len(K) == len(cam_from_world) == len(sizes)):
+        raise ValueError(f"K [V,3,3], cam_from_world [V,4,4], sizes [V,2] expected, got {K.shape}, "
+                         f"{cam_from_world.shape}, {sizes.shape}")
+    out = np.full(len(points), np.inf)
+    for k, t, (w, h) in zip(K, cam_from_world, sizes, strict=True):
+        inside, _, _, z = nearest_pixels(points, k, t, int(w), int(h))
+        f = 0.5 * (k[0, 0] + k[1, 1])
+        out[inside] = np.minimum(out[inside], z[inside] / f)
+    return out
 
 
 def voxel_centres(points: np.ndarray, voxel: float) -> np.ndarray:

@@ -8,6 +8,9 @@ vertex (a removed vertex takes its triangles), leaving holes where nothing was s
    the centres of the occupied voxels a quarter of that distance wide, so the search stays cheap on
    millions of points), or where the cloud is sparse (surface far from the cameras) than 3x its
    spacing there, up to 4x ``max_distance``: sparsely seen surface keeps the surface between its points.
+   The spacing counts only as far as the depth maps' pixel footprint there explains it (a far surface
+   is sparse because each pixel covers more of it): a few stray points in front of the cameras, where
+   a pixel is small, are not a sparse surface, and Poisson's sheet between them goes.
    Thin parts are kept: their points are there.
 2. **Seen through**: vertices that at least ``carve_views`` depth maps see through (the vertex lies
    more than ``max_distance`` in front of the depth the photo saw at its pixel) and more of them see
@@ -25,11 +28,16 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ...geometry.free_space import far_from_cloud, free_space_votes, voxel_centres
+from ...geometry.free_space import far_from_cloud, free_space_votes, pixel_footprint, voxel_centres
 from ...io.colmap import read_sparse_model
 from ...io.depthmap import load_map
 from ...log import logger
 from ...workspace import Workspace
+
+SPACING_CAP = 4.0
+"""Where the cloud is sparse, the surface is kept up to this many ``trim_distance`` from it."""
+FOOTPRINT_FACTOR = 2.0
+"""The cloud's spacing counts as sparse sampling (not as stray points) up to this many pixel footprints."""
 
 
 def kept_depth(ws: Workspace, name: str) -> np.ndarray | None:
@@ -67,14 +75,43 @@ def carve_votes(ws: Workspace, vertices: np.ndarray, margin: float) -> tuple[np.
     return free, seen, used
 
 
+def depth_views(ws: Workspace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """K [V,3,3] at the depth maps' size, cam_from_world [V,4,4] and sizes [V,2] (width, height) of the
+    V photos with a depth map (read as a memory map: only the header is touched)."""
+    K, T, sizes = [], [], []
+    cameras = read_sparse_model(ws.sparse_dir, with_points=False).cameras
+    for name, cam in sorted(cameras.items()):
+        path = ws.depth_path(name)
+        if not path.is_file():
+            continue
+        h, w = np.load(path, mmap_mode="r").shape[:2] if path.suffix == ".npy" else load_map(path).shape[:2]
+        K.append(cam.K_at(h, w))
+        T.append(cam.cam_from_world)
+        sizes.append((w, h))
+    if not K:
+        return np.zeros((0, 3, 3)), np.zeros((0, 4, 4)), np.zeros((0, 2), np.int64)
+    return np.stack(K), np.stack(T), np.array(sizes, np.int64)
+
+
 def unseen_vertices(ws: Workspace, vertices: np.ndarray, cloud: np.ndarray, max_distance: float,
-                    carve_views: int) -> tuple[np.ndarray, dict[str, Any]]:
+                    carve_views: int, spacing_cap: float = SPACING_CAP,
+                    footprint_factor: float = FOOTPRINT_FACTOR) -> tuple[np.ndarray, dict[str, Any]]:
     """[N] bool: vertices [N,3] of invented surface, farther than ``max_distance`` from the cloud
-    [P,3] or seen through by >= ``carve_views`` depth maps (0 = that test off); and what was found."""
+    [P,3] (up to ``spacing_cap`` times it where the cloud is sparse, as far as ``footprint_factor``
+    pixel footprints of the depth maps explain the sparsity; 0 = footprint not used) or seen through
+    by >= ``carve_views`` depth maps (0 = that test off); and what was found."""
     voxel = max_distance / 4
     centres = voxel_centres(cloud, voxel)  # every point within 0.43 voxel of a centre
-    far = far_from_cloud(vertices, centres, max_distance)
-    info: dict[str, Any] = {"trim_distance": round(float(max_distance), 6), "far_vertices": int(far.sum())}
+    footprint = None
+    if footprint_factor > 0:
+        K, T, sizes = depth_views(ws)
+        if len(K):
+            footprint = pixel_footprint(vertices, K, T, sizes)
+    far = far_from_cloud(vertices, centres, max_distance, cap=spacing_cap, footprint=footprint,
+                         footprint_factor=footprint_factor)
+    info: dict[str, Any] = {"trim_distance": round(float(max_distance), 6), "far_vertices": int(far.sum()),
+                            "spacing_cap": spacing_cap,
+                            "footprint_factor": footprint_factor if footprint is not None else None}
     remove = far.copy()
     if carve_views > 0:
         free, seen, used = carve_votes(ws, vertices, max_distance)

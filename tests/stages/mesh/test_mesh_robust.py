@@ -302,3 +302,65 @@ def test_multi_piece_and_tiny_meshes_texture(base_ws, tmp_path):
     tm = trimesh.load(str(ws.textured_glb_path), force="mesh")
     width, height = tm.visual.material.baseColorTexture.size
     assert len(tm.faces) == 1 and width == 256 and 8 <= height <= 256
+
+
+_HANG_IN_TEXTURE = """
+import pathlib, sys, time
+from mvs_pipeline.stages.mesh import texture
+
+def hang(*args, **kwargs):
+    pathlib.Path(sys.argv[2]).write_text("texturing")
+    time.sleep(600)
+
+texture.texture_mesh = hang
+from mvs_pipeline.cli import main
+sys.exit(main(["mesh", sys.argv[1], *sys.argv[3:]]))
+"""
+
+
+def test_sigkill_while_texturing_keeps_mesh_ply_and_redoes_only_the_texture(base_ws, tmp_path, monkeypatch):
+    """A real kill (SIGKILL of the process, no clean-up runs) while texturing: mesh.ply and mesh.json are
+    complete on disk, and the rerun reuses them (Poisson does not run) and writes the textured mesh."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    from mvs_pipeline.cli import main
+
+    ws = _copy(base_ws, tmp_path / "ws")
+    args = ["--depth", "6", "--set", "mesh.texture_size=256", "--set", "mesh.texture_photos=4",
+            "--set", "mesh.texture_max_triangles=4000"]
+    marker = tmp_path / "texturing"
+    repo = Path(__file__).resolve().parents[3]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(repo), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-c", _HANG_IN_TEXTURE, str(ws.root), str(marker), *args], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 240
+        while not marker.exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert marker.exists(), f"the run never reached texturing (exit {proc.poll()})"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    assert not ws.is_done("mesh") and not ws.textured_glb_path.exists()
+    v0, f0 = _geometry(ws.mesh_ply_path)
+    assert json.loads(ws.mesh_info_path.read_text())["info"]["triangles"] == len(f0) > 1000
+
+    def no_poisson(*a, **k):
+        raise AssertionError("Poisson ran again on resume")
+
+    monkeypatch.setattr(mesh_stage, "poisson_mesh", no_poisson)
+    assert main(["mesh", str(ws.root), *args]) == 0
+    summary = ws.read_summary("mesh")
+    assert summary["reused_mesh"] and "failed" not in summary["texture"], summary.get("texture")
+    assert ws.textured_glb_path.is_file() and ws.is_done("mesh")
+    v1, f1 = _geometry(ws.mesh_ply_path)
+    np.testing.assert_array_equal(f1, f0)
+    np.testing.assert_allclose(v1, v0)

@@ -66,3 +66,31 @@ def test_thin_parts_seen_by_the_photos_are_kept(table_ws):
     torus = cloud[(np.linalg.norm(cloud[:, :2] - [-0.1, -0.55], axis=1) < 0.36) & (cloud[:, 2] > 0.02)]
     remove, _ = unseen_vertices(ws, torus[::3], cloud, 0.05, carve_views=2)
     assert len(torus) > 300 and remove.mean() < 0.01
+
+
+def test_sparse_surface_is_kept_only_where_the_pixel_footprint_explains_it():
+    """A grid of points 0.5 apart and vertices halfway between them (0.35 from the nearest point):
+    kept without a footprint (sparse: the spacing allows up to cap x distance = 0.4), kept where each
+    pixel covers 0.3 (a far surface, sampled as finely as the photos can), removed where a pixel covers
+    0.01 (stray points near the cameras: the surface between them was never seen)."""
+    cloud = _grid(0.0, 5.0, 0.0, 0.5)
+    between = _grid(0.25, 4.75, 0.0, 0.5)
+    assert not free_space.far_from_cloud(between, cloud, 0.1).any()
+    assert not free_space.far_from_cloud(between, cloud, 0.1, footprint=np.full(len(between), 0.3)).any()
+    assert free_space.far_from_cloud(between, cloud, 0.1, footprint=np.full(len(between), 0.01)).all()
+    # points on the grid itself stay whatever the footprint
+    assert not free_space.far_from_cloud(cloud, cloud, 0.1, footprint=np.full(len(cloud), 0.01)).any()
+    with pytest.raises(ValueError, match="footprint"):
+        free_space.far_from_cloud(between, cloud, 0.1, footprint=np.ones(3))
+
+
+def test_pixel_footprint_is_the_finest_view():
+    K = np.array([[100.0, 0, 49.5], [0, 100.0, 49.5], [0, 0, 1]])
+    near, far = np.eye(4), np.eye(4)
+    far[2, 3] = 3.0  # the same axis, 3 farther back
+    pts = np.array([[0.0, 0, 1], [0.0, 0, -1], [100.0, 0, 1]])  # framed by both; only the far one; none
+    fp = free_space.pixel_footprint(pts, np.stack([K, K]), np.stack([near, far]), np.array([[100, 100]] * 2))
+    np.testing.assert_allclose(fp[:2], [0.01, 0.02])
+    assert np.isinf(fp[2])
+    with pytest.raises(ValueError):
+        free_space.pixel_footprint(pts, K, near, np.array([100, 100]))
