@@ -31,7 +31,7 @@ def distance_to_cloud(points: np.ndarray, cloud: np.ndarray, max_distance: float
 
 
 def far_from_cloud(points: np.ndarray, cloud: np.ndarray, distance: float, spacing_factor: float = 3.0,
-                   cap: float = 4.0, footprint: np.ndarray | None = None, footprint_factor: float = 2.0
+                   cap: float = 4.0, footprint: np.ndarray | None = None, footprint_factor: float = 1.0
                    ) -> np.ndarray:
     """[N] bool: points [N,3] farther from the cloud [P,3] than ``distance`` and than ``spacing_factor``
     times the cloud's spacing where it is nearest (the distance from the nearest cloud point to its own

@@ -36,8 +36,12 @@ from ...workspace import Workspace
 
 SPACING_CAP = 4.0
 """Where the cloud is sparse, the surface is kept up to this many ``trim_distance`` from it."""
-FOOTPRINT_FACTOR = 2.0
-"""The cloud's spacing counts as sparse sampling (not as stray points) up to this many pixel footprints."""
+FOOTPRINT_FACTOR = 1.0
+"""The cloud's spacing counts as sparse sampling (not as stray points) up to this many pixel footprints.
+Chosen on the suite's tuning scenes (mesh F at 1 %, Poisson depth 8; off / 1 / 2 / 3): block-0 0.924 /
+0.983 / 0.959 / 0.937, object-0 0.939 / 0.994 / 0.974 / 0.947, thin-0 0.796 / 0.979 / 0.917 / 0.867
+(recall 0.9824 / 0.9821), room-0 0.950 / 0.965 / 0.963 / 0.960, facades-0 0.796 / 0.898 / 0.898 / 0.874;
+a cap of 8 instead of 4 changed nothing at 1, one carving view more lost thin-0's recall."""
 
 
 def kept_depth(ws: Workspace, name: str) -> np.ndarray | None:
