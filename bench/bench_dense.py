@@ -8,9 +8,12 @@ pixels consistent with >= 2 views; with ground truth (an MVSNet folder with ``de
 ``mvs-recon synth``) F-score, precision and recall at 1 % of the object size; with object masks
 (``masks/``, bench/prepare_dtu.py writes DTU's) the mask-based figures (precision: share of points inside
 the masks of every view that sees them; coverage: share of mask pixels that points land on; their F).
+Like for like by default: the masks only score the clouds, neither tool gets them (``--mask-input`` gives
+them to our pipeline as ``--masks``, and the row says so), and OpenMVS is capped with ``--max-resolution``
+at our depth maps' size (the same pixel count).
 
     python bench/bench_dense.py PHOTOS [--config fast] [--out /tmp/bench_dense] [--runs default,network,openmvs]
-        [--weights W]
+        [--weights W] [--mask-input] [--json J]
     python bench/bench_dense.py OUT    # an mvs-recon workspace whose sfm and views stages are done
 
 PHOTOS is anything ``mvs-recon`` reads (a photo folder, an MVSNet folder with cameras); SfM and view
@@ -199,20 +202,37 @@ def run_mvs_recon(base: Path, dest: Path, config: str, overrides: dict, fuse: bo
     return row
 
 
-def run_openmvs(base: Path, dest: Path, bin_dir: Path) -> dict:
+def depth_size(base: Path, config: str) -> int:
+    """The longest side of our depth maps on workspace ``base`` with ``config``'s depth stage."""
+    import cv2
+
+    longest = max(max(cv2.imread(str(p), cv2.IMREAD_UNCHANGED).shape[:2])
+                  for p in sorted((base / "images").iterdir())[:3])
+    return min(longest, int(load_pipeline_config(config)["depth"].max_image_size))
+
+
+def run_openmvs(base: Path, dest: Path, bin_dir: Path, max_resolution: int) -> dict:
+    """DensifyPointCloud on the workspace ``base``'s SfM with densify.sh's fixed settings plus
+    ``--max-resolution`` (the same pixel count as our depth maps), no masks."""
     if dest.exists():
         shutil.rmtree(dest)
-    t = time.perf_counter()
-    res = subprocess.run(["bash", str(OPENMVS / "densify.sh"), str(base), str(dest), str(bin_dir)],
-                         capture_output=True, text=True)
-    wall = time.perf_counter() - t
+    (dest / "in" / "sparse").mkdir(parents=True)
+    (dest / "in" / "images").symlink_to(base.resolve() / "images")
+    for f in ("cameras.bin", "images.bin", "points3D.bin"):
+        shutil.copy(base / "sfm" / "sparse" / f, dest / "in" / "sparse" / f)
+    with open(dest / "openmvs.log", "w") as log:
+        subprocess.run([str(bin_dir / "InterfaceCOLMAP"), "-i", "in", "-o", "scene.mvs", "--image-folder",
+                        "in/images"], cwd=dest, stdout=log, stderr=subprocess.STDOUT, check=False)
+        t = time.perf_counter()
+        res = subprocess.run([str(bin_dir / "DensifyPointCloud"), "scene.mvs", "--resolution-level", "0",
+                              "--min-resolution", "320", "--max-resolution", str(max_resolution),
+                              "--number-views", "5", "--iters", "3", "--number-views-fuse", "3",
+                              "--tower-mode", "0", "--process-priority", "0"],
+                             cwd=dest, stdout=log, stderr=subprocess.STDOUT, check=False)
+        wall = time.perf_counter() - t
     if res.returncode != 0 or not (dest / "scene_dense.ply").is_file():
         fail(f"OpenMVS failed on {base} (exit {res.returncode}); its log: {dest / 'openmvs.log'}")
-    densify = [ln for ln in res.stdout.splitlines() if ln.startswith("OpenMVS densify:")]
-    row = {"wall_s": round(wall, 1)}
-    if densify:
-        row["densify_s"] = float(densify[-1].split(":")[1].split("s")[0])
-    return row
+    return {"densify_s": round(wall, 1), "max_resolution": max_resolution}
 
 
 def main() -> None:
@@ -230,6 +250,9 @@ def main() -> None:
                     help="extra config override of the default run (repeatable), e.g. fuse.min_views=3")
     ap.add_argument("--weights", type=Path, default=None,
                     help="MVSTER checkpoint of both mvs-recon runs (default: the shipped weights)")
+    ap.add_argument("--mask-input", action="store_true",
+                    help="give the folder's masks/ to our pipeline too (--masks; OpenMVS gets none: not like for "
+                         "like); by default they only score both clouds")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     runs = [r for r in args.runs.split(",") if r]
@@ -242,9 +265,15 @@ def main() -> None:
     bin_dir = openmvs_bin(args.openmvs) if "openmvs" in runs else None
     setup_console()
     mask_dir = args.source / "masks" if (args.source / "masks").is_dir() else None
-    # masks are an input of the whole pipeline (--masks): given to the shared SfM, used by every stage
+    if args.mask_input and mask_dir is None:
+        fail(f"--mask-input: {args.source} has no masks/")
+    # masks score both clouds; with --mask-input they are also an input of our whole pipeline (--masks:
+    # given to the shared SfM, used by every stage), which OpenMVS does not get
+    masks_use = "none" if mask_dir is None else "ours input + scoring (OpenMVS: none)" if args.mask_input else \
+        "scoring only (neither tool gets them)"
+    print(f"masks: {masks_use}", flush=True)
     base, prep_s = prepare_base(args.source.resolve(), args.out, args.config, args.sfm,
-                                {**({"sfm.mask_dir": str(mask_dir.resolve())} if mask_dir else {}),
+                                {**({"sfm.mask_dir": str(mask_dir.resolve())} if args.mask_input else {}),
                                  **parse_sets(args.sfm_set)})
     align = to_gt_frame(base, args.source) if args.sfm else None
     gt = gt_points(args.source)
@@ -252,11 +281,12 @@ def main() -> None:
     if args.weights:
         common["depth.weights"] = str(args.weights.resolve())
     extra = parse_sets(args.set)
-    results: dict = {"source": str(args.source), "sfm_views_s": round(prep_s, 1)}
+    results: dict = {"source": str(args.source), "config": args.config, "masks": masks_use,
+                     "sfm_views_s": round(prep_s, 1)}
     for key in runs:
         dest = args.out / key
         if key == "openmvs":
-            row = run_openmvs(base, dest, bin_dir)
+            row = run_openmvs(base, dest, bin_dir, depth_size(base, args.config))
             row.update(cloud_figures(dest / "scene_dense.ply", base, gt, mask_dir, align))
         else:
             own = extra if key == "default" else {"depth.refine": 0}
@@ -268,7 +298,7 @@ def main() -> None:
                     row.update(cloud_figures(ws.fused_ply_path, base, gt, mask_dir, align))
         results[key] = row
         print(key, json.dumps(row), flush=True)
-    print(f"\n{args.source} ({args.config}; SfM + views {prep_s:.0f} s, shared)")
+    print(f"\n{args.source} ({args.config}; SfM + views {prep_s:.0f} s, shared; masks: {masks_use})")
     cols = ("depth_s", "depth_s_per_view", "fuse_s", "densify_s", "consistency", "points", "fscore_1pct",
             "precision_1pct", "recall_1pct", "mask_f", "mask_precision", "mask_coverage")
     print(f"{'run':8s} " + " ".join(f"{c:>16s}" for c in cols))

@@ -152,7 +152,15 @@ def keep_rule(c: dict, min_views: int = 4, tight_views: int = 2, tight_factor: f
 
 
 RULES = {
-    "default": {},
+    "default": {"edge_all": 0},  # today's defaults: fuse.edge_px 1 (the edge pixels dropped)
+    "edge_off": {},
+    "mv3": {"edge_all": 0, "min_views": 3},
+    "mv2": {"edge_all": 0, "min_views": 2},
+    "any": {"edge_all": 0, "min_views": 1},  # every candidate off the edges: what no rule here can exceed
+    "any_edge_off": {"min_views": 1},
+    "tf0.75": {"edge_all": 0, "tight_factor": 0.75},
+    "tv1": {"edge_all": 0, "tight_views": 1},
+    "pf0.5": {"edge_all": 0, "pair_factor": 0.5},
     "pf0": {"pair_factor": 0.0},
     "pf0.15": {"pair_factor": 0.15},
     "pf0.1": {"pair_factor": 0.1},
@@ -182,6 +190,18 @@ RULES = {
     "pf0_fs2": {"pair_factor": 0.0, "fs": 2},
     "fs2_edge1": {"fs": 2, "edge_all": 1},
 }
+
+
+def recorded_rule(ws: Workspace) -> dict:
+    """The keep rule of the fusion config a run recorded (its fuse/config.yaml; a run made before
+    fuse.edge_px existed has none, i.e. 0)."""
+    cfg = yaml.safe_load((ws.stage_dir("fuse") / "config.yaml").read_text())
+    if cfg.get("edge_px", 0) and (cfg.get("edge_rule", "all") != "all" or cfg.get("edge_jump", 0.03) != 0.03):
+        fail(f"{ws.root}: the rules model fuse.edge_rule all with edge_jump 0.03 only")
+    rule = {k: cfg[k] for k in ("min_views", "tight_views", "tight_factor", "pair_factor") if k in cfg}
+    if cfg.get("edge_px", 0):
+        rule["edge_all"] = cfg["edge_px"] - 1
+    return rule
 
 
 def score_subset(xyz_gt: np.ndarray, err: np.ndarray, keep: np.ndarray, truth: Truth) -> dict:
@@ -239,11 +259,13 @@ def main() -> None:
             continue
         c = candidates(ws)
         stored = len(read_point_ply(ws.fused_ply_path)["x"])
-        kept = int(keep_rule(c).sum())
+        ran = recorded_rule(ws)
+        kept = int(keep_rule(c, **ran).sum())
         # thresholds compared as ratios here and as products in fusion may round apart on a few points
         if abs(kept - stored) > 1e-4 * stored:
-            fail(f"{scene}: the default rule keeps {kept} points, the default run has {stored}")
-        print(f"{scene}: {len(c['xyz'])} candidates; the default rule keeps {kept}, the default run has {stored}")
+            fail(f"{scene}: the rule of the default run's fusion config {ran} keeps {kept} points, the run has "
+                 f"{stored}")
+        print(f"{scene}: {len(c['xyz'])} candidates; the default run's rule {ran} keeps {kept}, the run has {stored}")
         truth = Truth(ROOT / "scenes" / scene)
         s, R, t = gt_similarity(ws.root, ROOT / "scenes" / scene)
         xyz = apply_similarity(s, R, t, c["xyz"].astype(np.float64))

@@ -33,7 +33,6 @@ import argparse
 import hashlib
 import json
 import shutil
-import subprocess
 import sys
 import time
 from dataclasses import asdict
@@ -41,7 +40,16 @@ from pathlib import Path
 
 import numpy as np
 from bench_adapt import gt_points
-from bench_dense import fail, gt_similarity, openmvs_bin, parse_sets, prepare_base, run_mvs_recon
+from bench_dense import (
+    depth_size,
+    fail,
+    gt_similarity,
+    openmvs_bin,
+    parse_sets,
+    prepare_base,
+    run_mvs_recon,
+    run_openmvs,
+)
 from scipy.spatial import cKDTree
 
 from mvs_pipeline.data.suite_scenes import (
@@ -166,38 +174,6 @@ def sfm_hash(base: Path) -> str:
     return hashlib.sha1((base / "sfm" / "sparse" / "images.bin").read_bytes()).hexdigest()[:16]
 
 
-def depth_size(base: Path) -> int:
-    """The longest side of our depth maps on this base with the default depth config."""
-    import cv2
-
-    longest = max(max(cv2.imread(str(p), cv2.IMREAD_UNCHANGED).shape[:2])
-                  for p in sorted((base / "images").iterdir())[:3])
-    return min(longest, int(load_pipeline_config(BASE_CONFIG)["depth"].max_image_size))
-
-
-def run_openmvs(base: Path, dest: Path, bin_dir: Path, max_resolution: int) -> dict:
-    """DensifyPointCloud on the base's SfM with densify.sh's fixed settings plus ``--max-resolution``."""
-    if dest.exists():
-        shutil.rmtree(dest)
-    (dest / "in" / "sparse").mkdir(parents=True)
-    (dest / "in" / "images").symlink_to(base.resolve() / "images")
-    for f in ("cameras.bin", "images.bin", "points3D.bin"):
-        shutil.copy(base / "sfm" / "sparse" / f, dest / "in" / "sparse" / f)
-    with open(dest / "openmvs.log", "w") as log:
-        subprocess.run([str(bin_dir / "InterfaceCOLMAP"), "-i", "in", "-o", "scene.mvs", "--image-folder",
-                        "in/images"], cwd=dest, stdout=log, stderr=subprocess.STDOUT, check=False)
-        t = time.perf_counter()
-        res = subprocess.run([str(bin_dir / "DensifyPointCloud"), "scene.mvs", "--resolution-level", "0",
-                              "--min-resolution", "320", "--max-resolution", str(max_resolution),
-                              "--number-views", "5", "--iters", "3", "--number-views-fuse", "3",
-                              "--tower-mode", "0", "--process-priority", "0"],
-                             cwd=dest, stdout=log, stderr=subprocess.STDOUT, check=False)
-        wall = time.perf_counter() - t
-    if res.returncode != 0 or not (dest / "scene_dense.ply").is_file():
-        fail(f"OpenMVS failed on {base} (exit {res.returncode}); its log: {dest / 'openmvs.log'}")
-    return {"densify_s": round(wall, 1), "max_resolution": max_resolution}
-
-
 def run_fuse_only(name: str, dest: Path, config: str, overrides: dict) -> dict:
     """Fusion alone with ``overrides`` on a copy of the ``default`` run's depth maps."""
     if bad := [k for k in overrides if not k.startswith("fuse.")]:
@@ -249,7 +225,7 @@ def run_scene(name: str, args, bin_dir: Path | None) -> dict:
         if cached.is_file() and json.loads(cached.read_text()).get("sfm_hash") == key:
             om = json.loads(cached.read_text())
         else:
-            om = {**run_openmvs(base, dest, bin_dir, depth_size(base)), "sfm_hash": key}
+            om = {**run_openmvs(base, dest, bin_dir, depth_size(base, BASE_CONFIG)), "sfm_hash": key}
             cached.write_text(json.dumps(om, indent=1))
         # the densified cloud is cached, its score is not (a few seconds), so the scores can change
         om = {**om, **score(apply_similarity(s, R, t, load_points(dest / "scene_dense.ply")), truth)}
