@@ -13,8 +13,11 @@ the distances to their centroid), and the SfM wall time.
                                                              # above 60 photos, as before retrieval)
     python bench/bench_sfm_scale.py --compare 300            # today's pairing at 300 photos only
     python bench/bench_sfm_scale.py --keep /tmp/scale --threads 1
+    python bench/bench_sfm_scale.py --sizes 300 --keep data/scale --render-only   # render, time nothing
 
-Rendered photos are cached under ``--keep`` (or a temporary folder). Timings are only meaningful on a
+Each run prints what each step of SfM took (features, matching and verification per round with the
+pairs it rejected, mapping, undistortion); rows and steps go to ``bench/results/sfm_scale_<config>.json``
+(``--json``). Rendered photos are cached under ``--keep`` (or a temporary folder). Timings are only meaningful on a
 quiet machine.
 """
 
@@ -166,6 +169,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="also run today's pairing (exhaustive up to 60 photos, else sequential in name "
                              "order): at the sizes N given, at every size without N")
     parser.add_argument("--keep", type=Path, help="keep photos and workspaces under this folder")
+    parser.add_argument("--render-only", action="store_true", help="render (cache) the photos, run nothing")
+    parser.add_argument("--json", type=Path, help="results file (default bench/results/sfm_scale_<config>.json)")
     args = parser.parse_args(argv)
     from mvs_pipeline.log import setup_console
 
@@ -183,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         truth = render_street(photos, n, h, w, args.seed, max_n=max(args.sizes))
         print(f"rendered {n} photos in {time.perf_counter() - t0:.0f} s -> {photos}", flush=True)
+        if args.render_only:
+            continue
         for label, over in runs.items():
             row = {"N": n, "run": label, **run_one(photos, truth, root / f"street_{n}" / label, args.config,
                                                    {**base, **over})}
@@ -193,7 +200,27 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"{r['N']:>4} {r['run']:<10} {r['pairing']:<11} {r['pairs'] or 0:>6} "
               f"{r['registered']:>5}/{r['total']:<5} {r['rms_pct']:>7.3f} {r['max_pct']:>7.3f} {r['time_s']:>7.1f}")
+    if not rows:
+        return 0
+    out = args.json or REPO / "bench" / "results" / f"sfm_scale_{Path(args.config).stem}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"config": args.config, "size": args.size, "seed": args.seed, "rows": rows}, indent=1))
+    for r in rows:
+        print_steps(r)
+    print(f"results: {out}")
     return 0
+
+
+def print_steps(row: dict) -> None:
+    """What each step of one run took (summaries without per-step times give matching and mapping)."""
+    steps = row.get("steps_s") or {"pairing_and_matching": row.get("matching_s"), "mapping": row.get("mapping_s")}
+    print(f"{row['N']} {row['run']}: " + ", ".join(f"{k.replace('_', ' ')} {v:.1f} s" for k, v in steps.items()
+                                                   if v is not None))
+    for what, st in (row.get("matching") or {}).items():
+        print(f"  {what}: {st['pairs']} pairs matched and verified in {st['time_s']:.1f} s "
+              f"({1000 * st['time_s'] / max(1, st['pairs']):.0f} ms a pair{', guided' if st.get('guided') else ''}): "
+              f"{st['verified']} verified, {st['failed']} rejected by RANSAC, {st['below_floor']} below the "
+              "inlier floor")
 
 
 if __name__ == "__main__":
