@@ -279,10 +279,7 @@ def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], groups: list[c
                        len(registered), len(names), len(mapped.models),
                        f", the others of {', '.join(map(str, others))} photos" if others else "",
                        len(left_out), ws.root)
-        for name in left_out[:10]:
-            logger.warning("sfm:   %s: %s", name, outside[name]["reason"])
-        if len(left_out) > 10:
-            logger.warning("sfm:   ... and %d more (OUT/sfm/summary.json)", len(left_out) - 10)
+        _log_left_out(left_out, outside)
     if len(registered) < MIN_REGISTERED:
         raise StageError(
             f"SfM registered only {len(registered)} of {len(names)} images (need {MIN_REGISTERED}); "
@@ -321,6 +318,31 @@ def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], groups: list[c
         "mean_track_length": round(float(rec.compute_mean_track_length()), 3),
         "pycolmap": pycolmap.__version__,
     }
+
+
+LOG_NAMES = 60
+"""Most photo names one warning line lists (the rest are in OUT/sfm/summary.json)."""
+
+
+def _log_left_out(left_out: list[str], outside: dict[str, dict]) -> None:
+    """One warning per model (and one for the photos in none) outside the kept one, naming its photos,
+    then the reason of each photo that has some verified matches with the kept model (at most 10)."""
+    by_model: dict[int, list[str]] = {}
+    for name in left_out:
+        by_model.setdefault(outside[name]["model"], []).append(name)
+    for k in sorted(by_model, key=lambda k: (k == 0, k)):
+        members = by_model[k]
+        linked = sum(1 for n in members if outside[n]["linked"])
+        listed = ", ".join(members[:LOG_NAMES]) + (f", ... and {len(members) - LOG_NAMES} more (OUT/sfm/summary.json)"
+                                                   if len(members) > LOG_NAMES else "")
+        logger.warning("sfm:   %s, %d photo(s), %s: %s", f"model {k}" if k else "in no model", len(members),
+                       f"{linked} with some verified matches with the kept model" if linked else
+                       "no verified match with the kept model", listed)
+    weak = [n for n in left_out if outside[n]["linked"]]
+    for name in weak[:10]:
+        logger.warning("sfm:     %s: %s", name, outside[name]["reason"])
+    if len(weak) > 10:
+        logger.warning("sfm:     ... and %d more (OUT/sfm/summary.json)", len(weak) - 10)
 
 
 def _rejoin(ws: Workspace, cfg: SfmConfig, names: list[str], method: str, mapped: mapping.MappingResult) -> dict:

@@ -126,11 +126,15 @@ def test_two_scenes_keep_the_larger_and_name_the_others(tmp_path):
     assert "mapping stopped early: retry attempt bound" in text
 
 
-def test_two_scenes_unbounded_map_both(tmp_path):
-    """With the default bounds the smaller scene is mapped as a second model, and reported as one."""
+def test_two_scenes_unbounded_map_both(tmp_path, caplog):
+    """With the default bounds the smaller scene is mapped as a second model, and reported as one: its
+    photos named in one warning."""
     larger, smaller = _two_scenes(tmp_path / "photos", first=10, second=5)
     ws = Workspace(tmp_path / "out")
-    summary = run_stage("sfm", ws, from_dict(sfm.SfmConfig, FAST), photos=tmp_path / "photos")
+    with caplog.at_level("WARNING", logger="mvs_pipeline"):
+        summary = run_stage("sfm", ws, from_dict(sfm.SfmConfig, FAST), photos=tmp_path / "photos")
+    line = next(r.getMessage() for r in caplog.records if "model 2, 5 photo(s)" in r.getMessage())
+    assert "no verified match with the kept model" in line and all(n in line for n in smaller)
     assert summary["registered"] == larger and summary["mapping_stopped"] is None
     assert summary["models"][:2] == [len(larger), len(smaller)]
     assert all(r["model"] == 2 and r["reason"].startswith(f"in model 2 ({len(smaller)} photos)")
