@@ -84,6 +84,17 @@ def test_an_all_black_mask_leaves_its_photo_out(tmp_path):
     assert stage_masks(ws, plans, {"a.jpg": (64, 48)}, {"a.jpg": "a.jpg"}) == ["a.jpg"]
 
 
+def test_all_black_masks_that_leave_too_few_photos_stop_before_any_feature(tmp_path):
+    _photos(tmp_path / "p", ["a.jpg", "b.jpg", "c.jpg", "d.jpg"])
+    for n, value in zip("abcd", (255, 0, 0, 255), strict=True):
+        _mask(tmp_path / "m" / f"{n}.png", (64, 48), value=value)
+    ws = Workspace(tmp_path / "out")
+    cfg = from_dict(sfm.SfmConfig, {"mask_dir": str(tmp_path / "m")})
+    with pytest.raises(InputError, match=r"only 2 photo\(s\) have a mask that keeps anything; need 3"):
+        run_stage("sfm", ws, cfg, photos=tmp_path / "p")
+    assert not ws.database_path.exists()
+
+
 def test_preflight_refuses_missing_masks_before_writing_anything(tmp_path):
     _photos(tmp_path / "p", ["a.jpg", "b.jpg", "c.jpg"])
     (tmp_path / "m").mkdir()
