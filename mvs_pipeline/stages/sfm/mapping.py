@@ -189,9 +189,10 @@ class MappingResult:
     limits: str | None = None
 
 
-def map_images(ws: Workspace, cfg: SfmConfig, staged: Path, num_images: int) -> MappingResult:
-    """Incremental or global mapping of ``num_images`` photos; keeps the model with most registered
-    images in OUT/sfm/model (the photos of every model found in OUT/sfm/models.json)."""
+def map_images(ws: Workspace, cfg: SfmConfig, staged: Path, num_images: int, num_cameras: int = 0) -> MappingResult:
+    """Incremental or global mapping of ``num_images`` photos on ``num_cameras`` cameras (0: not known);
+    keeps the model with most registered images in OUT/sfm/model (the photos of every model found in
+    OUT/sfm/models.json)."""
     import pycolmap
 
     target = ws.sfm_model_dir
@@ -225,9 +226,10 @@ def map_images(ws: Workspace, cfg: SfmConfig, staged: Path, num_images: int) -> 
         logger.warning("sfm: mapping stopped: %s; going on with the models found so far", watch.stopped)
     if not models:
         shutil.rmtree(work, ignore_errors=True)
+        shared = "" if cfg.intrinsics == "shared" or num_cameras == 1 else ", or try sfm.intrinsics: shared"
         raise StageError(
             "SfM could not register any image pair (0 registered); the photos may not overlap or lack "
-            "texture: take more overlapping photos, or try sfm.intrinsics: shared"
+            f"texture: take more overlapping photos{shared}"
         )
     sizes = {k: r.num_reg_images() for k, r in models.items()}
     best = max(sizes, key=lambda k: (sizes[k], -k))

@@ -258,12 +258,12 @@ def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], groups: list[c
 
     t0 = time.perf_counter()
 
-    mapped = mapping.map_images(ws, cfg, staged, len(names))
+    mapped = mapping.map_images(ws, cfg, staged, len(names), len(groups))
     rejoin = _rejoin(ws, cfg, names, choice.method, mapped)
     if rejoin.get("links"):
         logger.info("sfm: the deeper pairs link %d photo pair(s) across the models; mapping again", rejoin["links"])
         shutil.rmtree(ws.sfm_model_dir, ignore_errors=True)
-        mapped = mapping.map_images(ws, cfg, staged, len(names))
+        mapped = mapping.map_images(ws, cfg, staged, len(names), len(groups))
     rec = mapped.rec
     mapping_s = time.perf_counter() - t0
     registered = sorted(rec.image(i).name for i in rec.reg_image_ids())
@@ -283,8 +283,9 @@ def _reconstruct(ws: Workspace, cfg: SfmConfig, names: list[str], groups: list[c
     if len(registered) < MIN_REGISTERED:
         raise StageError(
             f"SfM registered only {len(registered)} of {len(names)} images (need {MIN_REGISTERED}); "
-            "take more overlapping photos (60-80% overlap, textured surfaces), try --config high, "
-            "or sfm.intrinsics: shared if all photos come from one camera"
+            "take more overlapping photos (60-80% overlap, textured surfaces), try --config high"
+            + ("" if cfg.intrinsics == "shared" or len(groups) == 1 else
+               ", or sfm.intrinsics: shared if all photos come from one camera")
         )
     t0 = time.perf_counter()
     frame = sfm_frame.align(ws, cfg, rec, exifs)
