@@ -79,8 +79,7 @@ def match(ws: Workspace, cfg: SfmConfig, names: list[str], pairs: list[tuple[str
         counts = {n: db.num_keypoints_for_image(ids[n]) for pair in todo for n in pair}
     finally:
         db.close()
-    per_pair = cfg.guided_matching == "auto" and "guided_matching" not in cfg.matching  # a pycolmap key set wins
-    guided_pairs = guided_subset(todo, counts, cfg) if per_pair else todo if matching.guided_matching else []
+    guided_pairs = guided_subset(todo, counts, cfg) if cfg.guided_matching == "auto" else todo if guided else []
     guided = bool(guided_pairs)
     logger.info("sfm: %d %s pairs to match, %.0f features per image, guided matching %s", len(todo), what,
                 mean_features, "off" if not guided else "on" if len(guided_pairs) == len(todo) else
