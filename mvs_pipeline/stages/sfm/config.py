@@ -84,11 +84,9 @@ class SfmConfig:
     guided_matching: Literal["auto", "always", "never"] = "auto"
     """Re-match each verified pair guided by its epipolar geometry: more matches on weakly textured or
     wide-baseline photos (needed to register all of Middlebury's templeSparseRing) but ~10x slower per
-    pair at 8000 features. auto: per pair, when its two images have at most guided_max_features features
-    on average (a folder mixing weakly and richly textured photos matches only the weak ones' pairs guided)."""
+    pair at 8000 features. auto: only when images have at most guided_max_features features on average."""
     guided_max_features: int = 3000
-    """matcher guided_matching=auto: the mean feature count of a pair's two images up to which it is matched
-    guided."""
+    """matcher guided_matching=auto: the mean feature count per image up to which guided matching runs."""
     verify_max_trials: int = 2000
     """Geometric verification: most RANSAC trials per pair (COLMAP's default: 10,000). A pair that fails
     verification runs to the cap, one that passes stops long before it. On DTU's 49 photos (800 px) a

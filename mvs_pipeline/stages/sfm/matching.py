@@ -76,15 +76,10 @@ def match(ws: Workspace, cfg: SfmConfig, names: list[str], pairs: list[tuple[str
     try:
         ids = {im.name: im.image_id for im in db.read_all_images()}
         todo = [(a, b) for a, b in pairs if not db.exists_two_view_geometry(ids[a], ids[b])]
-        counts = {n: db.num_keypoints_for_image(ids[n]) for pair in todo for n in pair}
     finally:
         db.close()
-    guided_pairs = guided_subset(todo, counts, cfg) if cfg.guided_matching == "auto" else todo if guided else []
-    guided = bool(guided_pairs)
     logger.info("sfm: %d %s pairs to match, %.0f features per image, guided matching %s", len(todo), what,
-                mean_features, "off" if not guided else "on" if len(guided_pairs) == len(todo) else
-                f"on for the {len(guided_pairs)} pairs of at most {cfg.guided_max_features} features per image "
-                "on average")
+                mean_features, "on" if guided else "off")
     if len(todo) < len(pairs):
         logger.info("sfm: %d of %d pairs already matched", len(pairs) - len(todo), len(pairs))
     if has_spaces([n for pair in todo for n in pair]):
@@ -103,24 +98,19 @@ def match(ws: Workspace, cfg: SfmConfig, names: list[str], pairs: list[tuple[str
         return
     if not todo:
         return
-    chosen = set(guided_pairs)
-    for on, batch in ((True, guided_pairs), (False, [p for p in todo if p not in chosen])):
-        if not batch:
-            continue
-        matching.guided_matching = on
-        list_path = ws.sfm_dir / "pairs.tmp.txt"
-        write_text_atomic(list_path, "".join(f"{a} {b}\n" for a, b in batch))
-        pairing = pycolmap.ImportedPairingOptions()
-        pairing.match_list_path = list_path
-        # one call, committed to the database every MATCH_BLOCK pairs (a kill keeps the finished blocks):
-        # separate calls per block reload each image's features per call, 16 % slower on DTU's 354 pairs
-        pairing.block_size = MATCH_BLOCK
-        blocks = _blocks_started(ws.colmap_log_path)
-        with colmap_log(ws.colmap_log_path), watch_progress(
-                lambda blocks=blocks: max(0, blocks() - 1) * MATCH_BLOCK, len(batch), f"sfm: matching ({what})"):
-            pycolmap.match_image_pairs(ws.database_path, matching_options=matching, pairing_options=pairing,
-                                       verification_options=verification, device=pycolmap.Device.cpu)
-        list_path.unlink(missing_ok=True)
+    list_path = ws.sfm_dir / "pairs.tmp.txt"
+    write_text_atomic(list_path, "".join(f"{a} {b}\n" for a, b in todo))
+    pairing = pycolmap.ImportedPairingOptions()
+    pairing.match_list_path = list_path
+    # one call, committed to the database every MATCH_BLOCK pairs (a kill keeps the finished blocks):
+    # separate calls per block reload each image's features per call, 16 % slower on DTU's 354 pairs
+    pairing.block_size = MATCH_BLOCK
+    blocks = _blocks_started(ws.colmap_log_path)
+    with colmap_log(ws.colmap_log_path), watch_progress(
+            lambda: max(0, blocks() - 1) * MATCH_BLOCK, len(todo), f"sfm: matching ({what})"):
+        pycolmap.match_image_pairs(ws.database_path, matching_options=matching, pairing_options=pairing,
+                                   verification_options=verification, device=pycolmap.Device.cpu)
+    list_path.unlink(missing_ok=True)
     elapsed = time.perf_counter() - t0
     floor = int(verification.min_num_inliers)
     found = verify.outcome(ws.database_path, todo, floor)
@@ -128,20 +118,7 @@ def match(ws: Workspace, cfg: SfmConfig, names: list[str], pairs: list[tuple[str
                 "verification (RANSAC of at most %d trials), %d with fewer than %d matches", what, found.pairs,
                 elapsed, 1000 * elapsed / max(1, found.pairs), ", guided" if guided else "", found.verified,
                 found.failed, verification.ransac.max_num_trials, found.below_floor, floor)
-    _add_record(ws, what, {**found.record(), "time_s": elapsed, "guided": guided, "guided_pairs": len(guided_pairs)})
-
-
-def guided_subset(pairs: list[tuple[str, str]], counts: dict[str, int], cfg: SfmConfig) -> list[tuple[str, str]]:
-    """guided_matching=auto: the ``pairs`` whose two images have at most ``cfg.guided_max_features``
-    features on average (``counts``: features by image name). Decided per pair, not per run: in a
-    folder that mixes weakly textured photos with richly textured ones, the rich ones' pairs would
-    otherwise be matched guided (about 4x slower there) because the folder's mean is low.
-
-    >>> cfg = SfmConfig(guided_max_features=3000)
-    >>> guided_subset([("a", "b"), ("a", "c"), ("c", "d")], {"a": 1500, "b": 2000, "c": 4000, "d": 3500}, cfg)
-    [('a', 'b'), ('a', 'c')]
-    """
-    return [(a, b) for a, b in pairs if counts[a] + counts[b] <= 2 * cfg.guided_max_features]
+    _add_record(ws, what, {**found.record(), "time_s": elapsed, "guided": guided})
 
 
 MATCH_BLOCK = 64
