@@ -114,6 +114,7 @@ def test_photos_with_known_cameras_are_added_as_given(tmp_path, capsys):
     plain = tmp_path / "plain"
     plain.mkdir()
     cv2.imwrite(str(plain / names[9]), cv2.imread(str(tmp_path / "renders" / names[9])))
+    capsys.readouterr()  # the run's log, when an earlier test left a console handler on stderr
     assert main(["add", str(out), str(plain)]) != 0
     err = capsys.readouterr().err.strip()
     assert "cam files" in err and "\n" not in err and "Traceback" not in err, err
