@@ -120,6 +120,7 @@ class MapperWatch:
     _start: float = 0.0
     _offset: int = 0
     _rest: bytes = b""
+    _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def __post_init__(self) -> None:
         self._start = self.clock()
@@ -133,7 +134,13 @@ class MapperWatch:
             self.sizes[-1] += 1
 
     def poll(self) -> bool:
-        """Read the log lines written since the last poll and cancel at the bound; True once cancelled."""
+        """Read the log lines written since the last poll and cancel at the bound; True once cancelled.
+        Called on the watch's thread and from the mapper's initial-pair callback (so an attempt the bound
+        forbids is stopped as it starts, however fast it would end)."""
+        with self._lock:
+            return self._poll()
+
+    def _poll(self) -> bool:
         if self.stopped:
             return True
         for line in self._new_lines():
@@ -257,6 +264,7 @@ def _incremental(ws: Workspace, staged: Path, work: Path, options, num_images: i
 
     def initial_pair() -> None:
         watch.on_initial_pair()
+        watch.poll()
         bar()
         bar()
 
