@@ -123,6 +123,70 @@ def cloud_agreement(added: Path, scratch: Path) -> dict:
     return row
 
 
+def three_runs(work: Path, old: list[Path], new: list[Path], everything: list[Path], args: argparse.Namespace
+               ) -> tuple[Path, Path, dict]:
+    """The bench's three runs, one after the other: a full run on ``old`` into ``work/added``, ``mvs-recon
+    add`` of ``new`` to it, a full run on ``everything`` into ``work/scratch`` (photo files, copied into
+    their own folders first); the figures every mode reports: times, registered, how far the old centres
+    moved, the maps recomputed."""
+    if work.exists():
+        shutil.rmtree(work)
+    folders = {"old": work / "photos_old", "new": work / "photos_new", "all": work / "photos_all"}
+    for key, files in (("old", old), ("new", new), ("all", everything)):
+        folders[key].mkdir(parents=True)
+        for f in files:
+            shutil.copy(f, folders[key] / f.name)
+    common = ["--config", args.config, *(x for s in args.sets for x in ("--set", s))]
+    added, scratch = work / "added", work / "scratch"
+
+    t_old = mvs_recon(str(folders["old"]), str(added), *common)
+    old_stages = stage_times(added)
+    print(f"full run on {len(old)} photos: {t_old:.1f} s {old_stages}", flush=True)
+    before = centres(added / "sfm" / "model")
+    before_maps = depth_mtimes(added)
+    t_add = mvs_recon("add", str(added), str(folders["new"]))
+    print(f"add of {len(new)} photos: {t_add:.1f} s", flush=True)
+    t_all = mvs_recon(str(folders["all"]), str(scratch), *common)
+    print(f"full run on {len(everything)} photos: {t_all:.1f} s {stage_times(scratch)}", flush=True)
+
+    record = json.loads((added / "sfm" / "additions.json").read_text())["additions"][-1]
+    after = centres(added / "sfm" / "model")
+    was = np.array([before[n] for n in sorted(before)])
+    now = np.array([after[n] for n in sorted(before)])
+    spread = float(np.linalg.norm(was - was.mean(0), axis=1).mean())
+    moved = np.linalg.norm(now - was, axis=1) / spread
+    after_maps = depth_mtimes(added)
+    recomputed = sorted(n for n, t in after_maps.items() if before_maps.get(n) != t)
+    sfm_added = json.loads((added / "sfm" / "summary.json").read_text())
+    sfm_scratch = json.loads((scratch / "sfm" / "summary.json").read_text())
+    reasons = record["depth_recomputed"].values()
+    row = {
+        "times_s": {"full_old": round(t_old, 1), "add": round(t_add, 1), "full_all": round(t_all, 1),
+                    "add_steps": record["times_s"], "full_old_stages": old_stages,
+                    "full_all_stages": stage_times(scratch)},
+        "time_ratio_add_over_full_all": round(t_add / t_all, 4),
+        "registered": {"added": len(record["registered"]), "of_new": len(new), "old_model": len(before),
+                       "added_to_model": sfm_added["num_registered"], "scratch_model": sfm_scratch["num_registered"],
+                       "of_all": len(everything), "left_out": record["left_out"]},
+        "old_centres_moved_pct_of_spread": {"max": round(100 * float(moved.max()), 8),
+                                            "mean": round(100 * float(moved.mean()), 8)},
+        "add_pairing": {"method": record.get("pairing"), "pairs": record.get("pairs")},
+        "depth_recomputed": record["depth_recomputed"],
+        "depth_recomputed_count": {"new": sum(1 for r in reasons if r == "new photo"),
+                                   "old": sum(1 for r in reasons if r != "new photo"),
+                                   "total_maps": len(after_maps)},
+        "depth_files_rewritten_match_list": recomputed == sorted(Path(n).stem for n in record["depth_recomputed"]),
+    }
+    return added, scratch, row
+
+
+def write_row(row: dict, path: Path | None) -> None:
+    print(json.dumps(row, indent=1))
+    if path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(row, indent=1) + "\n")
+
+
 def folder_runs(args: argparse.Namespace) -> None:
     """The bench on a real photo folder (``--photos``)."""
     from mvs_pipeline.stages.sfm.inputs import find_photos
@@ -132,56 +196,13 @@ def folder_runs(args: argparse.Namespace) -> None:
     pick = spread_pick(len(names), args.new)
     new = [names[i] for i in pick]
     old = [n for n in names if n not in new]
-    work = ROOT / "runs" / f"folder-{photos.parent.name}-{photos.name}"
-    if work.exists():
-        shutil.rmtree(work)
-    folders = {"old": work / "photos_old", "new": work / "photos_new", "all": work / "photos_all"}
-    for key, files in (("old", old), ("new", new), ("all", names)):
-        folders[key].mkdir(parents=True)
-        for n in files:
-            shutil.copy(photos / n, folders[key] / n)
-    common = ["--config", args.config, *(x for s in args.sets for x in ("--set", s))]
-    added, scratch = work / "added", work / "scratch"
     print(f"{photos}: {len(names)} photos; full run on {len(old)}, then add {len(new)}: {', '.join(new)}", flush=True)
-    t_old = mvs_recon(str(folders["old"]), str(added), *common)
-    print(f"full run on {len(old)} photos: {t_old:.1f} s {stage_times(added)}", flush=True)
-    before = centres(added / "sfm" / "model")
-    before_maps = depth_mtimes(added)
-    t_add = mvs_recon("add", str(added), str(folders["new"]))
-    print(f"add of {len(new)} photos: {t_add:.1f} s", flush=True)
-    t_all = mvs_recon(str(folders["all"]), str(scratch), *common)
-    print(f"full run on {len(names)} photos: {t_all:.1f} s {stage_times(scratch)}", flush=True)
-
-    record = json.loads((added / "sfm" / "additions.json").read_text())["additions"][-1]
-    after = centres(added / "sfm" / "model")
-    was = np.array([before[n] for n in sorted(before)])
-    now = np.array([after[n] for n in sorted(before)])
-    spread = float(np.linalg.norm(was - was.mean(0), axis=1).mean())
-    moved = np.linalg.norm(now - was, axis=1) / spread
-    recomputed = sorted(n for n, t in depth_mtimes(added).items() if before_maps.get(n) != t)
-    sfm_added = json.loads((added / "sfm" / "summary.json").read_text())
-    sfm_scratch = json.loads((scratch / "sfm" / "summary.json").read_text())
-    row = {
-        "photos_dir": str(photos), "config": args.config, "sets": args.sets,
-        "photos": {"all": len(names), "old": len(old), "new": len(new), "new_names": new},
-        "times_s": {"full_old": round(t_old, 1), "add": round(t_add, 1), "full_all": round(t_all, 1),
-                    "add_steps": record["times_s"], "full_old_stages": stage_times(added),
-                    "full_all_stages": stage_times(scratch)},
-        "time_ratio_add_over_full_all": round(t_add / t_all, 4),
-        "registered": {"added": len(record["registered"]), "of_new": len(new),
-                       "old_model": len(before), "added_to_model": sfm_added["num_registered"],
-                       "scratch_model": sfm_scratch["num_registered"], "of_all": len(names),
-                       "left_out": record["left_out"]},
-        "old_centres_moved_pct_of_spread": {"max": round(100 * float(moved.max()), 8),
-                                            "mean": round(100 * float(moved.mean()), 8)},
-        "add_pairing": {"method": record.get("pairing"), "pairs": record.get("pairs")},
-        "depth_recomputed": record["depth_recomputed"],
-        "depth_recomputed_count": {"new": sum(1 for r in record["depth_recomputed"].values() if r == "new photo"),
-                                   "old": sum(1 for r in record["depth_recomputed"].values() if r != "new photo"),
-                                   "total_maps": len(depth_mtimes(added))},
-        "depth_files_rewritten_match_list": recomputed == sorted(Path(n).stem for n in record["depth_recomputed"]),
-        "cloud_added_vs_scratch": cloud_agreement(added, scratch),
-    }
+    added, scratch, runs = three_runs(ROOT / "runs" / f"folder-{photos.parent.name}-{photos.name}",
+                                      [photos / n for n in old], [photos / n for n in new],
+                                      [photos / n for n in names], args)
+    row = {"photos_dir": str(photos), "config": args.config, "sets": args.sets,
+           "photos": {"all": len(names), "old": len(old), "new": len(new), "new_names": new},
+           **runs, "cloud_added_vs_scratch": cloud_agreement(added, scratch)}
     if args.cameras:
         ref = strecha_centers(Path(args.cameras), names)
         row["centres_vs_given_cameras"] = {}
@@ -189,10 +210,7 @@ def folder_runs(args: argparse.Namespace) -> None:
             errors = center_errors(out / "sfm" / "sparse", ref)
             row["centres_vs_given_cameras"][key] = {m: round(v, 4) if isinstance(v, float) else v
                                                     for m, v in errors.items()}
-    print(json.dumps(row, indent=1))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(row, indent=1) + "\n")
+    write_row(row, args.json)
 
 
 def main() -> None:
@@ -218,66 +236,13 @@ def main() -> None:
         return
     images = sorted((scene / "images").iterdir())
     old, new = images[:-args.new], images[-args.new:]
-    work = ROOT / "runs" / scene.name
-    if work.exists():
-        shutil.rmtree(work)
-    folders = {"old": work / "photos_old", "new": work / "photos_new", "all": work / "photos_all"}
-    for key, files in (("old", old), ("new", new), ("all", images)):
-        folders[key].mkdir(parents=True)
-        for f in files:
-            shutil.copy(f, folders[key] / f.name)
-    common = ["--config", args.config, *(x for s in args.sets for x in ("--set", s))]
-    added, scratch = work / "added", work / "scratch"
-
-    t_old = mvs_recon(str(folders["old"]), str(added), *common)
-    old_stages = stage_times(added)
-    print(f"full run on {len(old)} photos: {t_old:.1f} s {old_stages}", flush=True)
-    before_centres = centres(added / "sfm" / "model")
-    before_maps = depth_mtimes(added)
-    t_add = mvs_recon("add", str(added), str(folders["new"]))
-    print(f"add of {len(new)} photos: {t_add:.1f} s", flush=True)
-    t_all = mvs_recon(str(folders["all"]), str(scratch), *common)
-    print(f"full run on {len(images)} photos: {t_all:.1f} s {stage_times(scratch)}", flush=True)
-
-    record = json.loads((added / "sfm" / "additions.json").read_text())["additions"][-1]
-    after_centres = centres(added / "sfm" / "model")
-    was = np.array([before_centres[n] for n in sorted(before_centres)])
-    now = np.array([after_centres[n] for n in sorted(before_centres)])
-    spread = float(np.linalg.norm(was - was.mean(0), axis=1).mean())
-    moved = np.linalg.norm(now - was, axis=1) / spread
-    after_maps = depth_mtimes(added)
-    recomputed = sorted(n for n, t in after_maps.items() if before_maps.get(n) != t)
-    listed = sorted(Path(n).stem for n in record["depth_recomputed"])
-    sfm_added = json.loads((added / "sfm" / "summary.json").read_text())
-    sfm_scratch = json.loads((scratch / "sfm" / "summary.json").read_text())
-
+    added, scratch, runs = three_runs(ROOT / "runs" / scene.name, old, new, images, args)
     truth = Truth(scene)
-    row = {
-        "scene": scene.name, "config": args.config, "sets": args.sets,
-        "photos": {"old": len(old), "new": len(new)},
-        "times_s": {"full_old": round(t_old, 1), "add": round(t_add, 1), "full_all": round(t_all, 1),
-                    "add_steps": record["times_s"], "full_old_stages": old_stages,
-                    "full_all_stages": stage_times(scratch)},
-        "time_ratio_add_over_full_all": round(t_add / t_all, 4),
-        "registered": {"added": len(record["registered"]), "of_new": len(new),
-                       "added_to_model": sfm_added["num_registered"], "scratch_model": sfm_scratch["num_registered"],
-                       "left_out": record["left_out"]},
-        "old_centres_moved_pct_of_spread": {"max": round(100 * float(moved.max()), 8),
-                                            "mean": round(100 * float(moved.mean()), 8)},
-        "add_pairing": {"method": record.get("pairing"), "pairs": record.get("pairs")},
-        "depth_recomputed": record["depth_recomputed"],
-        "depth_recomputed_count": {"new": sum(1 for r in record["depth_recomputed"].values() if r == "new photo"),
-                                   "old": sum(1 for r in record["depth_recomputed"].values() if r != "new photo"),
-                                   "total_maps": len(after_maps)},
-        "depth_files_rewritten_match_list": recomputed == listed,
-        "cloud_added": cloud_score(added, scene, truth),
-        "cloud_scratch": cloud_score(scratch, scene, truth),
-    }
+    row = {"scene": scene.name, "config": args.config, "sets": args.sets,
+           "photos": {"old": len(old), "new": len(new)}, **runs,
+           "cloud_added": cloud_score(added, scene, truth), "cloud_scratch": cloud_score(scratch, scene, truth)}
     row["fscore_difference"] = round(row["cloud_added"]["fscore"] - row["cloud_scratch"]["fscore"], 4)
-    print(json.dumps(row, indent=1))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(row, indent=1) + "\n")
+    write_row(row, args.json)
 
 
 if __name__ == "__main__":

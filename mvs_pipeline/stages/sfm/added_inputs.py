@@ -94,7 +94,7 @@ def sequential_clip_pairs(clips: dict[str, list[str]], overlap: int) -> list[tup
 def cam_file(image: Path) -> Path | None:
     """The MVSNet cam file of an image ``FOLDER/images/NAME``: ``FOLDER/cams/<stem>_cam.txt`` (as ``run``
     reads an MVSNet folder), None when it has none."""
-    cam = image.parent.parent / "cams" / f"{image.stem}_cam.txt" if image.parent.name == "images" else None
+    cam = inputs.mvsnet_cam_path(image.parent.parent, image.name) if image.parent.name == "images" else None
     return cam if cam is not None and cam.is_file() else None
 
 
@@ -142,8 +142,8 @@ def import_known(ws: Workspace, cfg: SfmConfig, photos: list[Any]) -> tuple[list
             added.append(photo.name)
             continue
         if photo.cam is None:
-            left[photo.name] = f"no cam file (looked for {Path(photo.source).parent.parent / 'cams'}/" \
-                               f"{Path(photo.name).stem}_cam.txt)"
+            looked = inputs.mvsnet_cam_path(Path(photo.source).parent.parent, photo.name)
+            left[photo.name] = f"no cam file (looked for {looked})"
             continue
         try:
             cam, (lo, hi) = inputs.import_mvsnet_image(photo.name, Path(photo.source), Path(photo.cam),

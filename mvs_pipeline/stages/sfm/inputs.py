@@ -316,6 +316,15 @@ def is_mvsnet_folder(folder: Path | str) -> bool:
     return (folder / "images").is_dir() and (folder / "cams").is_dir()
 
 
+def mvsnet_cam_path(folder: Path, name: str) -> Path:
+    """Where an MVSNet folder keeps the camera of its image ``images/NAME``: ``cams/<stem>_cam.txt``.
+
+    >>> mvsnet_cam_path(Path("scene"), "00000003.jpg").as_posix()
+    'scene/cams/00000003_cam.txt'
+    """
+    return folder / "cams" / f"{Path(name).stem}_cam.txt"
+
+
 def import_mvsnet(folder: Path | str, images_dir: Path, sparse_dir: Path,
                   max_image_size: int) -> tuple[list[PinholeCamera], dict[str, ViewInfo]]:
     """Turn an MVSNet folder (``images/``, ``cams/<stem>_cam.txt``, optional ``pair.txt``) into a
@@ -333,7 +342,7 @@ def import_mvsnet(folder: Path | str, images_dir: Path, sparse_dir: Path,
     ranges: dict[str, tuple[float, float]] = {}
     missing = []
     for name in progress(photos.names, desc="sfm: import MVSNet cameras", total=len(photos.names)):
-        cam_path = cams_dir / f"{Path(name).stem}_cam.txt"
+        cam_path = mvsnet_cam_path(folder, name)
         if not cam_path.is_file():
             missing.append(name)
             continue
