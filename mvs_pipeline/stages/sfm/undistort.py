@@ -11,7 +11,11 @@ Shapes: H, W the undistorted image's rows and columns.
 
 from __future__ import annotations
 
+import threading
+from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -38,16 +42,71 @@ def pinhole_params(width: int, height: int, fx: float, fy: float, cx: float, cy:
     return w, h, np.array([fx * sx, fy * sy, cx * sx, cy * sy])
 
 
-def undistortion_maps(distorted, fx: float, fy: float, cx: float, cy: float, width: int, height: int
-                      ) -> tuple[np.ndarray, np.ndarray]:
+def undistortion_maps(distorted, fx: float, fy: float, cx: float, cy: float, width: int, height: int,
+                      band_rows: int = 128) -> tuple[np.ndarray, np.ndarray]:
     """Where each pixel of a PINHOLE image (``width`` x ``height``, fx fy cx cy) samples the image of
     the pycolmap camera ``distorted``: ``(map_x, map_y)``, float32 [H, W] each, in cv2.remap's pixel
-    indices (COLMAP pixel coordinates minus 0.5)."""
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64) + 0.5, np.arange(height, dtype=np.float64) + 0.5)
-    rays = np.stack([(u.ravel() - cx) / fx, (v.ravel() - cy) / fy, np.ones(u.size)], axis=1)
-    src = np.asarray(distorted.img_from_cam(rays, check_cheirality=False), dtype=np.float64) - 0.5
-    return (src[:, 0].reshape(height, width).astype(np.float32),
-            src[:, 1].reshape(height, width).astype(np.float32))
+    indices (COLMAP pixel coordinates minus 0.5). Computed in bands of ``band_rows`` rows, so the
+    float64 rays of a 24 MP photo (0.6 GB at once) never exist together."""
+    map_x = np.empty((height, width), np.float32)
+    map_y = np.empty((height, width), np.float32)
+    u = np.arange(width, dtype=np.float64) + 0.5
+    for r0 in range(0, height, max(1, band_rows)):
+        r1 = min(height, r0 + max(1, band_rows))
+        uu, vv = np.meshgrid(u, np.arange(r0, r1, dtype=np.float64) + 0.5)
+        rays = np.stack([(uu.ravel() - cx) / fx, (vv.ravel() - cy) / fy, np.ones(uu.size)], axis=1)
+        src = np.asarray(distorted.img_from_cam(rays, check_cheirality=False), dtype=np.float64) - 0.5
+        map_x[r0:r1] = src[:, 0].reshape(r1 - r0, width)
+        map_y[r0:r1] = src[:, 1].reshape(r1 - r0, width)
+    return map_x, map_y
+
+
+class MapsInUse:
+    """The remap tables of the cameras whose photos are being warped: a camera's are built when its
+    first photo needs them and dropped after its last one, so only the cameras of the photos in flight
+    hold tables (a folder where each photo has its own camera held them all at once: about 15 MB a
+    camera at 1600x1200, 7.7 GB for 500). Thread-safe; each camera's tables are built once.
+
+    >>> maps = MapsInUse(lambda cid: f"maps of {cid}", {1: 2, 2: 1})
+    >>> maps.get(1), maps.get(1), maps.live
+    ('maps of 1', 'maps of 1', 1)
+    >>> maps.release(1); maps.live, maps.built
+    (1, 1)
+    >>> maps.release(1); maps.live, maps.peak
+    (0, 1)
+    """
+
+    def __init__(self, build: Callable[[int], Any], uses: dict[int, int]) -> None:
+        self._build, self._left = build, dict(uses)
+        self._maps: dict[int, Any] = {}
+        self._guard = threading.Lock()
+        self._building = {cid: threading.Lock() for cid in uses}
+        self.built = self.peak = 0
+
+    @property
+    def live(self) -> int:
+        """Cameras whose tables are held now."""
+        return len(self._maps)
+
+    def get(self, camera_id: int) -> Any:
+        """The tables of ``camera_id`` (built on first use)."""
+        with self._building[camera_id]:
+            with self._guard:
+                if camera_id in self._maps:
+                    return self._maps[camera_id]
+            maps = self._build(camera_id)
+            with self._guard:
+                self._maps[camera_id] = maps
+                self.built += 1
+                self.peak = max(self.peak, len(self._maps))
+            return maps
+
+    def release(self, camera_id: int) -> None:
+        """One photo of ``camera_id`` is done (warped or failed): its tables go after the last one."""
+        with self._guard:
+            self._left[camera_id] -= 1
+            if self._left[camera_id] <= 0:
+                self._maps.pop(camera_id, None)
 
 
 def undistort_model(rec, options) -> dict[int, tuple[object, object]]:
@@ -110,22 +169,33 @@ def undistort_images(model: Path, image_dir: Path, out_dir: Path, max_image_size
     options = pycolmap.UndistortCameraOptions()
     options.max_image_size = max_image_size
     cameras = undistort_model(rec, options)
-    maps: dict[int, tuple] = {}
-    for camera_id, (distorted, undistorted) in cameras.items():
+
+    def build(camera_id: int) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+        distorted, undistorted = cameras[camera_id]
         fx, fy, cx, cy = (float(p) for p in undistorted.params)
         size = w, h = int(undistorted.width), int(undistorted.height)
         scale = min(distorted.width / w, distorted.height / h)
         if scale >= PREFILTER_SCALE:  # warped at the photo's size, then area-averaged: no aliasing
             w, h, (fx, fy, cx, cy) = pinhole_params(w, h, fx, fy, cx, cy, scale)
-        maps[camera_id] = (*undistortion_maps(distorted, fx, fy, cx, cy, w, h), size)
+        return (*undistortion_maps(distorted, fx, fy, cx, cy, w, h), size)
+
     camera_of = {rec.images[i].name: rec.images[i].camera_id for i in rec.reg_image_ids()}
+    # a camera's photos one after the other: its tables are built once and dropped after its last photo
+    order = sorted(camera_of if names is None else set(names) & set(camera_of), key=lambda n: (camera_of[n], n))
+    maps = MapsInUse(build, Counter(camera_of[n] for n in order))
     (out_dir / "images").mkdir(parents=True, exist_ok=True)
 
     def one(name: str) -> None:
+        try:
+            warp(name)
+        finally:
+            maps.release(camera_of[name])
+
+    def warp(name: str) -> None:
         image = cv2.imread(str(image_dir / name), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
         if image is None:
             raise StageError(f"cannot read {image_dir / name} to undistort it; rerun the sfm stage with --overwrite")
-        map_x, map_y, size = maps[camera_of[name]]
+        map_x, map_y, size = maps.get(camera_of[name])
         out = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         if out.shape[1::-1] != size:
             out = cv2.resize(out, size, interpolation=cv2.INTER_AREA)
@@ -138,11 +208,11 @@ def undistort_images(model: Path, image_dir: Path, out_dir: Path, max_image_size
         if mask_dir is not None:
             _undistort_mask(mask_dir / f"{name}.png", out_dir / "masks" / f"{stem(name)}.png", map_x, map_y, size)
 
-    order = sorted(camera_of if names is None else set(names) & set(camera_of))
     for _ in progress(in_threads(one, order, threads), desc="sfm: undistort", total=len(order)):
         pass
     (out_dir / "sparse").mkdir(parents=True, exist_ok=True)
     rec.write(str(out_dir / "sparse"))
+    logger.debug("sfm: undistortion tables built for %d camera(s), at most %d held at once", maps.built, maps.peak)
     return len(order)
 
 

@@ -145,3 +145,51 @@ def test_masks_are_warped_with_their_photos_by_nearest_neighbour(tmp_path):
         assert warped.sum() > 1000 and (mask != warped).sum() < 0.05 * warped.sum()  # edge pixels only
         unwarped = resize_mask(disc, mask.shape)  # what a mask only resized, not warped, would be
         assert (unwarped != warped).sum() > 2 * (mask != warped).sum()
+
+
+def test_tables_are_held_only_for_the_cameras_in_flight(tmp_path, monkeypatch):
+    """One camera per photo (a folder of mixed photos): each camera's remap tables are built once, when
+    its photo is warped, and dropped after it, so no more cameras hold tables at once than photos are
+    warped at once (all of them were built before the first photo before)."""
+    import threading
+    import weakref
+
+    import pycolmap
+
+    names = distorted_model(tmp_path, "SIMPLE_RADIAL", lambda f, cx, cy: [f, cx, cy, 0.05], n=8)
+    assert len(pycolmap.Reconstruction(str(tmp_path / "model")).cameras) == len(names) == 8
+    real = undistort.undistortion_maps
+    lock, built, live = threading.Lock(), [], {"now": 0, "peak": 0}
+
+    def dropped() -> None:
+        with lock:
+            live["now"] -= 1
+
+    def tracked(distorted, *args, **kwargs):
+        map_x, map_y = real(distorted, *args, **kwargs)
+        with lock:
+            built.append(distorted.camera_id)
+            live["now"] += 1
+            live["peak"] = max(live["peak"], live["now"])
+        weakref.finalize(map_x, dropped)
+        return map_x, map_y
+
+    monkeypatch.setattr(undistort, "undistortion_maps", tracked)
+    assert undistort.undistort_images(tmp_path / "model", tmp_path / "photos", tmp_path / "out", 160, threads=2) == 8
+    assert sorted(built) == sorted(set(built)) and len(built) == 8  # each camera's tables built once
+    assert live["peak"] <= 2  # the two photos being warped
+    assert live["now"] == 0  # nothing kept after the stage
+    assert sorted(p.name for p in (tmp_path / "out" / "images").iterdir()) == sorted(names)
+
+
+def test_tables_in_bands_are_the_same_as_at_once(tmp_path):
+    import pycolmap
+
+    cam = pycolmap.Camera(model="OPENCV", width=160, height=120,
+                          params=[150.0, 152.0, 81.0, 58.0, -0.06, 0.02, 0.001, -0.002])
+    whole = undistort.undistortion_maps(cam, 148.0, 149.0, 80.0, 60.0, 160, 120, band_rows=1000)
+    banded = undistort.undistortion_maps(cam, 148.0, 149.0, 80.0, 60.0, 160, 120, band_rows=7)
+    for a, b in zip(whole, banded, strict=True):
+        assert a.shape == (120, 160) and a.dtype == np.float32
+        np.testing.assert_array_equal(a, b)
+    assert np.ptp(whole[0] - np.arange(160)) > 1  # the distortion moves the samples
