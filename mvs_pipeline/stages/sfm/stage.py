@@ -145,6 +145,7 @@ def _clear_outputs(ws: Workspace) -> None:
 
 
 def _run_sfm(ws: Workspace, cfg: SfmConfig, photo_folder: Path) -> dict:
+    t0 = time.perf_counter()
     photos = inputs.find_photos(photo_folder, recursive=cfg.recursive, exclude=(ws.root,))
     sfm_frame.check_scale_distance(cfg.scale_distance, photos.names)
     mask_dir = sfm_masks.check_mask_dir(cfg.mask_dir)
@@ -161,6 +162,8 @@ def _run_sfm(ws: Workspace, cfg: SfmConfig, photo_folder: Path) -> dict:
         sizes = {inputs.staged_name(n): sizes[inputs.staged_name(n)] for n in photos.names}
     names = [inputs.staged_name(n) for n in photos.names]
     exifs = dict(zip(names, in_threads(lambda n: read_exif(photo_folder / n), photos.names), strict=True))
+    staging_s = time.perf_counter() - t0  # listing, checking, staging the photos (and masks), reading EXIF
+    logger.info("sfm: staging took %.1f s", staging_s)
     groups = cameras.camera_groups(names, sizes, exifs, cfg.intrinsics)
     label = cameras.intrinsics_label(groups, len(names))
     logger.info("sfm: %d photos (%d skipped as unreadable), %s intrinsics (%d camera%s), camera model %s",
@@ -172,6 +175,7 @@ def _run_sfm(ws: Workspace, cfg: SfmConfig, photo_folder: Path) -> dict:
                 logger.info("sfm: one camera for the %d photos of %s at %dx%d%s", len(g.names), g.device or
                             "an unknown device", *g.size, f", {g.focal_mm:g} mm" if g.focal_mm else "")
     summary = _reconstruct(ws, cfg, names, groups, "photos", exifs)
+    summary["steps_s"] = {"staging": round(staging_s, 2), **summary["steps_s"]}
     renamed = {inputs.staged_name(n): n for n in photos.names if inputs.staged_name(n) != n}
     return {"method": "sfm", "photos": str(photo_folder), **summary, "unreadable": sorted(photos.skipped),
             "unreadable_reasons": photos.skipped, **({"renamed": renamed} if renamed else {}),

@@ -54,7 +54,8 @@ def test_temple_small_registers_and_aligns(temple_small):
     log = ws.colmap_log_path.read_text()
     assert "Feature extraction" in log and "incremental" in log.lower()
     # what each step took, and what verification made of the pairs (OUT/sfm/matching.json)
-    assert set(summary["steps_s"]) == {"features", "pairing_and_matching", "mapping", "frame", "undistortion"}
+    assert set(summary["steps_s"]) == {"staging", "features", "pairing_and_matching", "mapping", "frame",
+                                       "undistortion"}
     assert all(v >= 0 for v in summary["steps_s"].values())
     stats = summary["matching_steps"]["exhaustive"]
     assert stats["pairs"] == 16 * 15 // 2 and stats["verified"] + stats["failed"] + stats["below_floor"] == 120
