@@ -136,6 +136,17 @@ def _read_heif(path: Path) -> np.ndarray | None:
     from PIL import Image, ImageOps
 
     try:
+        import pillow_heif
+
+        heif = pillow_heif.open_heif(path, convert_hdr_to_8bit=True, bgr_mode=True)
+        if heif.mode == "BGR" and _orientation_tag(heif.info.get("exif")) == 1:
+            # the decoder's own buffer, already BGR and upright, without Pillow's copies (its image, the
+            # converted one, the array, the BGR one): staging 48 MP HEICs on 2 threads peaked 1.32 GB
+            # above the imports through Pillow, 0.53 GB this way (bench/bench_formats.py --streaming)
+            return np.ascontiguousarray(np.asarray(heif))
+    except Exception:  # noqa: BLE001 - a damaged or unsupported HEIF is an unreadable photo
+        return None
+    try:
         register_heif()
         with Image.open(path) as im:
             # pillow-heif applies the HEIF transforms and resets the EXIF orientation to 1; a tag still
@@ -144,6 +155,20 @@ def _read_heif(path: Path) -> np.ndarray | None:
             return np.ascontiguousarray(np.asarray(rgb)[:, :, ::-1])
     except Exception:  # noqa: BLE001 - a damaged or unsupported HEIF is an unreadable photo
         return None
+
+
+def _orientation_tag(exif: bytes | None) -> int:
+    """The orientation tag (1..8) of raw EXIF bytes: 1 when there are none, 0 when they do not parse."""
+    if not exif:
+        return 1
+    try:
+        from PIL import Image
+
+        tags = Image.Exif()
+        tags.load(exif)
+        return int(tags.get(_ORIENTATION, 1) or 1)
+    except Exception:  # noqa: BLE001 - unreadable EXIF: the Pillow path decides
+        return 0
 
 
 def heif_size(path: Path | str) -> tuple[int, int] | None:

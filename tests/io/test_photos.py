@@ -55,6 +55,24 @@ def test_heic_without_exif_decodes(tmp_path):
     assert read_exif(path) == PhotoExif() and read_exif(path).focal_px(64, 48) is None
 
 
+@pytest.mark.parametrize("orientation", [None, 1, 6])
+def test_heic_decodes_to_the_pixels_pillow_gives(tmp_path, orientation):
+    """The decoder's own BGR buffer (upright photos) or Pillow's decode turned by the tag (others): the
+    same pixels as Pillow's RGB decode, upright, channels reversed."""
+    from PIL import ImageOps
+
+    register_heif()
+    path = tmp_path / "IMG_0002.HEIC"
+    rgb = np.random.default_rng(0).integers(0, 255, size=(37, 53, 3), dtype=np.uint8)
+    Image.fromarray(rgb).save(path, quality=90, **({} if orientation is None else {"exif": _exif(orientation)}))
+    with Image.open(path) as im:
+        ref = np.asarray(ImageOps.exif_transpose(im).convert("RGB"))[:, :, ::-1]
+    image = read_photo(path)
+    assert image.flags["C_CONTIGUOUS"] and image.dtype == np.uint8
+    assert image.shape == ((53, 37, 3) if orientation == 6 else (37, 53, 3))
+    np.testing.assert_array_equal(image, ref)
+
+
 def test_damaged_heic_is_unreadable_not_a_crash(tmp_path):
     path = tmp_path / "bad.heic"
     path.write_bytes(b"\x00\x00\x00\x18ftypheic" + bytes(100))
