@@ -35,6 +35,18 @@ their ratios 24 MP / 2 MP.
     python bench/bench_formats.py --table                                       # the figures so far
     flock /tmp/heavy.lock python bench/bench_formats.py --photos 6 --json /tmp/formats_smoke.json  # smoke
 
+``--streaming`` measures instead what the photos' size costs in the two steps that touch every photo at its
+own size or at the working size, each in a fresh process (after the imports its peak, /proc VmHWM, is
+reset through /proc/self/clear_refs: base = VmRSS then, peak = VmHWM at the end; ``ru_maxrss`` would keep
+the RSS of the bench process that forked it): staging (``find_photos`` + ``stage_photos`` to 1600 px) of
+3 and of 12 JPEGs of 48 MP (8000x6000, the renders upsampled as above), of 3 HEICs of 48 MP and of the 30
+JPEGs of 24 MP; and undistortion
+(``undistort_images``) of 10 and of 40 photos of 1600x1200 with one camera each (a mixed folder), this
+checkout against ``--before-code`` (default /work/main: the code before streaming the tables). A
+streaming step's peak does not grow with the number of photos.
+
+    flock /tmp/heavy.lock python bench/bench_formats.py --streaming [--before-code /work/main]
+
 ``--photos N`` runs on the first N photos only (runs under data/bench_formats/runs/<scene>-N).
 ``--set KEY=VALUE`` passes a config override to every run (the JSON records it). Times are only
 meaningful on a quiet machine: run each under ``flock /tmp/heavy.lock``.
@@ -44,6 +56,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -244,6 +257,131 @@ def print_table(data: dict) -> None:
               f"{cmp_['24mp_over_2mp']['staging']}; |F(24 MP) - F(2 MP)| {cmp_['f_diff_24mp_vs_2mp']}")
     if "f_diff_vs_png" in cmp_:
         print(f"|F - F(png)| (target <= {F_TARGET}): {cmp_['f_diff_vs_png']}")
+    for step, rows in data.get("streaming", {}).items():
+        for label, r in rows.items():
+            print(f"{step} {label}: {r['photos']} photos, peak {r['peak_mb']:.0f} MiB = {r['base_mb']:.0f} after the "
+                  f"imports + {r['added_mb']:.0f}, {r['seconds']} s ({r['code']})")
+
+
+STREAM_WORKER = r"""
+import json, sys, time
+from pathlib import Path
+
+step, src, out = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
+import cv2, pycolmap, PIL.Image, mvs_pipeline
+from mvs_pipeline.io.photos import register_heif
+from mvs_pipeline.stages.sfm.inputs import find_photos, stage_photos
+from mvs_pipeline.stages.sfm.undistort import undistort_images
+
+register_heif()
+
+
+def status(key):
+    for line in open("/proc/self/status"):
+        if line.startswith(key):
+            return int(line.split()[1]) / 1024
+
+
+with open("/proc/self/clear_refs", "w") as fh:
+    fh.write("5")  # the peak (VmHWM) starts again from the RSS now, after the imports
+base = status("VmRSS:")
+t = time.perf_counter()
+if step == "stage":
+    photos = find_photos(src)
+    count = len(stage_photos(photos, out, 1600))
+else:
+    count = undistort_images(src / "model", src / "photos", out, 1600)
+print(json.dumps({"code": str(Path(mvs_pipeline.__file__).parent.parent), "photos": count,
+                  "base_mb": round(base, 1), "peak_mb": round(status("VmHWM:"), 1),
+                  "added_mb": round(status("VmHWM:") - base, 1),
+                  "seconds": round(time.perf_counter() - t, 2)}))
+"""
+
+
+def stream_worker(step: str, src: Path, out: Path, code: Path) -> dict:
+    """One staging or undistortion in a fresh process importing the package from ``code``."""
+    if out.exists():
+        shutil.rmtree(out)
+    env = {**os.environ, "PYTHONPATH": str(code)}
+    res = subprocess.run([sys.executable, "-c", STREAM_WORKER, step, str(src), str(out)], capture_output=True,
+                         text=True, env=env, cwd=code)
+    if res.returncode != 0:
+        sys.exit(f"bench_formats: the {step} worker failed:\n{res.stderr[-3000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def mixed_cameras_folder(folder: Path, count: int, size: tuple[int, int] = (1600, 1200)) -> Path:
+    """``count`` photos of ``size`` (textured noise, JPEG) and a COLMAP model with one camera per photo (each
+    its own focal length, as photos of many phones), on a ring looking at the origin (written once)."""
+    import cv2
+
+    from mvs_pipeline.geometry.intrinsics import PinholeCamera
+    from mvs_pipeline.geometry.lookat import look_at
+    from mvs_pipeline.stages.sfm.inputs import write_pinhole_model
+
+    if (folder / ".done").is_file():
+        return folder
+    if folder.exists():
+        shutil.rmtree(folder)
+    (folder / "photos").mkdir(parents=True)
+    w, h = size
+    rng = np.random.default_rng(0)
+    cams = []
+    for i in range(count):
+        a = 2 * np.pi * i / count
+        K = np.array([[1300.0 + 5 * i, 0, w / 2], [0, 1300.0 + 5 * i, h / 2], [0, 0, 1]])
+        cams.append(PinholeCamera(f"{i:04d}.jpg", K, look_at(np.array([4 * np.sin(a), 4 * np.cos(a), 1.0]),
+                                                             np.zeros(3)), w, h))
+        noise = rng.integers(0, 255, size=(h // 8, w // 8, 3), dtype=np.uint8)
+        cv2.imwrite(str(folder / "photos" / cams[-1].name), cv2.resize(noise, size, interpolation=cv2.INTER_CUBIC))
+    write_pinhole_model(folder / "model", cams)
+    (folder / ".done").write_text("")
+    return folder
+
+
+def streaming(images: np.ndarray, tag: str, before: Path) -> dict:
+    """The staging and undistortion figures of ``--streaming`` (see the module's docstring)."""
+    work = ROOT / "streaming"
+    big = work / "photos48mp"
+    if not (big / ".done").is_file():
+        from PIL import Image
+
+        if big.exists():
+            shutil.rmtree(big)
+        big.mkdir(parents=True)
+        for i, rgb in enumerate(images[:12]):
+            Image.fromarray(rgb).resize((8000, 6000), Image.Resampling.LANCZOS).save(big / f"{i:08d}.jpg",
+                                                                                      quality=JPEG_QUALITY)
+        (big / ".done").write_text("")
+    few = work / "photos48mp_3"
+    if not few.is_dir():
+        few.mkdir(parents=True)
+        for p in sorted(big.glob("*.jpg"))[:3]:
+            os.link(p, few / p.name)
+    heic = work / "heic48mp_3"
+    if not (heic / ".done").is_file():
+        from PIL import Image
+        from pillow_heif import register_heif_opener
+
+        register_heif_opener()
+        heic.mkdir(parents=True, exist_ok=True)
+        for i, rgb in enumerate(images[:3]):
+            Image.fromarray(rgb).resize((8000, 6000), Image.Resampling.LANCZOS).save(heic / f"{i:08d}.heic",
+                                                                                      quality=HEIC_QUALITY)
+        (heic / ".done").write_text("")
+    out: dict = {"staging": {}, "undistortion": {}}
+    for label, folder in (("48mp_x3", few), ("48mp_x12", big), ("heic48mp_x3", heic),
+                          ("24mp_x30", ROOT / "photos" / tag / "jpeg24mp")):
+        if folder.is_dir():
+            out["staging"][label] = stream_worker("stage", folder, work / "staged", REPO)
+            print(f"staging {label}: {out['staging'][label]}", flush=True)
+    for count in (10, 40):
+        src = mixed_cameras_folder(work / f"mixed_{count}", count)
+        for who, code in (("before", before), ("after", REPO)):
+            row = stream_worker("undistort", src, work / "undistorted", code)
+            out["undistortion"][f"{who}_x{count}"] = row
+            print(f"undistortion of {count} photos, one camera each, {who} ({code}): {row}", flush=True)
+    return out
 
 
 def main() -> None:
@@ -256,6 +394,8 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override, every run")
     ap.add_argument("--json", type=Path, default=None, help="default bench/results/formats_<kind>-<seed>.json")
     ap.add_argument("--table", action="store_true", help="print the JSON's figures, run nothing")
+    ap.add_argument("--streaming", action="store_true", help="staging and undistortion peak memory (see above)")
+    ap.add_argument("--before-code", type=Path, default=REPO.parent / "main", help="code to compare --streaming with")
     args = ap.parse_args()
     scene_name = f"{args.kind}-{args.seed}"
     path = args.json or RESULTS / f"formats_{scene_name}.json"
@@ -277,9 +417,16 @@ def main() -> None:
                  "give another --json")
     data.update(scene=scene_name, split=split(args.seed), tag=tag, photos=count, sets=args.set,
                 heic_quality=HEIC_QUALITY, jpeg_quality=JPEG_QUALITY, heic_exif="none (the PNGs carry none)",
-                rss="peak_rss_mb: /usr/bin/time -v maximum resident set size (largest process of the tree); "
+                rss="MiB. peak_rss_mb: /usr/bin/time -v maximum resident set size (largest process of the tree); "
                     "peak_tree_rss_polled_mb: summed RSS of the process tree, polled every 0.1 s (psutil)")
     data.setdefault("runs", {})
+    if args.streaming:
+        data["streaming"] = streaming(images, tag, args.before_code.resolve())
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(data, indent=1) + "\n")
+        tmp.replace(path)
+        return
     truth = Truth(scene)
     for fmt in formats:
         photos = write_format(images, fmt, ROOT / "photos" / tag / fmt)
