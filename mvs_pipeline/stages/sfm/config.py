@@ -84,9 +84,13 @@ class SfmConfig:
     guided_matching: Literal["auto", "always", "never"] = "auto"
     """Re-match each verified pair guided by its epipolar geometry: more matches on weakly textured or
     wide-baseline photos (needed to register all of Middlebury's templeSparseRing) but ~10x slower per
-    pair at 8000 features. auto: only when images have at most guided_max_features features on average."""
+    pair at 8000 features. auto: decided per group of similar photos (mutual retrieval neighbours and
+    verified pairs link photos into groups, :mod:`~mvs_pipeline.stages.sfm.guided`): on for the pairs of a
+    group whose photos have at most guided_max_features features on average. A single scene is one group
+    (the folder's mean decides); two scenes mixed in one folder each decide for themselves."""
     guided_max_features: int = 3000
-    """matcher guided_matching=auto: the mean feature count per image up to which guided matching runs."""
+    """guided_matching=auto: the mean feature count per image of a group of similar photos up to which its
+    pairs are matched guided."""
     verify_max_trials: int = 2000
     """Geometric verification: most RANSAC trials per pair (COLMAP's default: 10,000). A pair that fails
     verification runs to the cap, one that passes stops long before it. On DTU's 49 photos (800 px) a

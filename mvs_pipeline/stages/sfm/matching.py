@@ -13,10 +13,10 @@ from pathlib import Path
 from ...io.atomic import write_text_atomic
 from ...log import logger
 from ...workspace import Workspace
-from . import verify
+from . import guided, verify
 from .colmap import colmap_log, set_options, watch_progress
 from .config import SfmConfig
-from .pairing import build_vocabulary, has_spaces, ordered, train_descriptors
+from .pairing import build_vocabulary, has_spaces, ordered, read_retrieval, train_descriptors
 
 
 def verified_inliers(ws: Workspace, pairs: set[tuple[str, str]]) -> dict[tuple[str, str], int]:
@@ -43,33 +43,82 @@ def matched_pairs(database: Path) -> dict[tuple[str, str], int]:
     return out
 
 
-def matching_options(ws: Workspace, cfg: SfmConfig, names: list[str]):
-    """FeatureMatchingOptions of this run and whether guided matching is on."""
+def feature_counts(ws: Workspace, names: list[str]) -> dict[str, int]:
+    """Keypoints of each of ``names`` in the database."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(ws.database_path))
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        return {n: int(db.num_keypoints_for_image(ids[n])) for n in names}
+    finally:
+        db.close()
+
+
+def matching_options(cfg: SfmConfig, guided_on: bool):
+    """FeatureMatchingOptions of this run, guided matching on or off."""
     import pycolmap
 
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = cfg.num_threads
     matching.use_gpu = False
-    db = pycolmap.Database.open(str(ws.database_path))
-    try:
-        ids = {im.name: im.image_id for im in db.read_all_images()}
-        mean_features = sum(db.num_keypoints_for_image(ids[n]) for n in names) / max(1, len(names))
-    finally:
-        db.close()
-    guided = cfg.guided_matching == "always" or (
-        cfg.guided_matching == "auto" and mean_features <= cfg.guided_max_features)
-    matching.guided_matching = guided
+    matching.guided_matching = guided_on
     set_options(matching, cfg.matching, "sfm.matching")
-    return matching, mean_features, guided
+    return matching
+
+
+GROUP_MIN_INLIERS = 30
+"""Verified inliers from which a pair links its two photos into one group for the guided decision (as
+:func:`~mvs_pipeline.stages.sfm.pairing.groups` links them)."""
+
+
+def guided_decision(ws: Workspace, cfg: SfmConfig, names: list[str], pairs: list[tuple[str, str]]
+                    ) -> tuple[guided.GuidedSplit, str]:
+    """Which of ``pairs`` are matched guided (``sfm.guided_matching``; ``auto``: per group of similar
+    photos among ``names``, :mod:`.guided`), and the links the groups came from (for the log)."""
+    counts = feature_counts(ws, names)
+    if cfg.guided_matching != "auto":
+        on = cfg.guided_matching == "always"
+        mean = sum(counts.values()) / max(1, len(counts))
+        split = guided.GuidedSplit(list(pairs) if on else [], [] if on else list(pairs),
+                                   [guided.GroupDecision(sorted(names), mean, on)])
+        return split, f"sfm.guided_matching: {cfg.guided_matching}"
+    mutual = guided.mutual_neighbours(read_retrieval(ws.retrieval_path), cfg.retrieval_neighbors)
+    linked = [pair for pair, inliers in matched_pairs(ws.database_path).items() if inliers >= GROUP_MIN_INLIERS]
+    groups = guided.feature_groups(names, [*mutual, *linked])
+    how = (f"groups of similar photos: {len(mutual)} mutual retrieval neighbours, {len(linked)} verified pairs"
+           if mutual or linked else "one group: no retrieval neighbours or verified pairs yet")
+    return guided.split_guided(pairs, counts, groups, cfg.guided_max_features), how
+
+
+def folder_guided(ws: Workspace, cfg: SfmConfig, names: list[str]) -> bool:
+    """Whether guided matching is on for pairs pycolmap chooses itself (names with spaces): ``auto`` by
+    the mean feature count of all of ``names`` (one group)."""
+    if cfg.guided_matching != "auto":
+        return cfg.guided_matching == "always"
+    counts = feature_counts(ws, names)
+    return sum(counts.values()) / max(1, len(counts)) <= cfg.guided_max_features
+
+
+def _log_decision(split: guided.GuidedSplit, how: str, cfg: SfmConfig) -> None:
+    if cfg.guided_matching != "auto":
+        logger.info("sfm: guided matching %s (%s)", "on" if split.guided else "off", how)
+        return
+    shown = split.groups[:6]
+    logger.info("sfm: guided matching by %s; %d group(s): %s%s", how, len(split.groups), "; ".join(
+        f"{len(g.images)} photos, {g.mean_features:.0f} features per image "
+        f"{'<=' if g.mean_features <= cfg.guided_max_features else '>'} {cfg.guided_max_features}: "
+        f"{'on' if g.guided else 'off'}" for g in shown), "; ..." if len(split.groups) > len(shown) else "")
 
 
 def match(ws: Workspace, cfg: SfmConfig, names: list[str], pairs: list[tuple[str, str]], what: str) -> None:
     """Match and verify ``pairs`` (progress bar; pairs matched before an interruption are skipped, so a
-    killed run redoes at most one block of MATCH_BLOCK pairs); logs what it took and how many pairs
-    verification rejected, and adds that to ``OUT/sfm/matching.json`` under ``what``."""
+    killed run redoes at most one block of MATCH_BLOCK pairs), guided or not by :func:`guided_decision`
+    (one pycolmap call for the guided pairs, one for the others); logs what it took, how many pairs
+    were guided and how many verification rejected, and adds that to ``OUT/sfm/matching.json`` under
+    ``what``."""
     import pycolmap
 
-    matching, mean_features, guided = matching_options(ws, cfg, names)
     verification = verify.verification_options(cfg)
     t0 = time.perf_counter()
     db = pycolmap.Database.open(str(ws.database_path))
@@ -78,14 +127,14 @@ def match(ws: Workspace, cfg: SfmConfig, names: list[str], pairs: list[tuple[str
         todo = [(a, b) for a, b in pairs if not db.exists_two_view_geometry(ids[a], ids[b])]
     finally:
         db.close()
-    logger.info("sfm: %d %s pairs to match, %.0f features per image, guided matching %s", len(todo), what,
-                mean_features, "on" if guided else "off")
-    if len(todo) < len(pairs):
-        logger.info("sfm: %d of %d pairs already matched", len(pairs) - len(todo), len(pairs))
     if has_spaces([n for pair in todo for n in pair]):
         # COLMAP's pair-list file separates names by whitespace, so such names cannot go in it: let
-        # pycolmap pair the images itself (by id, same pairs; no per-chunk progress or resume)
-        logger.info("sfm: image names with spaces: matching with pycolmap's own %s pairing", what)
+        # pycolmap pair the images itself (by id, same pairs; no per-chunk progress or resume), all
+        # pairs decided by the folder's mean (one group)
+        on = folder_guided(ws, cfg, names)
+        matching = matching_options(cfg, on)
+        logger.info("sfm: image names with spaces: matching with pycolmap's own %s pairing, guided matching %s "
+                    "(the folder's mean feature count)", what, "on" if on else "off")
         with colmap_log(ws.colmap_log_path):
             if what == "exhaustive":
                 pycolmap.match_exhaustive(ws.database_path, matching_options=matching,
@@ -96,29 +145,43 @@ def match(ws: Workspace, cfg: SfmConfig, names: list[str], pairs: list[tuple[str
                 pycolmap.match_sequential(ws.database_path, matching_options=matching, pairing_options=seq,
                                           verification_options=verification, device=pycolmap.Device.cpu)
         return
+    if len(todo) < len(pairs):
+        logger.info("sfm: %d of %d %s pairs already matched", len(pairs) - len(todo), len(pairs), what)
     if not todo:
         return
+    split, how = guided_decision(ws, cfg, names, todo)
+    _log_decision(split, how, cfg)
+    logger.info("sfm: %d %s pairs to match: %d guided, %d not", len(todo), what, len(split.guided),
+                len(split.unguided))
     list_path = ws.sfm_dir / "pairs.tmp.txt"
-    write_text_atomic(list_path, "".join(f"{a} {b}\n" for a, b in todo))
-    pairing = pycolmap.ImportedPairingOptions()
-    pairing.match_list_path = list_path
-    # one call, committed to the database every MATCH_BLOCK pairs (a kill keeps the finished blocks):
-    # separate calls per block reload each image's features per call, 16 % slower on DTU's 354 pairs
-    pairing.block_size = MATCH_BLOCK
-    blocks = _blocks_started(ws.colmap_log_path)
+    done = {"pairs": 0, "blocks": _blocks_started(ws.colmap_log_path)}
     with colmap_log(ws.colmap_log_path), watch_progress(
-            lambda: max(0, blocks() - 1) * MATCH_BLOCK, len(todo), f"sfm: matching ({what})"):
-        pycolmap.match_image_pairs(ws.database_path, matching_options=matching, pairing_options=pairing,
-                                   verification_options=verification, device=pycolmap.Device.cpu)
+            lambda: done["pairs"] + max(0, done["blocks"]() - 1) * MATCH_BLOCK, len(todo), f"sfm: matching ({what})"):
+        for on, part in ((True, split.guided), (False, split.unguided)):
+            if not part:
+                continue
+            write_text_atomic(list_path, "".join(f"{a} {b}\n" for a, b in part))
+            pairing = pycolmap.ImportedPairingOptions()
+            pairing.match_list_path = list_path
+            # one call per decision, committed to the database every MATCH_BLOCK pairs (a kill keeps the
+            # finished blocks): separate calls per block reload each image's features per call, 16 %
+            # slower on DTU's 354 pairs
+            pairing.block_size = MATCH_BLOCK
+            done["blocks"] = _blocks_started(ws.colmap_log_path)
+            pycolmap.match_image_pairs(ws.database_path, matching_options=matching_options(cfg, on),
+                                       pairing_options=pairing, verification_options=verification,
+                                       device=pycolmap.Device.cpu)
+            done["pairs"] += len(part)
     list_path.unlink(missing_ok=True)
     elapsed = time.perf_counter() - t0
     floor = int(verification.min_num_inliers)
     found = verify.outcome(ws.database_path, todo, floor)
-    logger.info("sfm: %s: %d pairs matched and verified in %.1f s (%.0f ms a pair%s): %d verified, %d rejected by "
-                "verification (RANSAC of at most %d trials), %d with fewer than %d matches", what, found.pairs,
-                elapsed, 1000 * elapsed / max(1, found.pairs), ", guided" if guided else "", found.verified,
+    logger.info("sfm: %s: %d pairs matched and verified in %.1f s (%.0f ms a pair, %d guided): %d verified, %d "
+                "rejected by verification (RANSAC of at most %d trials), %d with fewer than %d matches", what,
+                found.pairs, elapsed, 1000 * elapsed / max(1, found.pairs), len(split.guided), found.verified,
                 found.failed, verification.ransac.max_num_trials, found.below_floor, floor)
-    _add_record(ws, what, {**found.record(), "time_s": elapsed, "guided": guided})
+    _add_record(ws, what, {**found.record(), "time_s": elapsed, "guided": bool(split.guided),
+                           "guided_pairs": len(split.guided)})
 
 
 MATCH_BLOCK = 64
@@ -157,7 +220,7 @@ def match_vocabtree(ws: Workspace, cfg: SfmConfig, names: list[str]) -> None:
     build_vocabulary(ws.database_path, names, vocab, cfg.retrieval_words,
                      train_descriptors(cfg, len(names)), cfg.seed, cfg.num_threads,
                      functools.partial(colmap_log, ws.colmap_log_path))
-    matching, _, _ = matching_options(ws, cfg, names)
+    matching = matching_options(cfg, folder_guided(ws, cfg, names))
     verification = verify.verification_options(cfg)
     pairing = pycolmap.VocabTreePairingOptions()
     pairing.vocab_tree_path = vocab

@@ -59,6 +59,7 @@ def test_temple_small_registers_and_aligns(temple_small):
     stats = summary["matching_steps"]["exhaustive"]
     assert stats["pairs"] == 16 * 15 // 2 and stats["verified"] + stats["failed"] + stats["below_floor"] == 120
     assert stats["verified"] >= 15 and stats["time_s"] > 0
+    assert stats["guided_pairs"] in (0, 120)  # one scene: one decision for every pair
 
 
 def test_benchmark_camera_readers(tmp_path):
