@@ -14,6 +14,8 @@ on the larger group alone, on the other group alone, then on the mixed folder. M
   of the other group in it);
 * **names the others**: every photo of the other group is in the summary's ``left_out_reasons`` with a
   reason, and named in OUT/mvs_pipeline.log.
+* what each round of matching did (``matching``: pairs, how many guided, seconds) in each run, and the
+  mixed run's guided-matching decision per group of similar photos (``guided_decisions``, from its log).
 
     python bench/bench_groups.py                          # object-0 x24 + object-2 x16; JSON into bench/results
     python bench/bench_groups.py --a object 0 24 --b block 1 20 --keep /tmp/groups_ws
@@ -115,14 +117,18 @@ def main() -> None:
         "alone": {"wall_s": alone["wall_s"], "registered": s_alone["num_registered"],
                   "images": s_alone["num_images"], "steps_s": s_alone.get("steps_s"),
                   "pairing": (s_alone.get("pairing") or {}).get("method"),
-                  "pairs": (s_alone.get("pairing") or {}).get("pairs")},
+                  "pairs": (s_alone.get("pairing") or {}).get("pairs"), "matching": s_alone.get("matching_steps")},
         "other_alone": {"wall_s": other["wall_s"], "registered": s_other["num_registered"],
                         "images": s_other["num_images"], "steps_s": s_other.get("steps_s"),
-                        "pairs": (s_other.get("pairing") or {}).get("pairs")},
+                        "pairs": (s_other.get("pairing") or {}).get("pairs"),
+                        "matching": s_other.get("matching_steps")},
         "mixed": {"wall_s": mixed["wall_s"], "registered": s_mixed["num_registered"],
                   "images": s_mixed["num_images"], "steps_s": s_mixed.get("steps_s"),
                   "pairing": (s_mixed.get("pairing") or {}).get("method"),
                   "pairs": (s_mixed.get("pairing") or {}).get("pairs"), "models": s_mixed.get("models"),
+                  "matching": s_mixed.get("matching_steps"),
+                  "guided_decisions": [line.split("] ", 1)[-1] for line in mixed["log"].splitlines()
+                                       if "sfm: guided matching" in line],
                   "mapping_stopped": s_mixed.get("mapping_stopped"), "rejoin": s_mixed.get("rejoin"),
                   "kept_from_a": len(kept & set(names_a)), "kept_from_b": len(kept & set(names_b)),
                   "b_with_reason": sum(1 for n in names_b if reasons.get(n, {}).get("reason")),
