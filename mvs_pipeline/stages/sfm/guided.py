@@ -10,8 +10,9 @@ photos, not over the folder or the pair:
   pairs are matched guided because the other scene's photos have few features (measured: 145 ms
   against 33 ms a pair, 4x the SfM time of that scene alone);
 - over the pair, a single scene whose photos vary around the threshold (DTU: 1,836 to 5,574 features,
-  mean 3,657) has pairs that flip one by one: 79 of DTU-49's 346 retrieval pairs were matched guided
-  by a pair's own mean, and the camera centres got worse.
+  mean 3,657) has pairs that flip one by one: a pair's own mean turns 79 of DTU-49's 346 retrieval
+  pairs guided, and with that rule its camera centres got worse (0.342 / 0.862 % of the ring radius,
+  RMS / max, against 0.316 / 0.608 %) and SfM slower.
 
 The groups (:func:`feature_groups`) are the connected parts of the graph of *strong links*: mutual
 retrieval neighbours (each of the two photos among the other's retrieved neighbours,

@@ -146,7 +146,7 @@ def match(ws: Workspace, cfg: SfmConfig, names: list[str], pairs: list[tuple[str
                                           verification_options=verification, device=pycolmap.Device.cpu)
         return
     if len(todo) < len(pairs):
-        logger.info("sfm: %d of %d %s pairs already matched", len(pairs) - len(todo), len(pairs), what)
+        logger.info("sfm: %d of %d pairs already matched", len(pairs) - len(todo), len(pairs))
     if not todo:
         return
     split, how = guided_decision(ws, cfg, names, todo)
