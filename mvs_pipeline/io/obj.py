@@ -5,15 +5,19 @@ Shape key: M vertices, F faces.
 
 from __future__ import annotations
 
-import io
-
 import numpy as np
 
 
 def _rows(prefix: str, array: np.ndarray, fmt: str) -> str:
-    buf = io.StringIO()
-    np.savetxt(buf, array, fmt=f"{prefix} {fmt}")
-    return buf.getvalue()
+    """One ``prefix fmt`` line per row of ``array`` [N,K] (``fmt`` has K fields), formatted in one
+    %-operation: the same text as ``np.savetxt`` at 2-3x its speed (a 150k-triangle textured OBJ was 1.5 s
+    of savetxt).
+
+    >>> _rows("v", np.array([[1.0, 2.5], [3.0, 4.0]]), "%.7g %.7g").splitlines()
+    ['v 1 2.5', 'v 3 4']
+    """
+    array = np.asarray(array)
+    return (f"{prefix} {fmt}\n" * len(array)) % tuple(array.ravel().tolist())
 
 
 def textured_obj_text(vertices: np.ndarray, uvs: np.ndarray, normals: np.ndarray, faces: np.ndarray,
