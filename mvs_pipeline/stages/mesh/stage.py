@@ -32,7 +32,7 @@ from ...io.frame import ply_comments, read_frame
 from ...log import Steps, logger
 from ...workspace import Workspace
 from ..base import Stage
-from .trim import depth_footprint, unseen_vertices
+from .trim import unseen_vertices
 
 EXPORT_FORMATS = ("obj", "glb")
 STAGE_VOLATILE = ("num_threads",)
@@ -44,17 +44,7 @@ class MeshConfig:
     depth: int = 8
     """Poisson octree depth (grid up to 2^depth per side). 8: on bench_mesh's object-0 (2.1 M points) mesh F
     0.998 in 4.7 s of Poisson against 0.994 in 16.7 s at 9 (the texture carries the fine detail); 10-11
-    finer and much slower. The least depth: see ``cell_footprints``."""
-    cell_footprints: float = 8.0
-    """The octree is made deeper (up to ``max_depth``) until a cell spans at most this many depth-map pixel
-    footprints (the median depth / focal length of the depth maps), so a cloud whose box a few far points
-    stretch still gets cells its surface's sampling can fill (0: ``depth`` as given). The suite's rendered
-    scenes have 2.8-6.1 footprints a cell at depth 8 (they stay at 8); DTU scan24 (49 views, fast) had 12.1
-    and a mesh of 15.6 k triangles at 8: at 9 (6.1) its mesh mask F went 0.793 -> 0.836 for 1.2 s more
-    Poisson, at 10 0.846 for 6 s more."""
-    max_depth: int = 10
-    """The deepest octree ``cell_footprints`` may ask for."""
-
+    finer and much slower."""
     trim_quantile: float = 0.05
     """Remove vertices whose Poisson density is in the lowest this fraction (0 = keep all)."""
     min_component_fraction: float = 0.01
@@ -94,8 +84,7 @@ class MeshConfig:
     """Even out exposure differences: one colour gain per photo, from the colours overlapping photos share."""
 
     BOUNDS: ClassVar[dict[str, Bounds]] = {
-        "depth": Bounds(4, 14), "cell_footprints": Bounds(0), "max_depth": Bounds(4, 14),
-        "trim_quantile": Bounds(0, 1, hi_open=True), "min_component_fraction": Bounds(0, 1),
+        "depth": Bounds(4, 14), "trim_quantile": Bounds(0, 1, hi_open=True), "min_component_fraction": Bounds(0, 1),
         "trim_distance": Bounds(0), "carve_views": Bounds(0, 100000),
         "target_triangles": Bounds(0), "voxel_size": Bounds(0), "max_points": Bounds(1000), "point_weight": Bounds(0),
         "num_threads": Bounds(0, 1024), "texture_size": Bounds(256, 16384), "texture_photos": Bounds(0, 100000),
@@ -133,30 +122,9 @@ def octree_cell(points: np.ndarray, depth: int, scale: float = 1.1) -> float:
     return float(scale * (points.max(0) - points.min(0)).max() / 2 ** depth)
 
 
-def poisson_depth(points: np.ndarray, footprint: float, depth: int, cell_footprints: float, max_depth: int,
-                  scale: float = 1.1) -> int:
-    """The least octree depth >= ``depth`` (and <= ``max_depth``) whose cell (:func:`octree_cell` of points
-    [N,3]) spans at most ``cell_footprints`` times ``footprint`` (one depth-map pixel's size on the surface);
-    ``depth`` when either is 0 or not finite.
-
-    >>> pts = np.array([[0.0, 0, 0], [2.56, 1, 1]])  # cell 0.01 at depth 8 (scale 1)
-    >>> poisson_depth(pts, 0.0005, 8, 8.0, 10, scale=1.0), poisson_depth(pts, 0.002, 8, 8.0, 10, scale=1.0)
-    (10, 8)
-    """
-    if not (cell_footprints > 0 and np.isfinite(footprint) and footprint > 0):
-        return depth
-    while depth < max_depth and octree_cell(points, depth, scale) > cell_footprints * footprint:
-        depth += 1
-    return depth
-
-
 def poisson_mesh(pcd, cfg: MeshConfig, unseen: Callable[[np.ndarray, np.ndarray, float], tuple[np.ndarray, dict]]
-                 | None = None, keep: Any = None, footprint: float | None = None) -> tuple[Any, dict[str, Any]]:
+                 | None = None, keep: Any = None) -> tuple[Any, dict[str, Any]]:
     """Poisson + trimming + cleaning + decimation of an Open3D point cloud with normals.
-
-    ``footprint``: the depth maps' pixel footprint (:func:`~mvs_pipeline.stages.mesh.trim.depth_footprint`),
-    which makes the octree deeper than ``cfg.depth`` where its cells would span more than
-    ``cfg.cell_footprints`` of them (:func:`poisson_depth`); None: ``cfg.depth``.
 
     ``unseen(vertices [N,3], cloud [P,3], max_distance)`` gives the vertices [N] bool of invented surface
     (:func:`mvs_pipeline.stages.mesh.trim.unseen_vertices` on the workspace); called with
@@ -174,18 +142,9 @@ def poisson_mesh(pcd, cfg: MeshConfig, unseen: Callable[[np.ndarray, np.ndarray,
     if not pcd.has_normals():
         pcd.estimate_normals()
         pcd.orient_normals_consistent_tangent_plane(20)
-    points = np.asarray(pcd.points)
-    depth = cfg.depth if footprint is None else poisson_depth(points, footprint, cfg.depth, cfg.cell_footprints,
-                                                              cfg.max_depth)
-    info["octree_depth"] = depth
-    if footprint is not None:
-        info["footprint"] = round(float(footprint), 6)
-        logger.info("mesh: Poisson octree depth %d: cells of %.4g, %.1f depth-map pixel footprints of %.4g "
-                    "(at most %g from depth %d up to %d)", depth, octree_cell(points, depth),
-                    octree_cell(points, depth) / footprint, footprint, cfg.cell_footprints, cfg.depth, cfg.max_depth)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-            pcd, depth=depth, point_weight=cfg.point_weight, n_threads=cfg.num_threads or -1)
+            pcd, depth=cfg.depth, point_weight=cfg.point_weight, n_threads=cfg.num_threads or -1)
     density = np.asarray(density)
     info["poisson_vertices"] = len(mesh.vertices)
     if cfg.trim_quantile > 0 and len(density):
@@ -193,7 +152,7 @@ def poisson_mesh(pcd, cfg: MeshConfig, unseen: Callable[[np.ndarray, np.ndarray,
         mesh.remove_vertices_by_mask(density < cut)
         info["trim_density"] = float(cut)
     if unseen is not None and cfg.trim_distance > 0 and len(mesh.vertices):
-        cell = octree_cell(points, depth)
+        cell = octree_cell(np.asarray(pcd.points), cfg.depth)
         remove, trim_info = unseen(np.asarray(mesh.vertices), np.asarray(pcd.points), cfg.trim_distance * cell)
         mesh.remove_vertices_by_mask(remove)
         info.update(octree_cell=round(cell, 6), **trim_info)
@@ -394,7 +353,7 @@ def _run(ws: Workspace, cfg: MeshConfig, steps: Steps, notes: list[str]) -> dict
             raise StageError(f"the fused cloud has only {len(pcd.points)} points; too few for a Poisson mesh")
         t0 = time.perf_counter()
         mesh, info = poisson_mesh(pcd, cfg, lambda v, c, d: unseen_vertices(ws, v, c, d, cfg.carve_views),
-                                  object_filter(ws), depth_footprint(ws))
+                                  object_filter(ws))
         info["poisson_s"] = round(time.perf_counter() - t0, 2)
         if len(mesh.triangles) == 0:
             raise StageError("the Poisson mesh is empty after trimming; lower mesh.trim_quantile")

@@ -97,23 +97,6 @@ def depth_views(ws: Workspace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.stack(K), np.stack(T), np.array(sizes, np.int64)
 
 
-def depth_footprint(ws: Workspace) -> float | None:
-    """The depth maps' pixel footprint: the median over the maps of their median valid depth / focal length
-    (how far apart a map's points fall on a surface facing it); None without depth maps."""
-    out = []
-    cameras = read_sparse_model(ws.sparse_dir, with_points=False).cameras
-    for name, cam in sorted(cameras.items()):
-        path = ws.depth_path(name)
-        if not path.is_file():
-            continue
-        depth = load_map(path)
-        valid = depth[np.isfinite(depth) & (depth > 0)]
-        if len(valid):
-            K = cam.K_at(*depth.shape)
-            out.append(float(np.median(valid)) / (0.5 * (K[0, 0] + K[1, 1])))
-    return float(np.median(out)) if out else None
-
-
 def unseen_vertices(ws: Workspace, vertices: np.ndarray, cloud: np.ndarray, max_distance: float,
                     carve_views: int, spacing_cap: float = SPACING_CAP,
                     footprint_factor: float = FOOTPRINT_FACTOR) -> tuple[np.ndarray, dict[str, Any]]:

@@ -100,31 +100,3 @@ def test_an_object_apart_from_a_large_ground_is_kept():
     ids, counts, _ = mesh.cluster_connected_triangles()
     assert len(counts) >= 2 and on_ball.sum() > 100, (info, np.asarray(counts))  # ground and ball, apart
     assert np.asarray(counts).min() < 0.05 * np.asarray(counts).max()  # the ball: under the old floor
-
-
-def test_far_stray_points_deepen_the_octree_so_the_object_keeps_its_detail():
-    # a ball sampled at a depth-map footprint of 0.01 and a few stray points 20 units away: the box they
-    # stretch gives depth-8 cells of ~0.09 (9 footprints), and the octree is made one level deeper
-    from mvs_pipeline.stages.mesh.stage import octree_cell, poisson_mesh
-
-    rng = np.random.default_rng(1)
-    d = rng.normal(size=(30000, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    stray = np.array([[-20.0, 0, 0], [-20.0, 0.01, 0], [-20.01, 0, 0]])
-    pts = np.r_[d, stray]
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    pcd.normals = o3d.utility.Vector3dVector(np.r_[d, np.tile([1.0, 0, 0], (3, 1))])
-    cfg = MeshConfig(texture=False, trim_quantile=0.0)
-    assert octree_cell(pts, 8) > 8 * 0.01
-    fixed, fixed_info = poisson_mesh(o3d.geometry.PointCloud(pcd), cfg)
-    deeper, info = poisson_mesh(o3d.geometry.PointCloud(pcd), cfg, footprint=0.01)
-    assert fixed_info["octree_depth"] == 8 and info["octree_depth"] == 9
-    assert octree_cell(pts, 9) <= 8 * 0.01
-    assert len(deeper.triangles) > 2 * len(fixed.triangles)
-    # the ball's surface is closer to the unit sphere with the finer cells
-    err = [np.abs(np.linalg.norm(np.asarray(m.vertices), axis=1) - 1)[np.linalg.norm(np.asarray(m.vertices), axis=1)
-                                                                      < 3].mean() for m in (fixed, deeper)]
-    assert err[1] < err[0], err
-    # a user's explicit off switch keeps the depth
-    _, off = poisson_mesh(o3d.geometry.PointCloud(pcd), MeshConfig(texture=False, cell_footprints=0), footprint=0.01)
-    assert off["octree_depth"] == 8
