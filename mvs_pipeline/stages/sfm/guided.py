@@ -31,6 +31,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+from .pairing import groups
+
 Pair = tuple[str, str]
 
 
@@ -58,28 +60,10 @@ def feature_groups(names: Iterable[str], links: Iterable[Pair]) -> list[list[str
     >>> feature_groups("abc", [])
     [['a', 'b', 'c']]
     """
-    names = sorted(set(names))
-    parent = {n: n for n in names}
-
-    def root(n: str) -> str:
-        while parent[n] != n:
-            parent[n] = parent[parent[n]]
-            n = parent[n]
-        return n
-
-    linked: set[str] = set()
-    for a, b in links:
-        if a in parent and b in parent and a != b:
-            linked |= {a, b}
-            ra, rb = root(a), root(b)
-            if ra != rb:
-                parent[max(ra, rb)] = min(ra, rb)
-    found: dict[str, list[str]] = {}
-    for n in names:
-        if n in linked:
-            found.setdefault(root(n), []).append(n)
-    out = sorted(found.values(), key=lambda g: (-len(g), g[0]))
-    alone = [n for n in names if n not in linked]
+    # the connected parts of pairing.groups, each link counting as one verified inlier
+    found = groups(sorted(set(names)), dict.fromkeys(links, 1), min_inliers=1)
+    out = [g for g in found if len(g) > 1]
+    alone = sorted(n for g in found if len(g) == 1 for n in g)
     if not out:
         return [alone] if alone else []
     out[0] = sorted(out[0] + alone)
