@@ -90,32 +90,75 @@ def write_point_ply(path: Path | str, xyz: np.ndarray, colors: np.ndarray | None
     write_bytes_atomic(path, ("\n".join(header) + "\n").encode("ascii") + rec.tobytes())
 
 
-def read_point_ply(path: Path | str) -> dict[str, np.ndarray]:
-    """Read a binary little-endian vertex-only PLY written by :func:`write_point_ply`.
-
-    Returns a dict of per-vertex arrays keyed by property name.
-    """
+def read_point_ply_header(path: Path | str) -> tuple[np.dtype, int, int, list[str]]:
+    """(record dtype, vertex count, byte offset of the body, comment lines) of a binary little-endian
+    vertex-only PLY written by :func:`write_point_ply` or :class:`PointPlyWriter`."""
     with open(path, "rb") as f:
         if f.readline().strip() != b"ply":
             raise ValueError(f"{path} is not a PLY file")
         props: list[tuple[str, np.dtype]] = []
+        comments: list[str] = []
         count = 0
         in_vertex = False
         while True:
-            line = f.readline().decode("ascii").strip()
+            raw = f.readline()
+            if not raw:
+                raise ValueError(f"{path}: the PLY header has no end_header")
+            line = raw.decode("ascii").strip()
             if line == "end_header":
                 break
             parts = line.split()
             if parts[:1] == ["format"] and parts[1] != "binary_little_endian":
                 raise ValueError(f"{path}: only binary_little_endian PLY is supported")
-            if parts[:1] == ["element"]:
+            if parts[:1] == ["comment"]:
+                comments.append(line[len("comment "):])
+            elif parts[:1] == ["element"]:
                 in_vertex = parts[1] == "vertex"
                 if in_vertex:
                     count = int(parts[2])
             elif parts[:1] == ["property"] and in_vertex:
                 props.append((parts[2], _NP_TYPES[parts[1]].newbyteorder("<")))
-        data = np.frombuffer(f.read(count * np.dtype(props).itemsize), dtype=np.dtype(props), count=count)
-    return {name: np.array(data[name]) for name, _ in props}
+        return np.dtype(props), count, f.tell(), comments
+
+
+def read_point_ply(path: Path | str) -> dict[str, np.ndarray]:
+    """Read a binary little-endian vertex-only PLY written by :func:`write_point_ply`.
+
+    Returns a dict of per-vertex arrays keyed by property name.
+    """
+    dtype, count, offset, _ = read_point_ply_header(path)
+    with open(path, "rb") as f:
+        f.seek(offset)
+        data = np.frombuffer(f.read(count * dtype.itemsize), dtype=dtype, count=count)
+    return {name: np.array(data[name]) for name in dtype.names}
+
+
+def filter_point_ply(src: Path | str, dst: Path | str, field: str, minimum: float,
+                     chunk: int = 1 << 20) -> tuple[int, int]:
+    """Write to ``dst`` (atomically) the points of the PLY ``src`` whose property ``field`` is >= ``minimum``,
+    same layout and comments, streamed in chunks of points; returns (kept, total). ``src`` is only read."""
+    from .atomic import atomic_path
+
+    dtype, count, offset, comments = read_point_ply_header(src)
+    if field not in (dtype.names or ()):
+        raise KeyError(field)
+    body = np.memmap(src, dtype=dtype, mode="r", offset=offset, shape=(count,)) if count else np.zeros(0, dtype)
+    kept = 0
+    header_lines = None
+    with atomic_path(dst) as tmp:
+        with open(tmp, "wb") as out:
+            for start in range(0, count, chunk):  # first pass: the count the header needs
+                kept += int((body[start:start + chunk][field] >= minimum).sum())
+            header_lines = ["ply", "format binary_little_endian 1.0", *_comment_lines(comments),
+                            f"element vertex {kept}"]
+            header_lines += [f"property {_PLY_TYPES[dtype[name].newbyteorder('=')]} {name}" for name in dtype.names]
+            header_lines.append("end_header")
+            out.write(("\n".join(header_lines) + "\n").encode("ascii"))
+            for start in range(0, count, chunk):
+                rec = np.asarray(body[start:start + chunk])
+                out.write(rec[rec[field] >= minimum].tobytes())
+    del body
+    return kept, count
 
 
 class PointPlyWriter:
