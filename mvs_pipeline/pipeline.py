@@ -53,6 +53,7 @@ OPTION_KEYS: dict[str, tuple[str, ...]] = {
     "ray_address": ("depth.ray_address",),
     "min_confidence": ("fuse.min_confidence",),
     "min_views": ("fuse.min_views",),
+    "min_point_confidence": ("fuse.min_point_confidence",),
     "geometric": ("fuse.geometric",),
     "masks": ("sfm.mask_dir",),
     "masks_optional": ("sfm.masks_optional",),

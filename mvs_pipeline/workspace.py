@@ -19,7 +19,9 @@ Layout (documented in docs/usage.md)::
     OUT/views/object.json                     (--object) the region most cameras look at
     OUT/adapt/                                (--adapt) teacher maps, labels, fine-tuning, weights.pt
     OUT/depth/<stem>.depth.npy, <stem>.conf.npy   float32 HxW, 0 = invalid
-    OUT/fused/fused.ply                       fused coloured point cloud
+    OUT/fused/fused.ply                       fused coloured point cloud (the one later stages use)
+    OUT/fused/fused_unfiltered.ply            (--min-point-confidence > 0) every fused point; fused.ply keeps those
+                                              at or above the threshold
     OUT/mesh/mesh.ply                         Poisson mesh (vertex colours)
     OUT/mesh/mesh.json                        what made mesh.ply (written after it; a resume reuses the mesh)
     OUT/mesh/textured.obj, .mtl, .png, .glb   textured mesh (UV atlas + texture baked from the photos)
@@ -269,6 +271,11 @@ class Workspace:
     @property
     def fused_ply_path(self) -> Path:
         return self.fused_dir / "fused.ply"
+
+    @property
+    def fused_unfiltered_ply_path(self) -> Path:
+        """Every fused point, kept while fused.ply holds only those at or above ``fuse.min_point_confidence``."""
+        return self.fused_dir / "fused_unfiltered.ply"
 
     def filter_mask_path(self, name: str) -> Path:
         """Per-image final filter mask (uint8 PNG, 255 = kept) written by the fuse stage."""

@@ -101,6 +101,11 @@ def fuse(
     min_views: int | None = typer.Option(None, "--min-views", help="Agreeing source views needed (static)."),
     geometric: str | None = typer.Option(None, "--geometric", help="static or dynamic consistency."),
     bbox: str | None = typer.Option(None, "--bbox", help="xmin,ymin,zmin,xmax,ymax,zmax world crop."),
+    min_point_confidence: float | None = typer.Option(
+        None, "--min-point-confidence",
+        help="Keep in fused.ply only points whose calibrated confidence (probability of lying within 1% of the "
+             "scene's size of the surface) is >= this, in [0, 1); 0 = all. Every point stays in "
+             "fused_unfiltered.ply; on a fused workspace this filters again without fusing."),
     sets: list[str] | None = typer.Option(None, "--set", help=SET_HELP),
 ) -> None:
     """Stage fuse: filter the depth maps and fuse them into OUT/fused/fused.ply."""
@@ -112,9 +117,14 @@ def fuse(
             box = [float(v) for v in bbox.split(",")]
         except ValueError:
             raise ConfigError(f"--bbox must be six comma-separated numbers, got '{bbox}'") from None
+    if min_point_confidence is not None and not 0 <= min_point_confidence < 1:
+        raise ConfigError(f"--min-point-confidence must be in [0, 1), got {min_point_confidence}")
     ws, summary = _run_stage(out, config, "fuse", overwrite, sets, min_confidence=min_confidence, min_views=min_views,
-                             geometric=geometric, bbox=box)
-    typer.echo(f"{summary.get('points', 0)} points -> {ws.fused_ply_path}")
+                             geometric=geometric, bbox=box, min_point_confidence=min_point_confidence)
+    kept = summary.get("point_filter", {})
+    extra = (f" ({kept['removed']} below point confidence {kept['threshold']:g} removed; every point in "
+             f"{ws.fused_unfiltered_ply_path})" if kept.get("removed") is not None else "")
+    typer.echo(f"{summary.get('points', 0)} points -> {ws.fused_ply_path}{extra}")
 
 
 def mesh(

@@ -8,7 +8,9 @@ work. :func:`execute` wraps it the same way for every stage:
 2. it is compared with the recorded one: a changed config is refused unless ``overwrite`` (keys in
    ``volatile`` never count as a change, nor options a newer version added at their defaults or
    removed, so a workspace of an earlier version resumes);
-3. a stage that is done with the same config and still has its ``outputs`` is skipped;
+3. a stage that is done with the same config and still has its ``outputs`` is skipped; one that is done
+   and whose config changed only in its ``refresh_keys`` is brought up to date by ``refresh`` (cheap, from
+   its own outputs: fusion's ``min_point_confidence`` filters the fused cloud again), no ``overwrite`` needed;
 4. ``prepare`` does what must succeed before anything is written (loading weights, checking the
    input folder), so a failed start never locks a stage to a config;
 5. the config is recorded, the stage marked not done, and on a fresh start (first run or changed
@@ -26,7 +28,7 @@ from typing import Any
 
 from ..config import field_defaults, to_dict
 from ..log import StageTimer, logger
-from ..workspace import Workspace
+from ..workspace import Workspace, config_changes
 
 
 def _no_outputs(ws: Workspace) -> list[Path]:
@@ -45,6 +47,7 @@ class Stage:
     volatile: config keys that do not change the output (threads, caches, previews).
     unrecorded: config keys ``record`` may leave out by design (sfm's video options in a run on
         photos): their absence from a record never reads as "an option added since".
+    refresh(ws, cfg, summary) -> summary: updates a done stage's outputs when only ``refresh_keys`` changed.
     """
 
     name: str
@@ -57,6 +60,8 @@ class Stage:
     clear: Callable[[Workspace], None] | None = None
     volatile: tuple[str, ...] = ()
     unrecorded: tuple[str, ...] = ()
+    refresh: Callable[..., dict[str, Any]] | None = None
+    refresh_keys: tuple[str, ...] = ()
 
     def recorded(self, ws: Workspace, cfg: Any, **inputs: Any) -> dict[str, Any]:
         """The config as stored in ``OUT/<stage>/config.yaml`` and compared on a rerun."""
@@ -66,11 +71,34 @@ class Stage:
         """Every option's default (an option missing from an older record counts at this value)."""
         return field_defaults(self.config)
 
+    def refreshable(self, ws: Workspace, resolved: dict[str, Any]) -> bool:
+        """Whether the done stage's outputs only need ``refresh`` for config ``resolved``: some option changed
+        and every changed option is one of ``refresh_keys``."""
+        if self.refresh is None or not ws.is_done(self.name) or not all(p.exists() for p in self.outputs(ws)):
+            return False
+        previous = ws.read_stage_config(self.name)
+        if previous is None:
+            return False
+        changes = config_changes(previous, resolved, self.volatile, self.defaults())
+        return bool(changes) and set(changes) <= set(self.refresh_keys)
+
 
 def execute(stage: Stage, ws: Workspace, cfg: Any, overwrite: bool = False, **inputs: Any
             ) -> tuple[dict[str, Any], bool]:
     """Run ``stage`` through the lifecycle; returns (summary, whether it computed anything)."""
     resolved = stage.recorded(ws, cfg, **inputs)
+    if stage.refreshable(ws, resolved):
+        previous = ws.read_summary(stage.name) or {}
+        changed = config_changes(ws.read_stage_config(stage.name), resolved, stage.volatile, stage.defaults())
+        logger.info("%s: only %s changed: updating its outputs without recomputing", stage.name,
+                    ", ".join(f"{k} {a} -> {b}" for k, (a, b) in changed.items()))
+        ws.clear_done(stage.name)
+        ws.record_stage_config(stage.name, resolved)
+        with StageTimer() as timer:
+            summary = stage.refresh(ws, cfg, previous)
+        summary["timing"] = {**previous.get("timing", {}), "refresh": timer.as_dict()}
+        ws.write_summary(stage.name, summary)
+        return summary, True
     fresh = ws.check_stage_config(stage.name, resolved, overwrite, ignore_keys=stage.volatile,
                                   defaults=stage.defaults())
     if not fresh and ws.is_done(stage.name) and all(p.exists() for p in stage.outputs(ws)):

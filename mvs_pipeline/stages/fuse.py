@@ -14,8 +14,10 @@ Per reference image (MVSTER's test-time procedure, see docs/dense.md):
    region (``--object``: ``OUT/views/object.json``) and an optional world bounding box.
 
 The fused depth is the mean of the reference depth and its agreeing reprojected source depths.
-Each point carries the reference colour, a normal from the depth map, the confidence and the
-number of views that saw it (1 + agreeing sources). All work is vectorised over pixels in torch.
+Each point carries the reference colour, a normal from the depth map, the confidence, the
+number of views that saw it (1 + agreeing sources) and its calibrated confidence ``point_confidence``
+(:mod:`.point_confidence`); ``min_point_confidence`` then filters the cloud (:mod:`.fuse_filter`). All work
+is vectorised over pixels in torch.
 """
 
 from __future__ import annotations
@@ -105,6 +107,11 @@ class FuseConfig:
     """Dynamic mode: highest level n tried (levels run 2..min(this, number of sources))."""
     max_sources: int = 0
     """Source views checked per image, best first; 0 = all listed by the views stage (as the official code)."""
+    min_point_confidence: float = 0.0
+    """Keep in fused.ply only the points whose calibrated confidence (``point_confidence``: the probability of
+    lying within 1 % of the scene's diagonal of the true surface) is at least this; 0 keeps every point (the
+    best F on the suite). Every fused point stays in fused_unfiltered.ply, and a change of this option alone
+    filters again without fusing (docs/dense.md)."""
     bbox: list[float] | None = None
     """World bounding box [xmin, ymin, zmin, xmax, ymax, zmax]; points outside are dropped."""
     cache_maps: int = 24
@@ -119,7 +126,7 @@ class FuseConfig:
         "max_rel_depth": Bounds(0, 1, lo_open=True), "min_views": Bounds(1), "tight_views": Bounds(0),
         "tight_factor": Bounds(0, 1, lo_open=True), "pair_factor": Bounds(0, 1),
         "free_space_views": Bounds(0), "free_space_margin": Bounds(0, 1), "edge_px": Bounds(0, 64),
-        "edge_jump": Bounds(0, 1),
+        "edge_jump": Bounds(0, 1), "min_point_confidence": Bounds(0, 1, hi_open=True),
         "dynamic_px_per_level": Bounds(0, lo_open=True), "dynamic_rel_per_level": Bounds(0, 1, lo_open=True),
         "dynamic_max_level": Bounds(2), "max_sources": Bounds(0),
         "cache_maps": Bounds(2), "num_threads": Bounds(0, 1024),
@@ -223,6 +230,9 @@ class FusedView:
     counts: dict[str, int]
     mask: np.ndarray      # [h,w] bool, final kept pixels
     min_views: int        # views required after capping (static) or lowest level (dynamic)
+    spread: np.ndarray    # [N] float32, relative std of the fused depths (reference + agreeing sources)
+    depth: np.ndarray     # [N] float32, fused depth in the reference camera
+    footprint: float      # one depth-map pixel's footprint at depth 1 (1 / focal length in map pixels)
 
 
 def filter_reference(ref: DepthView, conf: np.ndarray, sources: list[DepthView], cfg: FuseConfig,
@@ -255,6 +265,10 @@ def filter_reference(ref: DepthView, conf: np.ndarray, sources: list[DepthView],
     agree = torch.zeros(len(idx), dtype=torch.int16)
     tight = torch.zeros(len(idx), dtype=torch.int16)
     pair = torch.zeros(len(idx), dtype=torch.bool)
+    # for the point confidence: the relative depth differences of the agreeing sources (sum and sum of
+    # squares; the reference counts as 0)
+    rel_sum = torch.zeros_like(d_ref)
+    rel_sq = torch.zeros_like(d_ref)
     seen_through = torch.zeros(len(idx), dtype=torch.int16)
     if cfg.geometric == "dynamic":
         levels = torch.arange(2, max(2, min(cfg.dynamic_max_level, n_src)) + 1)
@@ -278,6 +292,9 @@ def filter_reference(ref: DepthView, conf: np.ndarray, sources: list[DepthView],
                 pair |= static_agreement(rep, f * cfg.max_reproj_px, f * cfg.max_rel_depth)
         agree += ok
         depth_sum += torch.where(ok, rep.depth_back, torch.zeros_like(d_ref))
+        rel = torch.where(ok, (rep.depth_back - d_ref) / d_ref, torch.zeros_like(d_ref))
+        rel_sum += rel
+        rel_sq += rel * rel
         if cfg.free_space_views:
             seen_through += sees_past(rep, src.trusted(cfg.min_confidence), cfg.free_space_margin)
     if cfg.geometric == "dynamic":
@@ -304,8 +321,11 @@ def filter_reference(ref: DepthView, conf: np.ndarray, sources: list[DepthView],
     if n_src == 0:
         keep = torch.zeros_like(keep)
     counts["after_geometric"] = int(keep.sum())
-    fused = depth_sum / (agree.to(depth_sum.dtype) + 1)
+    n_fused = agree.to(depth_sum.dtype) + 1
+    fused = depth_sum / n_fused
+    spread = (rel_sq / n_fused - (rel_sum / n_fused) ** 2).clamp(min=0).sqrt()
     idx, fused, agree, uv = idx[keep], fused[keep], agree[keep], uv[keep]
+    spread = spread[keep]
 
     world_from_ref = world_from_ref.float()
     xyz = transform_points(world_from_ref[None], backproject_pixels(uv, fused, ref.K)[None])[0]
@@ -321,6 +341,7 @@ def filter_reference(ref: DepthView, conf: np.ndarray, sources: list[DepthView],
         final &= ((xyz >= lo) & (xyz <= hi)).all(1)
     counts["after_mask_bbox"] = int(final.sum())
     idx, xyz, agree = idx[final], xyz[final], agree[final]
+    spread, fused = spread[final], fused[final]
 
     normals_cam, _ = normals_from_depth(depth, ref.K.float())
     normals = normals_cam.reshape(-1, 3)[idx] @ R.T
@@ -330,7 +351,9 @@ def filter_reference(ref: DepthView, conf: np.ndarray, sources: list[DepthView],
     col = colors.reshape(-1, 3)[idx_np] if colors is not None else np.full((len(idx_np), 3), 128, np.uint8)
     return FusedView(xyz.numpy().astype(np.float32), col, normals.numpy().astype(np.float32),
                      conf.reshape(-1)[idx_np].astype(np.float32),
-                     np.minimum(agree.numpy() + 1, 255).astype(np.uint8), counts, out_mask.reshape(h, w), need)
+                     np.minimum(agree.numpy() + 1, 255).astype(np.uint8), counts, out_mask.reshape(h, w), need,
+                     spread.numpy().astype(np.float32), fused.numpy().astype(np.float32),
+                     float(2.0 / (ref.K[0, 0] + ref.K[1, 1])))
 
 
 def _describe_empty(totals: dict[str, int], cfg: FuseConfig) -> str:
@@ -362,11 +385,21 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
         import torch
 
         torch.set_num_threads(cfg.num_threads)
-    model = read_sparse_model(ws.sparse_dir, with_points=False)
+    from . import point_confidence as pconf
+    from .fuse_filter import apply_min_point_confidence
+
+    model = read_sparse_model(ws.sparse_dir, with_points=True)
+    calibration = pconf.load_model()
     region = read_object_region(ws.object_region_path)
     in_region = region_test(region, model.cameras) if region is not None else None
     in_masks = silhouette_test(ws, model.cameras) if ws.has_masks else None
     views = read_views(ws.pairs_json_path)
+    scale, scale_from = pconf.scene_scale(model.points), "the SfM points' 5-95 percentile box"
+    if not np.isfinite(scale):
+        scale, scale_from = float(np.median([v.depth_max for v in views.values()])), "the views' far depth"
+    logger.info("fuse: point confidence: scene diagonal %.4g from %s (tau = %.4g)", scale, scale_from,
+                pconf.TAU_SHARE * scale)
+    tally = pconf.CurveTally()
     names = [n for n in views if ws.depth_path(n).is_file()]
     if not names:
         raise InputError(f"no depth maps in {ws.depth_dir}; run the depth stage first (mvs-recon depth OUT)")
@@ -388,7 +421,8 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
     without = len(views) - len(names)
     if without:
         notes.append(f"{without} image(s) of the view selection have no depth map; they are skipped")
-    with PointPlyWriter(ws.fused_ply_path, scalars={"confidence": "float32", "views": "uint8"},
+    with PointPlyWriter(ws.fused_ply_path, scalars={"confidence": "float32", "views": "uint8",
+                                                    "point_confidence": "float32"},
                         comments=ply_comments(read_frame(ws.frame_json_path))) as writer:
         for name in progress(names, desc="fuse"):
             ref = cache.get(name)
@@ -412,7 +446,10 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
                 res = _crop(res, in_masks(res.xyz), "outside_masks")
             if in_region is not None:
                 res = _crop(res, in_region(res.xyz), "outside_object")
-            writer.append(res.xyz, res.colors, res.normals, confidence=res.confidence, views=res.views)
+            calibrated = calibration.predict(res.confidence, res.views, res.spread, res.depth, res.footprint, scale)
+            tally.add(calibrated)
+            writer.append(res.xyz, res.colors, res.normals, confidence=res.confidence, views=res.views,
+                          point_confidence=calibrated)
             if cfg.write_masks:
                 write_bytes_atomic(ws.filter_mask_path(name), _encode_png(res.mask))
             for k, n in res.counts.items():
@@ -422,6 +459,13 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
                         name, *(res.counts[k] for k in STEPS), len(sources))
         if totals["after_mask_bbox"] == 0:
             raise StageError(f"fusion kept no point: {_describe_empty(totals, cfg)}")
+    # an earlier fusion's cloud, now stale
+    ws.fused_unfiltered_ply_path.unlink(missing_ok=True)
+    curve = tally.rows()
+    logger.info("fuse: point confidence: mean %.5f (the expected share within tau); %s", curve[0]["expected_precision"],
+                ", ".join(f">= {r['threshold']:g} keeps {100 * r['kept']:.1f}% (expected precision "
+                          f"{r['expected_precision']:.4f})" for r in curve if r["threshold"] in (0.99, 0.999)))
+    point_filter = apply_min_point_confidence(ws, cfg.min_point_confidence)
     for note in notes:
         logger.info("fuse: note: %s", note)
     if lowered:
@@ -445,7 +489,10 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
                      ("removed_free_space", f"seen through by >= {cfg.free_space_views} source(s)")):
         if key in totals:
             logger.info("fuse: the geometric step removed %d point(s) %s", totals[key], why)
-    return {"points": totals["after_mask_bbox"], "totals": totals, "images": per_image, "notes": notes,
+    return {"points": point_filter.get("kept", totals["after_mask_bbox"]), "totals": totals, "images": per_image,
+            "notes": notes, "point_confidence": {"scene_scale": round(scale, 6), "scale_from": scale_from,
+                                                 "model": pconf.MODEL_NAME, "curve": curve},
+            "point_filter": point_filter,
             "masks": ws.has_masks, "object_region": region is not None,
             "min_views_lowered": lowered,
             "ply": str(ws.fused_ply_path), "geometric": cfg.geometric}
@@ -469,7 +516,8 @@ def _crop(res: FusedView, keep: np.ndarray, why: str) -> FusedView:
     keeps them: it marks what the depth filters kept)."""
     counts = {**res.counts, "after_mask_bbox": int(keep.sum()), why: int((~keep).sum()) + res.counts.get(why, 0)}
     return FusedView(res.xyz[keep], res.colors[keep], res.normals[keep], res.confidence[keep], res.views[keep],
-                     counts, res.mask, res.min_views)
+                     counts, res.mask, res.min_views, res.spread[keep], res.depth[keep],
+                     res.footprint)
 
 
 def _load_confidence(ws: Workspace, name: str, shape: tuple[int, int]) -> np.ndarray:
@@ -483,5 +531,12 @@ def _load_confidence(ws: Workspace, name: str, shape: tuple[int, int]) -> np.nda
     return conf
 
 
+def _refresh(ws: Workspace, cfg: FuseConfig, summary: dict[str, Any]) -> dict[str, Any]:
+    from .fuse_filter import refresh
+
+    return refresh(ws, cfg, summary)
+
+
 STAGE = Stage("fuse", FuseConfig, run, summary="points kept per filter step, per image and in total",
-              outputs=lambda ws: [ws.fused_ply_path], volatile=("num_threads", "cache_maps"))
+              outputs=lambda ws: [ws.fused_ply_path], volatile=("num_threads", "cache_maps"),
+              refresh=_refresh, refresh_keys=("min_point_confidence",))

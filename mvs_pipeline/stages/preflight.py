@@ -105,6 +105,9 @@ def check_run(out: Path | str, cfgs: dict[str, Any], names: list[str], photos: P
         resolved = stage.recorded(ws, cfgs[name], **inputs)
         if name == "sfm":
             source = resolved["input"]
+        if stage.refreshable(ws, resolved):
+            writes.append(name)
+            continue
         fresh = ws.check_stage_config(name, resolved, overwrite, ignore_keys=stage.volatile,
                                       defaults=stage.defaults())
         if fresh or not ws.is_done(name) or not all(p.exists() for p in stage.outputs(ws)):
