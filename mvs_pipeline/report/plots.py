@@ -158,3 +158,35 @@ def camera_plots(frame: SceneFrame, centers: np.ndarray, view_dirs: np.ndarray,
         ax.grid(True, alpha=0.3)
         out[key] = _figure_png(fig)
     return out
+
+
+def _nines(t: np.ndarray) -> np.ndarray:
+    """A threshold's position on the curve's axis: -log10(1 - t), so 0.9, 0.99, 0.999 are evenly spaced."""
+    return -np.log10(np.maximum(1 - np.asarray(t, np.float64), 1e-5))
+
+
+def confidence_curve_plot(rows: list[dict]) -> bytes:
+    """PNG of the share of points kept and the expected precision against the threshold on the calibrated
+    point confidence, from rows of ``threshold``, ``kept``, ``expected_precision`` (fusion's summary)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    t = np.array([r["threshold"] for r in rows], np.float64)
+    x = _nines(t)
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    ax.plot(x, [100 * r["kept"] for r in rows], "o-", color="#1f77b4", ms=3, label="points kept (%)")
+    ax.set_ylabel("points kept (%)", color="#1f77b4")
+    ax.set_ylim(0, 102)
+    ticks = [v for v in (0.0, 0.9, 0.99, 0.999, 0.9999) if v <= t.max() + 1e-12] or [0.0]
+    ax.set_xticks(_nines(np.array(ticks)))
+    ax.set_xticklabels([f"{v:g}" for v in ticks])
+    ax.set_xlabel("--min-point-confidence (threshold on the calibrated point confidence)")
+    ax.grid(True, alpha=0.3)
+    ax2 = ax.twinx()
+    ax2.plot(x, [100 * r["expected_precision"] for r in rows], "s-", color="#d62728", ms=3,
+             label="expected precision (%)")
+    ax2.set_ylabel("expected precision (%)", color="#d62728")
+    ax.set_title("Completeness against precision as the threshold rises", fontsize=10)
+    return _figure_png(fig)

@@ -417,9 +417,39 @@ def fusion(d: RunData) -> Html:
         if len(v):
             items.append((f"{k}: mean / median", f"{fmt(float(np.mean(v)))} / {fmt(float(np.median(v)))}"))
     out.append(tag("h3", "fused.ply") + kv_table(items))
+    out.append(_point_confidence(d))
     out.append(tag("h3", "Fused cloud previews")
                + _renders(d, "cloud", lambda cam: render.splat_points(cam, c.xyz, c.colors, c.normals)))
     return "".join(out)
+
+
+def _point_confidence(d: RunData) -> Html:
+    """The curve of ``--min-point-confidence``: share of points kept and expected precision (the mean
+    calibrated confidence of the kept points) per threshold, from fusion's summary (every fused point), or
+    from fused.ply's ``point_confidence`` when the summary has none."""
+    from ..stages.point_confidence import confidence_curve
+
+    info = (d.summaries.get("fuse") or {}).get("point_confidence") or {}
+    rows = info.get("curve")
+    if not rows and d.cloud is not None and len(d.cloud.scalars.get("point_confidence", ())):
+        rows = confidence_curve(d.cloud.scalars["point_confidence"])
+    if not rows:
+        return ""
+    applied = (d.summaries.get("fuse") or {}).get("point_filter") or {}
+    png = d.assets.add("point_confidence_curve.png", plots.confidence_curve_plot(rows))
+    fig = figure(png, esc("points kept and expected precision against the threshold"),
+                 alt="point confidence curve", cls="render")
+    head = ["--min-point-confidence", "points kept", "expected precision"]
+    body = [[f"{r['threshold']:g}", f"{100 * r['kept']:.1f}%", f"{r['expected_precision']:.4f}"] for r in rows]
+    text = ("Every fused point carries <code>point_confidence</code>: the calibrated probability that it lies "
+            "within 1% of the scene's size of the true surface (fitted once on rendered scenes, "
+            "docs/dense.md). The expected precision at a threshold is the mean of the kept points' values, no "
+            "ground truth needed. <code>mvs-recon fuse OUT --min-point-confidence X</code> keeps only the "
+            "points at or above X in fused.ply (every point stays in fused_unfiltered.ply); the viewer's "
+            "slider hides the same points.")
+    if applied.get("threshold"):
+        text += esc(f" This run applied {applied['threshold']:g}: {fmt(applied.get('removed', 0))} points removed.")
+    return tag("h3", "Point confidence") + tag("p", text) + tag("div", fig, cls="row") + table(head, body)
 
 
 def mesh(d: RunData) -> Html:
@@ -466,9 +496,10 @@ def viewer(d: RunData) -> Html:
     """The WebGL view of the cloud (or the sparse points before fusion), the mesh and the cameras."""
     from . import viewer as v
 
-    cloud_xyz, cloud_rgb, source = None, None, "fused.ply"
+    cloud_xyz, cloud_rgb, cloud_conf, source = None, None, None, "fused.ply"
     if d.cloud is not None and len(d.cloud.xyz):
         cloud_xyz, cloud_rgb = d.cloud.xyz, d.cloud.colors
+        cloud_conf = d.cloud.scalars.get("point_confidence")
     elif d.sparse is not None and len(d.sparse.points):
         cloud_xyz, cloud_rgb, source = d.sparse.points, d.sparse.colors, "SfM sparse points"
     mesh = None
@@ -478,7 +509,8 @@ def viewer(d: RunData) -> Html:
     if mesh is None and d.mesh is not None and len(d.mesh.faces):
         mesh = v.plain_viewer_mesh(d.mesh.vertices, d.mesh.faces, d.mesh.vertex_colors)
     cams = v.viewer_cameras(d.ws) if d.sparse is not None else []
-    meta, blob = v.viewer_data(d.frame, cloud_xyz, cloud_rgb, mesh, cams, cloud_source=source)
+    meta, blob = v.viewer_data(d.frame, cloud_xyz, cloud_rgb, mesh, cams, cloud_source=source,
+                               cloud_confidence=cloud_conf)
     if not any(k in meta for k in ("cloud", "mesh", "cameras")):
         return note("Nothing to show in 3D yet: no cameras, cloud or mesh. Run or resume the pipeline.")
     return v.viewer_html(meta, blob)

@@ -2,9 +2,13 @@
 // Written for this project, no external code; reads its data from the page itself:
 //   <script type="application/json" id="mvs-viewer-meta">  array layout, bounds, view frame, texture
 //   <script type="application/octet-stream" id="mvs-viewer-data">  base64 of one binary blob
+// The "min point confidence" slider (when the cloud has calibrated confidences, stored sorted from the
+// most confident down) draws only the points at or above its threshold: positions 0..400 map to
+// 1 - 10^(-position / 100), so 100 = 0.9, 200 = 0.99, 300 = 0.999.
 // Mouse: drag = rotate, right-drag or shift-drag = pan, wheel = zoom, double-click = reset.
 // Touch: one finger rotates, two fingers zoom. With "#viewer-check" in the URL the first frame is
-// read back and the number of drawn pixels lands in data-viewer-drawn (for headless tests).
+// read back and the number of drawn pixels lands in data-viewer-drawn (for headless tests); with the
+// confidence slider, data-viewer-minconf holds "points shown:pixels drawn" of the cloud at threshold 0.99.
 (function () {
   "use strict";
   var root = document.getElementById("mvs-viewer");
@@ -136,7 +140,8 @@
     // geometry -------------------------------------------------------------------------------------
     var cloud = null, mesh = null, cams = null;
     if (meta.cloud) {
-      cloud = { n: meta.cloud.count, lo: meta.cloud.lo, sc: meta.cloud.scale,
+      cloud = { n: meta.cloud.count, shown: meta.cloud.count, lo: meta.cloud.lo, sc: meta.cloud.scale,
+        conf: arr("cloud_conf"),
         pos: buffer(gl, gl.ARRAY_BUFFER, arr("cloud_pos")), col: buffer(gl, gl.ARRAY_BUFFER, arr("cloud_rgb")) };
     }
     if (meta.mesh) {
@@ -158,8 +163,26 @@
     var ui = {
       cloud: root.querySelector("[name=cloud]"), mesh: root.querySelector("[name=mesh]"),
       cams: root.querySelector("[name=cameras]"), shading: root.querySelector("[name=shading]"),
-      size: root.querySelector("[name=pointsize]"), reset: root.querySelector("[name=reset]")
+      size: root.querySelector("[name=pointsize]"), reset: root.querySelector("[name=reset]"),
+      minconf: root.querySelector("[name=minconf]"), minconfValue: root.querySelector("[name=minconf-value]")
     };
+
+    // points at or above the slider's threshold: the first k of the sorted confidences (binary search)
+    function threshold() {
+      var pos = ui.minconf ? parseFloat(ui.minconf.value) : 0;
+      return pos <= 0 ? 0 : 1 - Math.pow(10, -pos / 100);
+    }
+    function applyThreshold() {
+      if (!cloud || !cloud.conf || !ui.minconf) return;
+      var t = threshold(), q = Math.floor(t * 65535 + 1e-9), lo = 0, hi = cloud.n;  // q as the values are stored
+      while (lo < hi) {
+        var mid = (lo + hi) >> 1;
+        if (cloud.conf[mid] >= q) lo = mid + 1; else hi = mid;
+      }
+      cloud.shown = lo;
+      if (ui.minconfValue) ui.minconfValue.textContent = t.toFixed(t >= 0.999 ? 5 : 4) + " (" + lo + " of " + cloud.n + " points)";
+      root.setAttribute("data-viewer-shown", lo);
+    }
     ui.cloud.disabled = !cloud; ui.mesh.disabled = !mesh; ui.cams.disabled = !cams;
     ui.cloud.checked = !!cloud && !mesh; ui.mesh.checked = !!mesh; ui.cams.checked = !!cams;
     if (mesh) {
@@ -263,7 +286,7 @@
         bindFlat(cloud, cloud.lo, cloud.sc, gl.UNSIGNED_SHORT, true);
         gl.uniform1f(flat.loc.uSize, parseFloat(ui.size.value) * (window.devicePixelRatio || 1));
         gl.uniformMatrix4fv(flat.loc.uMVP, false, mvp);
-        gl.drawArrays(gl.POINTS, 0, cloud.n);
+        gl.drawArrays(gl.POINTS, 0, cloud.shown);
         for (a = 0; a < 4; a++) gl.disableVertexAttribArray(a);
       }
       if (cams && ui.cams.checked) {
@@ -351,6 +374,12 @@
       el.addEventListener("input", redraw);
       el.addEventListener("change", redraw);
     });
+    if (ui.minconf) {
+      ["input", "change"].forEach(function (type) {
+        ui.minconf.addEventListener(type, function () { applyThreshold(); redraw(); });
+      });
+      applyThreshold();
+    }
     window.addEventListener("resize", redraw);
 
     draw();  // the first frame at once, so that a page dump or screenshot already has it
@@ -386,6 +415,15 @@
       });
       boxes.forEach(function (b, i) { b[1].checked = saved[i]; });
       root.setAttribute("data-viewer-layers", layers.join(","));
+      if (ui.minconf && cloud && cloud.conf) {  // the cloud alone at slider position 200 (threshold 0.99)
+        var was = ui.minconf.value;
+        boxes.forEach(function (o) { o[1].checked = o[0] === "cloud"; });
+        ui.minconf.value = "200"; applyThreshold();
+        var slid = frame();
+        root.setAttribute("data-viewer-minconf", cloud.shown + ":" + slid.drawn);
+        ui.minconf.value = was; applyThreshold();
+        boxes.forEach(function (b, i) { b[1].checked = saved[i]; });
+      }
       var x = rect.left + rect.width / 2, y = rect.top + rect.height / 2;
       function pointer(type, dx) {
         canvas.dispatchEvent(new PointerEvent(type, { pointerId: 7, clientX: x + dx, clientY: y, button: 0,

@@ -123,20 +123,32 @@ def _jpeg_data_uri(texture: np.ndarray) -> str:
 
 def viewer_data(frame: SceneFrame, cloud_xyz: np.ndarray | None = None, cloud_rgb: np.ndarray | None = None,
                 mesh: ViewerMesh | None = None, cameras: list[tuple[np.ndarray, np.ndarray, int, int]] = (),
-                cloud_total: int | None = None, cloud_source: str = "fused.ply") -> tuple[dict[str, Any], bytes]:
-    """The viewer's (meta, blob) for a cloud [N,3] (+ colours [N,3] uint8), a mesh and cameras
-    given as (K [3,3], cam_from_world [4,4], width, height)."""
+                cloud_total: int | None = None, cloud_source: str = "fused.ply",
+                cloud_confidence: np.ndarray | None = None) -> tuple[dict[str, Any], bytes]:
+    """The viewer's (meta, blob) for a cloud [N,3] (+ colours [N,3] uint8, + calibrated point confidences
+    [N]), a mesh and cameras given as (K [3,3], cam_from_world [4,4], width, height).
+
+    With confidences the drawn points are ordered from the most to the least confident and their values go
+    along as uint16 (value * 65535, ``cloud_conf``): the slider draws the first k points, those at or above
+    its threshold."""
     arrays: dict[str, np.ndarray] = {}
     meta: dict[str, Any] = {"frame": {"center": np.asarray(frame.center, float).tolist(), "radius": float(frame.radius),
                                       "up": np.asarray(frame.up, float).tolist(),
                                       "front": np.asarray(frame.front, float).tolist()}}
     if cloud_xyz is not None and len(cloud_xyz):
         keep = subsample(len(cloud_xyz), MAX_POINTS)
+        conf = None
+        if cloud_confidence is not None and len(cloud_confidence) == len(cloud_xyz):
+            conf = np.asarray(cloud_confidence, np.float64)[keep]
+            order = np.argsort(-conf, kind="stable")
+            keep, conf = keep[order], conf[order]
         q, lo, ext = quantize(np.asarray(cloud_xyz)[keep])
         rgb = (np.asarray(cloud_rgb)[keep] if cloud_rgb is not None else np.full((len(keep), 3), 150)).astype(np.uint8)
         arrays["cloud_pos"], arrays["cloud_rgb"] = q, rgb
         meta["cloud"] = {"count": len(keep), "total": int(cloud_total or len(cloud_xyz)), "lo": lo, "scale": ext,
                          "source": cloud_source}
+        if conf is not None:
+            arrays["cloud_conf"] = np.floor(np.clip(conf, 0, 1) * 65535).astype(np.uint16)
     if mesh is not None and len(mesh.faces):
         q, lo, ext = quantize(mesh.vertices)
         arrays["mesh_pos"] = q
@@ -185,7 +197,10 @@ def viewer_html(meta: dict[str, Any], blob: bytes) -> Html:
         '<select name="shading" title="mesh shading"><option value="0">grey</option></select> '
         '<label><input type="checkbox" name="cloud"> cloud</label> '
         '<label>point size <input type="range" name="pointsize" min="1" max="8" step="0.5" value="2"></label> '
-        '<label><input type="checkbox" name="cameras"> cameras</label> '
+        + ('<label title="hide the points whose calibrated confidence is below this">min point confidence '
+           '<input type="range" name="minconf" min="0" max="400" step="1" value="0"> '
+           '<output name="minconf-value">0</output></label> ' if "cloud_conf" in meta.get("arrays", {}) else "")
+        + '<label><input type="checkbox" name="cameras"> cameras</label> '
         '<button type="button" name="reset">reset view</button>'
     )
     data = json.dumps(meta, separators=(",", ":")).replace("</", "<\\/")
