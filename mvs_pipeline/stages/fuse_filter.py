@@ -17,7 +17,7 @@ from typing import Any
 
 from ..errors import InputError
 from ..io.atomic import atomic_path
-from ..io.ply import filter_point_ply
+from ..io.ply import filter_point_ply, read_point_ply_header
 from ..log import logger
 from ..workspace import Workspace
 
@@ -50,12 +50,11 @@ def apply_min_point_confidence(ws: Workspace, threshold: float) -> dict[str, Any
             os.replace(full, ws.fused_ply_path)
             logger.info("fuse: min_point_confidence 0: every fused point is back in %s", ws.fused_ply_path)
         return {"threshold": 0.0, "unfiltered": str(ws.fused_ply_path)}
+    if FIELD not in (read_point_ply_header(full)[0].names or ()):
+        raise InputError(f"{full} has no {FIELD} (fused by an earlier version); rerun fusion with --overwrite "
+                         "to filter it")
     _keep_all(ws)
-    try:
-        kept, total = filter_point_ply(ws.fused_unfiltered_ply_path, ws.fused_ply_path, FIELD, threshold)
-    except KeyError:
-        raise InputError(f"{ws.fused_unfiltered_ply_path} has no {FIELD} (fused by an earlier version); rerun "
-                         f"fusion with --overwrite to filter it") from None
+    kept, total = filter_point_ply(ws.fused_unfiltered_ply_path, ws.fused_ply_path, FIELD, threshold)
     logger.info("fuse: min_point_confidence %g: removed %d of %d points (%.2f%%) whose calibrated confidence is "
                 "below it; %d in %s, all %d kept in %s", threshold, total - kept, total,
                 100 * (total - kept) / max(total, 1), kept, ws.fused_ply_path, total, ws.fused_unfiltered_ply_path)

@@ -153,6 +153,18 @@ def test_cli_filters_a_fused_workspace_and_refuses_bad_thresholds(fused, capsys)
     assert ws.fused_unfiltered_ply_path.read_bytes() == original
 
 
+def test_cloud_without_point_confidence_is_refused_untouched(fused, capsys):
+    from mvs_pipeline.io.ply import write_point_ply
+
+    ws, _, _ = fused
+    ply = read_point_ply(ws.fused_ply_path)
+    write_point_ply(ws.fused_ply_path, np.stack([ply["x"], ply["y"], ply["z"]], 1), confidence=ply["confidence"])
+    before = ws.fused_ply_path.read_bytes()
+    assert main(["fuse", str(ws.root), "--min-point-confidence", "0.5"]) != 0
+    assert "no point_confidence" in capsys.readouterr().err
+    assert ws.fused_ply_path.read_bytes() == before and not ws.fused_unfiltered_ply_path.exists()
+
+
 def test_config_refuses_a_threshold_of_one():
     with pytest.raises((ConfigError, ValueError)):
         FuseConfig(min_point_confidence=1.0)
