@@ -251,6 +251,13 @@ def merge_results(name: str, scene: str, row: dict, args) -> None:
     path.write_text(json.dumps(data, indent=1) + "\n")
 
 
+def meets_bar(row: dict) -> bool:
+    """#34's bar on one scene's row: F above OpenMVS's, precision >= OpenMVS's - 0.005, recall >= OpenMVS's."""
+    ours, om = row["ours"], row["openmvs"]
+    return (ours["fscore"] > om["fscore"] and ours["precision"] >= om["precision"] - 0.005
+            and ours["recall"] >= om["recall"])
+
+
 def summarise(scenes: dict) -> dict:
     """Per half: means of both tools' F, precision, recall over the scenes both have, and on how many
     scenes ours meets #34's bar (F above OpenMVS's, precision >= OpenMVS's - 0.005, recall >= OpenMVS's)."""
@@ -263,9 +270,7 @@ def summarise(scenes: dict) -> dict:
         for tool in ("ours", "openmvs"):
             for k in ("fscore", "precision", "recall", "fscore_half", "precision_half", "median_error_tau"):
                 out[half][f"{tool}_{k}"] = round(float(np.mean([r[tool][k] for r in rows])), 4)
-        out[half]["meets_bar"] = sum(
-            r["ours"]["fscore"] > r["openmvs"]["fscore"] and r["ours"]["precision"] >= r["openmvs"]["precision"] - 0.005
-            and r["ours"]["recall"] >= r["openmvs"]["recall"] for r in rows)
+        out[half]["meets_bar"] = sum(meets_bar(r) for r in rows)
     return out
 
 
@@ -278,7 +283,7 @@ def print_table(name: str) -> None:
     print(f"suite {name}: config {data['config']} {' '.join(data['set'])}{only}")
     head = (f"{'scene':14s} {'half':5s} | {'ours F':>7s} {'P':>6s} {'R':>6s} {'F/2':>6s} {'med/t':>6s} {'points':>9s} "
             f"{'dep+fus s':>9s} | {'OMVS F':>7s} {'P':>6s} {'R':>6s} {'F/2':>6s} {'med/t':>6s} {'points':>9s} "
-            f"{'dens s':>7s}")
+            f"{'dens s':>7s} | bar")
     print(head)
     for scene, r in data["scenes"].items():
         cells = [f"{scene:14s} {r['split']:5s}"]
@@ -289,6 +294,7 @@ def print_table(name: str) -> None:
         m = r.get("openmvs")
         cells.append(f"{m['fscore']:7.4f} {m['precision']:6.4f} {m['recall']:6.4f} {m['fscore_half']:6.4f} "
                      f"{m['median_error_tau']:6.3f} {m['points']:9d} {m['densify_s']:7.1f}" if m else f"{'-':>55s}")
+        cells.append(("yes" if meets_bar(r) else "no") if o and m else "-")
         print(" | ".join(cells))
     for half, sm in data.get("summary", {}).items():
         print(f"{half} half, {sm['scenes']} scenes: mean F ours {sm['ours_fscore']:.4f} (P {sm['ours_precision']:.4f} "
