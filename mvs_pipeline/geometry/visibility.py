@@ -37,35 +37,43 @@ def sees_past(rep: Reprojection, depth_src: torch.Tensor, margin: float = 0.01) 
     return ok & (z > 1e-9) & (d > z * (1.0 + margin))
 
 
-def depth_edges(depth: torch.Tensor, max_jump: float = 0.03) -> torch.Tensor:
+def depth_edges(depth: torch.Tensor, max_jump: float = 0.03, quiet: torch.Tensor | None = None) -> torch.Tensor:
     """Edge pixels [H,W] bool of a depth map [H,W] (0 = invalid): valid pixels with an invalid
     8-neighbour or a valid 8-neighbour whose depth differs from theirs by more than ``max_jump`` relative
     to the nearer of the two (``inf``: no jump makes an edge). The map's own border is not an edge (it is
-    no silhouette).
+    no silhouette). ``quiet`` [H,W] bool: invalid pixels that make no edge (known to be no background seen
+    past a silhouette: the unconfident pixels inside an object mask); valid ones are unaffected.
 
     >>> d = torch.ones(5, 5); d[:, 3:] = 2.0
     >>> depth_edges(d)[2].tolist()
     [False, False, True, True, False]
+    >>> d = torch.ones(3, 5); d[:, 3:] = 0.0
+    >>> depth_edges(d)[1].tolist(), depth_edges(d, quiet=d == 0)[1].tolist()
+    ([False, False, True, False, False], [False, False, False, False, False])
     """
     if depth.ndim != 2:
         raise ValueError(f"depth_edges expects a [H,W] map, got {tuple(depth.shape)}")
     if max_jump < 0:
         raise ValueError(f"depth_edges needs max_jump >= 0, got {max_jump}")
     valid = depth > 0
+    if quiet is not None and quiet.shape != depth.shape:
+        raise ValueError(f"depth_edges: quiet is {tuple(quiet.shape)} but the map is {tuple(depth.shape)}")
+    silent = ~valid & quiet if quiet is not None else torch.zeros_like(valid)
 
     def pool(x: torch.Tensor) -> torch.Tensor:  # 3x3 max, the border replicated (so it makes no edge)
         return F.max_pool2d(F.pad(x[None, None], (1, 1, 1, 1), mode="replicate"), 3, stride=1)[0, 0]
 
-    hole = pool((~valid).to(depth.dtype)) > 0
+    hole = pool((~valid & ~silent).to(depth.dtype)) > 0
     dmax = pool(torch.where(valid, depth, torch.zeros_like(depth)))
     dmin = -pool(torch.where(valid, -depth, torch.full_like(depth, -torch.finfo(depth.dtype).max)))
     jump = (dmax > depth * (1.0 + max_jump)) | (dmin * (1.0 + max_jump) < depth)
     return valid & (hole | jump)
 
 
-def near_edges(depth: torch.Tensor, radius: int, max_jump: float = 0.03) -> torch.Tensor:
+def near_edges(depth: torch.Tensor, radius: int, max_jump: float = 0.03, quiet: torch.Tensor | None = None
+               ) -> torch.Tensor:
     """Valid pixels [H,W] bool of a depth map [H,W] within ``radius`` pixels (Chebyshev) of one of its
-    :func:`depth_edges`; radius 0 gives the edges themselves.
+    :func:`depth_edges` (``quiet``: its invalid pixels that make no edge); radius 0 gives the edges themselves.
 
     >>> d = torch.ones(3, 9); d[:, 5:] = 0.0
     >>> near_edges(d, 2)[1].int().tolist()
@@ -73,7 +81,7 @@ def near_edges(depth: torch.Tensor, radius: int, max_jump: float = 0.03) -> torc
     """
     if radius < 0:
         raise ValueError(f"near_edges needs radius >= 0, got {radius}")
-    edges = depth_edges(depth, max_jump)
+    edges = depth_edges(depth, max_jump, quiet)
     if radius == 0:
         return edges
     grown = F.max_pool2d(edges[None, None].float(), 2 * radius + 1, stride=1, padding=radius)[0, 0] > 0

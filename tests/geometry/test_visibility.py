@@ -58,6 +58,26 @@ def test_depth_edges_jumps_and_invalid():
         depth_edges(torch.ones(2, 3, 3))
 
 
+def test_depth_edges_quiet_pixels_make_no_edge():
+    d = torch.full((6, 14), 2.0)
+    d[2:4, 2:4] = 0.0  # an unconfident patch inside an object mask
+    d[:, 11:] = 0.0    # what lies outside the mask
+    d[:, 8] = 2.2      # a 10 % step: a depth jump
+    inside = torch.zeros(6, 14, dtype=torch.bool)
+    inside[:, :11] = True
+    plain = depth_edges(d, 0.03)
+    quiet = depth_edges(d, 0.03, quiet=inside)
+    assert plain[1, 1] and plain[4, 4] and plain[2, 10]  # around the patch, and beside the outside
+    assert not quiet[1:5, 1:5].any()  # the patch inside the mask borders no edge
+    assert quiet[2, 10]  # the mask's border stays an edge
+    assert quiet[0, 7] and quiet[0, 8] and quiet[0, 9]  # a jump among valid pixels is one whatever quiet says
+    assert not (quiet & ~plain).any()
+    assert not (near_edges(d, 1, 0.03, inside) & ~near_edges(d, 1, 0.03)).any()
+    assert near_edges(d, 1, 0.03)[1, 0] and not near_edges(d, 1, 0.03, inside)[1, 0]
+    with pytest.raises(ValueError, match="quiet"):
+        depth_edges(d, 0.03, quiet=inside[:, :5])
+
+
 def test_near_edges_radius():
     d = torch.ones(5, 12)
     d[:, 8:] = 0.0
