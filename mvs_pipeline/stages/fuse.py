@@ -97,6 +97,14 @@ class FuseConfig:
     edge_jump: float = 0.03
     """Silhouettes: the relative depth difference between neighbours that makes an edge (0 = none does:
     only the border of the confident depth is an edge)."""
+    edge_holes_in_mask: bool = False
+    """Silhouettes with object masks (``--masks``): whether an unconfident pixel inside the image's mask
+    borders an edge as it does without masks. Without masks an unconfident neighbour may be background
+    seen past a silhouette; inside a mask it is the object itself (a low-NCC patch: a shiny or slanted
+    roof), so no band is dropped around it. The silhouette is then the mask's border, where the
+    visual-hull test cuts what the NCC window fattens, and depth jumps still make edges (DTU scan24, 9 of
+    25 views: 89 % of the band's pixels inside the masks bordered such a patch, 0.8 % lay within 3 px of
+    the mask's border; docs/dense.md, "Masks")."""
     dynamic_px_per_level: float = 0.25
     """Dynamic mode: level n accepts reprojection error < n * this (px)."""
     dynamic_rel_per_level: float = 1.0 / 1300.0
@@ -239,6 +247,9 @@ def filter_reference(ref: DepthView, conf: np.ndarray, sources: list[DepthView],
     h, w = depth.shape
     if conf.shape != (h, w):
         raise InputError(f"confidence map is {conf.shape[1]}x{conf.shape[0]} but depth map is {w}x{h}")
+    if mask is not None and mask.shape != (h, w):
+        raise InputError(f"mask is {mask.shape[1]}x{mask.shape[0]} but depth map is {w}x{h}")
+    mask_t = torch.from_numpy(np.ascontiguousarray(mask)) if mask is not None else None
     counts = {"pixels": int((depth > 0).sum())}
     conf_t = torch.from_numpy(np.nan_to_num(conf, nan=0.0))
     threshold = cfg.min_confidence
@@ -293,7 +304,8 @@ def filter_reference(ref: DepthView, conf: np.ndarray, sources: list[DepthView],
         if cfg.edge_px:
             confident = torch.where(alive, depth, torch.zeros_like(depth))
             jump = cfg.edge_jump or float("inf")
-            at_edge = near_edges(confident, cfg.edge_px - 1, jump).reshape(-1)[idx]
+            quiet = mask_t if mask_t is not None and not cfg.edge_holes_in_mask else None
+            at_edge = near_edges(confident, cfg.edge_px - 1, jump, quiet).reshape(-1)[idx]
             dropped = keep & at_edge & (~strict if cfg.edge_rule == "pair" else torch.ones_like(keep))
             counts["removed_at_edges"] = int(dropped.sum())
             keep &= ~dropped
@@ -311,10 +323,8 @@ def filter_reference(ref: DepthView, conf: np.ndarray, sources: list[DepthView],
     xyz = transform_points(world_from_ref[None], backproject_pixels(uv, fused, ref.K)[None])[0]
     R = world_from_ref[:3, :3]
     final = torch.ones(len(idx), dtype=torch.bool)
-    if mask is not None:
-        if mask.shape != (h, w):
-            raise InputError(f"mask is {mask.shape[1]}x{mask.shape[0]} but depth map is {w}x{h}")
-        final &= torch.from_numpy(mask.reshape(-1))[idx]
+    if mask_t is not None:
+        final &= mask_t.reshape(-1)[idx]
     if cfg.bbox is not None:
         lo = torch.tensor(cfg.bbox[:3], dtype=xyz.dtype)
         hi = torch.tensor(cfg.bbox[3:], dtype=xyz.dtype)
@@ -366,6 +376,11 @@ def run(ws: Workspace, cfg: FuseConfig) -> dict[str, Any]:
     region = read_object_region(ws.object_region_path)
     in_region = region_test(region, model.cameras) if region is not None else None
     in_masks = silhouette_test(ws, model.cameras) if ws.has_masks else None
+    if in_masks is not None and cfg.edge_px and cfg.geometric == "static":
+        logger.info("fuse: object masks: %s", "unconfident pixels inside a mask border edges as without masks "
+                    "(fuse.edge_holes_in_mask)" if cfg.edge_holes_in_mask else "the silhouette band follows the "
+                    "masks' borders and depth jumps, not the unconfident patches inside a mask "
+                    "(fuse.edge_holes_in_mask false)")
     views = read_views(ws.pairs_json_path)
     names = [n for n in views if ws.depth_path(n).is_file()]
     if not names:

@@ -349,3 +349,52 @@ def test_edge_filter_drops_one_source_pixels_at_silhouettes():
     one = filter_reference(ref, conf, sources, FuseConfig(edge_px=1))
     assert not one.mask[12:19, 11].any() and one.mask[12:19, 10].all() and one.mask[13:18, 13].all()
     assert not one.mask[12:19, 12].any()
+
+
+def _wall_views(n: int = 31):
+    """A wall at depth 4 seen by a reference and three sources shifted along x (all confident), the
+    reference's own confidence 1 except an unconfident 5x5 patch inside the object (rows and columns 8-12)
+    and the columns from 22 on, which lie outside the object's mask (columns < 22)."""
+    from mvs_pipeline.geometry.intrinsics import PinholeCamera
+    from mvs_pipeline.stages.fuse import view_of
+
+    K = np.array([[20.0, 0, 15.0], [0, 20.0, 15.0], [0, 0, 1]])
+
+    def cam(tx: float) -> PinholeCamera:
+        T = np.eye(4)
+        T[0, 3] = -tx
+        return PinholeCamera(name=f"c{tx}", K=K, cam_from_world=T, width=n, height=n)
+
+    wall = np.full((n, n), 4.0, np.float32)
+    sources = [view_of(cam(tx), wall, np.ones((n, n), np.float32)) for tx in (0.2, -0.2, 0.4)]
+    conf = np.ones((n, n), np.float32)
+    conf[8:13, 8:13] = 0.2
+    conf[:, 22:] = 0.2
+    mask = np.zeros((n, n), bool)
+    mask[:, :22] = True
+    return view_of(cam(0.0), wall), conf, sources, mask
+
+
+def test_unconfident_patch_inside_a_mask_borders_no_silhouette_band():
+    """With a mask the 1 px ring around an unconfident patch inside it is kept (it is the object, not a
+    background past a silhouette); the column beside the mask's border is still dropped, and without a mask
+    (or with fuse.edge_holes_in_mask) the ring is dropped as before."""
+    from mvs_pipeline.stages.fuse import filter_reference
+
+    ref, conf, sources, mask = _wall_views()
+    ring = np.zeros((31, 31), bool)
+    ring[7:14, 7:14] = True
+    ring[8:13, 8:13] = False
+    cfg = FuseConfig(min_views=3, edge_px=1)
+    masked = filter_reference(ref, conf, sources, cfg, None, mask)
+    old = filter_reference(ref, conf, sources, FuseConfig(min_views=3, edge_px=1, edge_holes_in_mask=True),
+                           None, mask)
+    plain = filter_reference(ref, conf, sources, cfg)
+    assert masked.mask[ring].all() and not old.mask[ring].any() and not plain.mask[ring].any()
+    assert not masked.mask[8:13, 8:13].any()  # the patch itself fails the photometric filter
+    assert not masked.mask[3:28, 21].any() and masked.mask[3:28, 20].all()  # the mask's border is an edge
+    assert not masked.mask[:, 22:].any()
+    assert masked.counts["removed_at_edges"] == old.counts["removed_at_edges"] - ring.sum()
+    # without a mask the setting changes nothing
+    other = filter_reference(ref, conf, sources, FuseConfig(min_views=3, edge_px=1, edge_holes_in_mask=True))
+    assert (other.mask == plain.mask).all() and other.counts == plain.counts
