@@ -84,8 +84,7 @@ def select_labels(quality: np.ndarray, pairs: np.ndarray, smoothness: float = 0.
     for _ in range(rounds):
         lab = labels[dst]
         ok = lab >= 0
-        agree = np.zeros((F, V))
-        np.add.at(agree, (src[ok], lab[ok]), 1.0)
+        agree = np.bincount(src[ok] * V + lab[ok], minlength=F * V).reshape(F, V)  # np.add.at at 1/10 the time
         cost = data + smoothness * (degree[:, None] - agree)
         new = np.where(seen, np.argmin(cost, 1), -1)
         if np.array_equal(new, labels):

@@ -20,7 +20,7 @@ From the Poisson mesh, the undistorted photos in ``OUT/images`` and their camera
    photo, at the photo's resolution when the crops fit in ``texture_size``; triangles no photo sees
    take their vertex colours. No unwrapper: any mesh, manifold or not, in pieces or not, textures.
 7. ``OUT/mesh/textured.obj`` + ``textured.mtl`` + ``textured.png`` and ``OUT/mesh/textured.glb``
-   (one file, glTF 2.0 binary) through trimesh.
+   (one file, glTF 2.0 binary, :func:`~mvs_pipeline.io.gltf.textured_glb_bytes`), the PNG encoded once.
 
 Shape key: V photos, N points or vertices, F faces, M unshared (position, uv) vertices, S texture
 side, H, W image height and width.
@@ -39,7 +39,7 @@ from ...geometry.intrinsics import PinholeCamera
 from ...io.atomic import write_bytes_atomic, write_text_atomic
 from ...io.colmap import read_sparse_model
 from ...io.frame import read_frame
-from ...io.gltf import glb_bytes
+from ...io.gltf import textured_glb_bytes
 from ...io.masks import load_mask, resize_mask
 from ...io.obj import mtl_text, textured_obj_text
 from ...log import logger, progress
@@ -180,7 +180,7 @@ def blend_colors(colors: np.ndarray, weights: np.ndarray, sharpness: float = 4.0
 
 
 def unshare_uv_seams(faces: np.ndarray, corner_uvs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-vertex UVs for formats that store one UV per vertex (OBJ through trimesh, glTF).
+    """Per-vertex UVs for formats that store one UV per vertex (OBJ, glTF).
 
     faces [F,3] int, corner_uvs [F,3,2] (the UV of each face corner, as the atlas gives
     them). A vertex whose corners carry different UVs (it lies on a chart seam) is split. Returns
@@ -194,10 +194,16 @@ def unshare_uv_seams(faces: np.ndarray, corner_uvs: np.ndarray) -> tuple[np.ndar
     if faces.ndim != 2 or faces.shape[1] != 3 or corner_uvs.shape != (*faces.shape, 2):
         raise ValueError(f"faces [F,3] and corner_uvs [F,3,2] expected, got {faces.shape}, {corner_uvs.shape}")
     q = np.round(corner_uvs.reshape(-1, 2).astype(np.float64) * (1 << 20)).astype(np.int64)
-    keys = np.stack([faces.reshape(-1).astype(np.int64), q[:, 0], q[:, 1]], 1)
-    uniq, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-    uvs = corner_uvs.reshape(-1, 2)[first].astype(np.float64)
-    return uniq[:, 0], uvs, inverse.reshape(-1, 3)
+    vertex = faces.reshape(-1).astype(np.int64)
+    # distinct (vertex, u, v) rows in sorted order, as np.unique(axis=0) gives them at a fifth of its time
+    order = np.lexsort((q[:, 1], q[:, 0], vertex))
+    sv, su, sw = vertex[order], q[order, 0], q[order, 1]
+    new = np.ones(len(order), bool)
+    new[1:] = (sv[1:] != sv[:-1]) | (su[1:] != su[:-1]) | (sw[1:] != sw[:-1])
+    inverse = np.empty(len(order), np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    first = order[new]
+    return vertex[first], corner_uvs.reshape(-1, 2)[first].astype(np.float64), inverse.reshape(-1, 3)
 
 
 # --- workspace steps --------------------------------------------------------------------------------
@@ -257,11 +263,15 @@ class Visibility:
     def unoccluded(self, points: np.ndarray, center: np.ndarray) -> np.ndarray:
         """[N] bool: the segment from the camera centre [3] to each point [N,3] hits nothing
         more than ``tol`` before the point."""
-        d = points - center
+        d = (points - center).astype(np.float32)
         length = np.linalg.norm(d, axis=1)
-        rays = np.concatenate([np.broadcast_to(center, d.shape), d], 1).astype(np.float32)
-        t = self.scene.cast_rays(self._o3d.core.Tensor(rays))["t_hit"].numpy()
-        return t * length >= length - self.tol
+        # the segment is shortened by tol and any hit on it occludes (an any-hit test: half the time of
+        # the first hit); the direction's length makes tfar = 1 its end
+        shrink = np.maximum(1 - self.tol / np.maximum(length, 1e-30), 0)
+        rays = np.empty((len(d), 6), np.float32)
+        rays[:, :3] = center
+        rays[:, 3:] = d * shrink[:, None]
+        return ~self.scene.test_occlusions(self._o3d.core.Tensor(rays), tfar=1.0).numpy().astype(bool)
 
     def quality(self, points: np.ndarray, normals: np.ndarray, K: np.ndarray, photo: PinholeCamera,
                 width: int, height: int, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -295,29 +305,42 @@ def inside_mask(mask: np.ndarray, uv: np.ndarray, width: int, height: int) -> np
 
 
 def sample_colors(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear colours [N,3] of an image [H,W,3] at pixel coordinates uv [N,2]."""
+    """Bilinear colours [N,3] of an image [H,W,3] (float32) at pixel coordinates uv [N,2], clamped to
+    the frame (non-finite coordinates read pixel 0, 0). Through OpenCV's remap (within 1e-4 of the
+    weights computed in float64), a tenth of the time of indexing four neighbours in numpy.
+
+    >>> img = np.zeros((2, 2, 3), np.float32); img[:, 1] = 1.0
+    >>> sample_colors(img, np.array([[0.5, 0.0], [5.0, 1.0], [np.nan, 0.0]]))[:, 0].tolist()
+    [0.5, 1.0, 0.0]
+    """
     h, w = image.shape[:2]
-    x = np.clip(np.nan_to_num(uv[:, 0], nan=0.0), 0, w - 1)
-    y = np.clip(np.nan_to_num(uv[:, 1], nan=0.0), 0, h - 1)
-    x0 = np.minimum(np.floor(x).astype(np.int64), w - 2) if w > 1 else np.zeros(len(x), np.int64)
-    y0 = np.minimum(np.floor(y).astype(np.int64), h - 2) if h > 1 else np.zeros(len(y), np.int64)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
-    top = image[y0, x0] * (1 - fx) + image[y0, x1] * fx
-    bottom = image[y1, x0] * (1 - fx) + image[y1, x1] * fx
-    return (top * (1 - fy) + bottom * fy).astype(np.float32)
+    x = np.clip(np.nan_to_num(uv[:, 0], nan=0.0), 0, w - 1).astype(np.float32)
+    y = np.clip(np.nan_to_num(uv[:, 1], nan=0.0), 0, h - 1).astype(np.float32)
+    n = len(x)
+    if n == 0:
+        return np.zeros((0, 3), np.float32)
+    cols = 4096  # remap's maps are images: at most 32767 a side
+    pad = (-n) % cols
+    mx = np.pad(x, (0, pad)).reshape(-1, cols)
+    my = np.pad(y, (0, pad)).reshape(-1, cols)
+    out = cv2.remap(np.ascontiguousarray(image, np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(-1, image.shape[2])[:n].astype(np.float32)
 
 
 def photo_vertex_colors(vis: Visibility, vertices: np.ndarray, normals: np.ndarray, photos: list[PinholeCamera],
                         images: list[np.ndarray], Ks: list[np.ndarray], sharpness: float = 4.0,
-                        masks: list[np.ndarray | None] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                        masks: list[np.ndarray | None] | None = None, weights: np.ndarray | None = None
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`blend_colors` of vertices [N,3] (unit normals [N,3]) over photos (images [H,W,3],
     Ks [3,3], optional object masks [H,W] bool) in two passes, so that only the weights [V,N] (float32)
     are held, not V colour arrays. Returns colours [N,3], seen [N] and the weights [V,N]
-    (:meth:`Visibility.quality`, 0 = unseen or outside the photo's mask)."""
+    (:meth:`Visibility.quality`, 0 = unseen or outside the photo's mask; computed unless given)."""
     masks = masks or [None] * len(photos)
-    weights = np.stack([vis.quality(vertices, normals, K, p, img.shape[1], img.shape[0], m)[0].astype(np.float32)
-                        for p, img, K, m in zip(photos, images, Ks, masks, strict=True)])
+    if weights is None:
+        weights = np.stack([vis.quality(vertices, normals, K, p, img.shape[1], img.shape[0], m)[0]
+                            .astype(np.float32) for p, img, K, m in zip(photos, images, Ks, masks, strict=True)])
+    elif weights.shape != (len(photos), len(vertices)):
+        raise ValueError(f"weights [V,N] = {(len(photos), len(vertices))} expected, got {weights.shape}")
     best = weights.max(0)
     seen = best > 0
     total = np.zeros(len(vertices))
@@ -333,16 +356,44 @@ def photo_vertex_colors(vis: Visibility, vertices: np.ndarray, normals: np.ndarr
 
 def _texture_mesh_copy(mesh, max_triangles: int):
     """Legacy Open3D copy of ``mesh`` decimated to ``max_triangles`` (0 or more than the mesh has:
-    the mesh itself), with vertex normals."""
+    the mesh itself), with vertex normals (no colours).
+
+    Open3D's tensor quadric decimation (VTK's) takes half the legacy one's time but may stop short of
+    the target; what it leaves above ``max_triangles`` the legacy one removes."""
     import open3d as o3d
 
     if max_triangles <= 0 or len(mesh.triangles) <= max_triangles:
         return mesh
-    out = o3d.geometry.TriangleMesh(mesh).simplify_quadric_decimation(max_triangles)
+    tmesh = o3d.t.geometry.TriangleMesh()
+    tmesh.vertex.positions = o3d.core.Tensor(np.asarray(mesh.vertices, np.float64))
+    tmesh.triangle.indices = o3d.core.Tensor(np.asarray(mesh.triangles, np.int64))
+    out = tmesh.simplify_quadric_decimation(1 - max_triangles / len(mesh.triangles)).to_legacy()
+    if len(out.triangles) > max_triangles:
+        out = out.simplify_quadric_decimation(max_triangles)
     out.remove_degenerate_triangles()
     out.remove_unreferenced_vertices()
     out.compute_vertex_normals()
     return out
+
+
+def nearest_alike(vertices: np.ndarray, normals: np.ndarray, queries: np.ndarray, query_normals: np.ndarray,
+                  k: int = 4, min_cos: float = 0.5) -> np.ndarray:
+    """Index [M] of the nearest of vertices [N,3] to each of queries [M,3] whose unit normal [N,3] agrees
+    with the query's [M,3] (cosine above ``min_cos``), among its ``k`` nearest; -1 where none does (the
+    other side of a thin wall is near but faces away).
+
+    >>> v = np.array([[0.0, 0, 0], [0, 0, 0.01], [1, 0, 0]]); n = np.array([[0, 0, -1.0], [0, 0, 1], [0, 0, 1]])
+    >>> nearest_alike(v, n, np.array([[0.0, 0, 0.001], [5, 5, 5]]), np.array([[0, 0, 1.0], [1, 0, 0]]), k=2).tolist()
+    [1, -1]
+    """
+    from scipy.spatial import cKDTree
+
+    k = min(k, len(vertices))
+    _, idx = cKDTree(vertices).query(queries, k=k, workers=-1)
+    idx = idx.reshape(len(queries), k)
+    agree = np.einsum("mkc,mc->mk", normals[idx], query_normals) > min_cos
+    first = np.argmax(agree, axis=1)
+    return np.where(agree.any(1), idx[np.arange(len(queries)), first], -1)
 
 
 def projection_atlas(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, photos: list[PinholeCamera],
@@ -353,50 +404,44 @@ def projection_atlas(vertices: np.ndarray, faces: np.ndarray, weights: np.ndarra
     [V,N] > 0, :meth:`Visibility.quality`), each face's quality its projected area in pixels.
     Faces no photo sees take the mean colour of their vertices (vertex_colors [N,3] in [0,1])."""
     quality = np.zeros((len(faces), len(photos)))
-    corners = []
+    uvs = []
     for v, (p, K) in enumerate(zip(photos, Ks, strict=True)):
-        uv, _ = project(vertices, K, p.cam_from_world)
-        px = uv[faces]  # [F,3,2]
-        visible = (weights[v][faces] > 0).all(1)
-        quality[visible, v] = projected_area(px[visible])
-        corners.append(np.nan_to_num(px))
+        uvs.append(project(vertices, K, p.cam_from_world)[0])
+        visible = np.nonzero((weights[v][faces] > 0).all(1))[0]
+        quality[visible, v] = projected_area(uvs[v][faces[visible]])
     pairs = face_adjacency(faces)
     labels = select_labels(quality, pairs)
+    corners = []  # build_atlas reads each photo's rows of the faces it labels only: the others stay unwritten
+    for v, uv in enumerate(uvs):
+        c = np.zeros((len(faces), 3, 2))
+        idx = np.nonzero(labels == v)[0]
+        c[idx] = np.nan_to_num(uv[faces[idx]])
+        corners.append(c)
     face_colors = np.clip(vertex_colors[faces].mean(1) * 255 + 0.5, 0, 255).astype(np.uint8)
     photos8 = [np.clip(im * 255 + 0.5, 0, 255).astype(np.uint8) for im in images]
     return build_atlas(vertices, faces, corners, labels, pairs, photos8, face_colors, size)
 
 
-def textured_trimesh(vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, corner_uvs: np.ndarray,
-                     texture: np.ndarray):
-    """trimesh.Trimesh with per-vertex UVs (seams split) and a PBR material whose base colour is
-    texture [S,S,3] uint8 (row 0 = top, Open3D's and OBJ's v = 0 at the bottom)."""
-    import trimesh
-    from PIL import Image
-
+def write_textured(ws: Workspace, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray,
+                   corner_uvs: np.ndarray, texture: np.ndarray) -> tuple[dict[str, str], int]:
+    """``textured.obj`` + ``textured.mtl`` + ``textured.png`` and ``textured.glb`` in OUT/mesh (each
+    written atomically) of faces [F,3] of vertices [N,3] with normals [N,3], the UVs of their corners
+    [F,3,2] (as the atlas gives them; seams split, :func:`unshare_uv_seams`) and texture [S,S,3] uint8
+    (row 0 = top). The PNG is encoded once, for the file and the GLB. Returns {kind: path} and the
+    count of written (split) vertices."""
     src, uvs, new_faces = unshare_uv_seams(faces, corner_uvs)
-    material = trimesh.visual.material.PBRMaterial(
-        name="textured", baseColorTexture=Image.fromarray(texture), metallicFactor=0.0, roughnessFactor=1.0,
-        doubleSided=True)
-    visual = trimesh.visual.TextureVisuals(uv=uvs, material=material)
-    return trimesh.Trimesh(vertices=vertices[src], faces=new_faces, vertex_normals=normals[src], visual=visual,
-                           process=False)
-
-
-def write_textured(ws: Workspace, tm) -> dict[str, str]:
-    """``textured.obj`` + ``textured.mtl`` + ``textured.png`` and ``textured.glb`` in OUT/mesh
-    (each written atomically) of the trimesh ``tm`` (:func:`textured_trimesh`); returns {kind: path}."""
-    ok, png = cv2.imencode(".png", np.asarray(tm.visual.material.baseColorTexture)[..., ::-1])
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(texture[..., ::-1]))
     if not ok:
         raise StageError("could not encode the texture as PNG")
-    write_bytes_atomic(ws.texture_png_path, png.tobytes())
+    png = png.tobytes()
+    v, n = vertices[src], normals[src]
+    write_bytes_atomic(ws.texture_png_path, png)
     write_text_atomic(ws.textured_mtl_path, mtl_text(ws.texture_png_path.name))
-    write_text_atomic(ws.textured_obj_path, textured_obj_text(
-        np.asarray(tm.vertices), np.asarray(tm.visual.uv), np.asarray(tm.vertex_normals), np.asarray(tm.faces),
-        ws.textured_mtl_path.name))
-    write_bytes_atomic(ws.textured_glb_path, glb_bytes(tm, read_frame(ws.frame_json_path)))
-    return {"obj": str(ws.textured_obj_path), "mtl": str(ws.textured_mtl_path),
-            "png": str(ws.texture_png_path), "glb": str(ws.textured_glb_path)}
+    write_text_atomic(ws.textured_obj_path, textured_obj_text(v, uvs, n, new_faces, ws.textured_mtl_path.name))
+    frame = read_frame(ws.frame_json_path)
+    write_bytes_atomic(ws.textured_glb_path, textured_glb_bytes(v, new_faces, n, uvs, png, frame))
+    return ({"obj": str(ws.textured_obj_path), "mtl": str(ws.textured_mtl_path),
+             "png": str(ws.texture_png_path), "glb": str(ws.textured_glb_path)}, len(src))
 
 
 def texture_mesh(ws: Workspace, mesh, *, texture_size: int, texture_photos: int, texture_max_triangles: int,
@@ -421,12 +466,18 @@ def texture_mesh(ws: Workspace, mesh, *, texture_size: int, texture_photos: int,
     rng = np.random.default_rng(0)
     sample = np.sort(rng.choice(len(vertices), min(SAMPLE_VERTICES, len(vertices)), replace=False))
     masks = photo_masks(ws, photos)
-    qualities = np.stack([vis.quality(vertices[sample], normals[sample], p.K, p, p.width, p.height, masks[p.name])[0]
-                          for p in photos])
+    count = texture_photos if texture_photos > 0 else len(photos)
+    full = None
+    if len(photos) <= count:  # every photo may be chosen: weigh all vertices once, select on the sample
+        full = np.stack([vis.quality(vertices, normals, p.K, p, p.width, p.height, masks[p.name])[0]
+                         .astype(np.float32) for p in photos])
+        qualities = full[:, sample]
+    else:
+        qualities = np.stack([vis.quality(vertices[sample], normals[sample], p.K, p, p.width, p.height,
+                                          masks[p.name])[0] for p in photos])
     if not (qualities > 0).any():
         raise StageError("cannot texture the mesh: none of the registered photos sees it "
                          "(the mesh and OUT/sfm/sparse do not belong together?)")
-    count = texture_photos if texture_photos > 0 else len(photos)
     chosen = select_views(qualities, count)
     photos = [photos[i] for i in chosen]
     logger.info("mesh: texturing from %d of %d registered photos (%s)", len(photos), len(qualities),
@@ -441,8 +492,11 @@ def texture_mesh(ws: Workspace, mesh, *, texture_size: int, texture_photos: int,
     chosen_masks = [None if masks[p.name] is None else resize_mask(masks[p.name], img.shape[:2])
                     for p, img in zip(photos, images, strict=True)]
     sample_w, sample_c = [], []
-    for p, img, K, m in zip(photos, images, Ks, chosen_masks, strict=True):
-        w, uv = vis.quality(vertices[sample], normals[sample], K, p, img.shape[1], img.shape[0], m)
+    for i, p, img, K, m in zip(chosen, photos, images, Ks, chosen_masks, strict=True):
+        if img.shape[:2] == (p.height, p.width):  # the photo as its camera: the weights of step 3 hold
+            w, uv = qualities[i], project(vertices[sample], K, p.cam_from_world)[0]
+        else:
+            w, uv = vis.quality(vertices[sample], normals[sample], K, p, img.shape[1], img.shape[0], m)
         sample_w.append(w)
         sample_c.append(sample_colors(img, uv))
     gains = np.ones((len(photos), 3))
@@ -452,7 +506,9 @@ def texture_mesh(ws: Workspace, mesh, *, texture_size: int, texture_photos: int,
                   for img, g in zip(images, gains, strict=True)]
 
     # 5: vertex colours of the full mesh
-    colors, seen, weights = photo_vertex_colors(vis, vertices, normals, photos, images, Ks, masks=chosen_masks)
+    as_camera = all(img.shape[:2] == (p.height, p.width) for p, img in zip(photos, images, strict=True))
+    colors, seen, weights = photo_vertex_colors(vis, vertices, normals, photos, images, Ks, masks=chosen_masks,
+                                                weights=full[chosen] if full is not None and as_camera else None)
     old = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.full((len(vertices), 3), 0.7)
     mesh.vertex_colors = o3d.utility.Vector3dVector(np.where(seen[:, None], colors, old))
     t_colors = time.perf_counter()
@@ -460,13 +516,12 @@ def texture_mesh(ws: Workspace, mesh, *, texture_size: int, texture_photos: int,
     # 6: the atlas cut from the photos, on a decimated copy when the mesh is larger than allowed
     tex_legacy = _texture_mesh_copy(mesh, texture_max_triangles)
     if tex_legacy is not mesh:
-        tv = np.asarray(tex_legacy.vertices, np.float64)
-        tn = np.asarray(tex_legacy.vertex_normals, np.float64)
-        copy_vis = Visibility(tv, np.asarray(tex_legacy.triangles, np.int64), scale)
-        weights = np.stack([copy_vis.quality(tv, tn, K, p, img.shape[1], img.shape[0], m)[0]
-                            for p, img, K, m in zip(photos, images, Ks, chosen_masks, strict=True)])
-        tex_colors = np.asarray(tex_legacy.vertex_colors) if tex_legacy.has_vertex_colors() \
-            else np.full((len(tv), 3), 0.7)
+        # each copy vertex sees what its nearest mesh.ply vertex facing the same way sees (decimation moves
+        # vertices by a fraction of an edge), at a tenth of the time of casting its rays again
+        near = nearest_alike(vertices, normals, np.asarray(tex_legacy.vertices, np.float64),
+                             np.asarray(tex_legacy.vertex_normals, np.float64))
+        weights = np.where(near >= 0, weights[:, np.maximum(near, 0)], 0)
+        tex_colors = np.asarray(mesh.vertex_colors)[np.maximum(near, 0)]
     else:
         tex_colors = np.asarray(mesh.vertex_colors)
     t_copy = time.perf_counter()
@@ -475,15 +530,14 @@ def texture_mesh(ws: Workspace, mesh, *, texture_size: int, texture_photos: int,
     t_atlas = time.perf_counter()
 
     # 7: files
-    tm = textured_trimesh(np.asarray(tex_legacy.vertices), np.asarray(tex_legacy.triangles),
-                          np.asarray(tex_legacy.vertex_normals), atlas.corner_uvs, atlas.texture)
-    files = write_textured(ws, tm)
+    files, written_vertices = write_textured(ws, np.asarray(tex_legacy.vertices), np.asarray(tex_legacy.triangles),
+                                             np.asarray(tex_legacy.vertex_normals), atlas.corner_uvs, atlas.texture)
     t_end = time.perf_counter()
     height, width = atlas.texture.shape[:2]
     info = {
         "photos": [p.name for p in photos], "registered_photos": len(qualities),
         "texture_size": [width, height], "triangles": len(tex_legacy.triangles),
-        "vertices": len(tm.vertices), "charts": atlas.charts, "texels_per_photo_pixel": round(atlas.scale, 4),
+        "vertices": written_vertices, "charts": atlas.charts, "texels_per_photo_pixel": round(atlas.scale, 4),
         "photo_area_fraction": round(atlas.photo_area_fraction, 4),
         "faces_per_photo": {p.name: int((atlas.labels == i).sum()) for i, p in enumerate(photos)},
         "vertex_colour_fraction": round(float(seen.mean()), 4),

@@ -306,3 +306,72 @@ def test_streamed_vertex_colours_equal_the_blend():
     np.testing.assert_array_equal(seen, want_seen)
     np.testing.assert_allclose(got[seen], want[seen], atol=1e-5)
     assert seen.mean() > 0.5
+
+
+def test_unshare_uv_seams_matches_unique_rows():
+    """The sort-based split gives np.unique(axis=0)'s rows, order and inverse."""
+    rng = np.random.default_rng(3)
+    faces = rng.integers(0, 40, (300, 3))
+    corner = rng.choice(np.linspace(0, 1, 5), size=(300, 3, 2))  # few distinct UVs: many shared corners
+    src, uvs, new = texture.unshare_uv_seams(faces, corner)
+    q = np.round(corner.reshape(-1, 2) * (1 << 20)).astype(np.int64)
+    keys = np.stack([faces.reshape(-1), q[:, 0], q[:, 1]], 1)
+    uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
+    np.testing.assert_array_equal(src, uniq[:, 0])
+    np.testing.assert_array_equal(new.reshape(-1), inverse.reshape(-1))
+    np.testing.assert_allclose(uvs[new], corner, atol=1e-6)
+
+
+def test_any_hit_occlusion_equals_the_first_hit_test():
+    """Visibility.unoccluded (any hit on the segment shortened by tol) against the first-hit rule
+    (t_hit * length >= length - tol) on random points around two walls."""
+    walls = o3d.geometry.TriangleMesh.create_box(2, 2, 0.01).translate((-1, -1, 3.0))
+    walls += o3d.geometry.TriangleMesh.create_box(1, 3, 0.01).translate((0, -1.5, 4.5))
+    v, f = np.asarray(walls.vertices), np.asarray(walls.triangles)
+    vis = texture.Visibility(v, f, 1.0)
+    rng = np.random.default_rng(4)
+    pts = rng.uniform((-2, -2, 1), (2, 2, 6), (5000, 3))
+    pts[:300, 2] = 3.01  # on the first wall's top face: seen, within tol of the hit
+    center = np.array([0.1, -0.2, 0.0])
+    d = pts - center
+    length = np.linalg.norm(d, axis=1)
+    rays = np.concatenate([np.broadcast_to(center, d.shape), d], 1).astype(np.float32)
+    t = vis.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    want = t * length >= length - vis.tol
+    got = vis.unoccluded(pts, center)
+    assert want.mean() > 0.2 and (~want).mean() > 0.2  # both kinds present
+    assert (got != want).sum() <= 2  # float32 ties at the tolerance only
+
+
+def test_sample_colors_is_bilinear():
+    rng = np.random.default_rng(5)
+    img = rng.uniform(size=(30, 40, 3)).astype(np.float32)
+    uv = np.concatenate([rng.uniform(-3, 43, (5000, 2)), [[np.nan, 2.0], [39.0, 29.0], [0.0, 0.0]]])
+    x = np.clip(np.nan_to_num(uv[:, 0]), 0, 39)
+    y = np.clip(np.nan_to_num(uv[:, 1]), 0, 29)
+    x0, y0 = np.minimum(np.floor(x), 38).astype(int), np.minimum(np.floor(y), 28).astype(int)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    want = ((img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx) * (1 - fy)
+            + (img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx) * fy)
+    got = texture.sample_colors(img, uv)
+    assert got.shape == (len(uv), 3) and got.dtype == np.float32
+    np.testing.assert_allclose(got, want, atol=1e-4)
+    assert texture.sample_colors(img, np.zeros((0, 2))).shape == (0, 3)
+
+
+def test_decimated_copy_sees_what_its_side_of_a_thin_slab_sees():
+    """The texture copy takes each vertex's visibility from the nearest mesh vertex facing its way: on a
+    slab thinner than its edges, the top's vertices never take the hidden bottom's weights."""
+    slab = o3d.geometry.TriangleMesh.create_box(1, 1, 0.002).subdivide_midpoint(4)
+    slab.compute_vertex_normals()
+    copy = texture._texture_mesh_copy(slab, len(slab.triangles) // 3)
+    assert 0 < len(copy.triangles) <= len(slab.triangles) // 3 and copy.has_vertex_normals()
+    assert texture._texture_mesh_copy(slab, 0) is slab
+    v, n = np.asarray(slab.vertices), np.asarray(slab.vertex_normals)
+    cv, cn = np.asarray(copy.vertices), np.asarray(copy.vertex_normals)
+    near = texture.nearest_alike(v, n, cv, cn)
+    matched = near >= 0
+    assert matched.mean() > 0.9
+    assert (np.sum(n[near[matched]] * cn[matched], 1) > 0.5).all()
+    top = cn[:, 2] > 0.9
+    assert (v[near[matched & top], 2] > 0.001).all()  # tops map to tops
