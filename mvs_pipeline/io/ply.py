@@ -90,11 +90,9 @@ def write_point_ply(path: Path | str, xyz: np.ndarray, colors: np.ndarray | None
     write_bytes_atomic(path, ("\n".join(header) + "\n").encode("ascii") + rec.tobytes())
 
 
-def read_point_ply(path: Path | str) -> dict[str, np.ndarray]:
-    """Read a binary little-endian vertex-only PLY written by :func:`write_point_ply`.
-
-    Returns a dict of per-vertex arrays keyed by property name.
-    """
+def read_vertex_records(path: Path | str) -> np.ndarray:
+    """The vertices [N] of a binary little-endian vertex-only PLY written by :func:`write_point_ply`, as one
+    structured array (a field per property) over the file's bytes: no per-property copies."""
     with open(path, "rb") as f:
         if f.readline().strip() != b"ply":
             raise ValueError(f"{path} is not a PLY file")
@@ -114,8 +112,21 @@ def read_point_ply(path: Path | str) -> dict[str, np.ndarray]:
                     count = int(parts[2])
             elif parts[:1] == ["property"] and in_vertex:
                 props.append((parts[2], _NP_TYPES[parts[1]].newbyteorder("<")))
-        data = np.frombuffer(f.read(count * np.dtype(props).itemsize), dtype=np.dtype(props), count=count)
-    return {name: np.array(data[name]) for name, _ in props}
+        return np.frombuffer(f.read(count * np.dtype(props).itemsize), dtype=np.dtype(props), count=count)
+
+
+def read_point_ply(path: Path | str, names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    """Read a binary little-endian vertex-only PLY written by :func:`write_point_ply`.
+
+    Returns a dict of per-vertex arrays keyed by property name: every property, or only ``names``
+    (a name the file lacks is a ValueError).
+    """
+    data = read_vertex_records(path)
+    have = data.dtype.names or ()
+    missing = sorted(set(names or ()) - set(have))
+    if missing:
+        raise ValueError(f"{path} has no vertex properties {missing}")
+    return {name: np.array(data[name]) for name in have if names is None or name in names}
 
 
 class PointPlyWriter:

@@ -122,6 +122,60 @@ def octree_cell(points: np.ndarray, depth: int, scale: float = 1.1) -> float:
     return float(scale * (points.max(0) - points.min(0)).max() / 2 ** depth)
 
 
+def read_cloud(path: Path):
+    """The Open3D point cloud (points, normals, colours) of the fused PLY, read as one block and
+    converted a column triple at a time (:func:`~mvs_pipeline.io.ply.read_vertex_records`, half of
+    Open3D's reading time on 2.8 M points); a PLY of another layout goes through Open3D's reader."""
+    import open3d as o3d
+    from numpy.lib.recfunctions import structured_to_unstructured
+
+    from ...io.ply import read_vertex_records
+
+    try:
+        rec = read_vertex_records(path)
+        names = set(rec.dtype.names or ())
+    except (ValueError, KeyError, UnicodeDecodeError):
+        return o3d.io.read_point_cloud(str(path))
+    if not {"x", "y", "z"} <= names:
+        return o3d.io.read_point_cloud(str(path))
+
+    def vec(fields: list[str], scale: float = 1.0):
+        block = structured_to_unstructured(rec[fields]).astype(np.float64)
+        return o3d.utility.Vector3dVector(block * scale if scale != 1.0 else block)
+
+    pcd = o3d.geometry.PointCloud(vec(["x", "y", "z"]))
+    if {"nx", "ny", "nz"} <= names:
+        pcd.normals = vec(["nx", "ny", "nz"])
+    if {"red", "green", "blue"} <= names:
+        pcd.colors = vec(["red", "green", "blue"], 1 / 255 if rec.dtype["red"] == np.uint8 else 1.0)
+    return pcd
+
+
+def small_components(faces: np.ndarray, fraction: float) -> tuple[np.ndarray, int]:
+    """[F] bool of the faces [F,3] in edge-connected pieces with fewer faces than ``fraction`` of the
+    largest piece, and how many such pieces (Open3D's cluster_connected_triangles' pieces, at a
+    fifth of its time).
+
+    >>> small, n = small_components(np.array([[0, 1, 2], [1, 2, 3], [2, 3, 4], [5, 6, 7]]), 0.5)
+    >>> small.tolist(), n
+    ([False, False, False, True], 1)
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from .atlas import face_adjacency
+
+    faces = np.asarray(faces, np.int64).reshape(-1, 3)
+    if len(faces) == 0:
+        return np.zeros(0, bool), 0
+    pairs = face_adjacency(faces)
+    graph = coo_matrix((np.ones(len(pairs), np.int8), (pairs[:, 0], pairs[:, 1])), shape=(len(faces),) * 2)
+    _, ids = connected_components(graph, directed=False)
+    counts = np.bincount(ids)
+    small = counts < fraction * counts.max()
+    return small[ids], int(small.sum())
+
+
 def poisson_mesh(pcd, cfg: MeshConfig, unseen: Callable[[np.ndarray, np.ndarray, float], tuple[np.ndarray, dict]]
                  | None = None, keep: Any = None) -> tuple[Any, dict[str, Any]]:
     """Poisson + trimming + cleaning + decimation of an Open3D point cloud with normals.
@@ -152,7 +206,7 @@ def poisson_mesh(pcd, cfg: MeshConfig, unseen: Callable[[np.ndarray, np.ndarray,
         mesh.remove_vertices_by_mask(density < cut)
         info["trim_density"] = float(cut)
     if unseen is not None and cfg.trim_distance > 0 and len(mesh.vertices):
-        cell = octree_cell(np.asarray(pcd.points), cfg.depth)
+        cell = octree_cell(np.stack([pcd.get_min_bound(), pcd.get_max_bound()]), cfg.depth)  # the box is enough
         remove, trim_info = unseen(np.asarray(mesh.vertices), np.asarray(pcd.points), cfg.trim_distance * cell)
         mesh.remove_vertices_by_mask(remove)
         info.update(octree_cell=round(cell, 6), **trim_info)
@@ -163,12 +217,10 @@ def poisson_mesh(pcd, cfg: MeshConfig, unseen: Callable[[np.ndarray, np.ndarray,
         logger.info("mesh: removed %d of %d vertices outside the object (masks / object region)",
                     info["outside_removed"], len(inside))
     if cfg.min_component_fraction > 0 and len(mesh.triangles):
-        ids, counts, _ = mesh.cluster_connected_triangles()
-        ids, counts = np.asarray(ids), np.asarray(counts)
-        small = counts < cfg.min_component_fraction * counts.max()
-        mesh.remove_triangles_by_mask(small[ids])
+        small, count = small_components(np.asarray(mesh.triangles), cfg.min_component_fraction)
+        mesh.remove_triangles_by_mask(small)
         mesh.remove_unreferenced_vertices()
-        info["components_removed"] = int(small.sum())
+        info["components_removed"] = count
     if cfg.target_triangles > 0 and len(mesh.triangles) > cfg.target_triangles:
         mesh = mesh.simplify_quadric_decimation(cfg.target_triangles)
     mesh.remove_degenerate_triangles()
@@ -338,7 +390,6 @@ def run(ws: Workspace, cfg: MeshConfig) -> dict[str, Any]:
 
 
 def _run(ws: Workspace, cfg: MeshConfig, steps: Steps, notes: list[str]) -> dict[str, Any]:
-    import open3d as o3d
 
     steps.start("poisson")
     reused = _reusable_mesh(ws, cfg)
@@ -348,7 +399,7 @@ def _run(ws: Workspace, cfg: MeshConfig, steps: Steps, notes: list[str]) -> dict
         logger.info("mesh: reusing %s of the interrupted run (same config and cloud); only texturing is redone",
                     ws.mesh_ply_path)
     else:
-        pcd = o3d.io.read_point_cloud(str(ws.fused_ply_path))
+        pcd = read_cloud(ws.fused_ply_path)
         if len(pcd.points) < 100:
             raise StageError(f"the fused cloud has only {len(pcd.points)} points; too few for a Poisson mesh")
         t0 = time.perf_counter()

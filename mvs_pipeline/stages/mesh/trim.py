@@ -28,7 +28,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ...geometry.free_space import far_from_cloud, free_space_votes, pixel_footprint, voxel_centres
+from ...geometry.free_space import far_from_cloud, free_space_votes, votes_at_pixels, voxel_centres
+from ...geometry.intrinsics import nearest_pixels
 from ...io.colmap import read_sparse_model
 from ...io.depthmap import load_map
 from ...log import logger
@@ -97,6 +98,38 @@ def depth_views(ws: Workspace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.stack(K), np.stack(T), np.array(sizes, np.int64)
 
 
+def view_evidence(ws: Workspace, vertices: np.ndarray, margin: float, carve: bool = True
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Per vertex [N,3], from one projection into each depth map: the finest pixel footprint [N]
+    (:func:`~mvs_pipeline.geometry.free_space.pixel_footprint`, ``inf`` where no map frames it), and with
+    ``carve`` how many maps see through it and see it ([N] each, :func:`carve_votes`; zeros without);
+    and how many depth maps there were."""
+    footprint = np.full(len(vertices), np.inf)
+    free = np.zeros(len(vertices), np.int32)
+    seen = np.zeros(len(vertices), np.int32)
+    used = 0
+    cameras = read_sparse_model(ws.sparse_dir, with_points=False).cameras
+    for name, cam in sorted(cameras.items()):
+        path = ws.depth_path(name)
+        if not path.is_file():
+            continue
+        depth = kept_depth(ws, name) if carve else None
+        if depth is not None:
+            cam.check_map_size(depth.shape)
+            h, w = depth.shape
+        else:
+            h, w = np.load(path, mmap_mode="r").shape[:2] if path.suffix == ".npy" else load_map(path).shape[:2]
+        K = cam.K_at(h, w)
+        inside, x, y, z = nearest_pixels(vertices, K, cam.cam_from_world, w, h)
+        footprint[inside] = np.minimum(footprint[inside], z[inside] / (0.5 * (K[0, 0] + K[1, 1])))
+        if depth is not None:
+            f, s = votes_at_pixels(inside, x, y, z, depth, margin)
+            free += f
+            seen += s
+        used += 1
+    return footprint, free, seen, used
+
+
 def unseen_vertices(ws: Workspace, vertices: np.ndarray, cloud: np.ndarray, max_distance: float,
                     carve_views: int, spacing_cap: float = SPACING_CAP,
                     footprint_factor: float = FOOTPRINT_FACTOR) -> tuple[np.ndarray, dict[str, Any]]:
@@ -106,11 +139,11 @@ def unseen_vertices(ws: Workspace, vertices: np.ndarray, cloud: np.ndarray, max_
     by >= ``carve_views`` depth maps (0 = that test off); and what was found."""
     voxel = max_distance / 4
     centres = voxel_centres(cloud, voxel)  # every point within 0.43 voxel of a centre
-    footprint = None
-    if footprint_factor > 0:
-        K, T, sizes = depth_views(ws)
-        if len(K):
-            footprint = pixel_footprint(vertices, K, T, sizes)
+    footprint = free = seen = None
+    used = 0
+    if footprint_factor > 0 or carve_views > 0:
+        fp, free, seen, used = view_evidence(ws, vertices, max_distance, carve=carve_views > 0)
+        footprint = fp if footprint_factor > 0 and used else None
     far = far_from_cloud(vertices, centres, max_distance, cap=spacing_cap, footprint=footprint,
                          footprint_factor=footprint_factor)
     info: dict[str, Any] = {"trim_distance": round(float(max_distance), 6), "far_vertices": int(far.sum()),
@@ -118,7 +151,6 @@ def unseen_vertices(ws: Workspace, vertices: np.ndarray, cloud: np.ndarray, max_
                             "footprint_factor": footprint_factor if footprint is not None else None}
     remove = far.copy()
     if carve_views > 0:
-        free, seen, used = carve_votes(ws, vertices, max_distance)
         carved = (free >= carve_views) & (free > seen) & ~far
         remove |= carved
         info.update(carved_vertices=int(carved.sum()), carve_depth_maps=used)

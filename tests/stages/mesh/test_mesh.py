@@ -100,3 +100,49 @@ def test_an_object_apart_from_a_large_ground_is_kept():
     ids, counts, _ = mesh.cluster_connected_triangles()
     assert len(counts) >= 2 and on_ball.sum() > 100, (info, np.asarray(counts))  # ground and ball, apart
     assert np.asarray(counts).min() < 0.05 * np.asarray(counts).max()  # the ball: under the old floor
+
+
+def test_small_components_match_open3d_pieces():
+    """The pieces below a fraction of the largest, edge-connected as Open3D's cluster_connected_triangles."""
+    from mvs_pipeline.stages.mesh.stage import small_components
+
+    mesh = o3d.geometry.TriangleMesh.create_sphere(1.0, 20)
+    mesh += o3d.geometry.TriangleMesh.create_box(0.2, 0.2, 0.2).translate((3, 0, 0))
+    mesh += o3d.geometry.TriangleMesh.create_tetrahedron(0.1).translate((0, 3, 0))
+    # two triangles sharing one vertex only: two pieces for an edge rule
+    base = len(mesh.vertices)
+    bowtie = np.array([[5.0, 5, 5], [5.1, 5, 5], [5, 5.1, 5], [4.9, 5, 5], [5, 4.9, 5]])
+    mesh.vertices.extend(o3d.utility.Vector3dVector(bowtie))
+    mesh.triangles.extend(o3d.utility.Vector3iVector(np.array([[0, 1, 2], [0, 3, 4]]) + base))
+    faces = np.asarray(mesh.triangles)
+    ids, counts, _ = mesh.cluster_connected_triangles()
+    ids, counts = np.asarray(ids), np.asarray(counts)
+    for fraction in (0.01, 0.05, 0.2):
+        want = (counts < fraction * counts.max())[ids]
+        small, n = small_components(faces, fraction)
+        np.testing.assert_array_equal(small, want)
+        assert n == int((counts < fraction * counts.max()).sum())
+    assert small_components(np.zeros((0, 3), int), 0.1)[0].shape == (0,)
+
+
+def test_read_cloud_equals_open3d(tmp_path):
+    """The fused PLY read as one block: the same points, normals and colours as Open3D reads; another
+    layout goes through Open3D."""
+    from mvs_pipeline.io.ply import read_point_ply, write_point_ply
+    from mvs_pipeline.stages.mesh.stage import read_cloud
+
+    rng = np.random.default_rng(0)
+    xyz = rng.normal(size=(1000, 3)).astype(np.float32)
+    nrm = rng.normal(size=(1000, 3)).astype(np.float32)
+    rgb = rng.integers(0, 256, (1000, 3), dtype=np.uint8)
+    path = tmp_path / "fused.ply"
+    write_point_ply(path, xyz, rgb, normals=nrm, confidence=rng.uniform(size=1000).astype(np.float32))
+    got, want = read_cloud(path), o3d.io.read_point_cloud(str(path))
+    for key in ("points", "normals", "colors"):
+        np.testing.assert_allclose(np.asarray(getattr(got, key)), np.asarray(getattr(want, key)), atol=1e-12)
+    assert set(read_point_ply(path, ["x", "red"])) == {"x", "red"}
+    with pytest.raises(ValueError):
+        read_point_ply(path, ["x", "nope"])
+    ascii_ply = tmp_path / "ascii.ply"
+    o3d.io.write_point_cloud(str(ascii_ply), want, write_ascii=True)
+    np.testing.assert_allclose(np.asarray(read_cloud(ascii_ply).points), np.asarray(want.points), atol=1e-5)

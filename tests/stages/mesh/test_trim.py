@@ -94,3 +94,22 @@ def test_pixel_footprint_is_the_finest_view():
     assert np.isinf(fp[2])
     with pytest.raises(ValueError):
         free_space.pixel_footprint(pts, K, near, np.array([100, 100]))
+
+
+def test_one_projection_gives_the_footprint_and_the_votes(table_ws):
+    """view_evidence (each depth map projected once) equals pixel_footprint and carve_votes apart."""
+    from mvs_pipeline.stages.mesh.trim import carve_votes, depth_views, view_evidence
+
+    scene, ws = table_ws
+    rng = np.random.default_rng(0)
+    vertices = np.concatenate([_grid(-2.0, 2.0, 0.0, 0.05), rng.uniform(-1.5, 1.5, (2000, 3))])
+    footprint, free, seen, used = view_evidence(ws, vertices, 0.05)
+    K, T, sizes = depth_views(ws)
+    np.testing.assert_array_equal(footprint, free_space.pixel_footprint(vertices, K, T, sizes))
+    want_free, want_seen, want_used = carve_votes(ws, vertices, 0.05)
+    np.testing.assert_array_equal(free, want_free)
+    np.testing.assert_array_equal(seen, want_seen)
+    assert used == want_used == 8 and free.any() and seen.any() and np.isfinite(footprint).any()
+    fp2, free2, _, used2 = view_evidence(ws, vertices, 0.05, carve=False)
+    np.testing.assert_array_equal(fp2, footprint)
+    assert not free2.any() and used2 == 8
