@@ -121,16 +121,27 @@ def read_point_ply_header(path: Path | str) -> tuple[np.dtype, int, int, list[st
         return np.dtype(props), count, f.tell(), comments
 
 
-def read_point_ply(path: Path | str) -> dict[str, np.ndarray]:
-    """Read a binary little-endian vertex-only PLY written by :func:`write_point_ply`.
-
-    Returns a dict of per-vertex arrays keyed by property name.
-    """
+def read_vertex_records(path: Path | str) -> np.ndarray:
+    """The vertices [N] of a binary little-endian vertex-only PLY written by :func:`write_point_ply`, as one
+    structured array (a field per property) over the file's bytes: no per-property copies."""
     dtype, count, offset, _ = read_point_ply_header(path)
     with open(path, "rb") as f:
         f.seek(offset)
-        data = np.frombuffer(f.read(count * dtype.itemsize), dtype=dtype, count=count)
-    return {name: np.array(data[name]) for name in dtype.names}
+        return np.frombuffer(f.read(count * dtype.itemsize), dtype=dtype, count=count)
+
+
+def read_point_ply(path: Path | str, names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    """Read a binary little-endian vertex-only PLY written by :func:`write_point_ply`.
+
+    Returns a dict of per-vertex arrays keyed by property name: every property, or only ``names``
+    (a name the file lacks is a ValueError).
+    """
+    data = read_vertex_records(path)
+    have = data.dtype.names or ()
+    missing = sorted(set(names or ()) - set(have))
+    if missing:
+        raise ValueError(f"{path} has no vertex properties {missing}")
+    return {name: np.array(data[name]) for name in have if names is None or name in names}
 
 
 def filter_point_ply(src: Path | str, dst: Path | str, field: str, minimum: float,
