@@ -184,12 +184,22 @@ def prepare_base(source: Path, out: Path, config: str, sfm: bool, overrides: dic
 
 
 def run_mvs_recon(base: Path, dest: Path, config: str, overrides: dict, fuse: bool) -> dict:
+    """Depth (and fusion) with ``config`` + ``overrides`` on a copy of ``base``'s SfM and views; ``views.*``
+    overrides rerun the views stage in the copy (the base's SfM is kept, ``sfm.*`` keys are refused)."""
+    if bad := [k for k in overrides if k.startswith("sfm.")]:
+        fail(f"{bad}: the runs share the base's SfM; sfm.* overrides go to --sfm-set where the script has it")
+    redo_views = any(k.startswith("views.") for k in overrides)
     if dest.exists():
         shutil.rmtree(dest)
-    shutil.copytree(base, dest, ignore=shutil.ignore_patterns("depth", "fused", "mesh", "adapt", "report*"))
+    skip = ("depth", "fused", "mesh", "adapt", "report*") + (("views",) if redo_views else ())
+    shutil.copytree(base, dest, ignore=shutil.ignore_patterns(*skip))
     cfgs = load_pipeline_config(config, overrides)
     row: dict = {}
     with open_workspace(dest) as ws:
+        if redo_views:
+            t = time.perf_counter()
+            run_stage("views", ws, cfgs["views"])
+            row["views_s"] = round(time.perf_counter() - t, 1)
         t = time.perf_counter()
         summary = run_stage("depth", ws, cfgs["depth"])
         row["depth_s"] = round(time.perf_counter() - t, 1)

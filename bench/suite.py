@@ -15,6 +15,7 @@ or ``all``. Under ``data/suite`` (gitignored): ``scenes/<scene>/`` (the MVSNet f
 and by OpenMVS), ``runs/<scene>/<name>`` (our depth + fusion with the named setting), and
 ``runs/<scene>/openmvs`` (DensifyPointCloud on the base's SfM, capped with ``--max-resolution`` at our depth
 size, no masks; its cloud and score cached, recomputed only when the base's SfM changes).
+``--set views.*`` reruns the views stage in the named run's copy of the base (the SfM stays shared).
 ``--rescore`` scores the finished runs again without running anything. ``--fuse-only`` reuses the depth
 maps of the ``default`` run and reruns fusion alone (for ``fuse.*`` keys).
 
