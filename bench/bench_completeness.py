@@ -45,6 +45,24 @@ def fail(message: str) -> None:
     raise SystemExit(2)
 
 
+def scene_run(src: Path, ws: Path) -> tuple:
+    """What a per-pixel bench reads of a rendered scene ``src`` (MVSNet folder with depths/) and our
+    workspace ``ws`` made from it: (fuse config, sources per view, the similarity (s, R, t) from the SfM
+    to the GT frame, the sparse model, {stem: image name}, pairs.json's images, the stems with GT depth,
+    {stem: cam}, {stem: GT depth [H,W] float32})."""
+    depth_cfg = yaml.safe_load((ws / "depth" / "config.yaml").read_text())
+    fuse_cfg = yaml.safe_load((ws / "fused" / "config.yaml").read_text())
+    n_sources = int(depth_cfg.get("num_views", 5)) - 1
+    sim = gt_similarity(ws, src)
+    model = read_sparse_model(ws / "sfm" / "sparse", with_points=False)
+    by_stem = {Path(n).stem: n for n in model.cameras}
+    pairs = json.loads((ws / "views" / "pairs.json").read_text())["images"]
+    stems = sorted(p.stem for p in (src / "depths").glob("*.npy") if p.stem in by_stem)
+    cams = {k: read_cam_txt(src / "cams" / f"{k}_cam.txt") for k in stems}
+    gts = {k: np.load(src / "depths" / f"{k}.npy").astype(np.float32) for k in stems}
+    return fuse_cfg, n_sources, sim, model, by_stem, pairs, stems, cams, gts
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("source", type=Path)
@@ -57,16 +75,7 @@ def main() -> None:
     for need in (ws / "sfm" / "sparse", ws / "fused" / "fused.ply", ws / "views" / "pairs.json"):
         if not need.exists():
             fail(f"{ws} has no {need.relative_to(ws)}: run its depth and fuse stages first")
-    depth_cfg = yaml.safe_load((ws / "depth" / "config.yaml").read_text())
-    fuse_cfg = yaml.safe_load((ws / "fused" / "config.yaml").read_text())
-    n_sources = int(depth_cfg.get("num_views", 5)) - 1
-    s, R, t = gt_similarity(ws, src)
-    model = read_sparse_model(ws / "sfm" / "sparse", with_points=False)
-    by_stem = {Path(n).stem: n for n in model.cameras}
-    pairs = json.loads((ws / "views" / "pairs.json").read_text())["images"]
-    stems = sorted(p.stem for p in (src / "depths").glob("*.npy") if p.stem in by_stem)
-    cams = {k: read_cam_txt(src / "cams" / f"{k}_cam.txt") for k in stems}
-    gts = {k: np.load(src / "depths" / f"{k}.npy").astype(np.float32) for k in stems}
+    fuse_cfg, n_sources, (s, R, t), model, by_stem, pairs, stems, cams, gts = scene_run(src, ws)
     worlds = {k: world_points(gts[k], cams[k]) for k in stems}
     every = np.concatenate([worlds[k][gts[k] > 0] for k in stems])
     tau = 0.01 * float(np.linalg.norm(every.max(0) - every.min(0)))

@@ -29,15 +29,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import yaml
 from bench_adapt import world_points
-from bench_dense import gt_similarity
+from bench_completeness import scene_run
 from scipy.spatial import cKDTree
 
 from mvs_pipeline.evaluation.pointcloud import load_points
 from mvs_pipeline.geometry.similarity import apply_similarity
-from mvs_pipeline.io.colmap import read_sparse_model
-from mvs_pipeline.io.mvsnet import read_cam_txt
 from mvs_pipeline.stages.mesh.texture import project
 
 REL = 0.01  # depth agreement, relative (as bench_completeness)
@@ -133,15 +130,7 @@ def main() -> None:
             fail(f"{need} is missing")
     import open3d as o3d
 
-    fuse_cfg = yaml.safe_load((ws / "fused" / "config.yaml").read_text())
-    n_sources = int(yaml.safe_load((ws / "depth" / "config.yaml").read_text()).get("num_views", 5)) - 1
-    s, R, t = gt_similarity(ws, src)
-    model = read_sparse_model(ws / "sfm" / "sparse", with_points=False)
-    by_stem = {Path(n).stem: n for n in model.cameras}
-    pairs = json.loads((ws / "views" / "pairs.json").read_text())["images"]
-    stems = sorted(p.stem for p in (src / "depths").glob("*.npy") if p.stem in by_stem)
-    cams = {k: read_cam_txt(src / "cams" / f"{k}_cam.txt") for k in stems}
-    gts = {k: np.load(src / "depths" / f"{k}.npy").astype(np.float32) for k in stems}
+    fuse_cfg, n_sources, (s, R, t), model, by_stem, pairs, stems, cams, gts = scene_run(src, ws)
     ours = {k: np.load(ws / "depth" / f"{k}.depth.npy") for k in stems}
     confs = {k: np.load(ws / "depth" / f"{k}.conf.npy") for k in stems}
     dmaps = {}
