@@ -71,25 +71,26 @@ class Stage:
         """Every option's default (an option missing from an older record counts at this value)."""
         return field_defaults(self.config)
 
-    def refreshable(self, ws: Workspace, resolved: dict[str, Any]) -> bool:
-        """Whether the done stage's outputs only need ``refresh`` for config ``resolved``: some option changed
-        and every changed option is one of ``refresh_keys``."""
+    def refresh_changes(self, ws: Workspace, resolved: dict[str, Any]) -> dict[str, tuple[Any, Any]] | None:
+        """The changed options {key: (recorded, new)} when the done stage's outputs only need ``refresh`` for
+        config ``resolved`` (some option changed and every changed option is one of ``refresh_keys``); else
+        None."""
         if self.refresh is None or not ws.is_done(self.name) or not all(p.exists() for p in self.outputs(ws)):
-            return False
+            return None
         previous = ws.read_stage_config(self.name)
         if previous is None:
-            return False
+            return None
         changes = config_changes(previous, resolved, self.volatile, self.defaults())
-        return bool(changes) and set(changes) <= set(self.refresh_keys)
+        return changes if changes and set(changes) <= set(self.refresh_keys) else None
 
 
 def execute(stage: Stage, ws: Workspace, cfg: Any, overwrite: bool = False, **inputs: Any
             ) -> tuple[dict[str, Any], bool]:
     """Run ``stage`` through the lifecycle; returns (summary, whether it computed anything)."""
     resolved = stage.recorded(ws, cfg, **inputs)
-    if stage.refreshable(ws, resolved):
+    changed = stage.refresh_changes(ws, resolved)
+    if changed is not None:
         previous = ws.read_summary(stage.name) or {}
-        changed = config_changes(ws.read_stage_config(stage.name), resolved, stage.volatile, stage.defaults())
         logger.info("%s: only %s changed: updating its outputs without recomputing", stage.name,
                     ", ".join(f"{k} {a} -> {b}" for k, (a, b) in changed.items()))
         ws.clear_done(stage.name)

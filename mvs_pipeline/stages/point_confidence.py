@@ -156,10 +156,11 @@ class CurveTally:
         self.total = 0
 
     def add(self, p: np.ndarray) -> None:
-        p = np.asarray(p, np.float64).reshape(-1)
-        above = p[None, :] >= self.thresholds[:, None]
-        self.counts += above.sum(1)
-        self.sums += (above * p[None, :]).sum(1)
+        p = np.sort(np.asarray(p, np.float64).reshape(-1))
+        first = np.searchsorted(p, self.thresholds, side="left")  # the first value >= each threshold
+        tail = np.concatenate([[0.0], np.cumsum(p)])
+        self.counts += len(p) - first
+        self.sums += tail[-1] - tail[first]
         self.total += len(p)
 
     def rows(self) -> list[dict[str, float]]:

@@ -105,7 +105,7 @@ def check_run(out: Path | str, cfgs: dict[str, Any], names: list[str], photos: P
         resolved = stage.recorded(ws, cfgs[name], **inputs)
         if name == "sfm":
             source = resolved["input"]
-        if stage.refreshable(ws, resolved):
+        if stage.refresh_changes(ws, resolved) is not None:
             writes.append(name)
             continue
         fresh = ws.check_stage_config(name, resolved, overwrite, ignore_keys=stage.volatile,

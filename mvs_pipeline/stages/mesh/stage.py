@@ -390,7 +390,6 @@ def run(ws: Workspace, cfg: MeshConfig) -> dict[str, Any]:
 
 
 def _run(ws: Workspace, cfg: MeshConfig, steps: Steps, notes: list[str]) -> dict[str, Any]:
-
     steps.start("poisson")
     reused = _reusable_mesh(ws, cfg)
     if reused is not None:
